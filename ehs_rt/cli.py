@@ -1,0 +1,132 @@
+"""The ``ehs-rt`` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ehs_rt.config import ConfigError, check_directory, load_config
+from ehs_rt.control.controllers import CONTROLLERS
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="DIR", default=None,
+                   help="config directory (default: the package's config/)")
+    p.add_argument("--gains", metavar="FILE", default=None,
+                   help="gain-set YAML (default: DIR/gains/default.yaml)")
+
+
+def _format_window_table(metrics: dict[str, dict[str, float]]) -> str:
+    sync = metrics["sync_error_max_m"]
+    track = metrics["tracking_error_max_m"]
+    lines = [f"{'window':>10}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
+    for label in sync:
+        lines.append(f"{label + ' s':>10}  {sync[label]:>16.3e}  {track[label]:>14.3e}")
+    return "\n".join(lines)
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    problems = check_directory(args.dir)
+    if problems:
+        for line in problems:
+            print(line, file=sys.stderr)
+        print(f"{len(problems)} problem(s)", file=sys.stderr)
+        return 1
+    print("ok")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from ehs_rt.sim.offline import simulate
+
+    config = load_config(args.config, args.gains)
+    result = simulate(config, args.case, args.controller, args.duration)
+    metrics = result.metrics(config.runtime.windows_s)
+    print(f"case {args.case}, controller {args.controller}, gains {config.gains.name}, "
+          f"{result.telemetry.shape[0]} periods of {config.period_s * 1e3:g} ms")
+    print(_format_window_table(metrics))
+    if args.out:
+        result.save_npz(args.out)
+        print(f"telemetry written to {args.out}")
+    if args.metrics_json:
+        Path(args.metrics_json).write_text(json.dumps(metrics, indent=2) + "\n")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from ehs_rt.reproduce import reproduce
+
+    config = load_config(args.config, args.gains)
+    reproduce(config, Path(args.out), figures=not args.no_figures)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from ehs_rt import bench
+
+    if not args.sim:
+        print("nothing to benchmark: give --sim", file=sys.stderr)
+        return 2
+    config = load_config(args.config, args.gains)
+    return bench.bench_sim(config, repeats=args.repeats, scipy_repeats=args.scipy_repeats,
+                           json_path=args.json)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ehs-rt",
+        description="Synchronous control of a dual electro-hydraulic servo system "
+                    "(PID + RISE internal-force adjustment).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("check-config", help="check a config directory; prints ok or the problems")
+    p.add_argument("dir", nargs="?", default=None, help="config directory (default: built-in)")
+    p.set_defaults(func=cmd_check_config)
+
+    p = sub.add_parser("simulate", help="one case with one controller, offline, as fast as it runs")
+    _add_config_args(p)
+    p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
+    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds (default: the case's duration)")
+    p.add_argument("--out", metavar="FILE.npz", default=None, help="write the telemetry")
+    p.add_argument("--metrics-json", metavar="FILE", default=None,
+                   help="write the per-window errors as JSON")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("reproduce",
+                       help="Tables II-III and Figs. 3-8: both cases, three controllers")
+    _add_config_args(p)
+    p.add_argument("--out", metavar="DIR", default="out/reproduce")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("bench", help="benchmarks (ratios against a baseline in the same run)")
+    _add_config_args(p)
+    p.add_argument("--sim", action="store_true",
+                   help="the 50 s sine case: numba closed loop vs scipy solve_ivp per step")
+    p.add_argument("--repeats", type=int, default=50, help="timed runs of the numba loop")
+    p.add_argument("--scipy-repeats", type=int, default=1, help="timed runs of the scipy loop")
+    p.add_argument("--json", metavar="FILE", default=None, help="write the figures as JSON")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        for line in exc.problems:
+            print(line, file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"ehs-rt: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,358 @@
+"""Read a config directory (YAML, ``safe_load``) into the typed objects of :mod:`schema`.
+
+Layout of a config directory::
+
+    plant.yaml          Table I for both cylinders, the coupling, the initial state
+    gains/default.yaml  the gain set used unless --gains names another file
+    gains/*.yaml        other named gain sets (paper.yaml: the paper's own values)
+    cases.yaml          the reference trajectories and durations (sine, square)
+    runtime.yaml        control rate and the evaluation windows
+
+Every problem found is collected, and all of them are reported together, each as
+``FILE: key.path: expected ..., got ...``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import types
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ehs_rt.config.schema import (
+    CaseConfig,
+    Config,
+    ConfigError,
+    CouplingParams,
+    CylinderParams,
+    ForceAdjustGains,
+    GainSet,
+    InitialState,
+    PidGains,
+    PlantConfig,
+    RuntimeConfig,
+    TrajectoryConfig,
+    check_value,
+)
+
+DEFAULT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+
+
+class _Loader(yaml.SafeLoader):
+    """safe_load, but 7.0e6 is a float as in YAML 1.2 (PyYAML's 1.1 rules make it a string,
+    a trap for anyone writing Table I in scientific notation)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$""", re.X),
+    list("-+0123456789"))
+
+
+class _Problems:
+    """Collects problems of one file."""
+
+    def __init__(self, file: Path):
+        self.file = file
+        self.items: list[str] = []
+
+    def add(self, path: str, message: str) -> None:
+        self.items.append(f"{self.file}: {path or '<top>'}: {message}")
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def read_yaml(file: Path) -> Any:
+    """The parsed YAML document; a missing or unparsable file is a ConfigError."""
+    try:
+        text = file.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{file}: file not found"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{file}: cannot read: {exc}"]) from None
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        raise ConfigError([f"{file}: not valid YAML: {exc}"]) from None
+
+
+def _mapping(data: Any, path: str, problems: _Problems) -> dict | None:
+    if isinstance(data, dict):
+        return data
+    problems.add(path, f"expected a mapping of keys, got {_describe(data)}")
+    return None
+
+
+def _child(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _fields(cls: type) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(cls) if "check" in f.metadata]
+
+
+def build_flat(cls: type, data: Any, path: str, problems: _Problems, **extra: Any) -> Any:
+    """Check a mapping against the ruled fields of ``cls``; the instance, or None on problems."""
+    mapping = _mapping(data, path, problems)
+    if mapping is None:
+        return None
+    declared = _fields(cls)
+    names = {f.name for f in declared}
+    before = len(problems.items)
+    for key in mapping:
+        if key not in names:
+            problems.add(_child(path, str(key)),
+                         f"unknown key (known: {', '.join(sorted(names))})")
+    values: dict[str, Any] = {}
+    for f in declared:
+        if f.name not in mapping:
+            if f.default is dataclasses.MISSING:
+                doc = f.metadata.get("doc")
+                problems.add(_child(path, f.name),
+                             "missing" + (f" ({doc})" if doc else ""))
+            continue
+        value = mapping[f.name]
+        expected = check_value(f.metadata["check"], value)
+        if expected is not None:
+            problems.add(_child(path, f.name), f"expected {expected}, got {_describe(value)}")
+            continue
+        values[f.name] = float(value) if isinstance(value, int) and f.type == "float" else value
+    if len(problems.items) > before:
+        return None
+    return cls(**values, **extra)
+
+
+# --- plant --------------------------------------------------------------------------------
+
+_PLANT_KEYS = ("shared", "cylinder1", "cylinder2", "coupling", "initial", "substeps")
+
+
+def _check_cylinder(cyl: CylinderParams, path: str, problems: _Problems) -> None:
+    if cyl.supply_pressure_pa <= cyl.return_pressure_pa:
+        problems.add(f"{path}.supply_pressure_pa",
+                     f"expected supply pressure > return pressure "
+                     f"({cyl.return_pressure_pa} Pa), got {cyl.supply_pressure_pa}")
+    if cyl.stroke_min_m >= cyl.stroke_max_m:
+        problems.add(f"{path}.stroke_max_m",
+                     f"expected stroke_max_m > stroke_min_m ({cyl.stroke_min_m}), "
+                     f"got {cyl.stroke_max_m}")
+        return
+    if cyl.volume_cap_m3 + cyl.area_cap_m2 * cyl.stroke_min_m <= 0.0:
+        problems.add(f"{path}.stroke_min_m",
+                     "expected a stroke end where the cap-side volume V01 + A1 y stays > 0, "
+                     f"got {cyl.stroke_min_m}")
+    if cyl.volume_rod_m3 - cyl.area_rod_m2 * cyl.stroke_max_m <= 0.0:
+        problems.add(f"{path}.stroke_max_m",
+                     "expected a stroke end where the rod-side volume V02 - A2 y stays > 0, "
+                     f"got {cyl.stroke_max_m}")
+
+
+def load_plant(file: Path) -> PlantConfig:
+    problems = _Problems(file)
+    data = _mapping(read_yaml(file), "", problems)
+    if data is None:
+        raise ConfigError(problems.items)
+    for key in data:
+        if key not in _PLANT_KEYS:
+            problems.add(str(key), f"unknown key (known: {', '.join(_PLANT_KEYS)})")
+    shared = data.get("shared", {})
+    if _mapping(shared, "shared", problems) is None:
+        shared = {}
+    cylinders = []
+    for name in ("cylinder1", "cylinder2"):
+        own = data.get(name)
+        if own is None:
+            problems.add(name, "missing (the per-cylinder values: B, β_e, C_l, ...)")
+            continue
+        own = _mapping(own, name, problems)
+        if own is None:
+            continue
+        cyl = build_flat(CylinderParams, {**shared, **own}, name, problems)
+        if cyl is not None:
+            _check_cylinder(cyl, name, problems)
+            cylinders.append(cyl)
+    coupling = build_flat(CouplingParams, data.get("coupling"), "coupling", problems)
+    initial = build_flat(InitialState, data.get("initial"), "initial", problems)
+    substeps = data.get("substeps", 1)
+    expected = check_value("int>=1", substeps)
+    if expected is not None:
+        problems.add("substeps", f"expected {expected}, got {_describe(substeps)}")
+    if initial is not None and len(cylinders) == 2:
+        for i, cyl in enumerate(cylinders, start=1):
+            for key in ("pressure_cap_pa", "pressure_rod_pa"):
+                value = getattr(initial, key)
+                if not cyl.return_pressure_pa <= value <= cyl.supply_pressure_pa:
+                    problems.add(f"initial.{key}",
+                                 f"expected a pressure within [Pr, Ps] of cylinder{i} "
+                                 f"[{cyl.return_pressure_pa}, {cyl.supply_pressure_pa}] Pa, "
+                                 f"got {value}")
+            if not cyl.stroke_min_m <= initial.position_m <= cyl.stroke_max_m:
+                problems.add("initial.position_m",
+                             f"expected a position within the stroke of cylinder{i} "
+                             f"[{cyl.stroke_min_m}, {cyl.stroke_max_m}] m, "
+                             f"got {initial.position_m}")
+    if problems.items:
+        raise ConfigError(problems.items)
+    return PlantConfig(cylinders=(cylinders[0], cylinders[1]), coupling=coupling,
+                       initial=initial, substeps=substeps)
+
+
+# --- gains --------------------------------------------------------------------------------
+
+def stability_problems(fa: ForceAdjustGains) -> list[tuple[str, str]]:
+    """Theorem 1's conditions on the RISE gains: (key, what is wrong) for each one broken."""
+    found = []
+    if not fa.kr > 0:
+        found.append(("kr", f"expected kr > 0 (Theorem 1), got {fa.kr}"))
+    if not fa.k1_1_s > 0:
+        found.append(("k1_1_s", f"expected k1 > 0 (Theorem 1), got {fa.k1_1_s}"))
+    if not fa.robust_gain_v_s > 0:
+        found.append(("robust_gain_v_s", f"expected K > 0 (Theorem 1), got {fa.robust_gain_v_s}"))
+    if not fa.k2_v_n > 0:
+        found.append(("k2_v_n", f"expected k2 > 0 (eq. 16), got {fa.k2_v_n}"))
+    if fa.kr > 0 and fa.k1_1_s > 0 and not fa.k1_1_s * fa.kr > 0.25:
+        found.append(("kr", "expected k1 * kr > 1/4 so that Λ of eq. (24) is positive "
+                            f"definite, got k1 * kr = {fa.k1_1_s * fa.kr:.3g}"))
+    return found
+
+
+def load_gains(file: Path) -> GainSet:
+    problems = _Problems(file)
+    data = _mapping(read_yaml(file), "", problems)
+    if data is None:
+        raise ConfigError(problems.items)
+    for key in data:
+        if key not in ("pid", "force_adjust"):
+            problems.add(str(key), "unknown key (known: force_adjust, pid)")
+    pid = build_flat(PidGains, data.get("pid"), "pid", problems)
+    fa = build_flat(ForceAdjustGains, data.get("force_adjust"), "force_adjust", problems)
+    if fa is not None and fa.enforce_stability_conditions:
+        for key, message in stability_problems(fa):
+            problems.add(f"force_adjust.{key}", message)
+    if problems.items:
+        raise ConfigError(problems.items)
+    return GainSet(name=file.stem, pid=pid, force_adjust=fa)
+
+
+# --- cases and runtime --------------------------------------------------------------------
+
+def _check_trajectory(tr: TrajectoryConfig, path: str, problems: _Problems) -> None:
+    if tr.kind == "sine" and not tr.frequency_hz > 0:
+        problems.add(f"{path}.frequency_hz", f"expected > 0 for a sine, got {tr.frequency_hz}")
+    if tr.kind == "square" and not tr.period_s > 0:
+        problems.add(f"{path}.period_s", f"expected > 0 for a square wave, got {tr.period_s}")
+    if tr.kind == "ramp" and not tr.slope_m_s > 0:
+        problems.add(f"{path}.slope_m_s", f"expected > 0 for a ramp, got {tr.slope_m_s}")
+
+
+def load_cases(file: Path) -> dict[str, CaseConfig]:
+    problems = _Problems(file)
+    data = _mapping(read_yaml(file), "", problems)
+    if data is None:
+        raise ConfigError(problems.items)
+    if not data:
+        problems.add("", "expected at least one case")
+    cases = {}
+    for name, body in data.items():
+        path = str(name)
+        body = _mapping(body, path, problems)
+        if body is None:
+            continue
+        for key in body:
+            if key not in ("trajectory", "duration_s"):
+                problems.add(_child(path, str(key)), "unknown key (known: duration_s, trajectory)")
+        tr = build_flat(TrajectoryConfig, body.get("trajectory"), f"{path}.trajectory", problems)
+        if tr is not None:
+            _check_trajectory(tr, f"{path}.trajectory", problems)
+        duration = body.get("duration_s")
+        expected = check_value("positive", duration) if duration is not None else "a number > 0"
+        if expected is not None:
+            problems.add(f"{path}.duration_s", f"expected {expected}, got {_describe(duration)}")
+        if tr is not None and expected is None:
+            cases[path] = CaseConfig(name=path, trajectory=tr, duration_s=float(duration))
+    if problems.items:
+        raise ConfigError(problems.items)
+    return cases
+
+
+def load_runtime(file: Path) -> RuntimeConfig:
+    problems = _Problems(file)
+    data = _mapping(read_yaml(file), "", problems)
+    if data is None:
+        raise ConfigError(problems.items)
+    for key in data:
+        if key not in ("rate_hz", "windows_s"):
+            problems.add(str(key), "unknown key (known: rate_hz, windows_s)")
+    rate = data.get("rate_hz")
+    expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
+    if expected is not None:
+        problems.add("rate_hz", f"expected {expected}, got {_describe(rate)}")
+    windows = []
+    raw = data.get("windows_s", [])
+    if not isinstance(raw, list):
+        problems.add("windows_s", f"expected a list of [start_s, end_s], got {_describe(raw)}")
+        raw = []
+    for j, item in enumerate(raw):
+        ok = (isinstance(item, list) and len(item) == 2
+              and all(check_value("nonnegative", v) is None for v in item)
+              and item[0] < item[1])
+        if not ok:
+            problems.add(f"windows_s[{j}]",
+                         f"expected [start_s, end_s] with 0 <= start < end, got {_describe(item)}")
+        else:
+            windows.append((float(item[0]), float(item[1])))
+    if problems.items:
+        raise ConfigError(problems.items)
+    return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows))
+
+
+# --- the whole directory ------------------------------------------------------------------
+
+def load_config(directory: str | Path | None = None, gains: str | Path | None = None) -> Config:
+    """Load and check a config directory; ``gains`` names a gain-set file (default: default)."""
+    base = Path(directory) if directory is not None else DEFAULT_CONFIG_DIR
+    if not base.is_dir():
+        raise ConfigError([f"{base}: not a config directory"])
+    gains_file = Path(gains) if gains is not None else base / "gains" / "default.yaml"
+    problems: list[str] = []
+    parts: dict[str, Any] = {}
+    loaders = {
+        "plant": (load_plant, base / "plant.yaml"),
+        "gains": (load_gains, gains_file),
+        "cases": (load_cases, base / "cases.yaml"),
+        "runtime": (load_runtime, base / "runtime.yaml"),
+    }
+    for key, (loader, file) in loaders.items():
+        try:
+            parts[key] = loader(file)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    if problems:
+        raise ConfigError(problems)
+    return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],
+                  cases=types.MappingProxyType(parts["cases"]), runtime=parts["runtime"])
+
+
+def check_directory(directory: str | Path | None = None) -> list[str]:
+    """All problems of a config directory, every gain set in gains/ included; [] if none."""
+    base = Path(directory) if directory is not None else DEFAULT_CONFIG_DIR
+    problems: list[str] = []
+    try:
+        load_config(base)
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+    gains_dir = base / "gains"
+    for file in sorted(gains_dir.glob("*.yaml")) if gains_dir.is_dir() else []:
+        if file.name == "default.yaml":
+            continue
+        try:
+            load_gains(file)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    return problems

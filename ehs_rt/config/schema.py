@@ -1,0 +1,186 @@
+"""Typed, immutable configuration objects and the rules each value must follow.
+
+Every field is declared once, with its unit in the name and its rule in the metadata; the
+loader (:mod:`ehs_rt.config.loader`) walks these declarations to check the YAML, so a rule
+written here is also the message a user sees.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(Exception):
+    """One or more configuration problems, each naming the file, the key path and the rule."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+_REQUIRED = object()
+
+
+def rule(check: str, doc: str = "", default: Any = _REQUIRED) -> Any:
+    """A dataclass field with a value rule: 'positive', 'nonnegative', 'finite', 'int>=1', ..."""
+    meta = {"check": check, "doc": doc}
+    if default is _REQUIRED:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def check_value(check: str, value: Any) -> str | None:
+    """None if ``value`` satisfies ``check``, else what was expected."""
+    if check.startswith("choice:"):
+        choices = check.split(":", 1)[1].split("|")
+        if not isinstance(value, str) or value not in choices:
+            return f"one of {', '.join(choices)}"
+        return None
+    if check == "bool":
+        return None if isinstance(value, bool) else "true or false"
+    if check.startswith("int"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            return "an integer"
+        low = int(check[len("int>="):]) if check.startswith("int>=") else None
+        if low is not None and value < low:
+            return f"an integer >= {low}"
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return "a number"
+    if not math.isfinite(value):
+        return "a finite number"
+    if check == "positive" and not value > 0:
+        return "a number > 0"
+    if check == "nonnegative" and not value >= 0:
+        return "a number >= 0"
+    return None
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    """One valve-controlled single-rod cylinder with its share of the load (paper Table I)."""
+
+    mass_kg: float = rule("positive", "load mass m carried by this cylinder")
+    area_cap_m2: float = rule("positive", "A1, cap-side piston area")
+    area_rod_m2: float = rule("positive", "A2, rod-side annulus area")
+    volume_cap_m3: float = rule("positive", "V01, cap-side volume at y = 0")
+    volume_rod_m3: float = rule("positive", "V02, rod-side volume at y = 0")
+    coulomb_friction_n: float = rule("nonnegative", "A_f, Coulomb friction amplitude")
+    friction_velocity_m_s: float = rule("positive", "S_f(v) = tanh(v / this)")
+    supply_pressure_pa: float = rule("positive", "P_s")
+    return_pressure_pa: float = rule("nonnegative", "P_r")
+    valve_gain: float = rule("positive", "g = sqrt(2) k_q k_i, m^4 / (s V sqrt(N))")
+    valve_limit_v: float = rule("positive", "valve input saturation, ±V")
+    viscous_damping_n_s_m: float = rule("nonnegative", "B")
+    bulk_modulus_pa: float = rule("positive", "β_e")
+    leakage_m5_n_s: float = rule("nonnegative", "C_l, internal leakage")
+    stroke_min_m: float = rule("finite", "end stop, retracted")
+    stroke_max_m: float = rule("finite", "end stop, extended")
+    disturbance_constant_n: float = rule("finite", "f(y, ẏ, t): constant part", 0.0)
+    disturbance_amplitude_n: float = rule("finite", "f: amplitude of a sine in t", 0.0)
+    disturbance_frequency_hz: float = rule("nonnegative", "f: frequency of that sine", 0.0)
+    disturbance_position_n_m: float = rule("finite", "f: term proportional to y", 0.0)
+    disturbance_velocity_n_s_m: float = rule("finite", "f: term proportional to ẏ", 0.0)
+
+
+@dataclass(frozen=True)
+class CouplingParams:
+    """The load between the two rods: a spring-damper; zero stiffness and damping = independent."""
+
+    stiffness_n_m: float = rule("nonnegative", "k_c")
+    damping_n_s_m: float = rule("nonnegative", "c_c")
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Both cylinders start at rest here."""
+
+    position_m: float = rule("finite")
+    pressure_cap_pa: float = rule("finite", "P1(0)")
+    pressure_rod_pa: float = rule("finite", "P2(0)")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    cylinders: tuple[CylinderParams, CylinderParams]
+    coupling: CouplingParams
+    initial: InitialState
+    substeps: int = rule("int>=1", "RK4 steps per control period")
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Position PID per cylinder: u = kp e + ki ∫e dt - kd dy/dt (derivative on measurement)."""
+
+    kp_v_m: float = rule("nonnegative", "proportional gain, V per m")
+    ki_v_m_s: float = rule("nonnegative", "integral gain, V per (m s)")
+    kd_v_s_m: float = rule("nonnegative", "derivative gain, V per (m/s)")
+    derivative_filter_s: float = rule("nonnegative", "time constant of the D-term filter")
+    output_limit_v: float = rule("positive", "command limit, ±V")
+
+
+@dataclass(frozen=True)
+class ForceAdjustGains:
+    """Internal-force adjustment, eq. (16): u_F = -k2 e_f - ∫(kr k1 e_f + K sign(e_f)) dt."""
+
+    source: str = rule("choice:coupling|hydraulic|acceleration", "what e_f is measured from")
+    k2_v_n: float = rule("nonnegative", "u_F2 = -k2 e_f, V per N")
+    kr: float = rule("nonnegative", "k_r of eq. (16), V per N (with k1: V per N s)")
+    k1_1_s: float = rule("nonnegative", "k_1 of eq. (14), 1/s")
+    robust_gain_v_s: float = rule("nonnegative", "K of eq. (16), V/s")
+    uf3_limit_v: float = rule("positive", "clamp of the RISE integral u_F3, ±V")
+    filter_s: float = rule("nonnegative", "first-order filter on e_f (and on ÿ), 0 = none")
+    sign_deadband_n: float = rule("nonnegative", "|e_f| below this counts as sign 0")
+    enforce_stability_conditions: bool = rule(
+        "bool", "reject gains that break Theorem 1 (kr, k1, K > 0, Λ positive definite)", True)
+
+
+@dataclass(frozen=True)
+class GainSet:
+    name: str
+    pid: PidGains
+    force_adjust: ForceAdjustGains
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    kind: str = rule("choice:constant|sine|square|ramp")
+    amplitude_m: float = rule("finite", "sine/square amplitude; ramp: travel", 0.0)
+    offset_m: float = rule("finite", "", 0.0)
+    frequency_hz: float = rule("nonnegative", "sine", 0.0)
+    phase_rad: float = rule("finite", "sine", 0.0)
+    period_s: float = rule("nonnegative", "square: full period", 0.0)
+    rate_limit_m_s: float = rule("nonnegative", "square: 0 = ideal steps", 0.0)
+    slope_m_s: float = rule("nonnegative", "ramp", 0.0)
+    start_s: float = rule("finite", "ramp", 0.0)
+
+
+@dataclass(frozen=True)
+class CaseConfig:
+    name: str
+    trajectory: TrajectoryConfig
+    duration_s: float = rule("positive")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    rate_hz: float = rule("positive", "control rate")
+    windows_s: tuple[tuple[float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything one run needs, loaded from a config directory."""
+
+    directory: str
+    plant: PlantConfig
+    gains: GainSet
+    cases: Mapping[str, CaseConfig]  # read-only view
+    runtime: RuntimeConfig
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.runtime.rate_hz

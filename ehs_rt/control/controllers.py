@@ -1,0 +1,91 @@
+"""Controller objects: the paper's C1 (pid), C2 (pid_prop) and the proposed pid_rise.
+
+Each object owns preallocated parameter, state and output vectors and steps the numba kernel
+of :mod:`ehs_rt.control.kernels`. The real-time loop calls :meth:`Controller.step` once per
+period; the offline simulation passes :attr:`params` and :attr:`state` into its fused loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ehs_rt.config.schema import CylinderParams, GainSet
+from ehs_rt.control import kernels as ck
+
+CONTROLLERS = {
+    "pid": ck.MODE_NONE,  # C1: PID per cylinder
+    "pid_prop": ck.MODE_PROP,  # C2: PID + u_F2
+    "pid_rise": ck.MODE_RISE,  # proposed: PID + u_F2 + u_F3 (eq. 16)
+}
+SOURCES = {
+    "coupling": ck.SOURCE_COUPLING,
+    "hydraulic": ck.SOURCE_HYDRAULIC,
+    "acceleration": ck.SOURCE_ACCELERATION,
+}
+
+
+def controller_vector(name: str, gains: GainSet,
+                      cylinders: tuple[CylinderParams, CylinderParams]) -> np.ndarray:
+    """The float64[N_CTRL_PARAMS] vector of controller ``name`` with ``gains``.
+
+    The hydraulic e_f needs the piston areas and the acceleration e_f the load mass; they are
+    taken from cylinder 1 (both share them in Table I).
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+    c = np.zeros(ck.N_CTRL_PARAMS)
+    pid = gains.pid
+    for i in range(2):
+        o = ck.PID_STRIDE * i
+        c[o + ck.KP_V_M] = pid.kp_v_m
+        c[o + ck.KI_V_M_S] = pid.ki_v_m_s
+        c[o + ck.KD_V_S_M] = pid.kd_v_s_m
+        c[o + ck.DERIV_TAU_S] = pid.derivative_filter_s
+        c[o + ck.U_MIN_V] = -pid.output_limit_v
+        c[o + ck.U_MAX_V] = pid.output_limit_v
+    fa = gains.force_adjust
+    c[ck.FA_MODE] = CONTROLLERS[name]
+    c[ck.FA_K2_V_N] = fa.k2_v_n
+    c[ck.FA_KR] = fa.kr
+    c[ck.FA_K1_1_S] = fa.k1_1_s
+    c[ck.FA_K_V_S] = fa.robust_gain_v_s
+    c[ck.FA_UF3_LIMIT_V] = fa.uf3_limit_v
+    c[ck.FA_SOURCE] = SOURCES[fa.source]
+    c[ck.FA_EF_TAU_S] = fa.filter_s
+    c[ck.FA_MASS_KG] = cylinders[0].mass_kg
+    c[ck.FA_A1_M2] = cylinders[0].area_cap_m2
+    c[ck.FA_A2_M2] = cylinders[0].area_rod_m2
+    c[ck.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
+    return c
+
+
+class Controller:
+    """One of the three synchronous controllers, stepping over preallocated arrays.
+
+    ``step(meas, ref_m, dt_s)`` takes the measurement vector (layout ``kernels.MEAS_*``:
+    positions in m, chamber pressures in Pa, load-cell force in N) and returns the output
+    vector (``kernels.OUT_*``: valve commands in V, u_F in V, e_f in N). The returned array
+    is owned by the controller and overwritten by the next step.
+    """
+
+    def __init__(self, name: str, gains: GainSet,
+                 cylinders: tuple[CylinderParams, CylinderParams]):
+        self.name = name
+        self.gains = gains
+        self.params = controller_vector(name, gains, cylinders)
+        self.state = np.zeros(ck.N_CTRL_STATE)
+        self.output = np.zeros(ck.N_CTRL_OUT)
+
+    def reset(self) -> None:
+        """Forget integrators, filters and previous samples (bumpless restart from zero)."""
+        ck.controller_reset(self.state)
+        self.output[:] = 0.0
+
+    def step(self, meas: np.ndarray, ref_m: float, dt_s: float) -> np.ndarray:
+        ck.controller_step(self.params, self.state, meas, ref_m, dt_s, self.output)
+        return self.output
+
+    def warm_up(self) -> None:
+        """Compile (or load from cache) the kernels, then reset: no JIT inside the loop."""
+        self.step(np.zeros(ck.N_MEAS), 0.0, 0.005)
+        self.reset()

@@ -1,0 +1,40 @@
+"""Synchronization and tracking figures of a run, per evaluation window."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def window_label(start_s: float, end_s: float) -> str:
+    """'0-10' for (0.0, 10.0): the keys of results.json and --metrics-json."""
+    return f"{start_s:g}-{end_s:g}"
+
+
+def window_max(time_s: np.ndarray, values: np.ndarray,
+               windows_s: tuple[tuple[float, float], ...]) -> dict[str, float]:
+    """max(values) over each window [start, end) that the run covers; the last window of a
+    run includes its final sample. Windows starting at or after the run's end are left out."""
+    out: dict[str, float] = {}
+    if time_s.size == 0:
+        return out
+    t_end = float(time_s[-1])
+    for start, end in windows_s:
+        if start > t_end:
+            continue
+        mask = (time_s >= start) & ((time_s < end) | ((end >= t_end) & (time_s <= end)))
+        if mask.any():
+            out[window_label(start, end)] = float(np.max(values[mask]))
+    return out
+
+
+def sync_and_tracking(time_s: np.ndarray, reference_m: np.ndarray, position1_m: np.ndarray,
+                      position2_m: np.ndarray, windows_s: tuple[tuple[float, float], ...]
+                      ) -> dict[str, dict[str, float]]:
+    """{'sync_error_max_m': {window: max |y1 - y2|}, 'tracking_error_max_m': {window:
+    max(|r - y1|, |r - y2|)}}."""
+    sync = np.abs(position1_m - position2_m)
+    tracking = np.maximum(np.abs(reference_m - position1_m), np.abs(reference_m - position2_m))
+    return {
+        "sync_error_max_m": window_max(time_s, sync, windows_s),
+        "tracking_error_max_m": window_max(time_s, tracking, windows_s),
+    }

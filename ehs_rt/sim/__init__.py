@@ -1,0 +1,1 @@
+"""Offline closed-loop simulation: the same plant and controller kernels as the loop."""
