@@ -1,0 +1,79 @@
+"""PNG figures of the three-controller comparison, laid out like the paper's Figs. 3-8."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display on a controller or in CI
+import matplotlib.pyplot as plt
+
+from ehs_rt.sim.offline import SimResult
+
+STYLE = {
+    "pid": {"color": "tab:blue", "label": "C1: PID"},
+    "pid_prop": {"color": "tab:orange", "label": "C2: PID + proportional u_F"},
+    "pid_rise": {"color": "tab:green", "label": "proposed: PID + RISE u_F"},
+}
+ZOOM_S = (45.0, 50.0)
+
+
+def _save(fig: plt.Figure, out_dir: Path, name: str, names: list[str]) -> None:
+    fig.tight_layout()
+    fig.savefig(out_dir / name, dpi=110)
+    plt.close(fig)
+    names.append(name)
+
+
+def _error_plot(ax: plt.Axes, runs: dict[str, SimResult], which: str,
+                window: tuple[float, float] | None) -> None:
+    for controller, result in runs.items():
+        t = result.column("time_s")
+        y1 = result.column("position1_m")
+        y2 = result.column("position2_m")
+        r = result.column("reference_m")
+        mask = slice(None) if window is None else (t >= window[0]) & (t <= window[1])
+        if which == "sync":
+            ax.plot(t[mask], (y1 - y2)[mask] * 1e3, lw=1.0, **STYLE[controller])
+        else:
+            ax.plot(t[mask], (r - y1)[mask] * 1e3, lw=1.0, **STYLE[controller])
+            ax.plot(t[mask], (r - y2)[mask] * 1e3, lw=1.0, ls="--",
+                    color=STYLE[controller]["color"])
+    ax.set_xlabel("time / s")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def comparison_figures(runs: dict[str, dict[str, SimResult]], out_dir: Path) -> list[str]:
+    """Write per case: the command (Figs. 3/6), tracking errors, synchronization errors
+    (Figs. 4/7) and the 45-50 s zoom (Figs. 5/8). Returns the file names written."""
+    names: list[str] = []
+    for case, by_controller in runs.items():
+        first = next(iter(by_controller.values()))
+        fig, ax = plt.subplots(figsize=(7, 3))
+        ax.plot(first.column("time_s"), first.column("reference_m"), color="k", lw=1.0)
+        ax.set_xlabel("time / s")
+        ax.set_ylabel("desired position / m")
+        ax.set_title(f"{case}: position command")
+        ax.grid(True, alpha=0.3)
+        _save(fig, out_dir, f"{case}_command.png", names)
+
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        _error_plot(ax, by_controller, "tracking", None)
+        ax.set_ylabel("r - y / mm (solid: cyl. 1, dashed: cyl. 2)")
+        ax.set_title(f"{case}: tracking errors")
+        _save(fig, out_dir, f"{case}_tracking_errors.png", names)
+
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        _error_plot(ax, by_controller, "sync", None)
+        ax.set_ylabel("y1 - y2 / mm")
+        ax.set_title(f"{case}: synchronization errors")
+        _save(fig, out_dir, f"{case}_sync_errors.png", names)
+
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        _error_plot(ax, by_controller, "sync", ZOOM_S)
+        ax.set_ylabel("y1 - y2 / mm")
+        ax.set_title(f"{case}: synchronization errors, {ZOOM_S[0]:g}-{ZOOM_S[1]:g} s")
+        _save(fig, out_dir, f"{case}_sync_errors_zoom.png", names)
+    return names
