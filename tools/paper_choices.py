@@ -8,7 +8,8 @@ Writes a Markdown file of tables and a figure (docs/figures/coupling_sweep.png) 
    of gains meeting Theorem 1 reaches (so each source is judged at its own best gains);
 2. the default gains under coupling stiffness changes;
 3. RK4 substeps 1 vs 50;
-4. the square wave's period and rate limit; the Coulomb shape function's velocity scale.
+4. the square wave's period and rate limit; the Coulomb shape function's velocity scale;
+5. each default gain scaled alone.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ def main() -> int:
              "Sync errors are max |y1 - y2| in mm; 'improvement' is 1 - pid_rise / pid, the "
              "worst over both cases and the 10-30 s and 30-50 s windows.", ""]
 
-    print("1/4 coupling stiffness x e_f source (grid of gains per cell)", flush=True)
+    print("1/5 coupling stiffness x e_f source (grid of gains per cell)", flush=True)
     lines += ["## 1. Coupling stiffness and e_f source", "",
               "Each cell: best worst-case improvement over a grid of gains that all meet "
               f"Theorem 1 (k1 = 10 1/s, kr in {GRID['kr']}, k2 in {GRID['k2_v_n']} V/N, "
@@ -123,7 +124,7 @@ def main() -> int:
     _plot_curves(curves, fig_dir / "coupling_sweep.png")
     lines += ["![improvement vs coupling stiffness](figures/coupling_sweep.png)", ""]
 
-    print("2/4 default gains under coupling changes", flush=True)
+    print("2/5 default gains under coupling changes", flush=True)
     lines += ["## 2. The default gains when the coupling is not what was assumed", "",
               "| k_c / (N/m) | sine pid | sine pid_rise | square pid | square pid_rise "
               "| claim holds |", "|---:|---:|---:|---:|---:|:---:|"]
@@ -136,7 +137,7 @@ def main() -> int:
                      f"{'yes' if claim_holds(table) else 'no'} |")
     lines.append("")
 
-    print("3/4 RK4 substeps", flush=True)
+    print("3/5 RK4 substeps", flush=True)
     lines += ["## 3. RK4 substeps per 5 ms period", "",
               "| substeps | " + " | ".join(f"{c} {w}" for c in ("sine", "square")
                                           for w in ("10-30", "30-50")) + " |",
@@ -148,7 +149,7 @@ def main() -> int:
             for w in ("10-30", "30-50")) + " |")
     lines += ["", "(pid_rise, mm)", ""]
 
-    print("4/4 square wave shape, Coulomb shape function", flush=True)
+    print("4/5 square wave shape, Coulomb shape function", flush=True)
     lines += ["## 4. Square-wave period and rate limit; S_f velocity scale", "",
               "| variant | square pid 30-50 / mm | square pid_rise 30-50 / mm | improvement |",
               "|---|---:|---:|---:|"]
@@ -163,6 +164,23 @@ def main() -> int:
         rise = table["square"]["pid_rise"]["30-50"]
         lines.append(f"| {label} | {fmt_mm(pid)} | {fmt_mm(rise)} | "
                      f"{100 * (1 - rise / pid):+.1f} % |")
+    lines.append("")
+    print("5/5 default gains, one at a time", flush=True)
+    fa = base.gains.force_adjust
+    lines += ["## 5. Sensitivity of the default gains", "",
+              "Each default gain of `config/gains/default.yaml` scaled alone; worst-case "
+              "improvement of pid_rise over pid and whether the headline claim still holds.",
+              "", "| gain | value | improvement | claim holds |", "|---|---:|---:|:---:|"]
+    for key in ("k2_v_n", "kr", "robust_gain_v_s"):
+        for factor in (0.1, 1 / 3, 1.0, 3.0, 10.0):
+            value = getattr(fa, key) * factor
+            cfg = with_force_adjust(base, **{key: value})
+            if stability_problems(cfg.gains.force_adjust):
+                lines.append(f"| {key} | {value:.3g} | breaks Theorem 1 | - |")
+                continue
+            table, _ = run_comparison(cfg)
+            lines.append(f"| {key} | {value:.3g} | {100 * worst_improvement(table):+.1f} % | "
+                         f"{'yes' if claim_holds(table) else 'no'} |")
     lines.append("")
     out.write_text("\n".join(lines))
     print(f"wrote {out} and {fig_dir / 'coupling_sweep.png'}")
