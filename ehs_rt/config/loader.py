@@ -43,7 +43,23 @@ DEFAULT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 class _Loader(yaml.SafeLoader):
     """safe_load, but 7.0e6 is a float as in YAML 1.2 (PyYAML's 1.1 rules make it a string,
-    a trap for anyone writing Table I in scientific notation)."""
+    a trap for anyone writing Table I in scientific notation), and a key written twice is an
+    error (PyYAML keeps the last one silently, so a stale line would win)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                hash(key)
+            except TypeError:
+                break  # PyYAML's own construct_mapping reports the unhashable key
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"duplicate key {key!r}", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 _Loader.add_implicit_resolver(
@@ -99,33 +115,44 @@ def _fields(cls: type) -> list[dataclasses.Field]:
 
 def build_flat(cls: type, data: Any, path: str, problems: _Problems, **extra: Any) -> Any:
     """Check a mapping against the ruled fields of ``cls``; the instance, or None on problems."""
+    before = len(problems.items)
+    values = check_fields(cls, data, path, problems)
+    if values is None or len(problems.items) > before:
+        return None
+    return cls(**values, **extra)
+
+
+def check_fields(cls: type, data: Any, path: str, problems: _Problems,
+                 key_paths: dict[str, str] | None = None) -> dict[str, Any] | None:
+    """The values of ``data`` that pass their rules (None if ``data`` is not a mapping);
+    each problem is added under ``key_paths[key]`` if given, else ``path.key``."""
     mapping = _mapping(data, path, problems)
     if mapping is None:
         return None
+    key_paths = key_paths or {}
+
+    def where(key: str) -> str:
+        return key_paths.get(key, _child(path, key))
+
     declared = _fields(cls)
     names = {f.name for f in declared}
-    before = len(problems.items)
     for key in mapping:
         if key not in names:
-            problems.add(_child(path, str(key)),
-                         f"unknown key (known: {', '.join(sorted(names))})")
+            problems.add(where(str(key)), f"unknown key (known: {', '.join(sorted(names))})")
     values: dict[str, Any] = {}
     for f in declared:
         if f.name not in mapping:
             if f.default is dataclasses.MISSING:
                 doc = f.metadata.get("doc")
-                problems.add(_child(path, f.name),
-                             "missing" + (f" ({doc})" if doc else ""))
+                problems.add(where(f.name), "missing" + (f" ({doc})" if doc else ""))
             continue
         value = mapping[f.name]
         expected = check_value(f.metadata["check"], value)
         if expected is not None:
-            problems.add(_child(path, f.name), f"expected {expected}, got {_describe(value)}")
+            problems.add(where(f.name), f"expected {expected}, got {_describe(value)}")
             continue
         values[f.name] = float(value) if isinstance(value, int) and f.type == "float" else value
-    if len(problems.items) > before:
-        return None
-    return cls(**values, **extra)
+    return values
 
 
 # --- plant --------------------------------------------------------------------------------
@@ -133,24 +160,64 @@ def build_flat(cls: type, data: Any, path: str, problems: _Problems, **extra: An
 _PLANT_KEYS = ("shared", "cylinder1", "cylinder2", "coupling", "initial", "substeps")
 
 
-def _check_cylinder(cyl: CylinderParams, path: str, problems: _Problems) -> None:
-    if cyl.supply_pressure_pa <= cyl.return_pressure_pa:
-        problems.add(f"{path}.supply_pressure_pa",
-                     f"expected supply pressure > return pressure "
-                     f"({cyl.return_pressure_pa} Pa), got {cyl.supply_pressure_pa}")
-    if cyl.stroke_min_m >= cyl.stroke_max_m:
-        problems.add(f"{path}.stroke_max_m",
-                     f"expected stroke_max_m > stroke_min_m ({cyl.stroke_min_m}), "
-                     f"got {cyl.stroke_max_m}")
+def _check_cylinder(v: dict[str, Any], name: str, shared_paths: dict[str, str],
+                    problems: _Problems) -> None:
+    """Relations between a cylinder's values, each checked when its values passed their own
+    rules (so a bad mass does not hide Ps <= Pr). A relation broken by shared values alone
+    is reported once under the shared key; one that involves this cylinder's own values
+    names the cylinder."""
+
+    def have(*keys: str) -> bool:
+        return all(k in v for k in keys)
+
+    def report(key: str, involved: tuple[str, ...], message: str) -> None:
+        if all(k in shared_paths for k in involved):
+            problems.add(shared_paths[key], message)
+        else:
+            problems.add(shared_paths.get(key, f"{name}.{key}"), f"{message} ({name})")
+
+    if have("supply_pressure_pa", "return_pressure_pa") and (
+            v["supply_pressure_pa"] <= v["return_pressure_pa"]):
+        report("supply_pressure_pa", ("supply_pressure_pa", "return_pressure_pa"),
+               f"expected supply pressure > return pressure ({v['return_pressure_pa']} Pa), "
+               f"got {v['supply_pressure_pa']}")
+    if not have("stroke_min_m", "stroke_max_m"):
         return
-    if cyl.volume_cap_m3 + cyl.area_cap_m2 * cyl.stroke_min_m <= 0.0:
-        problems.add(f"{path}.stroke_min_m",
-                     "expected a stroke end where the cap-side volume V01 + A1 y stays > 0, "
-                     f"got {cyl.stroke_min_m}")
-    if cyl.volume_rod_m3 - cyl.area_rod_m2 * cyl.stroke_max_m <= 0.0:
-        problems.add(f"{path}.stroke_max_m",
-                     "expected a stroke end where the rod-side volume V02 - A2 y stays > 0, "
-                     f"got {cyl.stroke_max_m}")
+    if v["stroke_min_m"] >= v["stroke_max_m"]:
+        report("stroke_max_m", ("stroke_min_m", "stroke_max_m"),
+               f"expected stroke_max_m > stroke_min_m ({v['stroke_min_m']}), "
+               f"got {v['stroke_max_m']}")
+        return
+    if have("volume_cap_m3", "area_cap_m2") and (
+            v["volume_cap_m3"] + v["area_cap_m2"] * v["stroke_min_m"] <= 0.0):
+        report("stroke_min_m", ("volume_cap_m3", "area_cap_m2", "stroke_min_m"),
+               "expected a stroke end where the cap-side volume V01 + A1 y stays > 0, "
+               f"got {v['stroke_min_m']}")
+    if have("volume_rod_m3", "area_rod_m2") and (
+            v["volume_rod_m3"] - v["area_rod_m2"] * v["stroke_max_m"] <= 0.0):
+        report("stroke_max_m", ("volume_rod_m3", "area_rod_m2", "stroke_max_m"),
+               "expected a stroke end where the rod-side volume V02 - A2 y stays > 0, "
+               f"got {v['stroke_max_m']}")
+
+
+def _check_initial(initial: dict[str, Any], cylinders: list[dict[str, Any]],
+                   problems: _Problems) -> None:
+    for i, cyl in enumerate(cylinders, start=1):
+        if "return_pressure_pa" in cyl and "supply_pressure_pa" in cyl:
+            for key in ("pressure_cap_pa", "pressure_rod_pa"):
+                value = initial.get(key)
+                if value is not None and not (
+                        cyl["return_pressure_pa"] <= value <= cyl["supply_pressure_pa"]):
+                    problems.add(f"initial.{key}",
+                                 f"expected a pressure within [Pr, Ps] of cylinder{i} "
+                                 f"[{cyl['return_pressure_pa']}, {cyl['supply_pressure_pa']}] "
+                                 f"Pa, got {value}")
+        position = initial.get("position_m")
+        if (position is not None and "stroke_min_m" in cyl and "stroke_max_m" in cyl
+                and not cyl["stroke_min_m"] <= position <= cyl["stroke_max_m"]):
+            problems.add("initial.position_m",
+                         f"expected a position within the stroke of cylinder{i} "
+                         f"[{cyl['stroke_min_m']}, {cyl['stroke_max_m']}] m, got {position}")
 
 
 def load_plant(file: Path) -> PlantConfig:
@@ -164,7 +231,15 @@ def load_plant(file: Path) -> PlantConfig:
     shared = data.get("shared", {})
     if _mapping(shared, "shared", problems) is None:
         shared = {}
-    cylinders = []
+    rules = {f.name: f.metadata["check"] for f in _fields(CylinderParams)}
+    for key, value in shared.items():
+        if key not in rules:
+            problems.add(f"shared.{key}", f"unknown key (known: {', '.join(sorted(rules))})")
+        elif (expected := check_value(rules[key], value)) is not None:
+            # Checked even where both cylinders override it: a bad default is still wrong.
+            problems.add(f"shared.{key}", f"expected {expected}, got {_describe(value)}")
+    shared = {k: v for k, v in shared.items() if k in rules}
+    values: list[dict[str, Any]] = []
     for name in ("cylinder1", "cylinder2"):
         own = data.get(name)
         if own is None:
@@ -173,34 +248,25 @@ def load_plant(file: Path) -> PlantConfig:
         own = _mapping(own, name, problems)
         if own is None:
             continue
-        cyl = build_flat(CylinderParams, {**shared, **own}, name, problems)
-        if cyl is not None:
-            _check_cylinder(cyl, name, problems)
-            cylinders.append(cyl)
+        # A shared value is reported where it was written, unless this cylinder overrides it.
+        paths = {k: f"shared.{k}" for k in shared if k not in own}
+        merged = check_fields(CylinderParams, {**shared, **own}, name, problems, paths)
+        _check_cylinder(merged, name, paths, problems)
+        values.append(merged)
     coupling = build_flat(CouplingParams, data.get("coupling"), "coupling", problems)
-    initial = build_flat(InitialState, data.get("initial"), "initial", problems)
+    initial = check_fields(InitialState, data.get("initial"), "initial", problems)
     substeps = data.get("substeps", 1)
     expected = check_value("int>=1", substeps)
     if expected is not None:
         problems.add("substeps", f"expected {expected}, got {_describe(substeps)}")
-    if initial is not None and len(cylinders) == 2:
-        for i, cyl in enumerate(cylinders, start=1):
-            for key in ("pressure_cap_pa", "pressure_rod_pa"):
-                value = getattr(initial, key)
-                if not cyl.return_pressure_pa <= value <= cyl.supply_pressure_pa:
-                    problems.add(f"initial.{key}",
-                                 f"expected a pressure within [Pr, Ps] of cylinder{i} "
-                                 f"[{cyl.return_pressure_pa}, {cyl.supply_pressure_pa}] Pa, "
-                                 f"got {value}")
-            if not cyl.stroke_min_m <= initial.position_m <= cyl.stroke_max_m:
-                problems.add("initial.position_m",
-                             f"expected a position within the stroke of cylinder{i} "
-                             f"[{cyl.stroke_min_m}, {cyl.stroke_max_m}] m, "
-                             f"got {initial.position_m}")
+    if initial is not None:
+        _check_initial(initial, values, problems)
+    problems.items = list(dict.fromkeys(problems.items))  # a shared problem, reported once
     if problems.items:
         raise ConfigError(problems.items)
-    return PlantConfig(cylinders=(cylinders[0], cylinders[1]), coupling=coupling,
-                       initial=initial, substeps=substeps)
+    cylinders = tuple(CylinderParams(**v) for v in values)
+    return PlantConfig(cylinders=cylinders, coupling=coupling,
+                       initial=InitialState(**initial), substeps=substeps)
 
 
 # --- gains --------------------------------------------------------------------------------

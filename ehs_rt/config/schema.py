@@ -50,7 +50,11 @@ def check_value(check: str, value: Any) -> str | None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return "a number"
-    if not math.isfinite(value):
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        finite = False
+    if not finite:
         return "a finite number"
     if check == "positive" and not value > 0:
         return "a number > 0"
