@@ -19,7 +19,9 @@ def window_max(time_s: np.ndarray, values: np.ndarray,
         return out
     t_end = float(time_s[-1])
     for start, end in windows_s:
-        if start > t_end:
+        # A window starting on the final sample would hold only the sample that the window
+        # before it already ends on.
+        if start > t_end or (start == t_end and time_s.size > 1):
             continue
         mask = (time_s >= start) & ((time_s < end) | ((end >= t_end) & (time_s <= end)))
         if mask.any():

@@ -28,8 +28,8 @@ def controller_vector(name: str, gains: GainSet,
                       cylinders: tuple[CylinderParams, CylinderParams]) -> np.ndarray:
     """The float64[N_CTRL_PARAMS] vector of controller ``name`` with ``gains``.
 
-    The hydraulic e_f needs the piston areas and the acceleration e_f the load mass; they are
-    taken from cylinder 1 (both share them in Table I).
+    The hydraulic e_f uses each cylinder's own piston areas; the acceleration e_f,
+    F = m (ÿ1 - ÿ2), uses the mean of the two load masses (equal in Table I).
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
@@ -52,9 +52,10 @@ def controller_vector(name: str, gains: GainSet,
     c[ck.FA_UF3_LIMIT_V] = fa.uf3_limit_v
     c[ck.FA_SOURCE] = SOURCES[fa.source]
     c[ck.FA_EF_TAU_S] = fa.filter_s
-    c[ck.FA_MASS_KG] = cylinders[0].mass_kg
-    c[ck.FA_A1_M2] = cylinders[0].area_cap_m2
-    c[ck.FA_A2_M2] = cylinders[0].area_rod_m2
+    c[ck.FA_MASS_KG] = 0.5 * (cylinders[0].mass_kg + cylinders[1].mass_kg)
+    for i, cyl in enumerate(cylinders):
+        c[ck.FA_AREAS_M2 + 2 * i] = cyl.area_cap_m2
+        c[ck.FA_AREAS_M2 + 2 * i + 1] = cyl.area_rod_m2
     c[ck.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
     return c
 

@@ -37,11 +37,10 @@ FA_K_V_S = FA_MODE + 4  # robust gain K: slope of the sign integral, V/s
 FA_UF3_LIMIT_V = FA_MODE + 5
 FA_SOURCE = FA_MODE + 6  # SOURCE_COUPLING | SOURCE_HYDRAULIC | SOURCE_ACCELERATION
 FA_EF_TAU_S = FA_MODE + 7  # first-order filter on e_f; 0 = none
-FA_MASS_KG = FA_MODE + 8  # m in F = m ÿ (acceleration source)
-FA_A1_M2 = FA_MODE + 9  # piston areas of both cylinders (hydraulic source)
-FA_A2_M2 = FA_MODE + 10
-FA_SIGN_DEADBAND_N = FA_MODE + 11  # |e_f| below this counts as sign 0
-N_CTRL_PARAMS = FA_MODE + 12
+FA_MASS_KG = FA_MODE + 8  # m in F = m ÿ (acceleration source): mean of the two masses
+FA_SIGN_DEADBAND_N = FA_MODE + 9  # |e_f| below this counts as sign 0
+FA_AREAS_M2 = FA_MODE + 10  # hydraulic source: A1, A2 of cylinder 1, then A1, A2 of cylinder 2
+N_CTRL_PARAMS = FA_MODE + 14
 
 MODE_NONE = 0
 MODE_PROP = 1
@@ -73,7 +72,8 @@ ST_DDIFF_FILT_M_S = ST_UF3_V + 3
 ST_DDIFF_PREV_M_S = ST_UF3_V + 4
 ST_ACC_FILT_M_S2 = ST_UF3_V + 5
 ST_PRIMED = ST_UF3_V + 6  # 0 until the first step has stored previous samples
-N_CTRL_STATE = ST_UF3_V + 7
+ST_EF_SAMPLES = ST_UF3_V + 7  # valid samples seen by the e_f estimator, counted up to 2
+N_CTRL_STATE = ST_UF3_V + 8
 
 # --- output vector (float64[N_CTRL_OUT]) ---------------------------------------------------
 OUT_U1_V = 0
@@ -84,14 +84,14 @@ OUT_UF3_V = 4
 N_CTRL_OUT = 5
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _lowpass(prev: float, value: float, tau_s: float, dt_s: float) -> float:
     if tau_s <= 0.0:
         return value
     return prev + dt_s / (tau_s + dt_s) * (value - prev)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def sign_with_deadband(value: float, deadband: float) -> float:
     if value > deadband:
         return 1.0
@@ -100,37 +100,57 @@ def sign_with_deadband(value: float, deadband: float) -> float:
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def internal_force_error(c: np.ndarray, st: np.ndarray, meas: np.ndarray, dt_s: float) -> float:
-    """e_f = F - F_d with F_d = 0, from the configured source (N)."""
+    """e_f = F - F_d with F_d = 0, from the configured source (N).
+
+    A NaN input returns NaN and leaves the estimator's state as it was, so one bad sample
+    cannot poison a filter; the caller decides what a NaN means (the safety layer faults).
+    Until the estimator has the samples it needs (2 for the acceleration source) it returns 0.
+    """
     source = int(c[FA_SOURCE])
+    tau = c[FA_EF_TAU_S]
+    if source == SOURCE_ACCELERATION:
+        # F = m ÿ of eq. (12)-(14), applied to the difference of the two rods: two filtered
+        # differentiators of y1 - y2 (the velocity filter shares the e_f time constant).
+        diff = meas[MEAS_Y1_M] - meas[MEAS_Y2_M]
+        if diff != diff:
+            return diff
+        n = st[ST_EF_SAMPLES]
+        st[ST_EF_SAMPLES] = min(n + 1.0, 2.0)
+        if n == 0.0:
+            st[ST_DIFF_PREV_M] = diff
+            return 0.0
+        velocity = (diff - st[ST_DIFF_PREV_M]) / dt_s
+        st[ST_DIFF_PREV_M] = diff
+        if n == 1.0:
+            # The first velocity sample seeds both filters: no acceleration is known yet.
+            st[ST_DDIFF_FILT_M_S] = velocity
+            st[ST_DDIFF_PREV_M_S] = velocity
+            return 0.0
+        ddiff = _lowpass(st[ST_DDIFF_FILT_M_S], velocity, tau, dt_s)
+        acc = (ddiff - st[ST_DDIFF_PREV_M_S]) / dt_s
+        st[ST_DDIFF_FILT_M_S] = ddiff
+        st[ST_DDIFF_PREV_M_S] = ddiff
+        st[ST_ACC_FILT_M_S2] = _lowpass(st[ST_ACC_FILT_M_S2], acc, tau, dt_s)
+        return c[FA_MASS_KG] * st[ST_ACC_FILT_M_S2]
     if source == SOURCE_COUPLING:
         raw = meas[MEAS_FORCE_N]
-    elif source == SOURCE_HYDRAULIC:
-        f1 = meas[MEAS_P1A_PA] * c[FA_A1_M2] - meas[MEAS_P2A_PA] * c[FA_A2_M2]
-        f2 = meas[MEAS_P1B_PA] * c[FA_A1_M2] - meas[MEAS_P2B_PA] * c[FA_A2_M2]
-        raw = f1 - f2
     else:
-        # F = m ÿ of eq. (12)-(14), applied to the difference of the two rods: two filtered
-        # differentiators of y1 - y2 (the velocity filter reuses the e_f time constant).
-        diff = meas[MEAS_Y1_M] - meas[MEAS_Y2_M]
-        if st[ST_PRIMED] == 0.0:
-            st[ST_DIFF_PREV_M] = diff
-            st[ST_DDIFF_PREV_M_S] = 0.0
-        ddiff = _lowpass(st[ST_DDIFF_FILT_M_S], (diff - st[ST_DIFF_PREV_M]) / dt_s,
-                         c[FA_EF_TAU_S], dt_s)
-        acc = (ddiff - st[ST_DDIFF_PREV_M_S]) / dt_s
-        st[ST_DIFF_PREV_M] = diff
-        st[ST_DDIFF_PREV_M_S] = ddiff
-        st[ST_DDIFF_FILT_M_S] = ddiff
-        return c[FA_MASS_KG] * _lowpass(st[ST_ACC_FILT_M_S2], acc, c[FA_EF_TAU_S], dt_s)
-    if st[ST_PRIMED] == 0.0:
+        a = FA_AREAS_M2
+        f1 = meas[MEAS_P1A_PA] * c[a] - meas[MEAS_P2A_PA] * c[a + 1]
+        f2 = meas[MEAS_P1B_PA] * c[a + 2] - meas[MEAS_P2B_PA] * c[a + 3]
+        raw = f1 - f2
+    if raw != raw:
+        return raw
+    if st[ST_EF_SAMPLES] == 0.0:
         st[ST_EF_FILT] = raw
-    st[ST_EF_FILT] = _lowpass(st[ST_EF_FILT], raw, c[FA_EF_TAU_S], dt_s)
+        st[ST_EF_SAMPLES] = 1.0
+    st[ST_EF_FILT] = _lowpass(st[ST_EF_FILT], raw, tau, dt_s)
     return st[ST_EF_FILT]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def controller_step(c: np.ndarray, st: np.ndarray, meas: np.ndarray, ref_m: float, dt_s: float,
                     out: np.ndarray) -> None:
     """One control period: measurements and reference in, saturated valve commands out (V)."""
@@ -161,14 +181,18 @@ def controller_step(c: np.ndarray, st: np.ndarray, meas: np.ndarray, ref_m: floa
         st[s + ST_DY_FILT_M_S] = dy
         st[s + ST_Y_PREV_M] = y
         share = u_f if i == 0 else -u_f
-        integral = st[s + ST_INTEGRAL_V] + c[o + KI_V_M_S] * e * dt_s
-        u = c[o + KP_V_M] * e + integral - c[o + KD_V_S_M] * dy + share
+        old = st[s + ST_INTEGRAL_V]
+        integral = old + c[o + KI_V_M_S] * e * dt_s
+        rest = c[o + KP_V_M] * e - c[o + KD_V_S_M] * dy + share
         lo = c[o + U_MIN_V]
         hi = c[o + U_MAX_V]
-        # Clamping anti-windup: while the output saturates, do not integrate further into it.
-        if (u > hi and e > 0.0) or (u < lo and e < 0.0):
-            integral = st[s + ST_INTEGRAL_V]
-            u = c[o + KP_V_M] * e + integral - c[o + KD_V_S_M] * dy + share
+        # Clamping anti-windup: integrate only up to where the output meets its limit, and
+        # never further into a saturated output (the integrator may always unwind).
+        if e > 0.0 and rest + integral > hi:
+            integral = max(old, hi - rest)
+        elif e < 0.0 and rest + integral < lo:
+            integral = min(old, lo - rest)
+        u = rest + integral
         st[s + ST_INTEGRAL_V] = integral
         out[OUT_U1_V + i] = min(max(u, lo), hi)
     st[ST_PRIMED] = 1.0
@@ -177,7 +201,7 @@ def controller_step(c: np.ndarray, st: np.ndarray, meas: np.ndarray, ref_m: floa
     out[OUT_UF3_V] = st[ST_UF3_V]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def controller_reset(st: np.ndarray) -> None:
     for j in range(st.shape[0]):
         st[j] = 0.0

@@ -32,7 +32,7 @@ TR_START_S = 8  # ramp: start time; before it r = offset
 N_TRAJ_PARAMS = 9
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _square_level(a: float, period: float, t: float) -> float:
     # +A in the first half period, -A in the second; t < 0 counts as the first half.
     if t < 0.0:
@@ -40,7 +40,7 @@ def _square_level(a: float, period: float, t: float) -> float:
     return a if (t % period) < 0.5 * period else -a
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def reference_m(tr: np.ndarray, t_s: float) -> float:
     """The reference position in m at time t_s."""
     kind = int(tr[TR_KIND])
@@ -55,15 +55,24 @@ def reference_m(tr: np.ndarray, t_s: float) -> float:
         level = _square_level(a, period, t_s)
         if rate <= 0.0:
             return off + level
-        # Rate limited: since the last edge the output has moved from the previous level
-        # toward this one at `rate` (edges are at multiples of period/2; t = 0 starts from 0).
+        # Rate limited: a follower that moves toward the current level at `rate`, from 0 at
+        # t = 0. With R = rate * half period it starts each half period from y1 = min(R, A)
+        # (odd halves) or y2 = max(y1 - R, -A) (even halves after the first): the sequence
+        # of edge values is periodic from the first edge on, whether or not R reaches 2A.
         half = 0.5 * period
-        edge = math.floor(t_s / half) * half
-        prev = 0.0 if edge <= 0.0 else _square_level(a, period, edge - 0.5 * half)
-        moved = rate * (t_s - edge)
-        if level > prev:
-            return off + min(prev + moved, level)
-        return off + max(prev - moved, level)
+        n = math.floor(t_s / half) if t_s > 0.0 else 0
+        reach = rate * half
+        y1 = min(reach, a)
+        if n == 0:
+            start = 0.0
+        elif n % 2 == 1:
+            start = y1
+        else:
+            start = max(y1 - reach, -a)
+        moved = rate * (t_s - n * half)
+        if level > start:
+            return off + min(start + moved, level)
+        return off + max(start - moved, level)
     if kind == KIND_RAMP:
         dt = t_s - tr[TR_START_S]
         if dt <= 0.0:

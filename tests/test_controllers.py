@@ -1,0 +1,540 @@
+"""Controller kernels: PID per cylinder and the internal-force adjustment u_F (eq. 14-16).
+
+Every expected value is computed here from the control law written in the docstring of
+:mod:`ehs_rt.control.kernels`, never read back from the kernel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains
+from ehs_rt.control import kernels as ck
+from ehs_rt.control.controllers import CONTROLLERS, Controller
+
+DT = 0.005  # s, the paper's step and config/runtime.yaml's 200 Hz
+P_BASE = 3.5e6  # Pa, a chamber pressure to build hydraulic forces on
+SOURCES = ("coupling", "hydraulic", "acceleration")
+
+
+# --- helpers --------------------------------------------------------------------------------
+
+def make(config, name="pid_rise", *, gains=None, pid=None, fa=None, cylinders=None):
+    """A controller with the default gains (or ``gains``), some fields replaced."""
+    base = config.gains if gains is None else gains
+    g = replace(base, pid=replace(base.pid, **(pid or {})),
+                force_adjust=replace(base.force_adjust, **(fa or {})))
+    return Controller(name, g, config.plant.cylinders if cylinders is None else cylinders)
+
+
+def meas(y1=0.0, y2=0.0, force=0.0, pressures=(P_BASE, P_BASE, P_BASE, P_BASE)):
+    m = np.zeros(ck.N_MEAS)
+    m[ck.MEAS_Y1_M] = y1
+    m[ck.MEAS_Y2_M] = y2
+    m[ck.MEAS_P1A_PA], m[ck.MEAS_P2A_PA], m[ck.MEAS_P1B_PA], m[ck.MEAS_P2B_PA] = pressures
+    m[ck.MEAS_FORCE_N] = force
+    return m
+
+
+def meas_with_force(source, e_f, area_cap_m2, y1=0.0, y2=0.0):
+    """Measurements whose e_f (coupling or hydraulic source) is ``e_f`` newtons."""
+    if source == "coupling":
+        return meas(y1, y2, force=e_f)
+    assert source == "hydraulic"
+    # F_1 - F_2 = (P_BASE + e_f / A1) A1 - P_BASE A2 - (P_BASE A1 - P_BASE A2) = e_f
+    return meas(y1, y2, pressures=(P_BASE + e_f / area_cap_m2, P_BASE, P_BASE, P_BASE))
+
+
+def accel_sequence(n, rel_acc_m_s2, common_m=0.01, common_v_m_s=0.02):
+    """Positions where y1 - y2 = a t^2 / 2 (constant relative acceleration a from rest at
+    t = 0) on top of a common motion of both rods, which must not count."""
+    out = []
+    for k in range(n):
+        t = k * DT
+        c = common_m + common_v_m_s * t
+        out.append(meas(y1=c + 0.5 * rel_acc_m_s2 * t * t, y2=c))
+    return out
+
+
+def run(ctrl, measurements, refs=0.0):
+    """Step through ``measurements``; a (steps, N_CTRL_OUT) array of copied outputs."""
+    if np.isscalar(refs):
+        refs = [refs] * len(measurements)
+    return np.array([ctrl.step(m, r, DT).copy() for m, r in zip(measurements, refs, strict=True)])
+
+
+def area_cap(config):
+    return config.plant.cylinders[0].area_cap_m2
+
+
+@pytest.fixture(scope="module")
+def paper_gains():
+    return load_gains(DEFAULT_CONFIG_DIR / "gains" / "paper.yaml")
+
+
+# --- RISE: u_F3 = -∫ (kr k1 e_f + K sign(e_f)) dt ----------------------------------------------
+
+@pytest.mark.parametrize("gain_file", ["default", "paper"])
+@pytest.mark.parametrize("source", ["coupling", "hydraulic"])
+@pytest.mark.parametrize("e_f", [0.2, -0.2, 3.0e-3])
+def test_rise_integral_of_constant_force_error(config, paper_gains, gain_file, source, e_f):
+    gains = config.gains if gain_file == "default" else paper_gains
+    ctrl = make(config, gains=gains, fa={"source": source, "filter_s": 0.0})
+    fa = ctrl.gains.force_adjust
+    n = 100
+    out = run(ctrl, [meas_with_force(source, e_f, area_cap(config))] * n)
+
+    np.testing.assert_allclose(out[:, ck.OUT_EF], e_f, rtol=1e-9)
+    rate = fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s * math.copysign(1.0, e_f)
+    k = np.arange(1, n + 1)
+    np.testing.assert_allclose(out[:, ck.OUT_UF3_V], -k * DT * rate, rtol=1e-9)
+    assert abs(out[-1, ck.OUT_UF3_V]) < fa.uf3_limit_v  # the formula, not the clamp, was tested
+    np.testing.assert_allclose(out[:, ck.OUT_UF_V],
+                               -fa.k2_v_n * e_f + out[:, ck.OUT_UF3_V], rtol=1e-12)
+
+
+def test_rise_integral_acceleration_source(config):
+    """m ÿ of y1 - y2 is a second difference: exact from the third sample on (filter_s = 0)."""
+    a = 0.02  # m/s², relative acceleration of rod 1 ahead of rod 2
+    ctrl = make(config, fa={"source": "acceleration", "filter_s": 0.0})
+    fa = ctrl.gains.force_adjust
+    mass = config.plant.cylinders[0].mass_kg
+    n = 60
+    out = run(ctrl, accel_sequence(n, a))
+    e_f = mass * a
+    np.testing.assert_allclose(out[2:, ck.OUT_EF], e_f, rtol=1e-6)
+    rate = fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s
+    np.testing.assert_allclose(out[2:, ck.OUT_UF3_V] - out[1, ck.OUT_UF3_V],
+                               -np.arange(1, n - 1) * DT * rate, rtol=1e-6)
+
+
+@pytest.mark.parametrize("kr", [0.0, 1e-12])
+@pytest.mark.parametrize("robust_gain", [0.05, 0.2])
+@pytest.mark.parametrize("e_f", [1e-3, 1.0, 1e3, -1e-3, -1e3])
+def test_sign_term_integrates_at_K_volts_per_second(config, kr, robust_gain, e_f):
+    ctrl = make(config, fa={"source": "coupling", "kr": kr, "k2_v_n": 0.0,
+                            "robust_gain_v_s": robust_gain, "uf3_limit_v": 100.0})
+    n = 200
+    out = run(ctrl, [meas(force=e_f)] * n)
+    uf3 = out[:, ck.OUT_UF3_V]
+    slope = np.diff(uf3) / DT
+    # Whatever |e_f| (1e-3 N or 1e3 N): the slope is K, with the sign of -e_f.
+    np.testing.assert_allclose(slope, -math.copysign(robust_gain, e_f), rtol=1e-6)
+    assert uf3[-1] == pytest.approx(-math.copysign(robust_gain, e_f) * n * DT, rel=1e-6)
+    np.testing.assert_allclose(out[:, ck.OUT_UF_V], uf3, rtol=0, atol=0)  # k2 = 0
+
+
+@pytest.mark.parametrize("e_f", [-4.9, -1.0, 0.0, 2.0, 4.9])
+def test_sign_deadband_zeroes_sign_term_inside(config, e_f):
+    """Inside the deadband only the linear parts act: u_F3 = -n dt kr k1 e_f, u_F2 = -k2 e_f."""
+    ctrl = make(config, fa={"source": "coupling", "sign_deadband_n": 5.0,
+                            "uf3_limit_v": 100.0})
+    fa = ctrl.gains.force_adjust
+    n = 50
+    out = run(ctrl, [meas(force=e_f)] * n)
+    expected = -n * DT * fa.kr * fa.k1_1_s * e_f
+    assert out[-1, ck.OUT_UF3_V] == pytest.approx(expected, rel=1e-9, abs=1e-15)
+    assert out[-1, ck.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f + expected, rel=1e-9,
+                                                 abs=1e-15)
+
+
+@pytest.mark.parametrize("e_f", [5.01, -5.01, 50.0])
+def test_sign_deadband_passes_sign_outside(config, e_f):
+    ctrl = make(config, fa={"source": "coupling", "sign_deadband_n": 5.0, "kr": 0.0,
+                            "k2_v_n": 0.0})
+    fa = ctrl.gains.force_adjust
+    n = 50
+    out = run(ctrl, [meas(force=e_f)] * n)
+    assert out[-1, ck.OUT_UF3_V] == pytest.approx(
+        -math.copysign(fa.robust_gain_v_s, e_f) * n * DT, rel=1e-9)
+
+
+@pytest.mark.parametrize("limit", [0.5, 5.0])
+@pytest.mark.parametrize("e_f", [100.0, -100.0])
+def test_uf3_clamp_holds_and_releases_at_once(config, limit, e_f):
+    ctrl = make(config, fa={"source": "coupling", "uf3_limit_v": limit})
+    fa = ctrl.gains.force_adjust
+    out = run(ctrl, [meas(force=e_f)] * 100)
+    uf3 = out[:, ck.OUT_UF3_V]
+    step = DT * (fa.kr * fa.k1_1_s * abs(e_f) + fa.robust_gain_v_s)
+    n_reach = math.ceil(limit / step)
+    assert n_reach < 100
+    assert np.all(np.abs(uf3) <= limit)
+    assert np.all(uf3[n_reach - 1:] == -math.copysign(limit, e_f))
+    assert out[-1, ck.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f - math.copysign(limit, e_f))
+    # No windup behind the clamp: one step of a small opposite e_f moves u_F3 off the limit by
+    # exactly that step's worth.
+    small = -e_f / 100.0
+    back = ctrl.step(meas(force=small), 0.0, DT)
+    small_step = DT * (fa.kr * fa.k1_1_s * small + fa.robust_gain_v_s * math.copysign(1, small))
+    assert small_step < limit
+    assert back[ck.OUT_UF3_V] == pytest.approx(-math.copysign(limit, e_f) - small_step,
+                                               rel=1e-12)
+
+
+def test_modes_pid_prop_rise(config):
+    e_f = 20.0
+    n = 10
+    seq = [meas(y1=0.01, y2=0.02, force=e_f)] * n
+    outs = {name: run(make(config, name, fa={"source": "coupling"}), seq, refs=0.015)
+            for name in CONTROLLERS}
+    fa = config.gains.force_adjust
+
+    pid = outs["pid"]
+    assert np.all(pid[:, ck.OUT_UF_V] == 0.0)
+    assert np.all(pid[:, ck.OUT_UF3_V] == 0.0)
+
+    prop = outs["pid_prop"]
+    np.testing.assert_allclose(prop[:, ck.OUT_UF_V], -fa.k2_v_n * e_f, rtol=1e-12)
+    assert np.all(prop[:, ck.OUT_UF3_V] == 0.0)
+
+    rise = outs["pid_rise"]
+    uf3 = -np.arange(1, n + 1) * DT * (fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s)
+    np.testing.assert_allclose(rise[:, ck.OUT_UF3_V], uf3, rtol=1e-9)
+    np.testing.assert_allclose(rise[:, ck.OUT_UF_V], -fa.k2_v_n * e_f + uf3, rtol=1e-9)
+
+    for name, out in outs.items():  # applied +u_F / -u_F on top of the same PID
+        np.testing.assert_allclose(out[:, ck.OUT_U1_V] - pid[:, ck.OUT_U1_V],
+                                   out[:, ck.OUT_UF_V], atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(out[:, ck.OUT_U2_V] - pid[:, ck.OUT_U2_V],
+                                   -out[:, ck.OUT_UF_V], atol=1e-12, err_msg=name)
+
+
+@pytest.mark.parametrize("source", SOURCES)
+@pytest.mark.parametrize("e_f", [0.0, 1e4, -1e4, float("nan")])
+def test_pid_mode_ignores_force_error(config, source, e_f):
+    """'pid' (C1) has u_F = 0: its commands are the bare PID whatever e_f would be."""
+    ref = 0.015
+    if source == "acceleration":
+        mass = config.plant.cylinders[0].mass_kg
+        seq = accel_sequence(6, 0.0 if math.isnan(e_f) else e_f / mass)
+    else:
+        seq = [meas_with_force(source, e_f, area_cap(config), 0.01, 0.02)] * 6
+    ctrl = make(config, "pid", pid={"kd_v_s_m": 0.0}, fa={"source": source})
+    out = run(ctrl, seq, refs=ref)
+    assert np.all(out[:, ck.OUT_UF_V] == 0.0)
+    assert np.all(out[:, ck.OUT_UF3_V] == 0.0)
+    g = ctrl.gains.pid
+    for i, col in enumerate((ck.OUT_U1_V, ck.OUT_U2_V)):
+        e = ref - np.array([m[ck.MEAS_Y1_M + i] for m in seq])
+        expected = g.kp_v_m * e + np.cumsum(g.ki_v_m_s * e * DT)
+        assert np.all(np.abs(expected) < g.output_limit_v)
+        np.testing.assert_allclose(out[:, col], expected, rtol=1e-9, atol=1e-15)
+
+
+# --- sign convention ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["pid_prop", "pid_rise"])
+@pytest.mark.parametrize("source", SOURCES)
+def test_positive_force_error_moves_command_from_cylinder1_to_cylinder2(config, name, source):
+    """e_f > 0 (cylinder 1 leads): u1 - u_pid1 = +u_F, u2 - u_pid2 = -u_F, with u_F < 0."""
+    n = 8
+    ref = 0.015
+    if source == "acceleration":
+        seq = accel_sequence(n, 0.02)  # y1 - y2 accelerates positive: e_f = m a > 0
+        first = 2  # the second difference needs three samples
+    else:
+        seq = [meas_with_force(source, 1.0, area_cap(config), y1=0.01, y2=0.02)] * n
+        first = 0
+    out = run(make(config, name, fa={"source": source, "filter_s": 0.0}), seq, refs=ref)
+    pid = run(make(config, "pid", fa={"source": source, "filter_s": 0.0}), seq, refs=ref)
+    out, pid = out[first:], pid[first:]
+    limit = config.gains.pid.output_limit_v
+    assert np.all(np.abs(out[:, [ck.OUT_U1_V, ck.OUT_U2_V]]) < limit)  # nothing saturated
+    assert np.all(out[:, ck.OUT_EF] > 0.0)
+    assert np.all(out[:, ck.OUT_UF_V] < 0.0)
+    np.testing.assert_allclose(out[:, ck.OUT_U1_V] - pid[:, ck.OUT_U1_V], out[:, ck.OUT_UF_V],
+                               rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(out[:, ck.OUT_U2_V] - pid[:, ck.OUT_U2_V], -out[:, ck.OUT_UF_V],
+                               rtol=1e-9, atol=1e-14)
+    assert np.all(out[:, ck.OUT_U1_V] < pid[:, ck.OUT_U1_V])
+    assert np.all(out[:, ck.OUT_U2_V] > pid[:, ck.OUT_U2_V])
+
+
+def test_hydraulic_force_error_uses_cap_and_rod_areas(config):
+    """e_f = (P1a A1 - P2a A2) - (P1b A1 - P2b A2), with unequal A1, A2 so a swap shows."""
+    a1, a2 = 3.0e-4, 1.0e-4
+    cyl = replace(config.plant.cylinders[0], area_cap_m2=a1, area_rod_m2=a2)
+    ctrl = make(config, "pid_prop", fa={"source": "hydraulic", "filter_s": 0.0},
+                cylinders=(cyl, cyl))
+    p1a, p2a, p1b, p2b = 4.0e6, 1.0e6, 3.0e6, 2.5e6
+    out = ctrl.step(meas(pressures=(p1a, p2a, p1b, p2b)), 0.0, DT)
+    expected = (p1a * a1 - p2a * a2) - (p1b * a1 - p2b * a2)  # 1100 N - 650 N
+    assert expected == pytest.approx(450.0)  # swapped areas would give 550 N
+    assert out[ck.OUT_EF] == pytest.approx(expected, rel=1e-12)
+    assert out[ck.OUT_UF_V] == pytest.approx(-ctrl.gains.force_adjust.k2_v_n * expected)
+
+
+def test_coupling_force_error_is_the_load_cell(config):
+    ctrl = make(config, "pid_prop", fa={"source": "coupling", "filter_s": 0.0})
+    out = ctrl.step(meas(force=-123.5, pressures=(7e6, 0.0, 0.0, 7e6)), 0.0, DT)
+    assert out[ck.OUT_EF] == -123.5  # the pressures play no part
+
+
+def test_force_error_filter_is_first_order(config):
+    """filter_s = tau: e_f,k = F (1 - (tau/(tau+dt))^k) after a step of F from 0, primed at 0."""
+    tau = 0.02
+    ctrl = make(config, "pid_prop", fa={"source": "coupling", "filter_s": tau})
+    ctrl.step(meas(force=0.0), 0.0, DT)
+    out = run(ctrl, [meas(force=10.0)] * 30)
+    k = np.arange(1, 31)
+    np.testing.assert_allclose(out[:, ck.OUT_EF], 10.0 * (1.0 - (tau / (tau + DT)) ** k),
+                               rtol=1e-12)
+
+
+# --- NaN in e_f -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("source", ["coupling", "hydraulic"])
+def test_nan_force_error_does_not_poison_rise_integral(config, source):
+    good = meas_with_force(source, 2.0, area_cap(config))
+    bad = good.copy()
+    if source == "coupling":
+        bad[ck.MEAS_FORCE_N] = np.nan
+    else:
+        bad[ck.MEAS_P2B_PA] = np.nan
+    ctrl = make(config, fa={"source": source, "filter_s": 0.0})
+    fa = ctrl.gains.force_adjust
+    out = run(ctrl, [good, good, bad, good, good])
+    assert np.all(np.isfinite(out))
+    assert out[2, ck.OUT_EF] == 0.0
+    assert out[2, ck.OUT_UF3_V] == out[1, ck.OUT_UF3_V]  # the NaN step adds nothing
+    per_step = DT * (fa.kr * fa.k1_1_s * 2.0 + fa.robust_gain_v_s)
+    assert out[-1, ck.OUT_UF3_V] == pytest.approx(-4 * per_step, rel=1e-9)
+    assert out[-1, ck.OUT_EF] == pytest.approx(2.0, rel=1e-9)  # back after the fault
+
+
+def test_nan_force_error_with_filter_recovers(config):
+    ctrl = make(config, "pid_rise", fa={"source": "coupling", "filter_s": 0.02})
+    seq = [meas(force=10.0)] * 5 + [meas(force=np.nan)] + [meas(force=10.0)] * 200
+    out = run(ctrl, seq)
+    assert np.all(np.isfinite(ctrl.state))
+    # 200 steps = 50 filter time constants after the fault: e_f is the measured 10 N again.
+    assert out[-1, ck.OUT_EF] == pytest.approx(10.0, rel=1e-3)
+
+
+def test_acceleration_source_no_kick_at_constant_relative_velocity(config):
+    """y1 - y2 grows at a constant 0.1 m/s: the relative acceleration, hence e_f, is zero."""
+    ctrl = make(config, "pid_rise", fa={"source": "acceleration", "filter_s": 0.0})
+    seq = [meas(y1=0.3 + 0.1 * k * DT, y2=0.3) for k in range(10)]
+    out = run(ctrl, seq)
+    np.testing.assert_allclose(out[:, ck.OUT_EF], 0.0, atol=1e-6)
+    np.testing.assert_allclose(out[:, ck.OUT_UF3_V], 0.0, atol=1e-3)
+
+
+# --- PID ------------------------------------------------------------------------------------
+
+def pid_only(config, **pid):
+    return make(config, "pid", pid={"kp_v_m": 0.0, "ki_v_m_s": 0.0, "kd_v_s_m": 0.0,
+                                    "derivative_filter_s": 0.0, "output_limit_v": 100.0, **pid})
+
+
+def test_proportional_part_per_cylinder(config):
+    ctrl = pid_only(config, kp_v_m=10.0)
+    out = run(ctrl, [meas(y1=0.01, y2=-0.02)] * 5, refs=0.03)
+    np.testing.assert_allclose(out[:, ck.OUT_U1_V], 10.0 * (0.03 - 0.01), rtol=1e-12)
+    np.testing.assert_allclose(out[:, ck.OUT_U2_V], 10.0 * (0.03 + 0.02), rtol=1e-12)
+
+
+def test_integral_part_accumulates_ki_e_dt(config):
+    ki = 120.0
+    ctrl = pid_only(config, ki_v_m_s=ki)
+    n = 40
+    out = run(ctrl, [meas(y1=0.01, y2=0.04)] * n, refs=0.02)
+    k = np.arange(1, n + 1)
+    np.testing.assert_allclose(out[:, ck.OUT_U1_V], k * ki * 0.01 * DT, rtol=1e-9)
+    np.testing.assert_allclose(out[:, ck.OUT_U2_V], k * ki * -0.02 * DT, rtol=1e-9)
+    assert ctrl.state[ck.ST_INTEGRAL_V] == pytest.approx(n * ki * 0.01 * DT, rel=1e-9)
+    assert ctrl.state[ck.ST_PID_STRIDE + ck.ST_INTEGRAL_V] == pytest.approx(
+        n * ki * -0.02 * DT, rel=1e-9)
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.005, 0.02])
+def test_derivative_part_is_first_order_lowpass_of_velocity(config, tau):
+    """y1 = v k dt: u1,k = -kd v (1 - (tau / (tau + dt))^k), the backward-Euler low-pass."""
+    kd, v = 2.0, 0.1
+    ctrl = pid_only(config, kd_v_s_m=kd, derivative_filter_s=tau)
+    n = 40
+    out = run(ctrl, [meas(y1=0.2 + v * k * DT, y2=0.2) for k in range(n + 1)], refs=0.2)
+    k = np.arange(1, n + 1)
+    expected = -kd * v * (1.0 - (tau / (tau + DT)) ** k)
+    assert out[0, ck.OUT_U1_V] == 0.0  # primed: no velocity from the first sample
+    np.testing.assert_allclose(out[1:, ck.OUT_U1_V], expected, rtol=1e-6)
+    np.testing.assert_allclose(out[:, ck.OUT_U2_V], 0.0, atol=0)
+    if tau > 0:  # a low-pass, not a pass-through: the first step is dt/(tau+dt) of the way
+        assert out[1, ck.OUT_U1_V] == pytest.approx(-kd * v * DT / (tau + DT), rel=1e-6)
+
+
+def test_derivative_on_measurement_no_kick_on_reference_step(config):
+    kp, kd = 10.0, 5.0
+    ctrl = pid_only(config, kp_v_m=kp, kd_v_s_m=kd, derivative_filter_s=0.01)
+    y = 0.1
+    refs = [0.1] * 5 + [0.6] * 5
+    out = run(ctrl, [meas(y1=y, y2=y)] * 10, refs=refs)
+    np.testing.assert_allclose(out[:, ck.OUT_U1_V], kp * (np.array(refs) - y), atol=1e-12)
+    np.testing.assert_allclose(out[:, ck.OUT_U2_V], kp * (np.array(refs) - y), atol=1e-12)
+    # ...while the same step in the measurement does act through the D term.
+    kick = ctrl.step(meas(y1=y + 0.05, y2=y), 0.6, DT)
+    assert kick[ck.OUT_U1_V] == pytest.approx(
+        kp * (0.6 - y - 0.05) - kd * (0.05 / DT) * DT / (0.01 + DT), rel=1e-9)
+
+
+def steps_to_leave(u_p, integral, ki_e_dt, hi, max_steps=100_000):
+    """Steps until kp e + (integral + k ki e dt) drops below hi (e < 0 after the reversal)."""
+    for k in range(1, max_steps):
+        if u_p + integral + k * ki_e_dt < hi:
+            return k
+    raise AssertionError("never leaves saturation")
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_anti_windup_clamps_integrator_and_releases_promptly(config, sign):
+    # Binary-exact numbers: ki e dt = 0.25 V per step, kp e = 4 V, limit 10 V: the output
+    # reaches the limit exactly after 24 steps.
+    dt, kp, ki, limit = 2.0 ** -7, 8.0, 64.0, 10.0
+    e = 0.5 * sign
+    ctrl = pid_only(config, kp_v_m=kp, ki_v_m_s=ki, output_limit_v=limit)
+    n = 400
+    u = np.array([ctrl.step(meas(y1=0.0, y2=0.0), e, dt)[ck.OUT_U1_V] for _ in range(n)])
+    assert np.all(u[23:] == sign * limit)
+    assert np.all(np.abs(u) <= limit)
+    integral = ctrl.state[ck.ST_INTEGRAL_V]
+    unclamped = n * ki * e * dt  # what a PI without anti-windup would have integrated: 100 V
+    assert integral == sign * (limit - kp * abs(e))  # 6 V: stopped where the limit was reached
+    assert abs(unclamped) > 10 * abs(integral)
+
+    # The error reverses (e2 = -e/4): the output leaves the limit within the computed steps.
+    e2 = -e / 4
+    expected = steps_to_leave(sign * kp * e2, sign * integral, sign * ki * e2 * dt, limit)
+    windup = steps_to_leave(sign * kp * e2, sign * unclamped, sign * ki * e2 * dt, limit)
+    assert expected == 1
+    assert windup > 500
+    left = None
+    for k in range(1, windup):
+        u_k = ctrl.step(meas(y1=0.0, y2=0.0), e2, dt)[ck.OUT_U1_V]
+        if abs(u_k) < limit:
+            left = k
+            break
+    assert left == expected
+    assert u_k == pytest.approx(kp * e2 + integral + ki * e2 * dt, rel=1e-12)
+
+
+def test_anti_windup_output_reaches_the_limit_under_persistent_error(config):
+    # kp e = 5 V, ki e dt = 0.3 V per step: 16 steps give 9.8 V, the 17th would give 10.1 V.
+    ctrl = pid_only(config, kp_v_m=10.0, ki_v_m_s=60.0, output_limit_v=10.0)
+    out = np.array([ctrl.step(meas(), 0.5, 0.01)[ck.OUT_U1_V] for _ in range(100)])
+    assert out[-1] == pytest.approx(10.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.parametrize("error", [5.0, -5.0])
+def test_output_limits_both_signs(config, name, error):
+    limit = config.gains.pid.output_limit_v
+    ctrl = make(config, name, fa={"source": "coupling"})
+    out = run(ctrl, [meas(y1=0.0, y2=0.0, force=0.0)] * 20, refs=error)
+    assert np.all(out[:, ck.OUT_U1_V] == math.copysign(limit, error))
+    assert np.all(out[:, ck.OUT_U2_V] == math.copysign(limit, error))
+    # A large u_F pushes the two commands to opposite limits.
+    ctrl = make(config, name, pid={"kp_v_m": 0.0, "ki_v_m_s": 0.0},
+                fa={"source": "coupling", "k2_v_n": 1.0})
+    out = ctrl.step(meas(force=error * 100.0), 0.0, DT)
+    if name == "pid":
+        assert out[ck.OUT_U1_V] == out[ck.OUT_U2_V] == 0.0
+    else:
+        assert out[ck.OUT_U1_V] == -math.copysign(limit, error)
+        assert out[ck.OUT_U2_V] == math.copysign(limit, error)
+
+
+# --- reset ----------------------------------------------------------------------------------
+
+def rich_gains(source):
+    """Every state in use: D with filter, e_f filter, RISE."""
+    return dict(pid={"kd_v_s_m": 0.5, "derivative_filter_s": 0.01},
+                fa={"source": source, "filter_s": 0.01})
+
+
+def random_sequence(rng, n):
+    seq, refs = [], []
+    y = rng.uniform(-0.1, 0.1, size=2)
+    for _ in range(n):
+        y = y + rng.normal(0.0, 1e-3, size=2)
+        p = P_BASE + rng.normal(0.0, 1e4, size=4)
+        seq.append(meas(y1=y[0], y2=y[1], force=rng.normal(0.0, 50.0), pressures=tuple(p)))
+        refs.append(rng.uniform(-0.1, 0.1))
+    return seq, refs
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.parametrize("source", SOURCES)
+def test_reset_then_same_inputs_is_bit_identical_to_fresh(config, name, source):
+    rng = np.random.default_rng(1234)
+    before, before_refs = random_sequence(rng, 80)
+    seq, refs = random_sequence(rng, 80)
+
+    used = make(config, name, **rich_gains(source))
+    run(used, before, before_refs)
+    assert np.any(used.state != 0.0)
+    used.reset()
+    assert np.all(used.output == 0.0)
+    after = run(used, seq, refs)
+
+    fresh = run(make(config, name, **rich_gains(source)), seq, refs)
+    assert np.array_equal(after, fresh)
+    assert np.any(after[:, ck.OUT_UF_V] != 0.0) == (name != "pid")
+
+
+def test_first_step_after_reset_has_no_derivative_kick(config):
+    kp, kd = 2.0, 1.0
+    ctrl = pid_only(config, kp_v_m=kp, kd_v_s_m=kd, derivative_filter_s=0.01)
+    run(ctrl, [meas(y1=0.03 * k, y2=-0.03 * k) for k in range(10)])  # last sample: ±0.27 m
+    stale = make(config, "pid")  # control: without reset the same sample kicks
+    stale.params[:] = ctrl.params
+    stale.state[:] = ctrl.state
+    kicked = stale.step(meas(y1=0.0, y2=0.0), 0.1, DT)
+    assert abs(kicked[ck.OUT_U1_V] - kp * 0.1) > 1.0
+
+    ctrl.reset()
+    out = ctrl.step(meas(y1=0.0, y2=0.0), 0.1, DT)
+    assert out[ck.OUT_U1_V] == pytest.approx(kp * 0.1, rel=1e-12)
+    assert out[ck.OUT_U2_V] == pytest.approx(kp * 0.1, rel=1e-12)
+
+
+# --- construction -----------------------------------------------------------------------------
+
+def test_unknown_controller_name_lists_the_known_ones(config):
+    with pytest.raises(ValueError, match="unknown controller") as info:
+        Controller("pid_smc", config.gains, config.plant.cylinders)
+    message = str(info.value)
+    assert "pid_smc" in message
+    for name in ("pid", "pid_prop", "pid_rise"):
+        assert name in message
+
+
+def test_parameter_vector_carries_gains_and_plant(config):
+    ctrl = make(config, "pid_rise", fa={"source": "acceleration", "sign_deadband_n": 0.7})
+    c = ctrl.params
+    g, fa, cyl = ctrl.gains.pid, ctrl.gains.force_adjust, config.plant.cylinders[0]
+    for i in range(2):
+        o = ck.PID_STRIDE * i
+        assert c[o + ck.KP_V_M] == g.kp_v_m
+        assert c[o + ck.KI_V_M_S] == g.ki_v_m_s
+        assert c[o + ck.KD_V_S_M] == g.kd_v_s_m
+        assert c[o + ck.DERIV_TAU_S] == g.derivative_filter_s
+        assert c[o + ck.U_MIN_V] == -g.output_limit_v
+        assert c[o + ck.U_MAX_V] == g.output_limit_v
+    assert c[ck.FA_MODE] == ck.MODE_RISE
+    assert c[ck.FA_SOURCE] == ck.SOURCE_ACCELERATION
+    assert c[ck.FA_K2_V_N] == fa.k2_v_n
+    assert c[ck.FA_KR] == fa.kr
+    assert c[ck.FA_K1_1_S] == fa.k1_1_s
+    assert c[ck.FA_K_V_S] == fa.robust_gain_v_s
+    assert c[ck.FA_UF3_LIMIT_V] == fa.uf3_limit_v
+    assert c[ck.FA_EF_TAU_S] == fa.filter_s
+    assert c[ck.FA_SIGN_DEADBAND_N] == 0.7
+    assert c[ck.FA_MASS_KG] == cyl.mass_kg  # both cylinders carry 40 kg: the mean is 40 kg
+    cyl2 = config.plant.cylinders[1]
+    assert list(c[ck.FA_AREAS_M2:ck.FA_AREAS_M2 + 4]) == [
+        cyl.area_cap_m2, cyl.area_rod_m2, cyl2.area_cap_m2, cyl2.area_rod_m2]
