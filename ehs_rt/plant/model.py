@@ -64,7 +64,7 @@ P1 = 2
 P2 = 3
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _orifice_flows(u_v: float, p1_pa: float, p2_pa: float, ps_pa: float, pr_pa: float,
                    g: float) -> tuple[float, float]:
     # max(0, .) keeps the root real even when an integration stage overshoots [Pr, Ps].
@@ -77,23 +77,25 @@ def _orifice_flows(u_v: float, p1_pa: float, p2_pa: float, ps_pa: float, pr_pa: 
     return q1, q2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def coupling_force_n(p: np.ndarray, x: np.ndarray) -> float:
     """Internal force F_c in N; positive when cylinder 1 leads cylinder 2."""
     return (p[COUPLING_STIFFNESS_N_M] * (x[0] - x[4])
             + p[COUPLING_DAMPING_N_S_M] * (x[1] - x[5]))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def disturbance_n(p: np.ndarray, o: int, y_m: float, v_m_s: float, t_s: float) -> float:
     """The unmodelled f(y, ẏ, t) of eq. (1) for the cylinder whose parameters start at o."""
-    return (p[o + DIST_CONST_N]
-            + p[o + DIST_AMPLITUDE_N] * math.sin(p[o + DIST_OMEGA_RAD_S] * t_s)
-            + p[o + DIST_POSITION_N_M] * y_m
-            + p[o + DIST_VELOCITY_N_S_M] * v_m_s)
+    f = (p[o + DIST_CONST_N] + p[o + DIST_POSITION_N_M] * y_m
+         + p[o + DIST_VELOCITY_N_S_M] * v_m_s)
+    amplitude = p[o + DIST_AMPLITUDE_N]
+    if amplitude != 0.0:  # sin() is the costliest call of a step: skip it when unused
+        f += amplitude * math.sin(p[o + DIST_OMEGA_RAD_S] * t_s)
+    return f
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def derivatives(p: np.ndarray, x: np.ndarray, u_v: np.ndarray, t_s: float,
                 dx: np.ndarray) -> None:
     """Write dx/dt of the eight states into ``dx`` for valve commands ``u_v`` (V, saturated)."""
@@ -117,13 +119,19 @@ def derivatives(p: np.ndarray, x: np.ndarray, u_v: np.ndarray, t_s: float,
         force = (pa * a1 - pb * a2 - p[o + VISCOUS_N_S_M] * v
                  - p[o + COULOMB_N] * math.tanh(v / p[o + FRICTION_VELOCITY_M_S])
                  - disturbance_n(p, o, y, v, t_s) + sign_c * f_c)
+        # Resting on an end stop and pushed into it: the stop carries the force and the rod
+        # does not move, so the chambers see v = 0 (otherwise oil would vanish into the stop).
+        if (y >= p[o + STROKE_MAX_M] and v >= 0.0 and force >= 0.0) or (
+                y <= p[o + STROKE_MIN_M] and v <= 0.0 and force <= 0.0):
+            v = 0.0
+            force = 0.0
         dx[s + POS] = v
         dx[s + VEL] = force / p[o + MASS_KG]
         dx[s + P1] = beta / v1 * (-a1 * v - leak + q1)
         dx[s + P2] = beta / v2 * (a2 * v + leak - q2)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def saturate_valve(p: np.ndarray, u_cmd_v: np.ndarray, u_v: np.ndarray) -> None:
     """Valve saturation: clip each command to ±VALVE_LIMIT_V into ``u_v``."""
     for i in range(2):
@@ -131,7 +139,7 @@ def saturate_valve(p: np.ndarray, u_cmd_v: np.ndarray, u_v: np.ndarray) -> None:
         u_v[i] = min(max(u_cmd_v[i], -lim), lim)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def enforce_limits(p: np.ndarray, x: np.ndarray) -> None:
     """Pressures into [Pr, Ps]; inelastic end stops (the rod stops dead at the stroke end)."""
     for i in range(2):
@@ -149,7 +157,7 @@ def enforce_limits(p: np.ndarray, x: np.ndarray) -> None:
             x[s + VEL] = min(x[s + VEL], 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rk4_advance(p: np.ndarray, x: np.ndarray, u_cmd_v: np.ndarray, t_s: float, dt_s: float,
                 substeps: int, work: np.ndarray) -> None:
     """Advance ``x`` in place by dt_s with ``substeps`` RK4 steps, valve input held (ZOH).
@@ -183,7 +191,7 @@ def rk4_advance(p: np.ndarray, x: np.ndarray, u_cmd_v: np.ndarray, t_s: float, d
         t += h
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def hydraulic_force_n(p: np.ndarray, x: np.ndarray, i: int) -> float:
     """Piston force P1 A1 - P2 A2 of cylinder i in N."""
     o = CYL_STRIDE * i

@@ -26,7 +26,7 @@ TEL = {name: j for j, name in enumerate(TEL_COLUMNS)}
 N_TEL = len(TEL_COLUMNS)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sample_measurements(p: np.ndarray, x: np.ndarray, meas: np.ndarray) -> None:
     """What ideal sensors read from plant state x (quantization is the CAN layer's job)."""
     meas[ck.MEAS_Y1_M] = x[0]
@@ -38,7 +38,7 @@ def sample_measurements(p: np.ndarray, x: np.ndarray, meas: np.ndarray) -> None:
     meas[ck.MEAS_FORCE_N] = pm.coupling_force_n(p, x)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def run_closed_loop(p: np.ndarray, x: np.ndarray, c: np.ndarray, st: np.ndarray,
                     tr: np.ndarray, dt_s: float, substeps: int, tel: np.ndarray) -> None:
     """Run tel.shape[0] control periods from state x (modified in place) into ``tel``."""

@@ -1,0 +1,47 @@
+"""Where numba keeps its compiled kernels, keyed by the source of every kernel.
+
+numba's ``cache=True`` checks only the timestamp of the file that defines a function, not of
+the functions it calls in other modules: after an edit (or an upgrade) of, say,
+``control/kernels.py``, the fused loop in ``sim/kernel.py`` would load a stale machine-code
+copy of the old controller. Keying the cache directory by a hash of all of ehs_rt's sources
+and the numba version makes any change start from a fresh cache.
+
+``EHS_RT_NUMBA_CACHE`` (or numba's own ``NUMBA_CACHE_DIR``) chooses the parent directory;
+the default is ``$XDG_CACHE_HOME/ehs-rt`` or ``~/.cache/ehs-rt``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def source_digest() -> str:
+    """A short hash of every .py file of the package, and of the numba version."""
+    import numba
+
+    h = hashlib.sha256(numba.__version__.encode())
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        h.update(path.relative_to(PACKAGE_DIR).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    parent = os.environ.get("EHS_RT_NUMBA_CACHE") or os.environ.get("NUMBA_CACHE_DIR")
+    if not parent:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        parent = str(Path(xdg) / "ehs-rt" if xdg else Path.home() / ".cache" / "ehs-rt")
+    return Path(parent) / f"numba-{source_digest()}"
+
+
+def configure() -> Path:
+    """Point numba's cache at :func:`cache_dir`; must run before any kernel is decorated."""
+    import numba.core.config
+
+    path = cache_dir()
+    numba.core.config.CACHE_DIR = str(path)
+    return path
