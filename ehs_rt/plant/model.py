@@ -95,7 +95,7 @@ def disturbance_n(p: np.ndarray, o: int, y_m: float, v_m_s: float, t_s: float) -
     return f
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def derivatives(p: np.ndarray, x: np.ndarray, u_v: np.ndarray, t_s: float,
                 dx: np.ndarray) -> None:
     """Write dx/dt of the eight states into ``dx`` for valve commands ``u_v`` (V, saturated)."""
