@@ -13,7 +13,7 @@ from ehs_rt.config import Config, load_config
 from ehs_rt.config.schema import CylinderParams, PlantConfig
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state, plant_vector
-from ehs_rt.sim.offline import simulate
+from ehs_rt.sim.offline import open_loop, simulate
 
 CONFIG = load_config()
 PERIOD_S = CONFIG.period_s
@@ -40,16 +40,7 @@ def _with_load_n(plant: PlantConfig, force_n: float) -> PlantConfig:
 def numba_open_loop(plant: PlantConfig, command_v: np.ndarray, substeps: int = 1,
                     state0: np.ndarray | None = None) -> np.ndarray:
     """States at every period boundary (row 0: the initial state), through pm.rk4_advance."""
-    p = plant_vector(plant)
-    x = initial_state(plant) if state0 is None else state0.copy()
-    work = pm.new_work()
-    states = np.empty((command_v.shape[0] + 1, pm.N_STATES))
-    states[0] = x
-    for k in range(command_v.shape[0]):
-        pm.rk4_advance(p, x, np.ascontiguousarray(command_v[k]), k * PERIOD_S, PERIOD_S,
-                       substeps, work)
-        states[k + 1] = x
-    return states
+    return open_loop(plant, command_v, PERIOD_S, substeps, state0)
 
 
 def _held_v(duration_s: float, u1_v: float, u2_v: float) -> np.ndarray:

@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 from ehs_rt.config import Config, load_config
 from ehs_rt.config.schema import PlantConfig
 from ehs_rt.plant import model as pm
-from ehs_rt.plant.params import initial_state, plant_vector
+from ehs_rt.plant.params import plant_vector
 from ehs_rt.sim import reference as ref
-from ehs_rt.sim.offline import SimResult, simulate
+from ehs_rt.sim.offline import SimResult, open_loop, simulate
 
 pytest.importorskip("scipy")  # the reference integrates with solve_ivp
 
@@ -87,18 +87,10 @@ def _random_holds_v(n: int) -> np.ndarray:
 INPUTS = {"steps": _steps_v, "sines": _sines_v, "random_holds": _random_holds_v}
 
 
-def numba_open_loop(plant: PlantConfig, command_v: np.ndarray, substeps: int) -> np.ndarray:
-    """States at every period boundary, through pm.rk4_advance as the loop calls it."""
-    p = plant_vector(plant)
-    x = initial_state(plant)
-    work = pm.new_work()
-    states = np.empty((command_v.shape[0] + 1, pm.N_STATES))
-    states[0] = x
-    for k in range(command_v.shape[0]):
-        pm.rk4_advance(p, x, np.ascontiguousarray(command_v[k]), k * PERIOD_S, PERIOD_S,
-                       substeps, work)
-        states[k + 1] = x
-    return states
+def numba_open_loop(plant: PlantConfig, command_v: np.ndarray, substeps: int = 1,
+                    state0: np.ndarray | None = None) -> np.ndarray:
+    """States at every period boundary (row 0: the initial state), through pm.rk4_advance."""
+    return open_loop(plant, command_v, PERIOD_S, substeps, state0)
 
 
 def _assert_limits_not_reached(plant: PlantConfig, states: np.ndarray) -> None:

@@ -109,6 +109,15 @@ def _child(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
+def _check_keys(mapping: dict, known: tuple[str, ...] | set[str], path: str,
+                problems: _Problems) -> None:
+    """Report every key of ``mapping`` not in ``known``, with the known ones."""
+    for key in mapping:
+        if key not in known:
+            problems.add(_child(path, str(key)),
+                         f"unknown key (known: {', '.join(sorted(known))})")
+
+
 def _fields(cls: type) -> list[dataclasses.Field]:
     return [f for f in dataclasses.fields(cls) if "check" in f.metadata]
 
@@ -225,17 +234,14 @@ def load_plant(file: Path) -> PlantConfig:
     data = _mapping(read_yaml(file), "", problems)
     if data is None:
         raise ConfigError(problems.items)
-    for key in data:
-        if key not in _PLANT_KEYS:
-            problems.add(str(key), f"unknown key (known: {', '.join(_PLANT_KEYS)})")
+    _check_keys(data, _PLANT_KEYS, "", problems)
     shared = data.get("shared", {})
     if _mapping(shared, "shared", problems) is None:
         shared = {}
     rules = {f.name: f.metadata["check"] for f in _fields(CylinderParams)}
+    _check_keys(shared, set(rules), "shared", problems)
     for key, value in shared.items():
-        if key not in rules:
-            problems.add(f"shared.{key}", f"unknown key (known: {', '.join(sorted(rules))})")
-        elif (expected := check_value(rules[key], value)) is not None:
+        if key in rules and (expected := check_value(rules[key], value)) is not None:
             # Checked even where both cylinders override it: a bad default is still wrong.
             problems.add(f"shared.{key}", f"expected {expected}, got {_describe(value)}")
     shared = {k: v for k, v in shared.items() if k in rules}
@@ -293,9 +299,7 @@ def load_gains(file: Path) -> GainSet:
     data = _mapping(read_yaml(file), "", problems)
     if data is None:
         raise ConfigError(problems.items)
-    for key in data:
-        if key not in ("pid", "force_adjust"):
-            problems.add(str(key), "unknown key (known: force_adjust, pid)")
+    _check_keys(data, ("force_adjust", "pid"), "", problems)
     pid = build_flat(PidGains, data.get("pid"), "pid", problems)
     fa = build_flat(ForceAdjustGains, data.get("force_adjust"), "force_adjust", problems)
     if fa is not None and fa.enforce_stability_conditions:
@@ -330,9 +334,7 @@ def load_cases(file: Path) -> dict[str, CaseConfig]:
         body = _mapping(body, path, problems)
         if body is None:
             continue
-        for key in body:
-            if key not in ("trajectory", "duration_s"):
-                problems.add(_child(path, str(key)), "unknown key (known: duration_s, trajectory)")
+        _check_keys(body, ("duration_s", "trajectory"), path, problems)
         tr = build_flat(TrajectoryConfig, body.get("trajectory"), f"{path}.trajectory", problems)
         if tr is not None:
             _check_trajectory(tr, f"{path}.trajectory", problems)
@@ -352,9 +354,7 @@ def load_runtime(file: Path) -> RuntimeConfig:
     data = _mapping(read_yaml(file), "", problems)
     if data is None:
         raise ConfigError(problems.items)
-    for key in data:
-        if key not in ("rate_hz", "windows_s"):
-            problems.add(str(key), "unknown key (known: rate_hz, windows_s)")
+    _check_keys(data, ("rate_hz", "windows_s"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
     if expected is not None:

@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ehs_rt.config.schema import Config
+from ehs_rt.config.schema import Config, PlantConfig
 from ehs_rt.control import kernels as ck
 from ehs_rt.control.controllers import controller_vector
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.plant.model import new_work, rk4_advance
 from ehs_rt.plant.params import initial_state, plant_vector
 from ehs_rt.sim.kernel import TEL, TEL_COLUMNS, run_closed_loop
 
@@ -61,3 +62,19 @@ def simulate(config: Config, case: str, controller: str, duration_s: float | Non
                     trajectory_vector(spec.trajectory), period, config.plant.substeps, tel)
     return SimResult(case=case, controller=controller, gains=config.gains.name,
                      period_s=period, telemetry=tel)
+
+
+def open_loop(plant: PlantConfig, command_v: np.ndarray, period_s: float, substeps: int = 1,
+              state0: np.ndarray | None = None) -> np.ndarray:
+    """The plant alone under valve commands command_v[k] (V, shape (n, 2)) held over period k:
+    the state at every period boundary, row 0 being the initial state."""
+    p = plant_vector(plant)
+    x = initial_state(plant) if state0 is None else np.array(state0, dtype=float)
+    work = new_work()
+    states = np.empty((command_v.shape[0] + 1, len(x)))
+    states[0] = x
+    for k in range(command_v.shape[0]):
+        rk4_advance(p, x, np.ascontiguousarray(command_v[k], dtype=float), k * period_s,
+                    period_s, substeps, work)
+        states[k + 1] = x
+    return states
