@@ -1,0 +1,250 @@
+"""Frame codecs compiled from the DBC: fast encode/decode of the control cycle's frames.
+
+The DBC (``config/ehs.dbc``) is parsed once with cantools; each message becomes a
+:class:`FrameCodec` holding, per signal, the shift, mask, sign and scaling needed to move
+between the frame's bytes and physical values with one integer conversion per frame. That
+is several times faster than cantools' general encoder and keeps the DBC the single source
+of the layout: change the file and the codec follows.
+
+Both byte orders are supported (Intel/little-endian and Motorola/big-endian, as DBC files
+number them). Physical values outside the DBC's [minimum, maximum] are never wrapped:
+encoding saturates them and flags the signal, decoding flags them for rejection.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+
+
+class FrameMapError(ValueError):
+    """The DBC cannot serve as ehs-rt's frame map (missing message or signal, bad layout)."""
+
+
+@dataclass(frozen=True)
+class SignalCodec:
+    name: str
+    unit: str
+    shift: int  # position of the signal's least significant bit in the frame integer
+    length_bits: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float  # physical range from the DBC
+    maximum: float
+    raw_min: int  # integer range that the physical range and the bit length both allow
+    raw_max: int
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length_bits) - 1
+
+
+def _signal_codec(sig: cantools.database.can.Signal, frame_bytes: int) -> SignalCodec:
+    if sig.is_float:
+        raise FrameMapError(f"signal {sig.name} is a float (SIG_VALTYPE_); ehs-rt's codec "
+                            "reads integer signals with scale and offset only")
+    if sig.is_multiplexer or sig.multiplexer_ids:
+        raise FrameMapError(f"signal {sig.name} is multiplexed; ehs-rt's frames are not")
+    length = sig.length
+    if sig.byte_order == "little_endian":
+        shift = sig.start
+    else:
+        # Motorola: sig.start is the MSB in DBC "sawtooth" numbering (byte * 8 + bit in
+        # byte). Reading the frame as one big-endian integer makes the bits contiguous.
+        byte, bit = divmod(sig.start, 8)
+        shift = (frame_bytes - 1 - byte) * 8 + bit - length + 1
+    if shift < 0 or shift + length > 8 * frame_bytes:
+        raise FrameMapError(f"signal {sig.name} does not fit in its {frame_bytes}-byte frame")
+    scale = float(sig.scale)
+    offset = float(sig.offset)
+    if sig.is_signed:
+        type_min, type_max = -(1 << (length - 1)), (1 << (length - 1)) - 1
+    else:
+        type_min, type_max = 0, (1 << length) - 1
+    minimum = float(sig.minimum) if sig.minimum is not None else type_min * scale + offset
+    maximum = float(sig.maximum) if sig.maximum is not None else type_max * scale + offset
+    lo, hi = sorted(((minimum - offset) / scale, (maximum - offset) / scale))
+    raw_min = max(type_min, math.ceil(lo - 1e-9))
+    raw_max = min(type_max, math.floor(hi + 1e-9))
+    if raw_min > raw_max:
+        raise FrameMapError(f"signal {sig.name}: its range [{minimum}, {maximum}] holds no "
+                            f"value its {length} bits can carry")
+    return SignalCodec(name=sig.name, unit=sig.unit or "", shift=shift, length_bits=length,
+                       signed=bool(sig.is_signed), scale=scale, offset=offset,
+                       minimum=minimum, maximum=maximum, raw_min=raw_min, raw_max=raw_max)
+
+
+def _raw(s: SignalCodec, value: float) -> tuple[int, bool]:
+    """The raw integer for a physical value, saturated to the signal's range, and whether it
+    had to be: comparing before rounding keeps inf and huge values from overflowing."""
+    if value != value:  # NaN: the in-range value closest to 0
+        return min(max(round(-s.offset / s.scale), s.raw_min), s.raw_max), True
+    r = (value - s.offset) / s.scale
+    if r < s.raw_min - 0.5:
+        return s.raw_min, True
+    if r > s.raw_max + 0.5:
+        return s.raw_max, True
+    raw = round(r)
+    if raw < s.raw_min:
+        return s.raw_min, True
+    if raw > s.raw_max:
+        return s.raw_max, True
+    return raw, False
+
+
+class FrameCodec:
+    """Encode and decode one message of the frame map.
+
+    ``decode(data, out)`` writes the physical values into ``out[0:n]`` in signal order
+    and returns a bit set of the signals that were out of their DBC range (bit i = signal i);
+    ``encode(values, out)`` writes the frame into the bytearray ``out`` and returns the bit
+    set of the signals it had to saturate (NaN counts as saturated and encodes as the
+    in-range value closest to 0).
+    """
+
+    def __init__(self, message: cantools.database.can.Message):
+        self.name = message.name
+        self.frame_id = message.frame_id
+        self.is_extended = bool(message.is_extended_frame)
+        self.dlc = message.length
+        self.big_endian = False
+        orders = {s.byte_order for s in message.signals}
+        if len(orders) > 1:
+            raise FrameMapError(f"message {self.name} mixes byte orders; ehs-rt's codec "
+                                "needs one order per frame")
+        self.big_endian = orders == {"big_endian"}
+        self.signals = tuple(_signal_codec(s, self.dlc) for s in message.signals)
+        self.index = {s.name: i for i, s in enumerate(self.signals)}
+        self._byteorder = "big" if self.big_endian else "little"
+        # Plain tuples for the hot path: attribute lookups cost more than the arithmetic.
+        self._dec = tuple((s.shift, s.mask, s.signed, 1 << (s.length_bits - 1), 1 << s.length_bits,
+                           s.scale, s.offset, s.raw_min, s.raw_max) for s in self.signals)
+        self._enc = tuple((s.shift, s.mask, s) for s in self.signals)
+        self.cycle_time_s = (message.cycle_time / 1000.0) if message.cycle_time else None
+
+    def __repr__(self) -> str:
+        return f"FrameCodec({self.name}, 0x{self.frame_id:03X}, dlc={self.dlc})"
+
+    def signal(self, name: str) -> int:
+        try:
+            return self.index[name]
+        except KeyError:
+            raise FrameMapError(f"message {self.name} has no signal {name!r} "
+                                f"(has: {', '.join(self.index)})") from None
+
+    def decode(self, data: bytes | bytearray | memoryview, out: list[float]) -> int:
+        v = int.from_bytes(data, self._byteorder)
+        flags = 0
+        for i, (shift, mask, signed, sign_bit, span, scale, offset, rmin, rmax) in enumerate(
+                self._dec):
+            raw = (v >> shift) & mask
+            if signed and raw & sign_bit:
+                raw -= span
+            if raw < rmin or raw > rmax:
+                flags |= 1 << i
+            out[i] = raw * scale + offset
+        return flags
+
+    def encode(self, values: list[float] | tuple[float, ...], out: bytearray) -> int:
+        v = 0
+        flags = 0
+        for i, (shift, mask, sig) in enumerate(self._enc):
+            x = values[i]
+            r = (x - sig.offset) / sig.scale
+            if sig.raw_min <= r <= sig.raw_max:  # the common case: in range, finite
+                raw = round(r)
+            else:
+                raw, saturated = _raw(sig, x)
+                if saturated:
+                    flags |= 1 << i
+            v |= (raw & mask) << shift
+        out[:] = v.to_bytes(self.dlc, self._byteorder)
+        return flags
+
+    def quantize(self, index: int, value: float) -> float:
+        """The physical value that encoding then decoding ``value`` gives (saturated)."""
+        s = self.signals[index]
+        return _raw(s, value)[0] * s.scale + s.offset
+
+
+# The messages ehs-rt needs, by role, with the signals each must carry (in any order).
+REQUIRED = {
+    "SYNC": (),  # DLC 0, or DLC 1 with a Counter signal
+    "AXIS1_POSITION": ("Position", "Counter"),
+    "AXIS2_POSITION": ("Position", "Counter"),
+    "AXIS1_PRESSURE": ("PressureCap", "PressureRod", "Counter"),
+    "AXIS2_PRESSURE": ("PressureCap", "PressureRod", "Counter"),
+    "LOADCELL_FORCE": ("Force", "Counter"),
+    "AXIS1_VALVE": ("Command", "Counter"),
+    "AXIS2_VALVE": ("Command", "Counter"),
+}
+HEARTBEATS = ("AXIS1_HEARTBEAT", "AXIS2_HEARTBEAT", "LOADCELL_HEARTBEAT")
+SENSOR_FRAMES = ("AXIS1_POSITION", "AXIS2_POSITION", "AXIS1_PRESSURE", "AXIS2_PRESSURE",
+                 "LOADCELL_FORCE")
+VALVE_FRAMES = ("AXIS1_VALVE", "AXIS2_VALVE")
+DEFAULT_DBC = Path(__file__).resolve().parents[1] / "config" / "ehs.dbc"
+
+
+class FrameMap:
+    """The whole frame map: every message of the DBC as a codec, by name and by ID."""
+
+    def __init__(self, dbc_path: str | Path = DEFAULT_DBC):
+        self.path = Path(dbc_path)
+        try:
+            db = cantools.database.load_file(str(self.path), strict=True)
+        except FileNotFoundError:
+            raise FrameMapError(f"{self.path}: DBC file not found") from None
+        except Exception as exc:  # cantools raises several parser error types
+            raise FrameMapError(f"{self.path}: not a valid DBC file: {exc}") from None
+        self.database = db
+        self.by_name: dict[str, FrameCodec] = {}
+        self.by_id: dict[int, FrameCodec] = {}
+        problems = []
+        for message in db.messages:
+            try:
+                codec = FrameCodec(message)
+            except FrameMapError as exc:
+                problems.append(str(exc))
+                continue
+            if codec.frame_id in self.by_id:
+                # 11- and 29-bit IDs of the same number would be told apart only by a flag
+                # that every lookup would have to carry; one map keeps them distinct.
+                problems.append(f"messages {self.by_id[codec.frame_id].name} and {codec.name} "
+                                f"share the number 0x{codec.frame_id:X}")
+                continue
+            self.by_name[codec.name] = codec
+            self.by_id[codec.frame_id] = codec
+        for name, signals in REQUIRED.items():
+            codec = self.by_name.get(name)
+            if codec is None:
+                problems.append(f"message {name} is missing")
+                continue
+            for sig in signals:
+                if sig not in codec.index:
+                    problems.append(f"message {name} has no signal {sig} "
+                                    f"(has: {', '.join(codec.index) or 'none'})")
+        sync = self.by_name.get("SYNC")
+        if sync is not None and sync.dlc and "Counter" not in sync.index:
+            problems.append("message SYNC with data must carry a Counter signal")
+        for name in HEARTBEATS:
+            codec = self.by_name.get(name)
+            if codec is not None and "State" not in codec.index:
+                problems.append(f"message {name} has no signal State")
+            elif codec is not None and not codec.cycle_time_s:
+                problems.append(f"message {name} needs its period as the GenMsgCycleTime "
+                                "attribute (ms)")
+        if problems:
+            raise FrameMapError(f"{self.path}: " + "; ".join(problems))
+
+    def __getitem__(self, name: str) -> FrameCodec:
+        return self.by_name[name]
+
+    def heartbeat(self, name: str) -> FrameCodec | None:
+        return self.by_name.get(name)
+
+    def ids(self) -> list[int]:
+        return sorted(self.by_id)
