@@ -30,10 +30,12 @@ from ehs_rt.config.schema import (
     CylinderParams,
     ForceAdjustGains,
     GainSet,
+    HardwareConfig,
     InitialState,
     PidGains,
     PlantConfig,
     RuntimeConfig,
+    SimNodeConfig,
     TrajectoryConfig,
     check_value,
 )
@@ -378,6 +380,25 @@ def load_runtime(file: Path) -> RuntimeConfig:
     return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows))
 
 
+def load_hardware(file: Path) -> HardwareConfig:
+    problems = _Problems(file)
+    data = _mapping(read_yaml(file), "", problems)
+    if data is None:
+        raise ConfigError(problems.items)
+    data = dict(data)
+    sim = data.pop("sim_node", None)
+    sim_node = None
+    if sim is not None:
+        sim_node = build_flat(SimNodeConfig, sim, "sim_node", problems)
+    hardware = build_flat(HardwareConfig, data, "", problems, sim_node=sim_node)
+    if hardware is not None and not (file.parent / hardware.dbc_file).is_file():
+        problems.add("dbc_file", f"expected a DBC file, {file.parent / hardware.dbc_file} "
+                                 "does not exist")
+    if problems.items:
+        raise ConfigError(problems.items)
+    return hardware
+
+
 # --- the whole directory ------------------------------------------------------------------
 
 def load_config(directory: str | Path | None = None, gains: str | Path | None = None) -> Config:
@@ -393,6 +414,7 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
         "gains": (load_gains, gains_file),
         "cases": (load_cases, base / "cases.yaml"),
         "runtime": (load_runtime, base / "runtime.yaml"),
+        "hardware": (load_hardware, base / "hardware.yaml"),
     }
     for key, (loader, file) in loaders.items():
         try:
@@ -402,7 +424,8 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
     if problems:
         raise ConfigError(problems)
     return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],
-                  cases=types.MappingProxyType(parts["cases"]), runtime=parts["runtime"])
+                  cases=types.MappingProxyType(parts["cases"]), runtime=parts["runtime"],
+                  hardware=parts["hardware"])
 
 
 def check_directory(directory: str | Path | None = None) -> list[str]:

@@ -41,6 +41,8 @@ def check_value(check: str, value: Any) -> str | None:
         return None
     if check == "bool":
         return None if isinstance(value, bool) else "true or false"
+    if check == "str":
+        return None if isinstance(value, str) and value.strip() else "a non-empty string"
     if check.startswith("int"):
         if isinstance(value, bool) or not isinstance(value, int):
             return "an integer"
@@ -60,6 +62,8 @@ def check_value(check: str, value: Any) -> str | None:
         return "a number > 0"
     if check == "nonnegative" and not value >= 0:
         return "a number >= 0"
+    if check == "fraction" and not 0 < value <= 1:
+        return "a number in (0, 1]"
     return None
 
 
@@ -176,6 +180,41 @@ class RuntimeConfig:
 
 
 @dataclass(frozen=True)
+class SimNodeConfig:
+    """The simulated plant as CAN devices (drivers/simnode.py)."""
+
+    timing: str = rule("choice:lockstep|realtime",
+                       "lockstep: each SYNC advances the plant by one period; realtime: by "
+                       "the elapsed monotonic time")
+    valve_timeout_s: float = rule("positive", "no valve frame for this long: fail-safe spool")
+    failsafe_command_v: float = rule("finite", "valve input of the fail-safe spool position")
+    latency_s: float = rule("nonnegative", "delay between SYNC and the sensor frames")
+    position_noise_m: float = rule("nonnegative", "standard deviation of sensor noise", 0.0)
+    pressure_noise_pa: float = rule("nonnegative", "", 0.0)
+    force_noise_n: float = rule("nonnegative", "", 0.0)
+    seed: int = rule("int>=0", "random seed of the noise", 0)
+    heartbeat_period_s: float = rule(
+        "nonnegative", "override of the heartbeat period that the DBC's GenMsgCycleTime gives", 0.0)
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """Which backend carries the frames, and how (config/hardware.yaml)."""
+
+    backend: str = rule("choice:virtual|socketcan", "python-can interface")
+    channel: str = rule("str", "virtual channel name, or the CAN interface (vcan0, can0)")
+    bitrate_bit_s: float = rule("positive", "CAN bitrate, for the bus-load figure")
+    dbc_file: str = rule("str", "the frame map, relative to the config directory")
+    receive_window: float = rule("fraction", "share of the period to wait for sensor frames")
+    safe_command_v: float = rule("finite", "valve command of the safe state (both valves)")
+    max_missing_cycles: int = rule(
+        "int>=0", "consecutive cycles a sensor frame may be missing or rejected before the "
+                  "run faults; in such a cycle the controller does not step and no valve "
+                  "frame is sent, so the amplifiers hold their last set-point", 0)
+    sim_node: SimNodeConfig | None = None
+
+
+@dataclass(frozen=True)
 class Config:
     """Everything one run needs, loaded from a config directory."""
 
@@ -184,6 +223,13 @@ class Config:
     gains: GainSet
     cases: Mapping[str, CaseConfig]  # read-only view
     runtime: RuntimeConfig
+    hardware: HardwareConfig | None = None
+
+    @property
+    def dbc_path(self) -> str:
+        from pathlib import Path
+
+        return str(Path(self.directory) / self.hardware.dbc_file)
 
     @property
     def period_s(self) -> float:

@@ -1,0 +1,214 @@
+"""The hardware interface the loop talks to: Measurements in, Commands out, a lifecycle.
+
+Like python-can's ``BusABC`` with its interfaces chosen by name, there is one abstract
+:class:`HardwareInterface` here and its implementations live in ``drivers/``, chosen by the
+name in ``config/hardware.yaml`` (or ``--backend``). The cycle is ros2_control's:
+``read()`` -> controller update -> ``write()``; the lifecycle is configure -> activate ->
+deactivate -> shutdown, with a defined safe state: whenever the interface is not active, or
+has failed, the valves get :meth:`HardwareInterface.safe_commands`.
+"""
+
+from __future__ import annotations
+
+import enum
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Measurement slots. The first N_CONTROL match the controller's measurement vector
+# (ehs_rt.control.kernels.MEAS_*), so the runtime hands them over with one copy.
+POSITION1_M = 0
+POSITION2_M = 1
+P1_CYL1_PA = 2
+P2_CYL1_PA = 3
+P1_CYL2_PA = 4
+P2_CYL2_PA = 5
+FORCE_N = 6
+N_CONTROL = 7
+VELOCITY1_M_S = 7  # optional: NaN unless a sensor sends it
+VELOCITY2_M_S = 8
+N_SIGNALS = 9
+SIGNAL_NAMES = ("position1_m", "position2_m", "p1_cyl1_pa", "p2_cyl1_pa", "p1_cyl2_pa",
+                "p2_cyl2_pa", "force_n", "velocity1_m_s", "velocity2_m_s")
+
+
+class Measurements:
+    """One cycle's sensor values with, per signal, its receive time, counter and validity.
+
+    Preallocated once; ``read()`` overwrites it every cycle. A signal whose frame did not
+    arrive in time, or was rejected, has ``valid[i] = False`` and ``values[i] = NaN``: an old
+    value is never carried over.
+    """
+
+    def __init__(self) -> None:
+        self.values = np.full(N_SIGNALS, np.nan)
+        self.rx_time_s = np.full(N_SIGNALS, np.nan)
+        self.counter = np.full(N_SIGNALS, -1, dtype=np.int64)
+        self.valid = np.zeros(N_SIGNALS, dtype=bool)
+        self.cycle = -1
+        self.sync_time_s = float("nan")
+
+    def invalidate(self) -> None:
+        self.values.fill(np.nan)
+        self.rx_time_s.fill(np.nan)
+        self.counter.fill(-1)
+        self.valid.fill(False)
+
+    def control_valid(self) -> bool:
+        """All signals the controller needs arrived and were plausible."""
+        return bool(self.valid[:N_CONTROL].all())
+
+    def missing(self) -> list[str]:
+        return [SIGNAL_NAMES[i] for i in range(N_CONTROL) if not self.valid[i]]
+
+
+@dataclass
+class Commands:
+    """Valve commands in V, one per cylinder."""
+
+    valve_v: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+class LifecycleState(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"  # configured: bus open, valves at their safe command
+    ACTIVE = "active"  # cycling: read / write
+    FINALIZED = "finalized"
+    ERROR = "error"  # valves at their safe command until shutdown
+
+
+class LifecycleError(RuntimeError):
+    """A transition was asked for in a state that does not allow it."""
+
+
+class HardwareError(RuntimeError):
+    """The hardware cannot be used (bus cannot be opened, ...): the message says what to do."""
+
+
+@dataclass
+class FrameStats:
+    """Frame counters of a backend, cumulative over the run."""
+
+    sent: int = 0
+    received: int = 0
+    missing: int = 0
+    rejected: int = 0
+    send_errors: int = 0
+    error_frames: int = 0
+    rejected_by_cause: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, cause: str) -> None:
+        self.rejected += 1
+        self.rejected_by_cause[cause] = self.rejected_by_cause.get(cause, 0) + 1
+
+    def as_dict(self) -> dict:
+        return {"sent": self.sent, "received": self.received, "missing": self.missing,
+                "rejected": self.rejected, "send_errors": self.send_errors,
+                "error_frames": self.error_frames,
+                "rejected_by_cause": dict(sorted(self.rejected_by_cause.items()))}
+
+
+class HardwareInterface(ABC):
+    """What the loop needs from the hardware, whatever carries it."""
+
+    def __init__(self) -> None:
+        self.state = LifecycleState.UNCONFIGURED
+        self.stats = FrameStats()
+        self.measurements = Measurements()
+        self.commands = Commands()
+
+    # --- lifecycle ------------------------------------------------------------------------
+    def configure(self) -> None:
+        self._expect(LifecycleState.UNCONFIGURED, "configure")
+        self.on_configure()
+        self.state = LifecycleState.INACTIVE
+        self.write_safe()
+
+    def activate(self) -> None:
+        self._expect(LifecycleState.INACTIVE, "activate")
+        self.on_activate()
+        self.state = LifecycleState.ACTIVE
+
+    def deactivate(self) -> None:
+        if self.state is LifecycleState.ACTIVE:
+            self.state = LifecycleState.INACTIVE
+            self.write_safe()
+            self.on_deactivate()
+
+    def error(self) -> None:
+        """Enter the error state: safe command now, and for as long as the bus takes it."""
+        if self.state in (LifecycleState.ACTIVE, LifecycleState.INACTIVE):
+            self.state = LifecycleState.ERROR
+            self.write_safe()
+
+    def shutdown(self) -> None:
+        if self.state is LifecycleState.FINALIZED:
+            return
+        if self.state is not LifecycleState.UNCONFIGURED:
+            self.write_safe()
+        self.on_shutdown()
+        self.state = LifecycleState.FINALIZED
+
+    def _expect(self, state: LifecycleState, transition: str) -> None:
+        if self.state is not state:
+            raise LifecycleError(f"{transition}() needs state {state.value}, "
+                                 f"the interface is {self.state.value}")
+
+    # --- the cycle --------------------------------------------------------------------------
+    def write_safe(self) -> None:
+        """Send the safe command, whatever the state (never raises for a bus problem)."""
+        self.commands.valve_v[:] = self.safe_commands()
+        self.send_commands(self.commands)
+
+    def write(self, commands: Commands) -> None:
+        """Send valve commands; outside the active state the safe command goes instead."""
+        if self.state is LifecycleState.ACTIVE:
+            self.send_commands(commands)
+        else:
+            self.write_safe()
+
+    @abstractmethod
+    def read(self, cycle: int, now_s: float) -> Measurements:
+        """Start cycle ``cycle`` (e.g. send SYNC) and collect its measurements."""
+
+    @abstractmethod
+    def send_commands(self, commands: Commands) -> None:
+        """Put the valve commands on the hardware (no state checks: see write())."""
+
+    @abstractmethod
+    def safe_commands(self) -> np.ndarray:
+        """The valve commands of the safe state, V."""
+
+    def on_configure(self) -> None:  # noqa: B027 - optional hooks
+        pass
+
+    def on_activate(self) -> None:  # noqa: B027
+        pass
+
+    def on_deactivate(self) -> None:  # noqa: B027
+        pass
+
+    def on_shutdown(self) -> None:  # noqa: B027
+        pass
+
+    def faults(self) -> list[dict]:
+        """Faults the backend itself detected (bus-off, error frames, ...), oldest first."""
+        return []
+
+
+# Backends by name, as python-can's interfaces: module and class, imported on demand.
+BACKENDS: dict[str, tuple[str, str]] = {
+    "virtual": ("drivers.can_backend", "CanBackend"),
+    "socketcan": ("drivers.can_backend", "CanBackend"),
+}
+
+
+def backend_class(name: str) -> type[HardwareInterface]:
+    try:
+        module, cls = BACKENDS[name]
+    except KeyError:
+        raise HardwareError(f"unknown hardware backend {name!r}; "
+                            f"known: {', '.join(sorted(BACKENDS))}") from None
+    return getattr(importlib.import_module(module), cls)
