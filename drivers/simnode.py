@@ -1,0 +1,566 @@
+"""The simulated plant as CAN devices: two servo axes and a load cell on any python-can bus.
+
+Node 1 and node 2 are servo axes (a valve amplifier with a position sensor and cap/rod
+pressure transducers), node 3 is the load cell on the coupling. They answer exactly as the
+frame map (``config/ehs.dbc``) says the hardware does, through the :mod:`drivers.codec`
+codecs, so the controller cannot tell them from the real devices:
+
+* **SYNC**: the sensors sample the plant and send AXIS1/2_POSITION, AXIS1/2_PRESSURE and
+  LOADCELL_FORCE, each with its own 8-bit counter (one increment per frame, 255 -> 0),
+  quantized exactly as the frame scaling allows, plus optional Gaussian noise.
+* **AXISn_VALVE**: the amplifier takes the command unless the frame has the wrong DLC, a
+  value out of its DBC range, or repeats the last accepted counter (stale frame).
+* **Heartbeat**: each node sends its NMT heartbeat (state 5, operational) at node time
+  j * ``heartbeat_period_s`` (j = 0, 1, ...: the first on the first poll or SYNC), on the
+  first event at or after it; after a stall the missed ones are skipped, not sent in a burst.
+* **Valve communication timeout**: without a valid valve frame for ``valve_timeout_s`` the
+  amplifier drives its valve to ``failsafe_command_v`` until a valid frame arrives again.
+  Before its first valid frame an amplifier is in that fail-safe state too (not counted as
+  an engagement), as a real one is after power-up.
+
+Timing modes (``SimNodeConfig.timing``):
+
+``lockstep``
+    Simulated time is ``k * period_s`` at the k-th SYNC (k = 0, 1, ...). SYNC k > 0 first
+    integrates [t_{k-1}, t_k] with the valve input held since SYNC k-1, then samples, so
+    sample k is the state at t_k, as in :func:`ehs_rt.sim.kernel.run_closed_loop`. A closed
+    loop over the bus therefore reproduces the offline simulation to the last bit of the
+    state; only the frames' quantization separates what the controller sees. Latency is
+    ignored; heartbeats follow simulated time.
+
+    Valve timeout: a valve frame received after SYNC j (and before SYNC j+1) sets the input
+    of period j, [t_j, t_{j+1}], and, held, of the periods after it. SYNC k integrates period
+    k-1 and decides its input just before: if the last valid frame came after SYNC j and
+    ``k - 1 - j >= N``, with ``N = max(1, ceil(valve_timeout_s / period_s))`` (the ratio
+    rounded up after a 1e-9 tolerance, so 0.05 s / 0.005 s is 10, not 11), the axis goes
+    fail-safe first. A command is thus applied for at most N periods (N * period_s >=
+    valve_timeout_s, the realtime amplifier's hold time rounded up to whole periods): after
+    the last valve frame, SYNCs j+1 .. j+N still integrate with it, and SYNC j+N+1 engages
+    the fail-safe (``failsafe_active`` shows it from then on) and integrates
+    [t_{j+N}, t_{j+N+1}] with ``failsafe_command_v``. Deciding at integration rather than
+    on the SYNC that opens a period keeps the flag from flickering when N = 1: the frame of
+    period k always comes after SYNC k.
+
+``realtime``
+    The plant integrates the elapsed time of ``clock`` (monotonic) up to every event (SYNC,
+    valve frame, and each :meth:`SimNode.poll`), in RK4 steps no longer than
+    ``period_s / plant.substeps``. Sensor frames go out ``latency_s`` after the SYNC they
+    sampled on, from a due-time queue serviced by :meth:`SimNode.poll` (nothing blocks).
+    Valve timeout: an axis goes fail-safe once ``clock() - t_rx > valve_timeout_s``; the
+    integration is split at ``t_rx + valve_timeout_s`` so the plant sees the switch at
+    that instant, however late the next event comes. The receive time is taken from
+    ``clock`` when the frame is handled (python-can's timestamps are wall-clock time).
+
+Nothing is allocated per cycle beyond python-can's own work (the virtual bus deep-copies
+every frame it delivers): the RK4 scratch, value lists, sample and noise vectors and the
+outgoing ``can.Message`` objects with their bytearrays are created once and reused.
+The node does not own its bus: the caller shuts it down.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from drivers.codec import HEARTBEATS, FrameCodec, FrameMap, FrameMapError
+from ehs_rt.config.schema import PlantConfig, SimNodeConfig
+from ehs_rt.control import kernels as ck
+from ehs_rt.plant import model as pm
+from ehs_rt.plant.params import initial_state, plant_vector
+from ehs_rt.sim import kernel as sk
+
+LOCKSTEP = "lockstep"
+REALTIME = "realtime"
+NMT_OPERATIONAL = 5
+REJECT_CAUSES = ("dlc", "range", "counter")
+# Float slack when comparing times built from different products (k * T vs j * heartbeat).
+_TIME_EPS_S = 1e-9
+
+# Sample vector slots: the controller's measurement order (ehs_rt.control.kernels.MEAS_*),
+# which is what ehs_rt.sim.kernel.sample_measurements fills.
+_Y1, _Y2, _P1A, _P2A, _P1B, _P2B, _FORCE = (ck.MEAS_Y1_M, ck.MEAS_Y2_M, ck.MEAS_P1A_PA,
+                                           ck.MEAS_P2A_PA, ck.MEAS_P1B_PA, ck.MEAS_P2B_PA,
+                                           ck.MEAS_FORCE_N)
+# Which signal of which sensor frame carries which sample slot.
+_SENSOR_LAYOUT = (
+    ("AXIS1_POSITION", (("Position", _Y1),)),
+    ("AXIS2_POSITION", (("Position", _Y2),)),
+    ("AXIS1_PRESSURE", (("PressureCap", _P1A), ("PressureRod", _P2A))),
+    ("AXIS2_PRESSURE", (("PressureCap", _P1B), ("PressureRod", _P2B))),
+    ("LOADCELL_FORCE", (("Force", _FORCE),)),
+)
+_VALVES = ("AXIS1_VALVE", "AXIS2_VALVE")
+_SYNC_AXIS = -1  # receive-table marker: the frame is SYNC, not a valve axis
+# SYNCs whose frames may wait for their latency at once; beyond that the oldest waiting
+# batch is dropped (a stalled clock or a latency of many periods must not grow memory).
+_MAX_PENDING = 64
+
+
+@dataclass
+class SimNodeStats:
+    """Frame and fault counters of the sim node, cumulative since construction."""
+
+    syncs: int = 0
+    frames_received: int = 0  # every frame handed to handle(), ours or not
+    frames_sent: int = 0  # sensor frames and heartbeats the bus accepted
+    heartbeats_sent: int = 0
+    send_errors: int = 0  # bus.send raised (queue full, bus-off, ...): the frame is lost
+    valve_accepted: list[int] = field(default_factory=lambda: [0, 0])
+    rejected: int = 0
+    rejected_by_cause: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys(REJECT_CAUSES, 0))
+    ignored: int = 0  # frames of other IDs, remote frames
+    error_frames: int = 0
+    sensor_saturations: int = 0  # sensor frames with a value clipped to its DBC range
+    latency_dropped: int = 0  # sensor frames dropped unsent: too many SYNCs awaiting latency
+    failsafe_engagements: list[int] = field(default_factory=lambda: [0, 0])
+
+    def reject(self, cause: str) -> None:
+        self.rejected += 1
+        self.rejected_by_cause[cause] += 1
+
+    def as_dict(self) -> dict:
+        return {"syncs": self.syncs, "frames_received": self.frames_received,
+                "frames_sent": self.frames_sent, "heartbeats_sent": self.heartbeats_sent,
+                "send_errors": self.send_errors, "valve_accepted": list(self.valve_accepted),
+                "rejected": self.rejected, "rejected_by_cause": dict(self.rejected_by_cause),
+                "ignored": self.ignored, "error_frames": self.error_frames,
+                "sensor_saturations": self.sensor_saturations,
+                "latency_dropped": self.latency_dropped,
+                "failsafe_engagements": list(self.failsafe_engagements)}
+
+
+class _Batch:
+    """The sensor frames of one SYNC, waiting for their due time (realtime latency)."""
+
+    __slots__ = ("due_s", "messages")
+
+    def __init__(self, codecs: tuple[FrameCodec, ...]):
+        self.due_s = 0.0
+        self.messages = tuple(_new_message(c) for c in codecs)
+
+
+def _new_message(codec: FrameCodec) -> can.Message:
+    # The bytearray is the codec's output buffer: encode() overwrites it in place.
+    return can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
+                       data=bytearray(codec.dlc), dlc=codec.dlc, is_rx=False)
+
+
+class SimNode:
+    """The simulated plant behind two servo axes and a load cell, on ``bus``.
+
+    ``plant_vec`` overrides the parameter vector packed from ``plant`` (a perturbed plant);
+    ``plant`` still gives the initial state and the RK4 substeps. ``clock`` is the
+    monotonic time source of the realtime mode and of realtime heartbeats (inject a fake one
+    in tests). ``send_timeout_s`` is passed to ``bus.send``: 0 never blocks (a full queue
+    counts a send error instead).
+
+    Frames are handled by one thread at a time (``poll``/``run``, or ``handle`` by hand);
+    the accessors may be read from any thread and give consistent copies.
+    """
+
+    def __init__(self, bus: can.BusABC, frame_map: FrameMap, plant: PlantConfig,
+                 sim: SimNodeConfig, period_s: float, clock: Callable[[], float] = time.monotonic,
+                 plant_vec: np.ndarray | None = None, *, send_timeout_s: float = 0.0):
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ValueError(f"period_s must be a finite number > 0, got {period_s!r}")
+        if sim.timing not in (LOCKSTEP, REALTIME):
+            raise ValueError(f"sim.timing must be {LOCKSTEP} or {REALTIME}, got {sim.timing!r}")
+        self.bus = bus
+        self.frame_map = frame_map
+        self.sim = sim
+        self.period_s = float(period_s)
+        self.lockstep = sim.timing == LOCKSTEP
+        self.stats = SimNodeStats()
+        self._clock = clock
+        self._send_timeout_s = send_timeout_s
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._thread_stop: threading.Event | None = None
+        self.thread_error: BaseException | None = None
+
+        # --- plant ---------------------------------------------------------------------
+        if plant_vec is None:
+            self._p = plant_vector(plant)
+        else:
+            self._p = np.array(plant_vec, dtype=np.float64)
+            if self._p.shape != (pm.N_PARAMS,):
+                raise ValueError(f"plant_vec must have shape ({pm.N_PARAMS},), "
+                                 f"got {self._p.shape}")
+        self._x = initial_state(plant)
+        self._substeps = int(plant.substeps)
+        self._max_step_s = self.period_s / self._substeps
+        self._work = pm.new_work()
+        self._sample = np.zeros(ck.N_MEAS)
+        self._noise = np.zeros(ck.N_MEAS)
+        sigma = np.zeros(ck.N_MEAS)
+        sigma[[_Y1, _Y2]] = sim.position_noise_m
+        sigma[[_P1A, _P2A, _P1B, _P2B]] = sim.pressure_noise_pa
+        sigma[_FORCE] = sim.force_noise_n
+        self._sigma = sigma
+        self._noisy = bool(np.any(sigma > 0))
+        self._rng = np.random.default_rng(sim.seed)
+        self._warm_up()
+
+        # --- valves ----------------------------------------------------------------------
+        self._u_v = np.full(2, float(sim.failsafe_command_v))  # the input the plant sees
+        self._failsafe = [True, True]  # no command yet: the amplifier's power-up state
+        self._last_counter = [-1, -1]
+        self._rx_sync = [-1, -1]  # lockstep: index of the last SYNC before the valve frame
+        self._rx_time_s = [math.nan, math.nan]  # lockstep: simulated time; realtime: clock
+        self._timeout_periods = max(1, math.ceil(sim.valve_timeout_s / self.period_s
+                                                 - _TIME_EPS_S))
+        self._valve_codecs = tuple(frame_map[name] for name in _VALVES)
+        self._valve_cmd_idx = tuple(c.signal("Command") for c in self._valve_codecs)
+        self._valve_cnt_idx = tuple(c.signal("Counter") for c in self._valve_codecs)
+        self._valve_values = tuple([0.0] * len(c.signals) for c in self._valve_codecs)
+
+        # --- receive table: frame ID -> (extended?, axis or _SYNC_AXIS) ------------------------
+        sync = frame_map["SYNC"]
+        self._rx_table: dict[int, tuple[bool, int]] = {sync.frame_id: (sync.is_extended,
+                                                                       _SYNC_AXIS)}
+        for axis, codec in enumerate(self._valve_codecs):
+            self._rx_table[codec.frame_id] = (codec.is_extended, axis)
+
+        # --- sensor frames -------------------------------------------------------------------
+        codecs = []
+        frames = []
+        for name, slots in _SENSOR_LAYOUT:
+            codec = frame_map[name]
+            codecs.append(codec)
+            # Signals the sim node does not know (a user's extra status bits) encode as 0.
+            values = [0.0] * len(codec.signals)
+            frames.append((codec, values,
+                           tuple((codec.signal(sig), slot) for sig, slot in slots),
+                           codec.signal("Counter")))
+        self._sensor_codecs = tuple(codecs)
+        self._sensor_frames = tuple(frames)
+        self._sensor_counters = [0] * len(frames)
+        # One batch serves lockstep and zero latency; realtime latency takes batches from
+        # the free list and returns them once sent, so steady state allocates nothing.
+        self._immediate = _Batch(self._sensor_codecs)
+        self._free: list[_Batch] = []
+        self._pending: deque[_Batch] = deque()
+
+        # --- heartbeats ----------------------------------------------------------------------
+        heartbeats = []
+        for name in HEARTBEATS:
+            codec = frame_map.heartbeat(name)
+            if codec is None:
+                continue  # a frame map without this node's heartbeat: the node stays silent
+            try:
+                state_idx = codec.signal("State")
+            except FrameMapError as exc:
+                raise FrameMapError(f"{frame_map.path}: {exc}") from None
+            msg = _new_message(codec)
+            values = [0.0] * len(codec.signals)
+            values[state_idx] = NMT_OPERATIONAL
+            codec.encode(values, msg.data)
+            heartbeats.append(msg)
+        self._heartbeats = tuple(heartbeats)
+        # The DBC's GenMsgCycleTime is the devices' heartbeat period; the sim config may
+        # override it (tests, a faster simulation).
+        dbc_periods = [frame_map.heartbeat(n).cycle_time_s for n in HEARTBEATS
+                       if frame_map.heartbeat(n) is not None]
+        period_s_hb = sim.heartbeat_period_s or (min(dbc_periods) if dbc_periods else None)
+        self._hb_period_s = float(period_s_hb) if period_s_hb else float("inf")
+        self._hb_next = 0  # index k of the next heartbeat, due at k * heartbeat_period_s
+
+        # --- time --------------------------------------------------------------------------
+        self._sync_count = 0
+        self._time_s = 0.0
+        # Realtime: the clock reading that simulated time 0 corresponds to, and the one up
+        # to which the plant has been integrated.
+        self._t0_s = self._clock() if not self.lockstep else 0.0
+        self._integrated_to_s = self._t0_s
+
+    def _warm_up(self) -> None:
+        # Load (or compile) the numba kernels now rather than on the first SYNC.
+        x = self._x.copy()
+        pm.rk4_advance(self._p, x, np.zeros(2), 0.0, self.period_s, 1, self._work)
+        sk.sample_measurements(self._p, x, self._sample)
+        self._work.fill(0.0)
+
+    # --- accessors ------------------------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        """The plant state now: y1, v1, P1a, P2a, y2, v2, P1b, P2b (a copy)."""
+        with self._lock:
+            return self._x.copy()
+
+    @property
+    def valve_input_v(self) -> np.ndarray:
+        """The valve inputs the plant integrates with now, V (a copy; before saturation)."""
+        with self._lock:
+            return self._u_v.copy()
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time: (k - 1) * period_s once k SYNCs have been handled (lockstep; 0
+        before the first), the integrated clock time since construction (realtime)."""
+        return self._time_s
+
+    @property
+    def sync_count(self) -> int:
+        return self._sync_count
+
+    @property
+    def failsafe_active(self) -> tuple[bool, bool]:
+        """Per axis: the valve is at failsafe_command_v (timeout, or no command yet)."""
+        with self._lock:
+            return (self._failsafe[0], self._failsafe[1])
+
+    @property
+    def valve_rx_time_s(self) -> tuple[float, float]:
+        """Per axis, the simulated time at which the last valid valve frame arrived (in
+        lockstep the time of the SYNC before it); NaN before the first."""
+        t0_s = self._t0_s
+        return (self._rx_time_s[0] - t0_s, self._rx_time_s[1] - t0_s)
+
+    @property
+    def timeout_periods(self) -> int:
+        """Lockstep: the number of SYNCs without a valve frame that engages the fail-safe."""
+        return self._timeout_periods
+
+    @property
+    def plant_vec(self) -> np.ndarray:
+        """The plant parameter vector in use (do not modify)."""
+        return self._p
+
+    # --- events -----------------------------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        """Process one received frame (SYNC, a valve set-point, or anything else: ignored)."""
+        with self._lock:
+            self.stats.frames_received += 1
+            if msg.is_error_frame:
+                self.stats.error_frames += 1
+                return
+            entry = self._rx_table.get(msg.arbitration_id)
+            if entry is None or msg.is_remote_frame or msg.is_extended_id != entry[0]:
+                self.stats.ignored += 1
+                return
+            if entry[1] == _SYNC_AXIS:
+                self._on_sync()
+            else:
+                self._on_valve(entry[1], msg)
+
+    def _on_sync(self) -> None:
+        self.stats.syncs += 1
+        if self.lockstep:
+            k = self._sync_count
+            if k > 0:
+                # Period k-1's input is decided now, when it is integrated, so a valve frame
+                # arriving any time in the period counts (see the module docstring).
+                for axis in (0, 1):
+                    if (not self._failsafe[axis]
+                            and k - 1 - self._rx_sync[axis] >= self._timeout_periods):
+                        self._engage_failsafe(axis)
+                # The same call, with the same t and dt, as the offline loop for period k-1.
+                pm.rk4_advance(self._p, self._x, self._u_v, (k - 1) * self.period_s,
+                               self.period_s, self._substeps, self._work)
+            self._time_s = k * self.period_s
+            self._sync_count = k + 1
+            self._sample_and_send(None)
+            self._service_heartbeats(self._time_s)
+        else:
+            now_s = self._clock()
+            self._advance_realtime(now_s)
+            self._sync_count += 1
+            latency_s = self.sim.latency_s
+            self._sample_and_send(now_s + latency_s if latency_s > 0 else None)
+
+    def _on_valve(self, axis: int, msg: can.Message) -> None:
+        codec = self._valve_codecs[axis]
+        if msg.dlc != codec.dlc or len(msg.data) != codec.dlc:
+            self.stats.reject("dlc")
+            return
+        values = self._valve_values[axis]
+        if codec.decode(msg.data, values):
+            self.stats.reject("range")
+            return
+        counter = int(values[self._valve_cnt_idx[axis]])
+        if counter == self._last_counter[axis]:
+            self.stats.reject("counter")
+            return
+        if self.lockstep:
+            self._rx_sync[axis] = self._sync_count - 1
+            self._rx_time_s[axis] = self._time_s
+        else:
+            now_s = self._clock()
+            # The old input holds up to now: integrate before switching.
+            self._advance_realtime(now_s)
+            self._rx_time_s[axis] = now_s
+        self._last_counter[axis] = counter
+        self._u_v[axis] = values[self._valve_cmd_idx[axis]]
+        self._failsafe[axis] = False
+        self.stats.valve_accepted[axis] += 1
+
+    def _engage_failsafe(self, axis: int) -> None:
+        self._failsafe[axis] = True
+        self._u_v[axis] = self.sim.failsafe_command_v
+        self.stats.failsafe_engagements[axis] += 1
+
+    def _advance_realtime(self, now_s: float) -> None:
+        while True:
+            # Split the interval at the earliest valve timeout inside it, so the plant
+            # switches to the fail-safe input at the right instant.
+            target_s = now_s
+            expiring = -1
+            for axis in (0, 1):
+                if not self._failsafe[axis]:
+                    deadline_s = self._rx_time_s[axis] + self.sim.valve_timeout_s
+                    if deadline_s < target_s:
+                        target_s = deadline_s
+                        expiring = axis
+            dt_s = target_s - self._integrated_to_s
+            if dt_s > 0.0:
+                steps = max(1, math.ceil(dt_s / self._max_step_s - _TIME_EPS_S))
+                pm.rk4_advance(self._p, self._x, self._u_v, self._time_s, dt_s, steps,
+                               self._work)
+                self._integrated_to_s = target_s
+                self._time_s = target_s - self._t0_s
+            if expiring < 0:
+                return
+            self._engage_failsafe(expiring)
+
+    def _sample_and_send(self, due_s: float | None) -> None:
+        s = self._sample
+        sk.sample_measurements(self._p, self._x, s)
+        if self._noisy:
+            self._rng.standard_normal(out=self._noise)
+            self._noise *= self._sigma
+            s += self._noise
+        if due_s is None:
+            batch = self._immediate
+        elif self._free:
+            batch = self._free.pop()
+        elif len(self._pending) >= _MAX_PENDING:
+            batch = self._pending.popleft()
+            self.stats.latency_dropped += len(batch.messages)
+        else:
+            batch = _Batch(self._sensor_codecs)
+        counters = self._sensor_counters
+        for j, (codec, values, slots, counter_idx) in enumerate(self._sensor_frames):
+            for signal_idx, slot in slots:
+                values[signal_idx] = float(s[slot])
+            values[counter_idx] = counters[j]
+            # Counted per frame produced, so a frame the bus refused shows as a gap.
+            counters[j] = (counters[j] + 1) & 0xFF
+            if codec.encode(values, batch.messages[j].data):
+                self.stats.sensor_saturations += 1
+        if due_s is None:
+            self._send_batch(batch)
+        else:
+            batch.due_s = due_s
+            self._pending.append(batch)
+
+    def _send_batch(self, batch: _Batch) -> None:
+        for msg in batch.messages:
+            self._send(msg)
+
+    def _send(self, msg: can.Message) -> bool:
+        try:
+            self.bus.send(msg, timeout=self._send_timeout_s)
+        except can.CanError:
+            self.stats.send_errors += 1
+            return False
+        self.stats.frames_sent += 1
+        return True
+
+    def _service_heartbeats(self, t_s: float) -> float:
+        """Send the heartbeats due at node time t_s; return the time of the next one."""
+        due_s = self._hb_next * self._hb_period_s
+        if t_s + _TIME_EPS_S >= due_s:
+            for msg in self._heartbeats:
+                if self._send(msg):
+                    self.stats.heartbeats_sent += 1
+            # After a stall (or a heartbeat period shorter than the SYNC period) skip the
+            # missed ones rather than sending a burst.
+            self._hb_next = max(self._hb_next + 1,
+                                math.floor((t_s + _TIME_EPS_S) / self._hb_period_s) + 1)
+            due_s = self._hb_next * self._hb_period_s
+        return due_s
+
+    def _service(self) -> float:
+        """Due latency sends, heartbeats, realtime integration; the clock seconds until
+        something is due next (inf: nothing until a frame arrives)."""
+        with self._lock:
+            if self.lockstep:
+                self._service_heartbeats(self._time_s)
+                return math.inf
+            now_s = self._clock()
+            self._advance_realtime(now_s)
+            pending = self._pending
+            while pending and pending[0].due_s <= now_s + _TIME_EPS_S:
+                batch = pending.popleft()
+                self._send_batch(batch)
+                self._free.append(batch)
+            next_hb_s = self._t0_s + self._service_heartbeats(now_s - self._t0_s)
+            wake_s = next_hb_s - now_s
+            if pending:
+                wake_s = min(wake_s, pending[0].due_s - now_s)
+            return wake_s
+
+    # --- loops ------------------------------------------------------------------------------
+    def poll(self, timeout_s: float) -> int:
+        """Handle every frame that arrives within timeout_s (0: only those already queued),
+        sending whatever falls due meanwhile; the number of frames handled."""
+        deadline_s = time.monotonic() + max(0.0, timeout_s)
+        handled = 0
+        while True:
+            wake_s = self._service()
+            remaining_s = deadline_s - time.monotonic()
+            wait_s = min(max(remaining_s, 0.0), max(wake_s, 0.0))
+            msg = self.bus.recv(wait_s)
+            if msg is not None:
+                self.handle(msg)
+                handled += 1
+            elif remaining_s <= 0.0:
+                break
+        self._service()
+        return handled
+
+    def run(self, stop_event: threading.Event, poll_s: float = 0.02) -> None:
+        """Poll until stop_event is set (the body of a thread or of a sim-node process)."""
+        while not stop_event.is_set():
+            try:
+                self.poll(poll_s)
+            except can.CanOperationError:
+                if stop_event.is_set():
+                    return  # the bus was shut down under us as part of stopping
+                raise
+
+    def start_thread(self) -> threading.Thread:
+        """Run the node in a daemon thread (in-process realtime mode); stop() ends it."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("the sim node thread is already running")
+        stop = threading.Event()
+
+        def main() -> None:
+            try:
+                self.run(stop)
+            except BaseException as exc:  # kept for the owner: a thread has no caller
+                self.thread_error = exc
+                raise
+
+        self._thread_stop = stop
+        self._thread = threading.Thread(target=main, name="ehs-sim-node", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread of start_thread() and wait for it (the bus stays open)."""
+        if self._thread_stop is not None:
+            self._thread_stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                raise RuntimeError(f"the sim node thread did not stop within {timeout_s} s")
+            self._thread = None
