@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ehs_rt.config import ConfigError, check_directory, load_config
 from ehs_rt.control.controllers import CONTROLLERS
+from ehs_rt.hal import HardwareError
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -55,6 +56,42 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from ehs_rt import runtime
+
+    config = load_config(args.config, args.gains)
+    options = runtime.RunOptions(case=args.case, controller=args.controller,
+                                 backend=args.backend, channel=args.channel,
+                                 lockstep=args.lockstep, duration_s=args.duration,
+                                 record_path=args.record, progress=not args.quiet)
+    outcome = runtime.run(config, options)
+    metrics = outcome.metrics(config.runtime.windows_s)
+    print(f"{outcome.cycles} cycles; frames sent {metrics['frames']['sent']}, received "
+          f"{metrics['frames']['received']}, missing {metrics['frames']['missing']}, "
+          f"rejected {metrics['frames']['rejected']}; bus load "
+          f"{metrics['bus_load_percent']:.1f} %")
+    print(_format_window_table(metrics))
+    for fault in outcome.faults:
+        print(f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: {fault['cause']} "
+              + ", ".join(f"{k}={v}" for k, v in fault.items() if k not in ("time_s", "cause")),
+              file=sys.stderr)
+    if args.metrics_json:
+        runtime.write_metrics(args.metrics_json, metrics)
+    if args.out:
+        outcome.result.save_npz(args.out)
+    if args.record:
+        print(f"frames recorded to {args.record}")
+    return runtime.EXIT_FAULT if outcome.faults else runtime.EXIT_OK
+
+
+def cmd_sim_node(args: argparse.Namespace) -> int:
+    from ehs_rt import simnode_main
+
+    config = load_config(args.config)
+    return simnode_main.serve(config, interface=args.interface, channel=args.channel,
+                              timing=args.timing, duration_s=args.duration)
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from ehs_rt.reproduce import reproduce
 
@@ -66,10 +103,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from ehs_rt import bench
 
-    if not args.sim:
-        print("nothing to benchmark: give --sim", file=sys.stderr)
+    if not (args.sim or args.bus):
+        print("nothing to benchmark: give --sim and/or --bus", file=sys.stderr)
         return 2
     config = load_config(args.config, args.gains)
+    if args.bus:
+        from ehs_rt.bench_bus import bench_bus
+
+        status = bench_bus(config, cycles=args.cycles, json_path=args.bus_json)
+        if status or not args.sim:
+            return status
     return bench.bench_sim(config, repeats=args.repeats, scipy_repeats=args.scipy_repeats,
                            json_path=args.json)
 
@@ -96,6 +139,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the per-window errors as JSON")
     p.set_defaults(func=cmd_simulate)
 
+    p = sub.add_parser("run", help="the controller over the CAN bus (virtual: with the "
+                                   "simulated plant in this process)")
+    _add_config_args(p)
+    p.add_argument("--backend", choices=["virtual", "socketcan"], default=None,
+                   help="hardware backend (default: config/hardware.yaml)")
+    p.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: config)")
+    p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
+    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds (default: the case's duration)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="each SYNC advances the simulated plant by one period; run as fast "
+                        "as it answers")
+    p.add_argument("--record", metavar="FILE", default=None,
+                   help="record every frame (.log candump, .asc or .blf by suffix)")
+    p.add_argument("--metrics-json", metavar="FILE", default=None)
+    p.add_argument("--out", metavar="FILE.npz", default=None, help="write the telemetry")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sim-node", help="the simulated plant as CAN devices, in this process "
+                                        "(HIL: the controller runs elsewhere)")
+    p.add_argument("--config", metavar="DIR", default=None)
+    p.add_argument("--interface", default="socketcan", help="python-can interface")
+    p.add_argument("--channel", default=None, help="CAN channel (default: config)")
+    p.add_argument("--timing", choices=["lockstep", "realtime"], default=None,
+                   help="default: config/hardware.yaml sim_node.timing")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT / SIGTERM)")
+    p.set_defaults(func=cmd_sim_node)
+
     p = sub.add_parser("reproduce",
                        help="Tables II-III and Figs. 3-8: both cases, three controllers")
     _add_config_args(p)
@@ -110,6 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=50, help="timed runs of the numba loop")
     p.add_argument("--scipy-repeats", type=int, default=1, help="timed runs of the scipy loop")
     p.add_argument("--json", metavar="FILE", default=None, help="write the figures as JSON")
+    p.add_argument("--bus", action="store_true",
+                   help="per-cycle bus work on the virtual CAN bus, beside the control law")
+    p.add_argument("--cycles", type=int, default=20000, help="cycles of --bus")
+    p.add_argument("--bus-json", metavar="FILE", default=None, help="--bus figures as JSON")
     p.set_defaults(func=cmd_bench)
     return parser
 
@@ -124,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
             print(line, file=sys.stderr)
         return 2
     except ValueError as exc:
+        print(f"ehs-rt: {exc}", file=sys.stderr)
+        return 2
+    except HardwareError as exc:
         print(f"ehs-rt: {exc}", file=sys.stderr)
         return 2
 

@@ -25,7 +25,10 @@ def window_max(time_s: np.ndarray, values: np.ndarray,
             continue
         mask = (time_s >= start) & ((time_s < end) | ((end >= t_end) & (time_s <= end)))
         if mask.any():
-            out[window_label(start, end)] = float(np.max(values[mask]))
+            # Cycles without valid measurements are NaN: they have no error to report.
+            chosen = values[mask]
+            finite = chosen[~np.isnan(chosen)]
+            out[window_label(start, end)] = float(finite.max()) if finite.size else float("nan")
     return out
 
 

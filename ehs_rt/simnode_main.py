@@ -1,0 +1,47 @@
+"""``ehs-rt sim-node``: the simulated plant as CAN devices in a process of its own (HIL)."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
+
+from ehs_rt.config.schema import Config
+
+
+def serve(config: Config, interface: str, channel: str | None, timing: str | None,
+          duration_s: float | None) -> int:
+    from drivers.can_backend import open_bus
+    from drivers.codec import FrameMap
+    from drivers.simnode import SimNode
+
+    hardware = config.hardware
+    channel = channel or hardware.channel
+    sim_cfg = replace(hardware.sim_node, timing=timing or hardware.sim_node.timing)
+    frame_map = FrameMap(config.dbc_path)
+    listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
+              for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
+    bus = open_bus(interface, channel, listen)
+    node = SimNode(bus, frame_map, config.plant, sim_cfg, config.period_s)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    if duration_s is not None:
+        threading.Timer(duration_s, stop.set).start()
+    print(f"sim node on {interface}:{channel}, {sim_cfg.timing}, period "
+          f"{config.period_s * 1e3:g} ms, valve timeout {sim_cfg.valve_timeout_s:g} s",
+          file=sys.stderr, flush=True)
+    start = time.monotonic()
+    try:
+        node.run(stop)
+    finally:
+        bus.shutdown()
+    print(f"sim node stopped after {time.monotonic() - start:.1f} s: {node.stats}",
+          file=sys.stderr)
+    return 0
