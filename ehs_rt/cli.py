@@ -30,6 +30,13 @@ def _format_window_table(metrics: dict[str, dict[str, float]]) -> str:
 
 def cmd_check_config(args: argparse.Namespace) -> int:
     problems = check_directory(args.dir)
+    if not problems:
+        from drivers.codec import FrameMap, FrameMapError
+
+        try:
+            FrameMap(load_config(args.dir).dbc_path)
+        except FrameMapError as exc:
+            problems.append(str(exc))
     if problems:
         for line in problems:
             print(line, file=sys.stderr)

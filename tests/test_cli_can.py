@@ -1,0 +1,66 @@
+"""The CAN side of the ehs-rt command: check-config on the DBC, sim-node, run on socketcan."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from ehs_rt.cli import main
+from ehs_rt.config import DEFAULT_CONFIG_DIR
+
+
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ehs_rt.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _kernel_has_can() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def test_check_config_loads_the_dbc(tmp_path, capsys):
+    cfg = tmp_path / "config"
+    shutil.copytree(DEFAULT_CONFIG_DIR, cfg)
+    dbc = cfg / "ehs.dbc"
+    dbc.write_text(dbc.read_text().replace(" SG_ Force : ", " SG_ Forc : "))
+    assert main(["check-config", str(cfg)]) == 1
+    err = capsys.readouterr().err
+    assert f"{dbc}: message LOADCELL_FORCE has no signal Force (has: Forc, Counter)" in err
+
+
+def test_check_config_names_a_missing_dbc(tmp_path, capsys):
+    cfg = tmp_path / "config"
+    shutil.copytree(DEFAULT_CONFIG_DIR, cfg)
+    (cfg / "ehs.dbc").unlink()
+    assert main(["check-config", str(cfg)]) == 1
+    assert "hardware.yaml: dbc_file: expected a DBC file" in capsys.readouterr().err
+
+
+def test_sim_node_runs_and_stops_by_itself():
+    proc = _cli("sim-node", "--interface", "virtual", "--channel", "cli-sim-node",
+                "--duration", "0.5")
+    assert proc.returncode == 0, proc.stderr
+    assert "sim node on virtual:cli-sim-node, lockstep" in proc.stderr
+    assert "sim node stopped after" in proc.stderr
+
+
+@pytest.mark.skipif(_kernel_has_can(), reason="this kernel has SocketCAN: the error path "
+                                              "is not reachable here")
+@pytest.mark.parametrize("command", [
+    ["run", "--backend", "socketcan", "--channel", "vcan0", "--duration", "0.1", "--quiet"],
+    ["sim-node", "--interface", "socketcan", "--channel", "vcan0", "--duration", "0.1"],
+])
+def test_socketcan_without_kernel_support_says_what_to_do(command):
+    proc = _cli(*command)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert "no SocketCAN support" in proc.stderr
+    assert "modprobe can-raw" in proc.stderr and "--backend virtual" in proc.stderr
