@@ -243,22 +243,24 @@ def run(config: Config, options: RunOptions) -> RunResult:
                      bus_load_percent=load.percent, faults=faults, held_cycles=missed_cycles)
 
 
+# Telemetry column <- measurement slot, and <- controller output.
+_FROM_MEASUREMENTS = tuple((TEL[name], slot) for name, slot in (
+    ("position1_m", hal.POSITION1_M), ("position2_m", hal.POSITION2_M),
+    ("velocity1_m_s", hal.VELOCITY1_M_S), ("velocity2_m_s", hal.VELOCITY2_M_S),
+    ("p1_cyl1_pa", hal.P1_CYL1_PA), ("p2_cyl1_pa", hal.P2_CYL1_PA),
+    ("p1_cyl2_pa", hal.P1_CYL2_PA), ("p2_cyl2_pa", hal.P2_CYL2_PA),
+    ("internal_force_n", hal.FORCE_N)))
+_FROM_CONTROLLER = tuple((TEL[name], index) for name, index in (
+    ("command1_v", ck.OUT_U1_V), ("command2_v", ck.OUT_U2_V),
+    ("force_adjust_v", ck.OUT_UF_V), ("e_f", ck.OUT_EF)))
+
+
 def _store(row: np.ndarray, r: float, m: hal.Measurements, out: np.ndarray) -> None:
-    v = m.values
     row[TEL["reference_m"]] = r
-    row[TEL["position1_m"]] = v[hal.POSITION1_M]
-    row[TEL["position2_m"]] = v[hal.POSITION2_M]
-    row[TEL["velocity1_m_s"]] = v[hal.VELOCITY1_M_S]
-    row[TEL["velocity2_m_s"]] = v[hal.VELOCITY2_M_S]
-    row[TEL["p1_cyl1_pa"]] = v[hal.P1_CYL1_PA]
-    row[TEL["p2_cyl1_pa"]] = v[hal.P2_CYL1_PA]
-    row[TEL["p1_cyl2_pa"]] = v[hal.P1_CYL2_PA]
-    row[TEL["p2_cyl2_pa"]] = v[hal.P2_CYL2_PA]
-    row[TEL["internal_force_n"]] = v[hal.FORCE_N]
-    row[TEL["command1_v"]] = out[ck.OUT_U1_V]
-    row[TEL["command2_v"]] = out[ck.OUT_U2_V]
-    row[TEL["force_adjust_v"]] = out[ck.OUT_UF_V]
-    row[TEL["e_f"]] = out[ck.OUT_EF]
+    for column, slot in _FROM_MEASUREMENTS:
+        row[column] = m.values[slot]
+    for column, index in _FROM_CONTROLLER:
+        row[column] = out[index]
 
 
 def write_metrics(path: str | Path, metrics: dict) -> None:
