@@ -138,9 +138,13 @@ def build_backend(config: Config, options: RunOptions, frame_map):
                           timing="lockstep" if options.lockstep else "realtime")
         sim_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         sim_node = SimNode(sim_bus, frame_map, config.plant, sim_cfg, config.period_s)
-        if options.lockstep:
-            def peer() -> int:
-                return sim_node.poll(0.0)
+
+        # The loop services the in-process plant right after SYNC and after the valve
+        # frames: no thread to wake, so a busy machine delays the plant and the controller
+        # together instead of making frames miss their window. In realtime mode the plant
+        # still integrates the elapsed monotonic time.
+        def peer() -> int:
+            return sim_node.poll(0.0)
     backend = cls(hardware, frame_map, config.period_s, interface=name, channel=channel,
                   peer=peer, lockstep=options.lockstep)
     return backend, sim_node, name, channel
@@ -172,8 +176,6 @@ def run(config: Config, options: RunOptions) -> RunResult:
     commands = hal.Commands()
     faults: list[dict] = []
     recorder = None
-    sim_thread_stop = threading.Event()
-    sim_thread = None
     progress = Progress(options.progress, n * period)
     cycles = 0
     missing_run = 0  # consecutive cycles with a measurement missing
@@ -183,10 +185,6 @@ def run(config: Config, options: RunOptions) -> RunResult:
         backend.configure()
         if options.record_path:
             recorder = Recorder(name, channel, options.record_path)
-        if sim_node is not None and not options.lockstep:
-            sim_thread = threading.Thread(target=sim_node.run, args=(sim_thread_stop,),
-                                          name="sim-node", daemon=True)
-            sim_thread.start()
         backend.activate()
         start = time.monotonic()
         for k in range(n):
@@ -228,9 +226,6 @@ def run(config: Config, options: RunOptions) -> RunResult:
     finally:
         progress.done()
         backend.deactivate()
-        sim_thread_stop.set()
-        if sim_thread is not None:
-            sim_thread.join(timeout=1.0)
         if recorder is not None:
             recorder.close()
         backend.shutdown()
