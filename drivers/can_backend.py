@@ -31,6 +31,9 @@ SENSOR_SLOTS = {
 }
 CAN_ERR_BUSOFF = 0x00000040  # error class bit of a SocketCAN error frame (linux/can/error.h)
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
+_NAN_ROW = (float("nan"),) * hal.N_SIGNALS
+_NO_COUNTER_ROW = (-1,) * hal.N_SIGNALS
+_INVALID_ROW = (False,) * hal.N_SIGNALS
 
 
 def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> can.BusABC:
@@ -122,6 +125,12 @@ class CanBackend(hal.HardwareInterface):
                                  codec.signal("Counter"), msg))
         self._valve_counter = 0
         self.sent_saturated = 0
+        self.peer_time_s = 0.0  # time spent in peer() since the caller last reset it
+        self.peer_cpu_s = 0.0  # the same, in this thread's CPU time
+        self._vals = list(_NAN_ROW)
+        self._rx = list(_NAN_ROW)
+        self._cnt = list(_NO_COUNTER_ROW)
+        self._ok = list(_INVALID_ROW)
 
     # --- lifecycle hooks ------------------------------------------------------------------
     def on_configure(self) -> None:
@@ -144,8 +153,13 @@ class CanBackend(hal.HardwareInterface):
     # --- the cycle --------------------------------------------------------------------------
     def read(self, cycle: int, now_s: float) -> hal.Measurements:
         m = self.measurements
-        m.invalidate()
         m.cycle = cycle
+        # Collected in plain lists and handed to the numpy arrays once at the end: a numpy
+        # element write costs more than the list's, and there are up to 36 per cycle.
+        self._vals[:] = _NAN_ROW
+        self._rx[:] = _NAN_ROW
+        self._cnt[:] = _NO_COUNTER_ROW
+        self._ok[:] = _INVALID_ROW
         for entry in self._sensors:
             entry[5] = False
         if self._sync_counter is not None:
@@ -155,7 +169,7 @@ class CanBackend(hal.HardwareInterface):
         m.sync_time_s = self.clock()
         self._send(self._sync_msg)
         if self.peer is not None:
-            self.peer()
+            self._call_peer()
         pending = len(self._sensors)
         deadline = m.sync_time_s + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
         while pending:
@@ -170,6 +184,10 @@ class CanBackend(hal.HardwareInterface):
             if self._accept(msg, m):
                 pending -= 1
         self.stats.missing += pending
+        m.values[:] = self._vals
+        m.rx_time_s[:] = self._rx
+        m.counter[:] = self._cnt
+        m.valid[:] = self._ok
         return m
 
     def _drain_late(self) -> None:
@@ -233,10 +251,10 @@ class CanBackend(hal.HardwareInterface):
         entry[5] = True
         rx_time_s = self.clock()  # the backend's clock, as sync_time_s (not the bus's stamp)
         for index, slot in slots:
-            m.values[slot] = values[index]
-            m.rx_time_s[slot] = rx_time_s
-            m.counter[slot] = counter
-            m.valid[slot] = True
+            self._vals[slot] = values[index]
+            self._rx[slot] = rx_time_s
+            self._cnt[slot] = counter
+            self._ok[slot] = True
         return True
 
     def send_commands(self, commands: hal.Commands) -> None:
@@ -248,7 +266,16 @@ class CanBackend(hal.HardwareInterface):
                 self.sent_saturated += 1
             self._send(msg)
         if self.peer is not None:
-            self.peer()
+            self._call_peer()
+
+    def _call_peer(self) -> None:
+        # The in-process simulated plant works inside our calls: timed apart, so that the
+        # controller's own work can be told from the simulated hardware's.
+        t0 = time.perf_counter()
+        c0 = time.thread_time()
+        self.peer()
+        self.peer_time_s += time.perf_counter() - t0
+        self.peer_cpu_s += time.thread_time() - c0
 
     def _send(self, msg: can.Message) -> None:
         if self.bus is None:

@@ -28,6 +28,36 @@ def _format_window_table(metrics: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def _with_rate(config, rate_hz: float | None):
+    """The config with another control rate (same range as runtime.yaml allows)."""
+    if rate_hz is None:
+        return config
+    from dataclasses import replace
+
+    from ehs_rt.config.loader import MAX_RATE_HZ, MIN_RATE_HZ
+
+    if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+        raise ValueError(f"--rate must be from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz, "
+                         f"got {rate_hz:g}")
+    return replace(config, runtime=replace(config.runtime, rate_hz=rate_hz))
+
+
+def _format_timing(timing: dict) -> str:
+    lines = [f"{'timing / us':>16} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9}"]
+    for key, label in (("wake_latency_us", "wake latency"), ("read_us", "SYNC + receive"),
+                       ("control_us", "control"), ("write_us", "send"),
+                       ("work_us", "work"), ("period_us", "period"),
+                       ("plant_us", "sim. plant")):
+        t = timing[key]
+        lines.append(f"{label:>16} {t['p50']:>9.1f} {t['p99']:>9.1f} {t['p999']:>9.1f} "
+                     f"{t['max']:>9.1f}")
+    lines.append(f"overruns {timing['overruns']} (own work {timing['overruns_own_work']}), "
+                 f"missed cycles {timing['missed_cycles']}; start-up to first cycle "
+                 f"{timing['startup_to_first_cycle_s']:.2f} s, peak RSS "
+                 f"{timing['peak_rss_mb']:.0f} MB")
+    return "\n".join(lines)
+
+
 def cmd_check_config(args: argparse.Namespace) -> int:
     problems = check_directory(args.dir)
     if not problems:
@@ -66,7 +96,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from ehs_rt import runtime
 
-    config = load_config(args.config, args.gains)
+    config = _with_rate(load_config(args.config, args.gains), args.rate)
     options = runtime.RunOptions(case=args.case, controller=args.controller,
                                  backend=args.backend, channel=args.channel,
                                  lockstep=args.lockstep, duration_s=args.duration,
@@ -78,6 +108,8 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"rejected {metrics['frames']['rejected']}; bus load "
           f"{metrics['bus_load_percent']:.1f} %")
     print(_format_window_table(metrics))
+    if not args.lockstep:
+        print(_format_timing(metrics["timing"]))
     for fault in outcome.faults:
         print(f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: {fault['cause']} "
               + ", ".join(f"{k}={v}" for k, v in fault.items() if k not in ("time_s", "cause")),
@@ -110,10 +142,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from ehs_rt import bench
 
-    if not (args.sim or args.bus):
-        print("nothing to benchmark: give --sim and/or --bus", file=sys.stderr)
+    if not (args.sim or args.bus or args.loop):
+        print("nothing to benchmark: give --sim, --bus and/or --loop", file=sys.stderr)
         return 2
     config = load_config(args.config, args.gains)
+    if args.loop:
+        from ehs_rt.bench_loop import bench_loop
+
+        status = bench_loop(config, rate_hz=_with_rate(config, args.rate).runtime.rate_hz,
+                            duration_s=args.duration, json_path=args.json if not args.sim
+                            else None)
+        if status or not (args.sim or args.bus):
+            return status
     if args.bus:
         from ehs_rt.bench_bus import bench_bus
 
@@ -159,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="each SYNC advances the simulated plant by one period; run as fast "
                         "as it answers")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="control rate, 100 to 1000 Hz (default: runtime.yaml)")
     p.add_argument("--record", metavar="FILE", default=None,
                    help="record every frame (.log candump, .asc or .blf by suffix)")
     p.add_argument("--metrics-json", metavar="FILE", default=None)
@@ -194,6 +236,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", action="store_true",
                    help="per-cycle bus work on the virtual CAN bus, beside the control law")
     p.add_argument("--cycles", type=int, default=20000, help="cycles of --bus")
+    p.add_argument("--loop", action="store_true",
+                   help="the runtime's wake-up latency and work against a bare loop, "
+                        "alternating in one run; start-up time and peak memory")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="--loop: control rate (default: runtime.yaml)")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="--loop: seconds of each, baseline and runtime")
     p.add_argument("--bus-json", metavar="FILE", default=None, help="--bus figures as JSON")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -13,6 +13,7 @@ records the fault with its cause, and ends the run (the fault is latched).
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -24,11 +25,13 @@ import numpy as np
 
 from ehs_rt import hal
 from ehs_rt.config.schema import Config
-from ehs_rt.control import kernels as ck
 from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import reference_m, trajectory_vector
+from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
+from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
+from ehs_rt.loop.stats import TimingLog
 from ehs_rt.metrics import sync_and_tracking
-from ehs_rt.sim.kernel import TEL, TEL_COLUMNS
+from ehs_rt.sim.kernel import MEAS_COLUMNS, TEL, TEL_COLUMNS, loop_control
 from ehs_rt.sim.offline import SimResult, n_periods
 
 EXIT_OK = 0
@@ -55,6 +58,8 @@ class RunResult:
     bus_load_percent: float
     faults: list[dict] = field(default_factory=list)
     held_cycles: int = 0  # cycles without valid measurements that did not (yet) fault
+    timing: dict = field(default_factory=dict)
+    timing_log: TimingLog | None = None
 
     def metrics(self, windows_s: tuple[tuple[float, float], ...]) -> dict:
         rows = self.result.telemetry[: self.cycles]
@@ -68,6 +73,7 @@ class RunResult:
             "frames": {k: frames[k] for k in ("sent", "received", "missing", "rejected")},
             "frames_detail": frames,
             "bus_load_percent": round(self.bus_load_percent, 3),
+            "timing": self.timing,
             "faults": self.faults,
         })
         return out
@@ -165,64 +171,119 @@ def run(config: Config, options: RunOptions) -> RunResult:
     controller = Controller(options.controller, config.gains, config.plant.cylinders)
     controller.warm_up()
     traj = trajectory_vector(spec.trajectory)
+    reference_m(traj, 0.0)  # load (or compile) the kernels now, not in the first cycle
+    loop_control(controller.params, controller.state.copy(), np.zeros(hal.N_SIGNALS), traj,
+                 0.0, period, controller.output.copy(), np.zeros(2),
+                 np.zeros(len(TEL_COLUMNS)), MEAS_COLUMNS)
     backend, sim_node, name, channel = build_backend(config, options, frame_map)
+    if load.percent > 100.0:
+        print(f"warning: the frame map needs {load.percent:.0f} % of {hardware.bitrate_bit_s:g} "
+              "bit/s at this rate: a real bus cannot carry it; raise bitrate_bit_s in "
+              "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate", file=sys.stderr)
     print(f"backend {name}:{channel}, {'lockstep' if options.lockstep else 'realtime'}, "
           f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
           f"{options.controller}, gains {config.gains.name}; bus load "
           f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
           f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr)
     tel = np.full((n, len(TEL_COLUMNS)), np.nan)
-    meas = np.zeros(ck.N_MEAS)
+    timing = TimingLog(n)
     commands = hal.Commands()
     faults: list[dict] = []
     recorder = None
     progress = Progress(options.progress, n * period)
-    cycles = 0
+    loop_cfg = config.runtime.loop
+    scheduler = FixedRateScheduler(period, spin_s=loop_cfg.spin_s,
+                                   max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
+                                   log=_warn)
+    rt_settings = RtSettings(fifo_priority=loop_cfg.fifo_priority,
+                             cpus=tuple(loop_cfg.cpu_affinity),
+                             lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)
+    rows = 0
+    startup_s = float("nan")
     missing_run = 0  # consecutive cycles with a measurement missing
-    missed_cycles = 0
+    held = 0
     sync_max = 0.0
+    clock = time.monotonic
+    thread_time = time.thread_time
     try:
+        for line in apply_rt_settings(rt_settings):
+            print(f"rt: {line}", file=sys.stderr)
         backend.configure()
         if options.record_path:
             recorder = Recorder(name, channel, options.record_path)
         backend.activate()
-        start = time.monotonic()
-        for k in range(n):
-            if not options.lockstep:
-                delay = start + k * period - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            t = k * period
-            m = backend.read(k, t)
-            row = tel[k]
-            row[TEL["time_s"]] = t
-            cycles = k + 1
-            if not m.control_valid():
-                missing_run += 1
-                missed_cycles += 1
-                if missing_run > hardware.max_missing_cycles:
-                    backend.error()
-                    faults.append({"time_s": t, "cycle": k, "cause": "sensor_frames_missing",
-                                   "signals": m.missing(), "consecutive_cycles": missing_run})
-                    break
-                # Hold: no controller step and no valve frame this cycle, so nothing is
-                # computed from a value that did not arrive; the amplifiers keep their
-                # last set-point (and fail safe themselves if this goes on).
-                row[TEL["reference_m"]] = reference_m(traj, t)
-                continue
-            missing_run = 0
-            meas[:] = m.values[: hal.N_CONTROL]
-            r = reference_m(traj, t)
-            out = controller.step(meas, r, period)
-            commands.valve_v[0] = out[ck.OUT_U1_V]
-            commands.valve_v[1] = out[ck.OUT_U2_V]
-            backend.write(commands)
-            _store(row, r, m, out)
-            sync = abs(row[TEL["position1_m"]] - row[TEL["position2_m"]])
-            if sync > sync_max:
-                sync_max = sync
-            progress.update(t, sync_max)
-        progress.update((cycles - 1) * period, sync_max, force=True)
+        with FrozenGc(loop_cfg.freeze_gc):
+            scheduler.start()
+            k_prev = -1
+            last_wake = float("nan")
+            first_wake = None
+            while scheduler.cycle < n:
+                k = scheduler.cycle
+                wake = clock() if options.lockstep else scheduler.wait()
+                if first_wake is None:
+                    first_wake = wake
+                    startup_s = process_age_s()
+                plant_before = getattr(backend, "peer_time_s", 0.0)
+                plant_cpu_before = getattr(backend, "peer_cpu_s", 0.0)
+                cpu_wake = thread_time()
+                latency = float("nan") if options.lockstep else wake - scheduler.deadline(k)
+                t = k * period
+                dt = period * (k - k_prev) if k_prev >= 0 else period
+                m = backend.read(k, t)
+                t_read = clock()
+                plant_read = getattr(backend, "peer_time_s", 0.0) - plant_before
+                row = tel[rows]
+                row[0] = t  # TEL["time_s"]
+                rows += 1
+                if m.control_valid():
+                    missing_run = 0
+                    sync = loop_control(controller.params, controller.state, m.values, traj,
+                                        t, dt, controller.output, commands.valve_v, row,
+                                        MEAS_COLUMNS)
+                    t_control = clock()
+                    backend.write(commands)
+                    if sync > sync_max:
+                        sync_max = sync
+                    k_prev = k
+                else:
+                    missing_run += 1
+                    held += 1
+                    row[TEL["reference_m"]] = reference_m(traj, t)
+                    t_control = clock()
+                    if missing_run > hardware.max_missing_cycles:
+                        backend.error()
+                        faults.append({"time_s": t, "cycle": k,
+                                       "cause": "sensor_frames_missing",
+                                       "signals": m.missing(),
+                                       "consecutive_cycles": missing_run})
+                        break
+                    # Hold: no controller step and no valve frame this cycle, so nothing is
+                    # computed from a value that did not arrive; the amplifiers keep their
+                    # last set-point (and fail safe themselves if this goes on).
+                t_end = clock()
+                plant = getattr(backend, "peer_time_s", 0.0) - plant_before
+                # Own work: this thread's CPU time in the cycle, less the in-process plant's.
+                # Waiting for frames and time the machine took the CPU away do not count;
+                # they show in the wall-clock phases and in the wake-up latency.
+                work = (thread_time() - cpu_wake
+                        - (getattr(backend, "peer_cpu_s", 0.0) - plant_cpu_before))
+                timing.record(latency, t_read - wake - plant_read, t_control - t_read,
+                              t_end - t_control - (plant - plant_read), work,
+                              wake - last_wake, plant)
+                last_wake = wake
+                progress.update(t, sync_max)
+                if options.lockstep:
+                    scheduler.cycle += 1
+                else:
+                    try:
+                        scheduler.finish(t_end, work_s=work)
+                    except OverrunFault as exc:
+                        backend.error()
+                        faults.append({"time_s": t, "cycle": k, "cause": "loop_overruns",
+                                       "consecutive": exc.consecutive,
+                                       "work_ms": round(exc.work_s * 1e3, 3)})
+                        break
+        progress.update(tel[max(rows - 1, 0), TEL["time_s"]], sync_max, force=True)
     finally:
         progress.done()
         backend.deactivate()
@@ -233,29 +294,37 @@ def run(config: Config, options: RunOptions) -> RunResult:
             sim_node.bus.shutdown()
     faults.extend(backend.faults())
     result = SimResult(case=options.case, controller=options.controller,
-                       gains=config.gains.name, period_s=period, telemetry=tel[:cycles])
-    return RunResult(result=result, cycles=cycles, stats=backend.stats,
-                     bus_load_percent=load.percent, faults=faults, held_cycles=missed_cycles)
+                       gains=config.gains.name, period_s=period, telemetry=tel[:rows])
+    timing_summary = timing.summary(scheduler.overruns, scheduler.overruns_own_work,
+                                    scheduler.missed_cycles)
+    timing_summary["startup_to_first_cycle_s"] = round(startup_s, 3)
+    timing_summary["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    return RunResult(result=result, cycles=rows, stats=backend.stats,
+                     bus_load_percent=load.percent, faults=faults, held_cycles=held,
+                     timing=timing_summary, timing_log=timing)
 
 
-# Telemetry column <- measurement slot, and <- controller output.
-_FROM_MEASUREMENTS = tuple((TEL[name], slot) for name, slot in (
-    ("position1_m", hal.POSITION1_M), ("position2_m", hal.POSITION2_M),
-    ("velocity1_m_s", hal.VELOCITY1_M_S), ("velocity2_m_s", hal.VELOCITY2_M_S),
-    ("p1_cyl1_pa", hal.P1_CYL1_PA), ("p2_cyl1_pa", hal.P2_CYL1_PA),
-    ("p1_cyl2_pa", hal.P1_CYL2_PA), ("p2_cyl2_pa", hal.P2_CYL2_PA),
-    ("internal_force_n", hal.FORCE_N)))
-_FROM_CONTROLLER = tuple((TEL[name], index) for name, index in (
-    ("command1_v", ck.OUT_U1_V), ("command2_v", ck.OUT_U2_V),
-    ("force_adjust_v", ck.OUT_UF_V), ("e_f", ck.OUT_EF)))
+def process_age_s() -> float:
+    """Seconds since this process started (from /proc; 10 ms resolution), NaN elsewhere."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        start_ticks = int(fields[19])  # field 22 of stat(5), counted after the ")"
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
 
 
-def _store(row: np.ndarray, r: float, m: hal.Measurements, out: np.ndarray) -> None:
-    row[TEL["reference_m"]] = r
-    for column, slot in _FROM_MEASUREMENTS:
-        row[column] = m.values[slot]
-    for column, index in _FROM_CONTROLLER:
-        row[column] = out[index]
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MB."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _warn(message: str, **values: object) -> None:
+    print(f"\nwarning: {message}: " + ", ".join(f"{k}={v}" for k, v in values.items()),
+          file=sys.stderr)
 
 
 def write_metrics(path: str | Path, metrics: dict) -> None:

@@ -32,6 +32,7 @@ from ehs_rt.config.schema import (
     GainSet,
     HardwareConfig,
     InitialState,
+    LoopConfig,
     PidGains,
     PlantConfig,
     RuntimeConfig,
@@ -41,6 +42,9 @@ from ehs_rt.config.schema import (
 )
 
 DEFAULT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+MIN_RATE_HZ = 100.0
+MAX_RATE_HZ = 1000.0
+MAX_CPU = 4095  # CPU numbers beyond a kernel's CPU mask size are not CPUs
 
 
 class _Loader(yaml.SafeLoader):
@@ -356,11 +360,27 @@ def load_runtime(file: Path) -> RuntimeConfig:
     data = _mapping(read_yaml(file), "", problems)
     if data is None:
         raise ConfigError(problems.items)
-    _check_keys(data, ("rate_hz", "windows_s"), "", problems)
+    _check_keys(data, ("rate_hz", "windows_s", "loop"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
+    if expected is None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        expected = f"a rate from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz"
     if expected is not None:
         problems.add("rate_hz", f"expected {expected}, got {_describe(rate)}")
+    loop = LoopConfig()
+    raw_loop = data.get("loop")
+    if raw_loop is not None:
+        raw_loop = _mapping(raw_loop, "loop", problems)
+    if raw_loop is not None:
+        raw_loop = dict(raw_loop)
+        cpus = raw_loop.pop("cpu_affinity", [])
+        cpu_rule = f"int:0..{MAX_CPU}"
+        if not (isinstance(cpus, list) and all(check_value(cpu_rule, c) is None for c in cpus)):
+            problems.add("loop.cpu_affinity", f"expected a list of CPU numbers, got "
+                                              f"{_describe(cpus)}")
+            cpus = []
+        built = build_flat(LoopConfig, raw_loop, "loop", problems, cpu_affinity=tuple(cpus))
+        loop = built if built is not None else loop
     windows = []
     raw = data.get("windows_s", [])
     if not isinstance(raw, list):
@@ -377,7 +397,7 @@ def load_runtime(file: Path) -> RuntimeConfig:
             windows.append((float(item[0]), float(item[1])))
     if problems.items:
         raise ConfigError(problems.items)
-    return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows))
+    return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop)
 
 
 def load_hardware(file: Path) -> HardwareConfig:

@@ -46,6 +46,9 @@ def check_value(check: str, value: Any) -> str | None:
     if check.startswith("int"):
         if isinstance(value, bool) or not isinstance(value, int):
             return "an integer"
+        if check.startswith("int:"):
+            low, high = (int(v) for v in check[len("int:"):].split(".."))
+            return None if low <= value <= high else f"an integer from {low} to {high}"
         low = int(check[len("int>="):]) if check.startswith("int>=") else None
         if low is not None and value < low:
             return f"an integer >= {low}"
@@ -174,9 +177,23 @@ class CaseConfig:
 
 
 @dataclass(frozen=True)
+class LoopConfig:
+    """The fixed-rate loop and the real-time setup of the process (runtime.yaml: loop)."""
+
+    spin_s: float = rule("nonnegative", "spin on the clock for this long before each deadline",
+                         0.0)
+    max_consecutive_overruns: int = rule("int>=1", "this many overruns in a row fault", 10)
+    fifo_priority: int = rule("int:0..99", "SCHED_FIFO priority 1..99; 0 = default scheduler", 0)
+    cpu_affinity: tuple[int, ...] = ()  # CPUs to run on; empty = all
+    lock_memory: bool = rule("bool", "mlockall(MCL_CURRENT | MCL_FUTURE)", False)
+    freeze_gc: bool = rule("bool", "collect, freeze and disable the GC inside the loop", True)
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     rate_hz: float = rule("positive", "control rate")
     windows_s: tuple[tuple[float, float], ...] = ()
+    loop: LoopConfig = LoopConfig()
 
 
 @dataclass(frozen=True)

@@ -70,3 +70,31 @@ def run_closed_loop(p: np.ndarray, x: np.ndarray, c: np.ndarray, st: np.ndarray,
         row[13] = out[ck.OUT_UF_V]
         row[14] = out[ck.OUT_EF]
         pm.rk4_advance(p, x, u, t, dt_s, substeps, work)
+
+
+# Telemetry column <- measurement slot (ehs_rt.hal layout) for the loop's rows.
+MEAS_COLUMNS = np.array([TEL[n] for n in (
+    "position1_m", "position2_m", "p1_cyl1_pa", "p2_cyl1_pa", "p1_cyl2_pa", "p2_cyl2_pa",
+    "internal_force_n", "velocity1_m_s", "velocity2_m_s")], dtype=np.int64)
+
+
+@njit(cache=True)
+def loop_control(c: np.ndarray, st: np.ndarray, values: np.ndarray, tr: np.ndarray,
+                 t_s: float, dt_s: float, out: np.ndarray, valve_v: np.ndarray,
+                 row: np.ndarray, meas_columns: np.ndarray) -> float:
+    """The numeric part of one real-time cycle in a single call: reference at t_s, the
+    controller on the measurement slots ``values`` (whose first entries are the controller's
+    measurement layout), the valve commands into ``valve_v``, the telemetry row. Returns
+    |y1 - y2|. One dispatch instead of a dozen small numpy operations per cycle."""
+    r = reference_m(tr, t_s)
+    ck.controller_step(c, st, values, r, dt_s, out)
+    valve_v[0] = out[ck.OUT_U1_V]
+    valve_v[1] = out[ck.OUT_U2_V]
+    row[1] = r
+    for j in range(meas_columns.shape[0]):
+        row[meas_columns[j]] = values[j]
+    row[11] = out[ck.OUT_U1_V]
+    row[12] = out[ck.OUT_U2_V]
+    row[13] = out[ck.OUT_UF_V]
+    row[14] = out[ck.OUT_EF]
+    return abs(values[0] - values[1])
