@@ -181,7 +181,7 @@ class CanBackend(hal.HardwareInterface):
                 break
             if msg is None:
                 break
-            if self._accept(msg, m):
+            if self._accept(msg):
                 pending -= 1
         self.stats.missing += pending
         m.values[:] = self._vals
@@ -202,7 +202,7 @@ class CanBackend(hal.HardwareInterface):
             if msg is None:
                 return
             if msg.is_error_frame or msg.arbitration_id not in self._by_id:
-                self._accept(msg, self.measurements)  # heartbeats, error frames: as usual
+                self._accept(msg)  # heartbeats, error frames: as usual
                 continue
             self.stats.received += 1
             self.stats.reject("late")
@@ -212,8 +212,9 @@ class CanBackend(hal.HardwareInterface):
                 entry[0].decode(msg.data, entry[1])
                 entry[4] = int(entry[1][entry[3]])
 
-    def _accept(self, msg: can.Message, m: hal.Measurements) -> bool:
-        """Decode one received frame into ``m``; True if it was an expected sensor frame."""
+    def _accept(self, msg: can.Message) -> bool:
+        """Decode one received frame into this cycle's values; True if it was an expected
+        sensor frame."""
         if msg.is_error_frame:
             self.stats.error_frames += 1
             cause = "bus_off" if msg.arbitration_id & CAN_ERR_BUSOFF else "error_frame"

@@ -327,7 +327,19 @@ def _warn(message: str, **values: object) -> None:
           file=sys.stderr)
 
 
+def _json_safe(value: object) -> object:
+    """NaN and inf become null: standard JSON has no such numbers (jq and others reject
+    them), and a lockstep run has no wake-up latency to report."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def write_metrics(path: str | Path, metrics: dict) -> None:
     import json
 
-    Path(path).write_text(json.dumps(metrics, indent=2) + "\n")
+    Path(path).write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")

@@ -176,3 +176,18 @@ def test_run_with_other_rate(config, request):
     cfg = replace(config, runtime=replace(config.runtime, rate_hz=400.0))
     outcome = runtime.run(cfg, _options(request, duration_s=1.0))
     assert outcome.cycles == 400
+
+
+def test_metrics_json_is_strict_json_even_in_lockstep(config, request, tmp_path):
+    outcome = runtime.run(config, _options(request, duration_s=0.5))
+    path = tmp_path / "m.json"
+    runtime.write_metrics(path, outcome.metrics(config.runtime.windows_s))
+
+    def reject(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+
+    data = json.loads(path.read_text(), parse_constant=reject)
+    assert data["timing"]["wake_latency_us"]["p99"] is None  # lockstep: no wake-ups
+    assert data["timing"]["work_us"]["p50"] > 0
+    assert set(data["timing"]) >= {"wake_latency_us", "work_us", "period_us", "overruns",
+                                   "overruns_own_work"}
