@@ -125,14 +125,13 @@ def test_recording_decodes_with_the_dbc_and_replays(config, request, tmp_path, s
 
 
 def test_realtime_run_holds_together(config, request):
-    # Realtime in-process: the simulated plant answers from its own thread. Short and loose:
-    # this checks function, not timing (the machine is shared and noisy).
+    # Realtime in-process: the loop services the simulated plant, which integrates the
+    # elapsed time. Short and loose: this checks function, not timing (the machine is shared
+    # and noisy, so deadlines may be skipped: they are counted, and the run goes on).
     outcome = runtime.run(config, _options(request, lockstep=False, duration_s=1.0))
     assert outcome.cycles >= 1
-    if outcome.faults:  # a machine hiccup longer than the receive window is a valid fault
-        assert outcome.faults[0]["cause"] == "sensor_frames_missing"
-    else:
-        assert outcome.cycles == 200
+    assert not outcome.faults
+    assert outcome.cycles + outcome.timing["missed_cycles"] == 200
 
 
 def test_missing_sensor_goes_to_safe_state_and_latches(config, request, monkeypatch):
