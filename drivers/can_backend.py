@@ -41,6 +41,8 @@ def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> ca
     filters on socketcan); on failure, a HardwareError that says what to do."""
     filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
                for i, ext in frames]
+    if interface == INPROCESS:
+        return make_bus(interface, channel)  # the backend checks every frame itself
     try:
         if interface == "socketcan":
             return can.Bus(interface="socketcan", channel=channel, can_filters=filters,
@@ -50,6 +52,18 @@ def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> ca
         raise hal.HardwareError(_advice(interface, channel, exc)) from exc
     except (can.CanError, ImportError, ValueError) as exc:
         raise hal.HardwareError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
+
+
+INPROCESS = "inprocess"  # drivers/inprocess.py: the simulation's lean in-process bus
+
+
+def make_bus(interface: str, channel: str) -> can.BusABC:
+    """A bus that receives everything on ``channel`` (a recorder, a simulated plant)."""
+    if interface == INPROCESS:
+        from drivers.inprocess import InProcessBus
+
+        return InProcessBus(channel=channel, receive_own_messages=False)
+    return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
 
 
 def _advice(interface: str, channel: str, exc: OSError) -> str:

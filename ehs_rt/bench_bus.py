@@ -1,11 +1,12 @@
-"""``ehs-rt bench --bus``: the controller's per-cycle work on the virtual CAN bus.
+"""``ehs-rt bench --bus``: the controller's per-cycle work on the in-process CAN bus.
 
-A lockstep run against the in-process simulated plant, timed per cycle on the controller's
-side: the bus work (SYNC encode + send, sensor frames receive + decode, valve frames encode +
-send) and the control law, with the simulated plant's own time (it answers inside the same
+A lockstep run against the in-process simulated plant, over the bus ``ehs-rt run --backend
+virtual`` uses (drivers/inprocess.py), timed per cycle on the controller's side: the bus
+work (SYNC encode + send, sensor frames receive + decode, valve frames encode + send) and the
+control law, with the simulated plant's own time (it answers inside the same
 thread) measured separately and left out. Reported as median / p99 / max in µs, beside a
-bare baseline of the same machine in the same run (a python-can virtual send + receive of one
-frame), so the figures can be read against how fast this machine is today.
+bare baseline of the same machine in the same run (one frame sent and received on python-can's
+own virtual bus), so the figures can be read against how fast this machine is today.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def _baseline_frame_us(channel: str, n: int) -> dict[str, float]:
 
 
 def bench_bus(config: Config, cycles: int = 20000, json_path: str | None = None) -> int:
-    from drivers.can_backend import CanBackend
+    from drivers.can_backend import INPROCESS, CanBackend, make_bus
     from drivers.codec import FrameMap
     from drivers.simnode import SimNode
 
@@ -58,7 +59,7 @@ def bench_bus(config: Config, cycles: int = 20000, json_path: str | None = None)
     frame_map = FrameMap(config.dbc_path)
     period = config.period_s
     sim_cfg = replace(config.hardware.sim_node, timing="lockstep")
-    sim_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    sim_bus = make_bus(INPROCESS, channel)
     node = SimNode(sim_bus, frame_map, config.plant, sim_cfg, period)
     peer_s = [0.0]
 
@@ -67,7 +68,7 @@ def bench_bus(config: Config, cycles: int = 20000, json_path: str | None = None)
         node.poll(0.0)
         peer_s[0] += time.perf_counter() - t0
 
-    backend = CanBackend(config.hardware, frame_map, period, interface="virtual",
+    backend = CanBackend(config.hardware, frame_map, period, interface=INPROCESS,
                          channel=channel, peer=peer, lockstep=True)
     controller = Controller("pid_rise", config.gains, config.plant.cylinders)
     controller.warm_up()
@@ -77,7 +78,7 @@ def bench_bus(config: Config, cycles: int = 20000, json_path: str | None = None)
     bus_s = np.empty(cycles)
     control_s = np.empty(cycles)
     total_s = np.empty(cycles)
-    print(f"bench --bus: {cycles} lockstep cycles of the sine case over the virtual bus ...",
+    print(f"bench --bus: {cycles} lockstep cycles of the sine case over the in-process bus ...",
           flush=True)
     backend.configure()
     backend.activate()
@@ -122,11 +123,12 @@ def bench_bus(config: Config, cycles: int = 20000, json_path: str | None = None)
     for key, label in (("bus_work_us", "bus work (encode+send+receive+decode)"),
                        ("control_law_us", "control law"),
                        ("cycle_work_us", "whole cycle's work"),
-                       ("baseline_one_frame_us", "baseline: one virtual frame")):
+                       ("baseline_one_frame_us", "baseline: one python-can virtual frame")):
         f = figures[key]
         print(f"{label:>40}: median {f['p50']:7.1f} us, p99 {f['p99']:7.1f} us, "
               f"max {f['max']:8.1f} us")
-    print(f"whole cycle = {figures['cycle_work_over_baseline_frame']:.1f} x one virtual frame; "
+    print(f"whole cycle = {figures['cycle_work_over_baseline_frame']:.1f} x one python-can "
+          "virtual frame; "
           f"goal median <= {GOAL_CYCLE_WORK_MEDIAN_US:g} us: {'met' if met else 'NOT met'}")
     if json_path:
         Path(json_path).write_text(json.dumps(figures, indent=2) + "\n")

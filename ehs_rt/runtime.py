@@ -85,7 +85,9 @@ class Recorder:
     frames from that bus to the file; close() drains what is left, so nothing is lost."""
 
     def __init__(self, interface: str, channel: str, path: str):
-        self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+        from drivers.can_backend import make_bus
+
+        self.bus = make_bus(interface, channel)
         self.logger = can.Logger(path)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._pump, name="recorder", daemon=True)
@@ -139,10 +141,17 @@ def build_backend(config: Config, options: RunOptions, frame_map):
     cls = hal.backend_class(name)
     sim_node = None
     peer = None
+    interface = name
     if name == "virtual":
+        # In-process simulation: the controller and the simulated plant share the lean
+        # in-process bus (drivers/inprocess.py), not python-can's virtual one, whose deep
+        # copies and locked queues were a fifth of a cycle's work.
+        from drivers.can_backend import INPROCESS, make_bus
+
+        interface = INPROCESS
         sim_cfg = replace(hardware.sim_node,
                           timing="lockstep" if options.lockstep else "realtime")
-        sim_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        sim_bus = make_bus(interface, channel)
         sim_node = SimNode(sim_bus, frame_map, config.plant, sim_cfg, config.period_s)
 
         # The loop services the in-process plant right after SYNC and after the valve
@@ -151,9 +160,9 @@ def build_backend(config: Config, options: RunOptions, frame_map):
         # still integrates the elapsed monotonic time.
         def peer() -> int:
             return sim_node.poll(0.0)
-    backend = cls(hardware, frame_map, config.period_s, interface=name, channel=channel,
+    backend = cls(hardware, frame_map, config.period_s, interface=interface, channel=channel,
                   peer=peer, lockstep=options.lockstep)
-    return backend, sim_node, name, channel
+    return backend, sim_node, interface, channel
 
 
 def run(config: Config, options: RunOptions) -> RunResult:
@@ -180,7 +189,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
         print(f"warning: the frame map needs {load.percent:.0f} % of {hardware.bitrate_bit_s:g} "
               "bit/s at this rate: a real bus cannot carry it; raise bitrate_bit_s in "
               "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate", file=sys.stderr)
-    print(f"backend {name}:{channel}, {'lockstep' if options.lockstep else 'realtime'}, "
+    mode = "lockstep" if options.lockstep else "realtime"
+    print(f"backend {options.backend or hardware.backend} ({name}:{channel}), {mode}, "
           f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
           f"{options.controller}, gains {config.gains.name}; bus load "
           f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
