@@ -42,6 +42,33 @@ def _with_rate(config, rate_hz: float | None):
     return replace(config, runtime=replace(config.runtime, rate_hz=rate_hz))
 
 
+def _with_loop_flags(config, args: argparse.Namespace):
+    """runtime.yaml's loop settings, with what the command line overrides."""
+    from dataclasses import replace
+
+    changes = {}
+    if args.fifo is not None:
+        if not 0 <= args.fifo <= 99:
+            raise ValueError(f"--fifo takes a SCHED_FIFO priority from 0 to 99, got {args.fifo}")
+        changes["fifo_priority"] = args.fifo
+    if args.cpus is not None:
+        try:
+            cpus = tuple(int(c) for c in args.cpus.split(",") if c.strip())
+        except ValueError:
+            raise ValueError(f"--cpus takes CPU numbers like 1 or 0,1, got {args.cpus!r}") from None
+        changes["cpu_affinity"] = cpus
+    if args.mlock:
+        changes["lock_memory"] = True
+    if args.spin is not None:
+        if args.spin < 0:
+            raise ValueError(f"--spin takes seconds >= 0, got {args.spin:g}")
+        changes["spin_s"] = args.spin
+    if not changes:
+        return config
+    loop = replace(config.runtime.loop, **changes)
+    return replace(config, runtime=replace(config.runtime, loop=loop))
+
+
 def _format_timing(timing: dict) -> str:
     lines = [f"{'timing / us':>16} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9}"]
     for key, label in (("wake_latency_us", "wake latency"), ("read_us", "SYNC + receive"),
@@ -96,7 +123,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from ehs_rt import runtime
 
-    config = _with_rate(load_config(args.config, args.gains), args.rate)
+    config = _with_loop_flags(_with_rate(load_config(args.config, args.gains), args.rate),
+                              args)
     options = runtime.RunOptions(case=args.case, controller=args.controller,
                                  backend=args.backend, channel=args.channel,
                                  lockstep=args.lockstep, duration_s=args.duration,
@@ -201,6 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "as it answers")
     p.add_argument("--rate", type=float, default=None, metavar="HZ",
                    help="control rate, 100 to 1000 Hz (default: runtime.yaml)")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="SCHED_FIFO priority 1..99 (0: default scheduler; default: runtime.yaml)")
+    p.add_argument("--cpus", default=None, metavar="LIST",
+                   help="CPU affinity, e.g. 1 or 0,1 (default: runtime.yaml)")
+    p.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE)")
+    p.add_argument("--spin", type=float, default=None, metavar="S",
+                   help="spin on the clock this long before each deadline")
     p.add_argument("--record", metavar="FILE", default=None,
                    help="record every frame (.log candump, .asc or .blf by suffix)")
     p.add_argument("--metrics-json", metavar="FILE", default=None)

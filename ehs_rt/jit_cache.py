@@ -3,8 +3,9 @@
 numba's ``cache=True`` checks only the timestamp of the file that defines a function, not of
 the functions it calls in other modules: after an edit (or an upgrade) of, say,
 ``control/kernels.py``, the fused loop in ``sim/kernel.py`` would load a stale machine-code
-copy of the old controller. Keying the cache directory by a hash of all of ehs_rt's sources
-and the numba version makes any change start from a fresh cache.
+copy of the old controller. Keying the cache directory by a hash of the kernel packages'
+sources (plant, control, sim) and the numba version makes any change to a kernel start from a
+fresh cache.
 
 ``EHS_RT_NUMBA_CACHE`` (or numba's own ``NUMBA_CACHE_DIR``) chooses the parent directory;
 the default is ``$XDG_CACHE_HOME/ehs-rt`` or ``~/.cache/ehs-rt``.
@@ -17,14 +18,17 @@ import os
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
+# Every numba kernel lives in these packages and calls only into them.
+KERNEL_PACKAGES = ("plant", "control", "sim")
 
 
 def source_digest() -> str:
-    """A short hash of every .py file of the package, and of the numba version."""
+    """A short hash of the kernel packages' sources and of the numba version."""
     import numba
 
     h = hashlib.sha256(numba.__version__.encode())
-    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+    files = [p for pkg in KERNEL_PACKAGES for p in (PACKAGE_DIR / pkg).rglob("*.py")]
+    for path in sorted(files):
         h.update(path.relative_to(PACKAGE_DIR).as_posix().encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]

@@ -64,3 +64,24 @@ def test_socketcan_without_kernel_support_says_what_to_do(command):
     assert "Traceback" not in proc.stderr
     assert "no SocketCAN support" in proc.stderr
     assert "modprobe can-raw" in proc.stderr and "--backend virtual" in proc.stderr
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--fifo", "150"], "--fifo takes a SCHED_FIFO priority from 0 to 99"),
+    (["--cpus", "one"], "--cpus takes CPU numbers"),
+    (["--spin", "-1"], "--spin takes seconds >= 0"),
+    (["--rate", "5000"], "--rate must be from 100 to 1000 Hz"),
+])
+def test_run_rejects_bad_loop_flags(flags, message, capsys):
+    assert main(["run", "--backend", "virtual", "--lockstep", "--duration", "0.1", "--quiet",
+                 *flags]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_run_loop_flags_reach_the_rt_setup(capsys):
+    assert main(["run", "--backend", "virtual", "--duration", "0.2", "--quiet",
+                 "--cpus", "0", "--spin", "0.0005"]) == 0
+    err = capsys.readouterr().err
+    assert "rt: CPU affinity [0]" in err
+    import os
+    os.sched_setaffinity(0, range(os.cpu_count()))  # leave the test process as it was
