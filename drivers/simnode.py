@@ -308,21 +308,10 @@ class SimNode:
         return self._time_s
 
     @property
-    def sync_count(self) -> int:
-        return self._sync_count
-
-    @property
     def failsafe_active(self) -> tuple[bool, bool]:
         """Per axis: the valve is at failsafe_command_v (timeout, or no command yet)."""
         with self._lock:
             return (self._failsafe[0], self._failsafe[1])
-
-    @property
-    def valve_rx_time_s(self) -> tuple[float, float]:
-        """Per axis, the simulated time at which the last valid valve frame arrived (in
-        lockstep the time of the SYNC before it); NaN before the first."""
-        t0_s = self._t0_s
-        return (self._rx_time_s[0] - t0_s, self._rx_time_s[1] - t0_s)
 
     @property
     def timeout_periods(self) -> int:

@@ -205,11 +205,3 @@ def controller_step(c: np.ndarray, st: np.ndarray, meas: np.ndarray, ref_m: floa
 def controller_reset(st: np.ndarray) -> None:
     for j in range(st.shape[0]):
         st[j] = 0.0
-
-
-def new_state() -> np.ndarray:
-    return np.zeros(N_CTRL_STATE)
-
-
-def new_output() -> np.ndarray:
-    return np.zeros(N_CTRL_OUT)

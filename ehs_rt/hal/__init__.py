@@ -50,12 +50,6 @@ class Measurements:
         self.cycle = -1
         self.sync_time_s = float("nan")
 
-    def invalidate(self) -> None:
-        self.values.fill(np.nan)
-        self.rx_time_s.fill(np.nan)
-        self.counter.fill(-1)
-        self.valid.fill(False)
-
     def control_valid(self) -> bool:
         """All signals the controller needs arrived and were plausible."""
         return bool(self.valid[:N_CONTROL].all())

@@ -191,13 +191,6 @@ def rk4_advance(p: np.ndarray, x: np.ndarray, u_cmd_v: np.ndarray, t_s: float, d
         t += h
 
 
-@njit(cache=True, error_model="numpy")
-def hydraulic_force_n(p: np.ndarray, x: np.ndarray, i: int) -> float:
-    """Piston force P1 A1 - P2 A2 of cylinder i in N."""
-    o = CYL_STRIDE * i
-    return x[4 * i + P1] * p[o + A1_M2] - x[4 * i + P2] * p[o + A2_M2]
-
-
 def new_work() -> np.ndarray:
     """Scratch for :func:`rk4_advance`, allocated once by the caller."""
     return np.zeros((6, N_STATES))
