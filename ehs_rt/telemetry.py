@@ -1,0 +1,340 @@
+"""Crash-tolerant telemetry: a preallocated ring filled by the loop, drained to disk by a thread.
+
+The control loop calls ``TelemetryRing.push(row)`` once per cycle; that copies the row into a
+buffer allocated once and bumps two counters, so the hot path allocates nothing that survives
+the call and never blocks or waits on I/O. A ``TelemetryWriter`` thread takes the rows pushed
+since its last pass every ``flush_interval_s`` and appends them to an append-only file as one
+self-describing chunk, then fsyncs. ``close()`` writes the rest (call it on SIGTERM and on normal
+exit); after a SIGKILL or power loss at most about one flush interval of rows is missing.
+
+File format (all integers little-endian)::
+
+    file header : b"EHSTEL01" | u32 json_len | u32 crc32(json) | json (utf-8)
+                  json = {"format": "ehs-rt telemetry", "version": 1, "dtype": "<f8",
+                          "columns": [...], "meta": {...}}
+    chunk       : 32-byte header | payload
+                  header  = b"TCHK" | u32 n_rows | u64 first_row | u32 n_cols
+                            | u32 crc32(payload) | u32 reserved (0) | u32 crc32(header[:28])
+                  payload = n_rows * n_cols float64, little-endian, row-major
+                  first_row = push sequence number of the chunk's first row, so rows lost to
+                  ring overflow show up as a gap instead of silently shifting time.
+
+Every chunk carries its own length and two CRCs, so a file cut at any byte (or with a damaged
+tail) reads back exactly the chunks before the damage: ``read_telemetry`` stops at the first
+chunk that is incomplete or fails a check and says so (``truncated``). The payload is plain
+``<f8``: ``np.frombuffer(payload, "<f8").reshape(n_rows, n_cols)`` is all numpy needs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import threading
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FILE_MAGIC = b"EHSTEL01"
+FORMAT_VERSION = 1
+_FILE_HEADER = struct.Struct("<8sII")  # magic, json_len, crc32(json)
+CHUNK_MAGIC = b"TCHK"
+_CHUNK_HEADER = struct.Struct("<4sIQIIII")  # magic, n_rows, first_row, n_cols, crc, 0, hcrc
+CHUNK_HEADER_BYTES = _CHUNK_HEADER.size  # 32
+_DTYPE = np.dtype("<f8")  # fixed byte order: the file reads the same on any host
+
+DEFAULT_CAPACITY_ROWS = 8192  # > 8 s at 1 kHz: the writer (4 passes a second) never laps
+MAX_FLUSH_INTERVAL_S = 1.0  # the requirement: at most 1 s of rows lost on SIGKILL
+
+
+class TelemetryRing:
+    """Rows of ``len(columns)`` float64 values in a buffer allocated once.
+
+    One producer (the loop) calls ``push``; one consumer (the writer) calls ``drain_into``.
+    No lock: the producer publishes a row by advancing ``_pushed`` after copying it, and
+    announces the slot it is about to overwrite by advancing ``_started`` before; the consumer
+    copies first and checks ``_started`` afterwards, so a row the producer may have
+    overwritten during the copy is counted as dropped rather than written torn. Under the GIL
+    these attribute stores are seen in program order by the other thread.
+    """
+
+    def __init__(self, columns: tuple[str, ...], capacity_rows: int = DEFAULT_CAPACITY_ROWS):
+        if not columns:
+            raise ValueError("at least one column")
+        if len(set(columns)) != len(columns):
+            raise ValueError(f"duplicate column names in {columns!r}")
+        if capacity_rows < 1:
+            raise ValueError("capacity_rows must be >= 1")
+        self.columns: tuple[str, ...] = tuple(columns)
+        self.capacity_rows = int(capacity_rows)
+        self._buf = np.zeros((self.capacity_rows, len(self.columns)), dtype=_DTYPE)
+        self._started = 0  # rows whose copy into the buffer has begun
+        self._pushed = 0  # rows fully copied in (published to the consumer)
+        self._consumed = 0  # next row the consumer will take
+        self._dropped_counted = 0  # rows the consumer found overwritten
+
+    @property
+    def n_cols(self) -> int:
+        return len(self.columns)
+
+    @property
+    def pushed(self) -> int:
+        """Rows pushed since creation (the next row's sequence number)."""
+        return self._pushed
+
+    @property
+    def dropped(self) -> int:
+        """Rows lost because the consumer fell more than ``capacity_rows`` behind: those it
+        already skipped plus those overwritten and not yet taken."""
+        lapped = self._pushed - self._consumed - self.capacity_rows
+        return self._dropped_counted + max(lapped, 0)
+
+    def push(self, row: np.ndarray) -> None:
+        """Copy one row in. Hot path: no allocation that outlives the call, no lock, no I/O;
+        when the consumer is behind, the oldest unwritten row is overwritten (never blocks)."""
+        i = self._pushed
+        self._started = i + 1
+        self._buf[i % self.capacity_rows] = row
+        self._pushed = i + 1
+
+    def drain_into(self, out: np.ndarray) -> tuple[int, int]:
+        """Move the rows pushed since the last drain into ``out[:n]`` (consumer side).
+
+        Returns ``(first_row, n)``: the sequence number of ``out[0]`` and the row count.
+        ``out`` must have ``capacity_rows`` rows. Rows overwritten before or during the copy
+        are skipped and added to ``dropped``.
+        """
+        cap = self.capacity_rows
+        end = self._pushed
+        start = max(self._consumed, end - cap)  # older rows are gone already
+        n = end - start
+        if n > 0:
+            s = start % cap
+            first = min(n, cap - s)
+            out[:first] = self._buf[s:s + first]
+            out[first:n] = self._buf[:n - first]
+            # Slot of row j is reused by row j + cap; rows started so far are < _started.
+            safe_start = max(start, self._started - cap)
+            if safe_start > start:
+                skip = safe_start - start
+                out[:n - skip] = out[skip:n].copy()
+                start, n = safe_start, n - skip
+        self._dropped_counted += start - self._consumed
+        self._consumed = end
+        return start, n
+
+
+def _write_all(fd: int, data: memoryview | bytes) -> None:
+    view = memoryview(data).cast("B")
+    while view:
+        written = os.write(fd, view)
+        view = view[written:]
+
+
+def _fsync_dir(path: Path) -> None:
+    # So that the new file's directory entry survives a power loss, not only its data.
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+_datasync = getattr(os, "fdatasync", os.fsync)
+
+
+class TelemetryWriter:
+    """Appends the ring's rows to ``path`` (created; an existing file is an error, so a run
+    never clobbers another) as one chunk per pass, every ``flush_interval_s``, fsynced.
+
+    ``start=False`` runs no thread: the caller drives ``write_pending()`` itself (tests, or an
+    integration that drains from a thread of its own). A write error stops the writing, is
+    kept in ``error`` and raised by ``close()``; the loop's ``push`` is never affected.
+    """
+
+    def __init__(self, ring: TelemetryRing, path: str | os.PathLike[str],
+                 flush_interval_s: float = 0.25, meta: dict[str, Any] | None = None,
+                 start: bool = True):
+        if not 0.0 < flush_interval_s <= MAX_FLUSH_INTERVAL_S:
+            raise ValueError(f"flush_interval_s must be in (0, {MAX_FLUSH_INTERVAL_S}] s")
+        self.ring = ring
+        self.path = Path(path)
+        self.flush_interval_s = float(flush_interval_s)
+        self.chunks_written = 0
+        self.rows_written = 0
+        self.error: BaseException | None = None
+        self._scratch = np.zeros_like(ring._buf)  # allocated once, like the ring
+        self._lock = threading.Lock()  # the thread and close() / write_pending() callers
+        self._stop = threading.Event()
+        self._closed = False
+        header = json.dumps({"format": "ehs-rt telemetry", "version": FORMAT_VERSION,
+                             "dtype": _DTYPE.str, "columns": list(ring.columns),
+                             "meta": meta or {}}).encode()
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
+        self._fd = os.open(self.path, flags, 0o644)
+        try:
+            _write_all(self._fd, _FILE_HEADER.pack(FILE_MAGIC, len(header), zlib.crc32(header)))
+            _write_all(self._fd, header)
+            os.fsync(self._fd)
+        except BaseException:
+            os.close(self._fd)
+            raise
+        _fsync_dir(self.path.parent)
+        self._thread: threading.Thread | None = None
+        if start:
+            self._thread = threading.Thread(target=self._run, name="telemetry-writer",
+                                            daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        # Absolute deadlines, so the time spent writing does not stretch the interval.
+        next_s = time.monotonic() + self.flush_interval_s
+        while not self._stop.wait(max(next_s - time.monotonic(), 0.0)):
+            next_s = max(next_s + self.flush_interval_s, time.monotonic())
+            try:
+                self.write_pending()
+            except Exception:
+                return  # kept in self.error by write_pending; close() raises it
+
+    def write_pending(self) -> int:
+        """Append everything pushed since the last pass as one chunk and fsync it; returns the
+        number of rows written (0: nothing to do, no I/O)."""
+        with self._lock:
+            if self._closed or self.error is not None:
+                return 0
+            first_row, n = self.ring.drain_into(self._scratch)
+            if n == 0:
+                return 0
+            payload = memoryview(self._scratch[:n]).cast("B")
+            header = _CHUNK_HEADER.pack(CHUNK_MAGIC, n, first_row, self.ring.n_cols,
+                                        zlib.crc32(payload), 0, 0)
+            header = header[:-4] + struct.pack("<I", zlib.crc32(header[:-4]))
+            try:
+                _write_all(self._fd, header)
+                _write_all(self._fd, payload)
+                _datasync(self._fd)
+            except BaseException as exc:
+                self.error = exc
+                raise
+            self.chunks_written += 1
+            self.rows_written += n
+            return n
+
+    def close(self) -> None:
+        """Stop the thread, write every row pushed so far, fsync, close. Idempotent; safe from
+        a SIGTERM handler (nothing here waits on the loop). Raises a kept write error."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join()
+        try:
+            if not self._closed and self.error is None:
+                self.write_pending()
+        finally:
+            with self._lock:
+                if not self._closed:
+                    self._closed = True
+                    os.close(self._fd)
+        if self.error is not None:
+            raise OSError(f"telemetry writing to {self.path} failed") from self.error
+
+    def __enter__(self) -> TelemetryWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+@dataclass
+class TelemetryData:
+    """What ``read_telemetry`` found: ``rows[k]`` is push number ``row_index[k]``."""
+
+    columns: tuple[str, ...]
+    rows: np.ndarray  # (n, n_cols) float64
+    row_index: np.ndarray  # (n,) int64; a jump means rows dropped by ring overflow
+    chunks: int  # complete, valid chunks read
+    truncated: bool  # the file ends in an incomplete or damaged part (cut or corrupt tail)
+    valid_bytes: int  # length of the readable prefix
+    file_bytes: int
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.rows[:, self.columns.index(name)]
+
+    def __len__(self) -> int:
+        return self.rows.shape[0]
+
+    @property
+    def missing_rows(self) -> int:
+        """Rows between the first and the last one read that are not in the file."""
+        if len(self) == 0:
+            return 0
+        return int(self.row_index[-1] - self.row_index[0] + 1 - len(self))
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {name: self.rows[:, j] for j, name in enumerate(self.columns)}
+
+
+def _empty(file_bytes: int) -> TelemetryData:
+    return TelemetryData((), np.zeros((0, 0)), np.zeros(0, dtype=np.int64), 0, True, 0,
+                         file_bytes)
+
+
+def read_telemetry(path: str | os.PathLike[str]) -> TelemetryData:
+    """Every complete, valid chunk of a telemetry file, up to the first bad or partial one.
+
+    A file cut inside its own header (only possible while the writer opened it) reads as
+    empty with ``truncated=True``. Raises ``ValueError`` for a file that is not telemetry.
+    """
+    data = Path(path).read_bytes()
+    size = len(data)
+    hb = _FILE_HEADER.size
+    if size < hb:
+        if not FILE_MAGIC.startswith(data[: len(FILE_MAGIC)]):
+            raise ValueError(f"{path}: not an ehs-rt telemetry file")
+        return _empty(size)
+    magic, json_len, json_crc = _FILE_HEADER.unpack_from(data)
+    if magic != FILE_MAGIC:
+        raise ValueError(f"{path}: not an ehs-rt telemetry file")
+    raw = data[hb:hb + json_len]
+    if len(raw) < json_len or zlib.crc32(raw) != json_crc:
+        return _empty(size)
+    header = json.loads(raw)
+    if header.get("version") != FORMAT_VERSION or header.get("dtype") != _DTYPE.str:
+        raise ValueError(f"{path}: unsupported telemetry version/dtype {header!r}")
+    columns = tuple(header["columns"])
+    n_cols = len(columns)
+    view = memoryview(data)
+    pos = hb + json_len
+    spans: list[tuple[int, int, int]] = []  # (payload offset, n_rows, first_row)
+    next_row = 0
+    while pos + CHUNK_HEADER_BYTES <= size:
+        magic, n, first_row, cols, crc, _reserved, hcrc = _CHUNK_HEADER.unpack_from(data, pos)
+        if (magic != CHUNK_MAGIC or zlib.crc32(view[pos:pos + CHUNK_HEADER_BYTES - 4]) != hcrc
+                or cols != n_cols or n == 0 or first_row < next_row):
+            break
+        start = pos + CHUNK_HEADER_BYTES
+        end = start + n * n_cols * _DTYPE.itemsize
+        if end > size or zlib.crc32(view[start:end]) != crc:
+            break
+        spans.append((start, n, first_row))
+        next_row = first_row + n
+        pos = end
+    total = sum(n for _, n, _ in spans)
+    rows = np.empty((total, n_cols), dtype=np.float64)
+    row_index = np.empty(total, dtype=np.int64)
+    k = 0
+    for start, n, first_row in spans:
+        rows[k:k + n] = np.frombuffer(data, _DTYPE, n * n_cols, start).reshape(n, n_cols)
+        row_index[k:k + n] = np.arange(first_row, first_row + n)
+        k += n
+    return TelemetryData(columns, rows, row_index, len(spans), pos != size, pos, size,
+                         header.get("meta", {}))
