@@ -125,11 +125,28 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = _with_loop_flags(_with_rate(load_config(args.config, args.gains), args.rate),
                               args)
+    import signal
+    import threading
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        # The loop sees it within one period, sends the safe command, flushes, exits 0.
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     options = runtime.RunOptions(case=args.case, controller=args.controller,
                                  backend=args.backend, channel=args.channel,
                                  lockstep=args.lockstep, duration_s=args.duration,
-                                 record_path=args.record, progress=not args.quiet)
-    outcome = runtime.run(config, options)
+                                 record_path=args.record, progress=not args.quiet,
+                                 run_dir=args.run_dir, stop=stop)
+    try:
+        outcome = runtime.run(config, options)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if stop.is_set():
+        print("stopped by signal: safe command sent, telemetry flushed", file=sys.stderr)
     metrics = outcome.metrics(config.runtime.windows_s)
     print(f"{outcome.cycles} cycles; frames sent {metrics['frames']['sent']}, received "
           f"{metrics['frames']['received']}, missing {metrics['frames']['missing']}, "
@@ -148,6 +165,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         outcome.result.save_npz(args.out)
     if args.record:
         print(f"frames recorded to {args.record}")
+    if args.run_dir:
+        print(f"telemetry written to {Path(args.run_dir) / runtime.TELEMETRY_FILE}")
     return runtime.EXIT_FAULT if outcome.faults else runtime.EXIT_OK
 
 
@@ -241,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics-json", metavar="FILE", default=None)
     p.add_argument("--out", metavar="FILE.npz", default=None, help="write the telemetry")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--run-dir", metavar="DIR", default=None,
+                   help="write every cycle's telemetry and timing to DIR/telemetry.ehst "
+                        "(crash-tolerant; read with ehs_rt.telemetry.read_telemetry)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sim-node", help="the simulated plant as CAN devices, in this process "

@@ -29,13 +29,14 @@ from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import reference_m, trajectory_vector
 from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
-from ehs_rt.loop.stats import TimingLog
+from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.sim.kernel import MEAS_COLUMNS, TEL, TEL_COLUMNS, loop_control
 from ehs_rt.sim.offline import SimResult, n_periods
 
 EXIT_OK = 0
 EXIT_FAULT = 3
+TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
 
 
 @dataclass
@@ -48,6 +49,8 @@ class RunOptions:
     duration_s: float | None = None
     record_path: str | None = None
     progress: bool = True
+    run_dir: str | None = None  # telemetry.ehst (ehs_rt.telemetry) goes here
+    stop: threading.Event | None = None  # set it (SIGTERM, SIGINT) to end the run cleanly
 
 
 @dataclass
@@ -215,7 +218,20 @@ def run(config: Config, options: RunOptions) -> RunResult:
     sync_max = 0.0
     clock = time.monotonic
     thread_time = time.thread_time
+    ring = writer = None
+    stop = options.stop
+    n_tel = len(TEL_COLUMNS)
+    disk_row = np.zeros(n_tel + len(TIMING_COLUMNS))
     try:
+        if options.run_dir:
+            from ehs_rt.telemetry import TelemetryRing, TelemetryWriter
+
+            run_dir = Path(options.run_dir)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            ring = TelemetryRing(TEL_COLUMNS + TIMING_COLUMNS)
+            writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
+                "case": options.case, "controller": options.controller,
+                "gains": config.gains.name, "period_s": period, "lockstep": options.lockstep})
         for line in apply_rt_settings(rt_settings):
             print(f"rt: {line}", file=sys.stderr)
         backend.configure()
@@ -281,7 +297,13 @@ def run(config: Config, options: RunOptions) -> RunResult:
                               t_end - t_control - (plant - plant_read), work,
                               wake - last_wake, plant)
                 last_wake = wake
+                if ring is not None:
+                    disk_row[:n_tel] = row
+                    disk_row[n_tel:] = timing.rows[timing.count - 1]
+                    ring.push(disk_row)
                 progress.update(t, sync_max)
+                if stop is not None and stop.is_set():
+                    break
                 if options.lockstep:
                     scheduler.cycle += 1
                 else:
@@ -297,6 +319,11 @@ def run(config: Config, options: RunOptions) -> RunResult:
     finally:
         progress.done()
         backend.deactivate()
+        if writer is not None:
+            writer.close()
+            if ring.dropped:
+                print(f"warning: {ring.dropped} telemetry rows did not reach the disk (the "
+                      "writer fell a whole ring behind)", file=sys.stderr)
         if recorder is not None:
             recorder.close()
         backend.shutdown()

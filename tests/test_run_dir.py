@@ -1,0 +1,82 @@
+"""`ehs-rt run --run-dir`: every cycle on disk, through SIGTERM; readable after SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from ehs_rt import runtime
+from ehs_rt.loop.stats import TIMING_COLUMNS
+from ehs_rt.sim.kernel import TEL_COLUMNS
+from ehs_rt.telemetry import read_telemetry
+
+
+def test_every_cycle_is_on_disk_as_in_memory(config, request, tmp_path):
+    opts = runtime.RunOptions(case="square", controller="pid_rise", backend="virtual",
+                              channel=f"rd-{request.node.name}", lockstep=True, duration_s=3.0,
+                              progress=False, run_dir=str(tmp_path))
+    outcome = runtime.run(config, opts)
+    data = read_telemetry(tmp_path / runtime.TELEMETRY_FILE)
+    assert not data.truncated and data.missing_rows == 0
+    assert data.columns == TEL_COLUMNS + TIMING_COLUMNS
+    assert len(data) == outcome.cycles == 600
+    np.testing.assert_array_equal(data.rows[:, : len(TEL_COLUMNS)], outcome.result.telemetry)
+    np.testing.assert_array_equal(data.rows[:, len(TEL_COLUMNS):],
+                                  outcome.timing_log.rows[: outcome.cycles])
+    assert data.meta["case"] == "square" and data.meta["period_s"] == config.period_s
+
+
+def _start(tmp_path, duration_s: float) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "ehs_rt.cli", "run", "--backend", "virtual", "--quiet",
+         "--duration", str(duration_s), "--channel", f"rd-{tmp_path.name}",
+         "--run-dir", str(tmp_path), "--metrics-json", str(tmp_path / "m.json")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_chunks(path, chunks: int, proc: subprocess.Popen, limit_s: float = 120.0):
+    give_up = time.monotonic() + limit_s  # a bound for a broken run, not a timing check
+    while time.monotonic() < give_up:
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended early: {proc.communicate()}")
+        if path.exists() and read_telemetry(path).chunks >= chunks:
+            return
+        time.sleep(0.05)
+    pytest.fail("no telemetry appeared")
+
+
+def test_sigterm_sends_the_safe_command_flushes_everything_and_exits_0(tmp_path):
+    proc = _start(tmp_path, 60.0)
+    path = tmp_path / runtime.TELEMETRY_FILE
+    _wait_for_chunks(path, 2, proc)
+    proc.send_signal(signal.SIGTERM)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "stopped by signal: safe command sent, telemetry flushed" in err
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    data = read_telemetry(path)
+    assert not data.truncated
+    assert len(data) == metrics["cycles"]  # every cycle run is on disk
+    assert metrics["cycles"] < 60 * 200  # it did stop early
+
+
+def test_after_sigkill_the_file_reads_back_consecutive_cycles(tmp_path):
+    proc = _start(tmp_path, 60.0)
+    path = tmp_path / runtime.TELEMETRY_FILE
+    _wait_for_chunks(path, 3, proc)
+    proc.kill()
+    proc.communicate(timeout=60)
+    data = read_telemetry(path)
+    assert len(data) > 0 and data.missing_rows == 0
+    t = data["time_s"]
+    # Consecutive cycles from the first, each at k T (skipped deadlines would show as gaps
+    # of whole periods, never as disorder).
+    assert t[0] == 0.0 and np.all(np.diff(t) > 0)
+    k = np.round(t / 0.005)
+    np.testing.assert_allclose(t, k * 0.005, atol=1e-12)
