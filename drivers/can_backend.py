@@ -198,10 +198,7 @@ class CanBackend(hal.HardwareInterface):
             if self._accept(msg):
                 pending -= 1
         self.stats.missing += pending
-        m.values[:] = self._vals
-        m.rx_time_s[:] = self._rx
-        m.counter[:] = self._cnt
-        m.valid[:] = self._ok
+        m.publish(self._vals, self._rx, self._cnt, self._ok)
         return m
 
     def _drain_late(self) -> None:

@@ -186,7 +186,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
     reference_m(traj, 0.0)  # load (or compile) the kernels now, not in the first cycle
     loop_control(controller.params, controller.state.copy(), np.zeros(hal.N_SIGNALS), traj,
                  0.0, period, controller.output.copy(), np.zeros(2),
-                 np.zeros(len(TEL_COLUMNS)), MEAS_COLUMNS)
+                 np.zeros((1, len(TEL_COLUMNS))), 0, MEAS_COLUMNS)
     backend, sim_node, name, channel = build_backend(config, options, frame_map)
     if load.percent > 100.0:
         print(f"warning: the frame map needs {load.percent:.0f} % of {hardware.bitrate_bit_s:g} "
@@ -258,13 +258,12 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 m = backend.read(k, t)
                 t_read = clock()
                 plant_read = getattr(backend, "peer_time_s", 0.0) - plant_before
-                row = tel[rows]
-                row[0] = t  # TEL["time_s"]
+                index = rows
                 rows += 1
                 if m.control_valid():
                     missing_run = 0
                     sync = loop_control(controller.params, controller.state, m.values, traj,
-                                        t, dt, controller.output, commands.valve_v, row,
+                                        t, dt, controller.output, commands.valve_v, tel, index,
                                         MEAS_COLUMNS)
                     t_control = clock()
                     backend.write(commands)
@@ -274,7 +273,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 else:
                     missing_run += 1
                     held += 1
-                    row[TEL["reference_m"]] = reference_m(traj, t)
+                    tel[index, TEL["time_s"]] = t
+                    tel[index, TEL["reference_m"]] = reference_m(traj, t)
                     t_control = clock()
                     if missing_run > hardware.max_missing_cycles:
                         backend.error()
@@ -298,7 +298,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                               wake - last_wake, plant)
                 last_wake = wake
                 if ring is not None:
-                    disk_row[:n_tel] = row
+                    disk_row[:n_tel] = tel[index]
                     disk_row[n_tel:] = timing.rows[timing.count - 1]
                     ring.push(disk_row)
                 progress.update(t, sync_max)

@@ -49,10 +49,20 @@ class Measurements:
         self.valid = np.zeros(N_SIGNALS, dtype=bool)
         self.cycle = -1
         self.sync_time_s = float("nan")
+        self._control_ok = False
+
+    def publish(self, values: list[float], rx_time_s: list[float], counter: list[int],
+                valid: list[bool]) -> None:
+        """A backend hands over one cycle's measurements (plain lists, one numpy call each)."""
+        self.values[:] = values
+        self.rx_time_s[:] = rx_time_s
+        self.counter[:] = counter
+        self.valid[:] = valid
+        self._control_ok = all(valid[:N_CONTROL])
 
     def control_valid(self) -> bool:
         """All signals the controller needs arrived and were plausible."""
-        return bool(self.valid[:N_CONTROL].all())
+        return self._control_ok
 
     def missing(self) -> list[str]:
         return [SIGNAL_NAMES[i] for i in range(N_CONTROL) if not self.valid[i]]

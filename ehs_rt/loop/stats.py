@@ -35,14 +35,9 @@ class TimingLog:
     def record(self, wake_latency_s: float, read_s: float, control_s: float, write_s: float,
                work_s: float, period_s: float, plant_s: float = 0.0) -> None:
         if self.count < self.rows.shape[0]:
-            row = self.rows[self.count]
-            row[WAKE] = wake_latency_s
-            row[READ] = read_s
-            row[CONTROL] = control_s
-            row[WRITE] = write_s
-            row[WORK] = work_s
-            row[PERIOD] = period_s
-            row[PLANT] = plant_s
+            # One assignment of a tuple: a single call into numpy instead of seven.
+            self.rows[self.count] = (wake_latency_s, read_s, control_s, write_s, work_s,
+                                     period_s, plant_s)
             self.count += 1
 
     def column(self, index: int) -> np.ndarray:

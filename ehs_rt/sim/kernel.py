@@ -81,15 +81,17 @@ MEAS_COLUMNS = np.array([TEL[n] for n in (
 @njit(cache=True)
 def loop_control(c: np.ndarray, st: np.ndarray, values: np.ndarray, tr: np.ndarray,
                  t_s: float, dt_s: float, out: np.ndarray, valve_v: np.ndarray,
-                 row: np.ndarray, meas_columns: np.ndarray) -> float:
+                 tel: np.ndarray, index: int, meas_columns: np.ndarray) -> float:
     """The numeric part of one real-time cycle in a single call: reference at t_s, the
     controller on the measurement slots ``values`` (whose first entries are the controller's
-    measurement layout), the valve commands into ``valve_v``, the telemetry row. Returns
+    measurement layout), the valve commands into ``valve_v``, telemetry row ``index``. Returns
     |y1 - y2|. One dispatch instead of a dozen small numpy operations per cycle."""
     r = reference_m(tr, t_s)
     ck.controller_step(c, st, values, r, dt_s, out)
     valve_v[0] = out[ck.OUT_U1_V]
     valve_v[1] = out[ck.OUT_U2_V]
+    row = tel[index]
+    row[0] = t_s
     row[1] = r
     for j in range(meas_columns.shape[0]):
         row[meas_columns[j]] = values[j]
