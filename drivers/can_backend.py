@@ -139,8 +139,6 @@ class CanBackend(hal.HardwareInterface):
                                  codec.signal("Counter"), msg))
         self._valve_counter = 0
         self.sent_saturated = 0
-        self.peer_time_s = 0.0  # time spent in peer() since the caller last reset it
-        self.peer_cpu_s = 0.0  # the same, in this thread's CPU time
         self._vals = list(_NAN_ROW)
         self._rx = list(_NAN_ROW)
         self._cnt = list(_NO_COUNTER_ROW)

@@ -249,15 +249,15 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 if first_wake is None:
                     first_wake = wake
                     startup_s = process_age_s()
-                plant_before = getattr(backend, "peer_time_s", 0.0)
-                plant_cpu_before = getattr(backend, "peer_cpu_s", 0.0)
+                plant_before = backend.peer_time_s
+                plant_cpu_before = backend.peer_cpu_s
                 cpu_wake = thread_time()
                 latency = float("nan") if options.lockstep else wake - scheduler.deadline(k)
                 t = k * period
                 dt = period * (k - k_prev) if k_prev >= 0 else period
                 m = backend.read(k, t)
                 t_read = clock()
-                plant_read = getattr(backend, "peer_time_s", 0.0) - plant_before
+                plant_read = backend.peer_time_s - plant_before
                 index = rows
                 rows += 1
                 if m.control_valid():
@@ -287,12 +287,12 @@ def run(config: Config, options: RunOptions) -> RunResult:
                     # computed from a value that did not arrive; the amplifiers keep their
                     # last set-point (and fail safe themselves if this goes on).
                 t_end = clock()
-                plant = getattr(backend, "peer_time_s", 0.0) - plant_before
+                plant = backend.peer_time_s - plant_before
                 # Own work: this thread's CPU time in the cycle, less the in-process plant's.
                 # Waiting for frames and time the machine took the CPU away do not count;
                 # they show in the wall-clock phases and in the wake-up latency.
                 work = (thread_time() - cpu_wake
-                        - (getattr(backend, "peer_cpu_s", 0.0) - plant_cpu_before))
+                        - (backend.peer_cpu_s - plant_cpu_before))
                 timing.record(latency, t_read - wake - plant_read, t_control - t_read,
                               t_end - t_control - (plant - plant_read), work,
                               wake - last_wake, plant)

@@ -122,6 +122,11 @@ class HardwareInterface(ABC):
         self.stats = FrameStats()
         self.measurements = Measurements()
         self.commands = Commands()
+        # Time an in-process simulated device spent answering inside read() and write(),
+        # cumulative (wall clock, and this thread's CPU time): the loop keeps it apart from
+        # its own work. Stays 0 for real hardware.
+        self.peer_time_s = 0.0
+        self.peer_cpu_s = 0.0
 
     # --- lifecycle ------------------------------------------------------------------------
     def configure(self) -> None:
