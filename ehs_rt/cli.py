@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ehs_rt.config import ConfigError, check_directory, load_config
 from ehs_rt.control.controllers import CONTROLLERS
-from ehs_rt.hal import HardwareError
+from ehs_rt.hal import BACKENDS, HardwareError
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -175,7 +175,8 @@ def cmd_sim_node(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     return simnode_main.serve(config, interface=args.interface, channel=args.channel,
-                              timing=args.timing, duration_s=args.duration)
+                              timing=args.timing, duration_s=args.duration,
+                              stats_json=args.stats_json)
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -236,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the controller over the CAN bus (virtual: with the "
                                    "simulated plant in this process)")
     _add_config_args(p)
-    p.add_argument("--backend", choices=["virtual", "socketcan"], default=None,
+    p.add_argument("--backend", choices=sorted(BACKENDS), default=None,
                    help="hardware backend (default: config/hardware.yaml)")
     p.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: config)")
     p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
@@ -274,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: config/hardware.yaml sim_node.timing")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGINT / SIGTERM)")
+    p.add_argument("--stats-json", metavar="FILE", default=None,
+                   help="write the node's frame and fail-safe counters as JSON on exit")
     p.set_defaults(func=cmd_sim_node)
 
     p = sub.add_parser("reproduce",

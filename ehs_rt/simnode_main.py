@@ -12,7 +12,7 @@ from ehs_rt.config.schema import Config
 
 
 def serve(config: Config, interface: str, channel: str | None, timing: str | None,
-          duration_s: float | None) -> int:
+          duration_s: float | None, stats_json: str | None = None) -> int:
     from drivers.can_backend import open_bus
     from drivers.codec import FrameMap
     from drivers.simnode import SimNode
@@ -44,4 +44,9 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
         bus.shutdown()
     print(f"sim node stopped after {time.monotonic() - start:.1f} s: {node.stats}",
           file=sys.stderr)
+    if stats_json:
+        import json
+        from pathlib import Path
+
+        Path(stats_json).write_text(json.dumps(node.stats.as_dict(), indent=2) + "\n")
     return 0

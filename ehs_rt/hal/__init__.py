@@ -211,6 +211,9 @@ class HardwareInterface(ABC):
 BACKENDS: dict[str, tuple[str, str]] = {
     "virtual": ("drivers.can_backend", "CanBackend"),
     "socketcan": ("drivers.can_backend", "CanBackend"),
+    # python-can's UDP multicast bus: crosses processes without kernel CAN support. Only
+    # inside a network namespace whose one interface is loopback (DESIGN.md), for HIL tests.
+    "udp_multicast": ("drivers.can_backend", "CanBackend"),
 }
 
 
