@@ -5,9 +5,6 @@ bitrate_bit_s: 500000            # of the real bus: used for the bus-load figure
 dbc_file: ehs.dbc                # the frame map (docs/can.md), relative to this directory
 receive_window: 0.4              # wait at most 40 % of the period for the sensor frames
 safe_command_v: 0.0              # valve command of the safe state: spool centred
-max_missing_cycles: 3            # a sensor frame may be missing / rejected in up to 3 cycles in
-                                 # a row (the controller holds, the amplifiers keep their last
-                                 # set-point); the 4th faults: safe command, latched
 
 # The simulated plant as CAN devices: `ehs-rt sim-node`, or in-process with --backend virtual.
 # Its nodes' heartbeat period is the DBC's GenMsgCycleTime of the heartbeat messages.
@@ -20,3 +17,4 @@ sim_node:
   pressure_noise_pa: 0.0
   force_noise_n: 0.0
   seed: 0
+  inject: []                     # faults to inject, KIND:TARGET@TIME[:ARGS] (docs/safety.md)

@@ -34,6 +34,7 @@ LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another proce
 _NAN_ROW = (float("nan"),) * hal.N_SIGNALS
 _NO_COUNTER_ROW = (-1,) * hal.N_SIGNALS
 _INVALID_ROW = (False,) * hal.N_SIGNALS
+_MISSING_ROW = (hal.MISSING,) * hal.N_SIGNALS
 
 
 def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> can.BusABC:
@@ -111,18 +112,23 @@ class CanBackend(hal.HardwareInterface):
         self.window_s = hardware.receive_window * period_s
         self._safe = np.full(2, hardware.safe_command_v)
         self._faults: list[dict] = []
-        # Per sensor frame: codec, value buffer, slots, last counter, arrived this cycle.
+        # Per sensor frame: codec, value buffer, slots, counter index, last counter received,
+        # arrived this cycle, a frame came late this cycle, counter offset. A sensor sends
+        # one frame per SYNC, so its counter is the SYNC count plus a constant offset (learnt
+        # from its first frame, again after a jump): a frame one behind is a late one, from
+        # the SYNC before, and is never taken for this cycle's.
         self._sensors = []
         for name in SENSOR_FRAMES:
             codec = frame_map[name]
             slots = tuple((codec.index[sig], slot) for sig, slot in SENSOR_SLOTS[name]
                           if sig in codec.index)
             self._sensors.append([codec, [0.0] * len(codec.signals), slots,
-                                  codec.signal("Counter"), -1, False])
+                                  codec.signal("Counter"), -1, False, False, -1])
         self._by_id = {entry[0].frame_id: entry for entry in self._sensors}
-        self._heartbeat_ids = {frame_map[n].frame_id: n for n in HEARTBEATS
-                               if n in frame_map.by_name}
-        self.heartbeat_rx_s: dict[str, float] = {}
+        present = [n for n in HEARTBEATS if n in frame_map.by_name]
+        self._heartbeat_ids = {frame_map[n].frame_id: j for j, n in enumerate(present)}
+        self.heartbeat_names = tuple(present)
+        self.heartbeat_cycle = [-1] * len(present)
         self._sync = frame_map["SYNC"]
         self._sync_values = [0.0] * len(self._sync.signals)
         # The DBC decides: SYNC with DLC 1 carries the counter, with DLC 0 nothing.
@@ -143,6 +149,8 @@ class CanBackend(hal.HardwareInterface):
         self._rx = list(_NAN_ROW)
         self._cnt = list(_NO_COUNTER_ROW)
         self._ok = list(_INVALID_ROW)
+        self._st = list(_MISSING_ROW)
+        self._syncs = 0  # SYNCs sent
 
     # --- lifecycle hooks ------------------------------------------------------------------
     def on_configure(self) -> None:
@@ -172,13 +180,16 @@ class CanBackend(hal.HardwareInterface):
         self._rx[:] = _NAN_ROW
         self._cnt[:] = _NO_COUNTER_ROW
         self._ok[:] = _INVALID_ROW
+        self._st[:] = _MISSING_ROW
         for entry in self._sensors:
             entry[5] = False
+            entry[6] = False
         if self._sync_counter is not None:
             self._sync_values[self._sync_counter] = cycle & 0xFF
             self._sync.encode(self._sync_values, self._sync_msg.data)
         self._drain_late()
         m.sync_time_s = self.clock()
+        self._syncs += 1
         self._send(self._sync_msg)
         if self.peer is not None:
             self._call_peer()
@@ -189,14 +200,21 @@ class CanBackend(hal.HardwareInterface):
             try:
                 msg = self.bus.recv(timeout)
             except (can.CanError, OSError) as exc:
+                self.stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
                 break
             if msg is None:
                 break
             if self._accept(msg):
                 pending -= 1
-        self.stats.missing += pending
-        m.publish(self._vals, self._rx, self._cnt, self._ok)
+        if pending:
+            self.stats.missing += pending
+            for entry in self._sensors:
+                if not entry[5] and entry[6]:
+                    for _, slot in entry[2]:
+                        if self._st[slot] == hal.MISSING:
+                            self._st[slot] = hal.LATE
+        m.publish(self._vals, self._rx, self._cnt, self._ok, self._st)
         return m
 
     def _drain_late(self) -> None:
@@ -206,6 +224,7 @@ class CanBackend(hal.HardwareInterface):
             try:
                 msg = self.bus.recv(0.0)
             except (can.CanError, OSError) as exc:
+                self.stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
                 return
             if msg is None:
@@ -216,8 +235,9 @@ class CanBackend(hal.HardwareInterface):
             self.stats.received += 1
             self.stats.reject("late")
             entry = self._by_id[msg.arbitration_id]
+            entry[6] = True
             if msg.dlc == entry[0].dlc and len(msg.data) == entry[0].dlc:
-                # Keep the counter sequence: the next frame follows this one.
+                # The last counter received: a frame repeating it is a stale one.
                 entry[0].decode(msg.data, entry[1])
                 entry[4] = int(entry[1][entry[3]])
 
@@ -226,7 +246,11 @@ class CanBackend(hal.HardwareInterface):
         sensor frame."""
         if msg.is_error_frame:
             self.stats.error_frames += 1
-            cause = "bus_off" if msg.arbitration_id & CAN_ERR_BUSOFF else "error_frame"
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self.stats.bus_off += 1
+                cause = "bus_off"
+            else:
+                cause = "error_frame"
             self._fault(cause, error_class=hex(msg.arbitration_id))
             return False
         self.stats.received += 1
@@ -236,15 +260,16 @@ class CanBackend(hal.HardwareInterface):
             self.stats.reject("unknown_id")
             return False
         if entry is None:
-            name = self._heartbeat_ids.get(msg.arbitration_id)
-            if name is not None:
-                self.heartbeat_rx_s[name] = self.clock()
+            node = self._heartbeat_ids.get(msg.arbitration_id)
+            if node is not None:
+                self.heartbeat_cycle[node] = self.measurements.cycle
             elif msg.arbitration_id not in self.frame_map.by_id:
                 self.stats.reject("unknown_id")
             return False
-        codec, values, slots, counter_index, last_counter, arrived = entry
+        codec, values, slots, counter_index, last_counter, arrived = entry[:6]
         if msg.dlc != codec.dlc or len(msg.data) != codec.dlc:
             self.stats.reject("wrong_dlc")
+            self._set_status(slots, hal.WRONG_DLC)
             return False
         if arrived:
             self.stats.reject("duplicate")
@@ -252,11 +277,26 @@ class CanBackend(hal.HardwareInterface):
         flags = codec.decode(msg.data, values)
         counter = int(values[counter_index])
         entry[4] = counter
-        if last_counter >= 0 and counter != (last_counter + 1) & 0xFF:
-            self.stats.reject("counter_repeat" if counter == last_counter else "counter_jump")
+        if entry[7] < 0:
+            entry[7] = (counter - self._syncs) & 0xFF
+        elif counter != (self._syncs + entry[7]) & 0xFF:
+            if counter == last_counter:
+                self.stats.reject("counter_repeat")
+                self._set_status(slots, hal.STALE)
+            elif counter == (self._syncs + entry[7] - 1) & 0xFF:
+                self.stats.reject("late")  # sampled on the SYNC before this one
+                entry[6] = True
+                self._set_status(slots, hal.LATE)
+            else:
+                self.stats.reject("counter_jump")
+                entry[7] = (counter - self._syncs) & 0xFF
+                self._set_status(slots, hal.COUNTER_JUMP)
             return False
         if flags:
             self.stats.reject("out_of_range")
+            self._set_status(slots, hal.OUT_OF_RANGE)
+            for index, slot in slots:
+                self.measurements.rejected_value[slot] = values[index]
             return False
         entry[5] = True
         rx_time_s = self.clock()  # the backend's clock, as sync_time_s (not the bus's stamp)
@@ -265,7 +305,12 @@ class CanBackend(hal.HardwareInterface):
             self._rx[slot] = rx_time_s
             self._cnt[slot] = counter
             self._ok[slot] = True
+            self._st[slot] = hal.OK
         return True
+
+    def _set_status(self, slots: tuple[tuple[int, int], ...], status: int) -> None:
+        for _, slot in slots:
+            self._st[slot] = status
 
     def send_commands(self, commands: hal.Commands) -> None:
         self._valve_counter = (self._valve_counter + 1) & 0xFF

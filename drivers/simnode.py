@@ -70,6 +70,7 @@ import can
 import numpy as np
 
 from drivers.codec import HEARTBEATS, FrameCodec, FrameMap, FrameMapError
+from ehs_rt.config.inject import Injection, parse_injection
 from ehs_rt.config.schema import PlantConfig, SimNodeConfig
 from ehs_rt.control import kernels as ck
 from ehs_rt.plant import model as pm
@@ -97,6 +98,8 @@ _SENSOR_LAYOUT = (
     ("LOADCELL_FORCE", (("Force", _FORCE),)),
 )
 _VALVES = ("AXIS1_VALVE", "AXIS2_VALVE")
+_CAN_ERR_BUSOFF = 0x040  # SocketCAN error classes (linux/can/error.h)
+_CAN_ERR_PROT = 0x008
 _SYNC_AXIS = -1  # receive-table marker: the frame is SYNC, not a valve axis
 # SYNCs whose frames may wait for their latency at once; beyond that the oldest waiting
 # batch is dropped (a stalled clock or a latency of many periods must not grow memory).
@@ -121,6 +124,10 @@ class SimNodeStats:
     sensor_saturations: int = 0  # sensor frames with a value clipped to its DBC range
     latency_dropped: int = 0  # sensor frames dropped unsent: too many SYNCs awaiting latency
     failsafe_engagements: list[int] = field(default_factory=lambda: [0, 0])
+    # Per axis, node time of the last fail-safe engagement and of the valve frame before it.
+    failsafe_time_s: list[float] = field(default_factory=lambda: [math.nan, math.nan])
+    failsafe_last_frame_s: list[float] = field(default_factory=lambda: [math.nan, math.nan])
+    injected: dict[str, int] = field(default_factory=dict)  # frames affected, by injection
 
     def reject(self, cause: str) -> None:
         self.rejected += 1
@@ -134,7 +141,10 @@ class SimNodeStats:
                 "ignored": self.ignored, "error_frames": self.error_frames,
                 "sensor_saturations": self.sensor_saturations,
                 "latency_dropped": self.latency_dropped,
-                "failsafe_engagements": list(self.failsafe_engagements)}
+                "failsafe_engagements": list(self.failsafe_engagements),
+                "failsafe_time_s": list(self.failsafe_time_s),
+                "failsafe_last_frame_s": list(self.failsafe_last_frame_s),
+                "injected": dict(self.injected)}
 
 
 class _Batch:
@@ -185,6 +195,8 @@ class SimNode:
         self._thread: threading.Thread | None = None
         self._thread_stop: threading.Event | None = None
         self.thread_error: BaseException | None = None
+        # Called as on_failsafe(axis, node_time_s, last_valve_frame_s) on each engagement.
+        self.on_failsafe: Callable[[int, float, float], None] | None = None
 
         # --- plant ---------------------------------------------------------------------
         if plant_vec is None:
@@ -273,6 +285,22 @@ class SimNode:
         self._hb_period_s = float(period_s_hb) if period_s_hb else float("inf")
         self._hb_next = 0  # index k of the next heartbeat, due at k * heartbeat_period_s
 
+        # --- fault injection (ehs_rt.config.inject) -------------------------------------------
+        self._injections = tuple(parse_injection(spec) for spec in sim.inject)
+        self._frame_index = {codec.name: j for j, codec in enumerate(self._sensor_codecs)}
+        self._heartbeat_index = {msg.arbitration_id: name for name, msg in zip(
+            [n for n in HEARTBEATS if frame_map.heartbeat(n) is not None], self._heartbeats,
+            strict=True)}
+        for inj in self._injections:
+            if inj.kind == "corrupt" and inj.mode == "range":
+                codec = self._sensor_codecs[self._frame_index[inj.frame]]
+                if not any(self._out_of_range_raw(sig) is not None for sig in codec.signals):
+                    raise ValueError(f"{inj.spec}: every raw value of {codec.name} is inside "
+                                     "its DBC range, so no out-of-range frame can be made")
+        self._frozen: dict[tuple[int, int], object] = {}  # (injection, frame) -> values/bytes
+        self._delayed: deque[tuple[float, can.Message]] = deque()  # (due, frame); lockstep: 0
+        self._error_frames_sent: dict[int, int] = {}
+
         # --- time --------------------------------------------------------------------------
         self._sync_count = 0
         self._time_s = 0.0
@@ -342,6 +370,8 @@ class SimNode:
 
     def _on_sync(self) -> None:
         self.stats.syncs += 1
+        if self._delayed and self.lockstep:
+            self._send_delayed(None)  # lockstep: a delayed frame comes with the next SYNC
         if self.lockstep:
             k = self._sync_count
             if k > 0:
@@ -391,10 +421,17 @@ class SimNode:
         self._failsafe[axis] = False
         self.stats.valve_accepted[axis] += 1
 
-    def _engage_failsafe(self, axis: int) -> None:
+    def _engage_failsafe(self, axis: int, at_s: float | None = None) -> None:
         self._failsafe[axis] = True
         self._u_v[axis] = self.sim.failsafe_command_v
         self.stats.failsafe_engagements[axis] += 1
+        self.stats.failsafe_time_s[axis] = self._time_s if at_s is None else at_s
+        last = self._rx_time_s[axis]
+        self.stats.failsafe_last_frame_s[axis] = (last if self.lockstep or math.isnan(last)
+                                                  else last - self._t0_s)
+        if self.on_failsafe is not None:
+            self.on_failsafe(axis, self.stats.failsafe_time_s[axis],
+                             self.stats.failsafe_last_frame_s[axis])
 
     def _advance_realtime(self, now_s: float) -> None:
         while True:
@@ -417,7 +454,7 @@ class SimNode:
                 self._time_s = target_s - self._t0_s
             if expiring < 0:
                 return
-            self._engage_failsafe(expiring)
+            self._engage_failsafe(expiring, target_s - self._t0_s)
 
     def _sample_and_send(self, due_s: float | None) -> None:
         s = self._sample
@@ -426,6 +463,12 @@ class SimNode:
             self._rng.standard_normal(out=self._noise)
             self._noise *= self._sigma
             s += self._noise
+        if self._injections:
+            active = [(j, inj) for j, inj in enumerate(self._injections)
+                      if inj.active(self._time_s)]
+            if active:
+                self._inject_and_send(s, active)
+                return
         if due_s is None:
             batch = self._immediate
         elif self._free:
@@ -468,6 +511,8 @@ class SimNode:
         due_s = self._hb_next * self._hb_period_s
         if t_s + _TIME_EPS_S >= due_s:
             for msg in self._heartbeats:
+                if self._injections and self._heartbeat_blocked(msg, t_s):
+                    continue
                 if self._send(msg):
                     self.stats.heartbeats_sent += 1
             # After a stall (or a heartbeat period shorter than the SYNC period) skip the
@@ -491,11 +536,127 @@ class SimNode:
                 batch = pending.popleft()
                 self._send_batch(batch)
                 self._free.append(batch)
+            if self._delayed:
+                self._send_delayed(now_s)
             next_hb_s = self._t0_s + self._service_heartbeats(now_s - self._t0_s)
             wake_s = next_hb_s - now_s
             if pending:
                 wake_s = min(wake_s, pending[0].due_s - now_s)
+            if self._delayed:
+                wake_s = min(wake_s, self._delayed[0][0] - now_s)
             return wake_s
+
+    # --- fault injection ----------------------------------------------------------------------
+    def _count(self, inj: Injection) -> None:
+        self.stats.injected[inj.spec] = self.stats.injected.get(inj.spec, 0) + 1
+
+    def _heartbeat_blocked(self, msg: can.Message, t_s: float) -> bool:
+        name = self._heartbeat_index.get(msg.arbitration_id)
+        for inj in self._injections:
+            if inj.active(t_s) and (inj.kind == "silence"
+                                    or (inj.kind == "drop" and inj.frame == name)):
+                self._count(inj)
+                return True
+        return False
+
+    @staticmethod
+    def _out_of_range_raw(sig) -> int | None:
+        """A raw value of ``sig`` outside its DBC range, None if its bits allow none."""
+        top = (1 << (sig.length_bits - 1)) - 1 if sig.signed else (1 << sig.length_bits) - 1
+        return top if top > sig.raw_max else None
+
+    def _inject_and_send(self, s: np.ndarray, active: list[tuple[int, Injection]]) -> None:
+        """The sensor frames of one SYNC with the active injections applied (the slow path:
+        only while a fault is being injected)."""
+        now_s = self._clock() if not self.lockstep else 0.0
+        if any(inj.kind == "silence" for _, inj in active):
+            for j in range(len(self._sensor_frames)):
+                self._sensor_counters[j] = (self._sensor_counters[j] + 1) & 0xFF
+            for _, inj in active:
+                if inj.kind == "silence":
+                    self._count(inj)
+            return
+        self._bus_injections(active)
+        counters = self._sensor_counters
+        for j, (codec, values, slots, counter_idx) in enumerate(self._sensor_frames):
+            mine = [(i, inj) for i, inj in active if inj.frame == codec.name]
+            for signal_idx, slot in slots:
+                values[signal_idx] = float(s[slot])
+            for i, inj in mine:
+                if inj.kind == "freeze":
+                    key = (i, j)
+                    if key not in self._frozen:
+                        self._frozen[key] = (list(values), counters[j])
+                    frozen_values, _ = self._frozen[key]
+                    for signal_idx, _slot in slots:
+                        values[signal_idx] = frozen_values[signal_idx]
+                elif inj.kind == "bias":
+                    for signal_idx, _slot in slots:
+                        values[signal_idx] += inj.value
+                elif inj.kind == "noise":
+                    for signal_idx, _slot in slots:
+                        values[signal_idx] += inj.value * float(self._rng.standard_normal())
+            stuck = [(i, inj) for i, inj in mine if inj.kind == "freeze" and inj.mode == "stop"]
+            values[counter_idx] = self._frozen[(stuck[0][0], j)][1] if stuck else counters[j]
+            counters[j] = (counters[j] + 1) & 0xFF
+            msg = _new_message(codec)
+            if codec.encode(values, msg.data):
+                self.stats.sensor_saturations += 1
+            send = True
+            delay_s = 0.0
+            for _, inj in mine:
+                if inj.kind == "drop":
+                    send = False
+                elif inj.kind == "corrupt" and inj.mode == "dlc":
+                    msg = can.Message(arbitration_id=msg.arbitration_id,
+                                      is_extended_id=msg.is_extended_id,
+                                      data=msg.data[:-1], dlc=codec.dlc - 1, is_rx=False)
+                elif inj.kind == "corrupt":
+                    self._corrupt_range(codec, msg)
+                elif inj.kind == "delay":
+                    delay_s = max(delay_s, inj.value)
+            for _, inj in mine:
+                self._count(inj)
+            if not send:
+                continue
+            if delay_s > 0.0:
+                # Lockstep: after the receive window, i.e. at the next SYNC.
+                self._delayed.append((now_s + delay_s if not self.lockstep else 0.0, msg))
+            else:
+                self._send(msg)
+
+    def _corrupt_range(self, codec: FrameCodec, msg: can.Message) -> None:
+        order = "big" if codec.big_endian else "little"
+        v = int.from_bytes(msg.data, order)
+        for sig in codec.signals:
+            raw = self._out_of_range_raw(sig)
+            if raw is not None and sig.name != "Counter":
+                v = (v & ~(sig.mask << sig.shift)) | ((raw & sig.mask) << sig.shift)
+                break
+        msg.data[:] = v.to_bytes(codec.dlc, order)
+
+    def _bus_injections(self, active: list[tuple[int, Injection]]) -> None:
+        """Error frames as the controller's CAN controller would report them."""
+        for i, inj in active:
+            if inj.kind == "busoff":
+                if not self._error_frames_sent.get(i):
+                    self._error_frames_sent[i] = 1
+                    self._send(can.Message(arbitration_id=_CAN_ERR_BUSOFF, is_error_frame=True,
+                                           is_extended_id=False, dlc=8, data=bytes(8)))
+                    self._count(inj)
+            elif inj.kind == "error_frames":
+                due = math.floor((self._time_s - inj.time_s) * inj.value + 1 + _TIME_EPS_S)
+                while self._error_frames_sent.get(i, 0) < due:
+                    self._error_frames_sent[i] = self._error_frames_sent.get(i, 0) + 1
+                    self._send(can.Message(arbitration_id=_CAN_ERR_PROT, is_error_frame=True,
+                                           is_extended_id=False, dlc=8, data=bytes(8)))
+                    self._count(inj)
+
+    def _send_delayed(self, now_s: float | None) -> None:
+        """Delayed frames that are due (lockstep: all of them, at the next SYNC)."""
+        delayed = self._delayed
+        while delayed and (now_s is None or delayed[0][0] <= now_s + _TIME_EPS_S):
+            self._send(delayed.popleft()[1])
 
     # --- loops ------------------------------------------------------------------------------
     def poll(self, timeout_s: float) -> int:

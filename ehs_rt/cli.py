@@ -129,19 +129,31 @@ def cmd_run(args: argparse.Namespace) -> int:
     import threading
 
     stop = threading.Event()
+    reset = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
-        # The loop sees it within one period, sends the safe command, flushes, exits 0.
+        # The loop sees it within one period, sends the safe command, flushes, exits.
         stop.set()
 
+    def on_reset(signum: int, _frame: object) -> None:
+        reset.set()  # an operator's reset of a latched fault
+
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
     options = runtime.RunOptions(case=args.case, controller=args.controller,
                                  backend=args.backend, channel=args.channel,
                                  lockstep=args.lockstep, duration_s=args.duration,
                                  record_path=args.record, progress=not args.quiet,
-                                 run_dir=args.run_dir, stop=stop)
+                                 run_dir=args.run_dir, stop=stop, reset=reset,
+                                 on_fault=args.on_fault, inject=tuple(args.inject))
     try:
         outcome = runtime.run(config, options)
+    except (HardwareError, ValueError):
+        raise  # cannot start: main() prints the advice, exit 2
+    except Exception as exc:  # the runtime sent the safe command before this came up
+        print(f"ehs-rt: internal error in the loop: {exc!r}; the safe command was sent",
+              file=sys.stderr)
+        return runtime.EXIT_INTERNAL
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -157,8 +169,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(_format_timing(metrics["timing"]))
     for fault in outcome.faults:
         print(f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: {fault['cause']} "
-              + ", ".join(f"{k}={v}" for k, v in fault.items() if k not in ("time_s", "cause")),
-              file=sys.stderr)
+              + ", ".join(f"{k}={v}" for k, v in fault.items() if k not in ("time_s", "cause")))
     if args.metrics_json:
         runtime.write_metrics(args.metrics_json, metrics)
     if args.out:
@@ -167,7 +178,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"frames recorded to {args.record}")
     if args.run_dir:
         print(f"telemetry written to {Path(args.run_dir) / runtime.TELEMETRY_FILE}")
-    return runtime.EXIT_FAULT if outcome.faults else runtime.EXIT_OK
+    return runtime.EXIT_FAULT if outcome.final_state == "fault" else runtime.EXIT_OK
 
 
 def cmd_sim_node(args: argparse.Namespace) -> int:
@@ -176,7 +187,7 @@ def cmd_sim_node(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     return simnode_main.serve(config, interface=args.interface, channel=args.channel,
                               timing=args.timing, duration_s=args.duration,
-                              stats_json=args.stats_json)
+                              stats_json=args.stats_json, inject=tuple(args.inject))
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -210,6 +221,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
             return status
     return bench.bench_sim(config, repeats=args.repeats, scipy_repeats=args.scipy_repeats,
                            json_path=args.json)
+
+
+def _injection(text: str) -> str:
+    from ehs_rt.config.inject import InjectionError, parse_injection
+
+    try:
+        parse_injection(text)
+    except InjectionError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _add_inject_arg(p: argparse.ArgumentParser, where: str) -> None:
+    p.add_argument("--inject", action="append", type=_injection, default=[],
+                   metavar="KIND:TARGET@TIME[:ARGS]",
+                   help=f"inject a fault into {where}, e.g. drop:position1@2.0; several "
+                        "allowed (docs/safety.md lists the kinds)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -264,6 +292,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", metavar="DIR", default=None,
                    help="write every cycle's telemetry and timing to DIR/telemetry.ehst "
                         "(crash-tolerant; read with ehs_rt.telemetry.read_telemetry)")
+    p.add_argument("--on-fault", choices=["hold", "exit"], default=None,
+                   help="after a fault: hold the safe state until reset (SIGUSR1) or stop, "
+                        "or exit (default: safety.yaml)")
+    _add_inject_arg(p, "the in-process simulated plant (--backend virtual)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sim-node", help="the simulated plant as CAN devices, in this process "
@@ -277,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: until SIGINT / SIGTERM)")
     p.add_argument("--stats-json", metavar="FILE", default=None,
                    help="write the node's frame and fail-safe counters as JSON on exit")
+    _add_inject_arg(p, "this node")
     p.set_defaults(func=cmd_sim_node)
 
     p = sub.add_parser("reproduce",
@@ -311,6 +344,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from ehs_rt import log
+
+    log.configure()
     try:
         return args.func(args)
     except ConfigError as exc:

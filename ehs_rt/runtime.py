@@ -1,14 +1,21 @@
-"""Wires config -> hardware backend -> loop -> controller -> telemetry: ``ehs-rt run``.
+"""Wires config -> hardware backend -> loop -> controller -> safety -> telemetry: ``ehs-rt run``.
 
-Each cycle k (period T): ``read()`` sends SYNC and collects the sensor frames, the
-controller computes the valve commands for the reference at t_k = k T, ``write()`` sends
-them, and a telemetry row is stored in a preallocated array. In lockstep mode the cycles
-follow each other as fast as the simulated plant answers; otherwise each starts at its
-absolute deadline start + k T on the monotonic clock.
+Each cycle k (period T): ``read()`` sends SYNC and collects the sensor frames, the safety
+monitor checks them, the controller computes the valve commands for the reference at
+(k - k_active) T, the monitor checks those, ``write()`` sends them, and a telemetry row is
+stored. In lockstep mode the cycles follow each other as fast as the simulated plant
+answers; otherwise each starts at its absolute deadline start + k T on the monotonic clock.
 
-Until the safety layer grows (watchdogs, limits), the rule is the simplest safe one: a cycle
-whose measurements are not all valid sends the safe command instead of a control output,
-records the fault with its cause, and ends the run (the fault is latched).
+The runtime's states (logged, and a telemetry column):
+
+``configured``  the bus cycles and the valves get the safe command until every sensor has
+                reported plausibly (ehs_rt.safety.SafetyMonitor.implausible); then
+``active``      the control law runs; a cycle whose measurements cannot be used holds (no
+                step, no valve frame) up to safety.yaml's limits;
+``fault``       a check tripped: the safe command in the same cycle and in every cycle after,
+                latched until a reset (RunOptions.reset; SIGUSR1 for ``ehs-rt run``), which
+                goes back to ``configured``. With ``on_fault: exit`` the run ends instead;
+``stopping``    the run ends (duration, SIGTERM / SIGINT): safe command, telemetry flushed.
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from ehs_rt import hal
+from ehs_rt import hal, log
 from ehs_rt.config.schema import Config
 from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import reference_m, trajectory_vector
@@ -31,11 +38,18 @@ from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
 from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog
 from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.safety import CAUSE_NAMES, HOLD, SafetyMonitor
 from ehs_rt.sim.kernel import MEAS_COLUMNS, TEL, TEL_COLUMNS, loop_control
 from ehs_rt.sim.offline import SimResult, n_periods
 
 EXIT_OK = 0
-EXIT_FAULT = 3
+EXIT_USAGE = 2  # bad config or arguments, hardware that cannot be opened
+EXIT_FAULT = 3  # the run ended in the fault state
+EXIT_INTERNAL = 4  # an unhandled exception (the safe command was sent first)
+CONFIGURED, ACTIVE, FAULT, STOPPING = 0, 1, 2, 3
+STATE_NAMES = ("configured", "active", "fault", "stopping")
+SAFETY_COLUMNS = ("state", "fault_code")  # telemetry: STATE_NAMES index, safety.CAUSES code
+SEND_NOTHING, SEND_CONTROL, SEND_SAFE, SEND_ERROR = 0, 1, 2, 3
 TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
 
 
@@ -51,6 +65,9 @@ class RunOptions:
     progress: bool = True
     run_dir: str | None = None  # telemetry.ehst (ehs_rt.telemetry) goes here
     stop: threading.Event | None = None  # set it (SIGTERM, SIGINT) to end the run cleanly
+    reset: threading.Event | None = None  # set it (SIGUSR1) to reset a latched fault
+    on_fault: str | None = None  # hold | exit (default: safety.yaml)
+    inject: tuple[str, ...] = ()  # faults for the in-process plant, KIND:TARGET@TIME[:ARGS]
 
 
 @dataclass
@@ -63,6 +80,11 @@ class RunResult:
     held_cycles: int = 0  # cycles without valid measurements that did not (yet) fault
     timing: dict = field(default_factory=dict)
     timing_log: TimingLog | None = None
+    states: np.ndarray | None = None  # per cycle: SAFETY_COLUMNS
+    final_state: str = "stopping"
+    bus_events: list[dict] = field(default_factory=list)  # what the backend saw on the bus
+    warnings: int = 0
+    sim_node: dict | None = None  # the in-process plant's counters
 
     def metrics(self, windows_s: tuple[tuple[float, float], ...]) -> dict:
         rows = self.result.telemetry[: self.cycles]
@@ -77,7 +99,10 @@ class RunResult:
             "frames_detail": frames,
             "bus_load_percent": round(self.bus_load_percent, 3),
             "timing": self.timing,
+            "final_state": self.final_state,
             "faults": self.faults,
+            "warnings": self.warnings,
+            "bus_events": self.bus_events[:100],
         })
         return out
 
@@ -153,7 +178,8 @@ def build_backend(config: Config, options: RunOptions, frame_map):
 
         interface = INPROCESS
         sim_cfg = replace(hardware.sim_node,
-                          timing="lockstep" if options.lockstep else "realtime")
+                          timing="lockstep" if options.lockstep else "realtime",
+                          inject=hardware.sim_node.inject + tuple(options.inject))
         sim_bus = make_bus(interface, channel)
         sim_node = SimNode(sim_bus, frame_map, config.plant, sim_cfg, config.period_s)
 
@@ -175,6 +201,10 @@ def run(config: Config, options: RunOptions) -> RunResult:
     if options.case not in config.cases:
         raise ValueError(f"unknown case {options.case!r}; known: {', '.join(config.cases)}")
     hardware = config.hardware
+    safety_cfg = config.safety
+    if options.on_fault is not None:
+        safety_cfg = replace(safety_cfg, on_fault=options.on_fault)
+    logger = log.get()
     frame_map = FrameMap(config.dbc_path)
     spec = config.cases[options.case]
     period = config.period_s
@@ -185,59 +215,85 @@ def run(config: Config, options: RunOptions) -> RunResult:
     traj = trajectory_vector(spec.trajectory)
     reference_m(traj, 0.0)  # load (or compile) the kernels now, not in the first cycle
     loop_control(controller.params, controller.state.copy(), np.zeros(hal.N_SIGNALS), traj,
-                 0.0, period, controller.output.copy(), np.zeros(2),
+                 0.0, 0.0, period, controller.output.copy(), np.zeros(2),
                  np.zeros((1, len(TEL_COLUMNS))), 0, MEAS_COLUMNS)
     backend, sim_node, name, channel = build_backend(config, options, frame_map)
     if load.percent > 100.0:
-        print(f"warning: the frame map needs {load.percent:.0f} % of {hardware.bitrate_bit_s:g} "
-              "bit/s at this rate: a real bus cannot carry it; raise bitrate_bit_s in "
-              "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate", file=sys.stderr)
+        logger.warning("bus_overload", percent=round(load.percent, 1),
+                       bitrate_bit_s=hardware.bitrate_bit_s,
+                       advice="a real bus cannot carry it; raise bitrate_bit_s in "
+                              "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate")
     mode = "lockstep" if options.lockstep else "realtime"
     print(f"backend {options.backend or hardware.backend} ({name}:{channel}), {mode}, "
           f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
           f"{options.controller}, gains {config.gains.name}; bus load "
           f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
-          f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr)
+          f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr, flush=True)
+    monitor = SafetyMonitor(safety_cfg, period, backend.heartbeat_names,
+                            warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
     tel = np.full((n, len(TEL_COLUMNS)), np.nan)
+    states = np.zeros((n, len(SAFETY_COLUMNS)))
     timing = TimingLog(n)
     commands = hal.Commands()
-    faults: list[dict] = []
     recorder = None
     progress = Progress(options.progress, n * period)
     loop_cfg = config.runtime.loop
     scheduler = FixedRateScheduler(period, spin_s=loop_cfg.spin_s,
                                    max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
-                                   log=_warn)
+                                   log=_overrun_warning)
     rt_settings = RtSettings(fifo_priority=loop_cfg.fifo_priority,
                              cpus=tuple(loop_cfg.cpu_affinity),
                              lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)
     rows = 0
     startup_s = float("nan")
-    missing_run = 0  # consecutive cycles with a measurement missing
     held = 0
     sync_max = 0.0
     clock = time.monotonic
     thread_time = time.thread_time
     ring = writer = None
     stop = options.stop
+    reset = options.reset
     n_tel = len(TEL_COLUMNS)
-    disk_row = np.zeros(n_tel + len(TIMING_COLUMNS))
+    disk_row = np.zeros(n_tel + len(SAFETY_COLUMNS) + len(TIMING_COLUMNS))
+    safe_v = float(backend.safe_commands()[0]), float(backend.safe_commands()[1])
+    command_v = safe_v  # the valve command in force
+    state = CONFIGURED
+    configured_at = 0  # cycle the runtime entered CONFIGURED
+    k_active = 0  # cycle of the last activation: the trajectory starts there
+    stats = backend.stats
+    heartbeat_cycle = backend.heartbeat_cycle
+
+    def enter(new_state: int, k: int, **why: object) -> None:
+        nonlocal state
+        logger.info("state", **{"from": STATE_NAMES[state]}, to=STATE_NAMES[new_state],
+                    cycle=k, time_s=round(k * period, 6), **why)
+        state = new_state
+
+    def fault(k: int) -> int:
+        logger.error("fault", **monitor.fault)
+        enter(FAULT, k, cause=monitor.fault["cause"])
+        return SEND_ERROR  # backend.error(): the safe command goes out in this cycle
+
     try:
         if options.run_dir:
             from ehs_rt.telemetry import TelemetryRing, TelemetryWriter
 
             run_dir = Path(options.run_dir)
             run_dir.mkdir(parents=True, exist_ok=True)
-            ring = TelemetryRing(TEL_COLUMNS + TIMING_COLUMNS)
+            ring = TelemetryRing(TEL_COLUMNS + SAFETY_COLUMNS + TIMING_COLUMNS)
             writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
                 "case": options.case, "controller": options.controller,
-                "gains": config.gains.name, "period_s": period, "lockstep": options.lockstep})
+                "gains": config.gains.name, "period_s": period, "lockstep": options.lockstep,
+                "states": list(STATE_NAMES), "causes": list(CAUSE_NAMES)})
         for line in apply_rt_settings(rt_settings):
             print(f"rt: {line}", file=sys.stderr)
         backend.configure()
         if options.record_path:
             recorder = Recorder(name, channel, options.record_path)
-        backend.activate()
+        logger.info("state", to=STATE_NAMES[CONFIGURED], backend=options.backend or
+                    hardware.backend, channel=channel, mode=mode, rate_hz=config.runtime.rate_hz,
+                    case=options.case, controller=options.controller, gains=config.gains.name,
+                    on_fault=safety_cfg.on_fault, bus_load_percent=round(load.percent, 1))
         with FrozenGc(loop_cfg.freeze_gc):
             scheduler.start()
             k_prev = -1
@@ -254,39 +310,73 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 cpu_wake = thread_time()
                 latency = float("nan") if options.lockstep else wake - scheduler.deadline(k)
                 t = k * period
-                dt = period * (k - k_prev) if k_prev >= 0 else period
+                if state == FAULT and reset is not None and reset.is_set():
+                    reset.clear()
+                    cleared = monitor.faults[-1]["cause"]
+                    monitor.reset()
+                    backend.recover()
+                    controller.reset()
+                    configured_at = k
+                    enter(CONFIGURED, k, reset=cleared)
                 m = backend.read(k, t)
                 t_read = clock()
                 plant_read = backend.peer_time_s - plant_before
                 index = rows
                 rows += 1
-                if m.control_valid():
-                    missing_run = 0
-                    sync = loop_control(controller.params, controller.state, m.values, traj,
-                                        t, dt, controller.output, commands.valve_v, tel, index,
-                                        MEAS_COLUMNS)
-                    t_control = clock()
+                row = tel[index]
+                send = SEND_SAFE
+                if state == CONFIGURED:
+                    problems = monitor.implausible(m)
+                    if not problems:
+                        backend.activate()
+                        monitor.arm(k, stats)
+                        k_active = k
+                        k_prev = -1
+                        enter(ACTIVE, k)
+                    elif k - configured_at >= monitor.activation_timeout_cycles:
+                        monitor.trip(k, "activation_timeout", implausible=problems)
+                        send = fault(k)
+                if state == ACTIVE:
+                    code = monitor.check_inputs(k, m, command_v, heartbeat_cycle, stats)
+                    if code == 0:
+                        dt = period * (k - k_prev) if k_prev >= 0 else period
+                        sync = loop_control(controller.params, controller.state, m.values,
+                                            traj, t, (k - k_active) * period, dt,
+                                            controller.output, commands.valve_v, tel, index,
+                                            MEAS_COLUMNS)
+                        u1, u2 = commands.valve_v.tolist()
+                        code = monitor.check_outputs(k, row[1], row[2], row[3], u1, u2)
+                        if code == 0:
+                            send = SEND_CONTROL
+                            command_v = (u1, u2)
+                            if sync > sync_max:
+                                sync_max = sync
+                            k_prev = k
+                    elif code == HOLD:
+                        # Hold: no controller step and no valve frame this cycle, so nothing
+                        # is computed from a value that did not arrive; the amplifiers keep
+                        # their last set-point (and fail safe themselves if this goes on).
+                        held += 1
+                        send = SEND_NOTHING
+                        row[0] = t
+                        row[1] = reference_m(traj, (k - k_active) * period)
+                    if code > 0:
+                        send = fault(k)
+                if state != ACTIVE:  # the safe command, every cycle: held until reset
+                    row[0] = t
+                    row[11] = safe_v[0]
+                    row[12] = safe_v[1]
+                    command_v = safe_v
+                t_control = clock()
+                if send == SEND_CONTROL:
                     backend.write(commands)
-                    if sync > sync_max:
-                        sync_max = sync
-                    k_prev = k
-                else:
-                    missing_run += 1
-                    held += 1
-                    tel[index, TEL["time_s"]] = t
-                    tel[index, TEL["reference_m"]] = reference_m(traj, t)
-                    t_control = clock()
-                    if missing_run > hardware.max_missing_cycles:
-                        backend.error()
-                        faults.append({"time_s": t, "cycle": k,
-                                       "cause": "sensor_frames_missing",
-                                       "signals": m.missing(),
-                                       "consecutive_cycles": missing_run})
-                        break
-                    # Hold: no controller step and no valve frame this cycle, so nothing is
-                    # computed from a value that did not arrive; the amplifiers keep their
-                    # last set-point (and fail safe themselves if this goes on).
+                elif send == SEND_SAFE:
+                    backend.write_safe()
+                elif send == SEND_ERROR:
+                    backend.error()
                 t_end = clock()
+                states[index, 0] = state
+                states[index, 1] = monitor.fault["code"] if monitor.fault is not None else 0
                 plant = backend.peer_time_s - plant_before
                 # Own work: this thread's CPU time in the cycle, less the in-process plant's.
                 # Waiting for frames and time the machine took the CPU away do not count;
@@ -298,11 +388,14 @@ def run(config: Config, options: RunOptions) -> RunResult:
                               wake - last_wake, plant)
                 last_wake = wake
                 if ring is not None:
-                    disk_row[:n_tel] = tel[index]
-                    disk_row[n_tel:] = timing.rows[timing.count - 1]
+                    disk_row[:n_tel] = row
+                    disk_row[n_tel:n_tel + 2] = states[index]
+                    disk_row[n_tel + 2:] = timing.rows[timing.count - 1]
                     ring.push(disk_row)
                 progress.update(t, sync_max)
                 if stop is not None and stop.is_set():
+                    break
+                if state == FAULT and safety_cfg.on_fault == "exit":
                     break
                 if options.lockstep:
                     scheduler.cycle += 1
@@ -310,26 +403,36 @@ def run(config: Config, options: RunOptions) -> RunResult:
                     try:
                         scheduler.finish(t_end, work_s=work)
                     except OverrunFault as exc:
-                        backend.error()
-                        faults.append({"time_s": t, "cycle": k, "cause": "loop_overruns",
-                                       "consecutive": exc.consecutive,
-                                       "work_ms": round(exc.work_s * 1e3, 3)})
-                        break
+                        if state != FAULT:
+                            monitor.trip(k, "loop_overruns", consecutive=exc.consecutive,
+                                         work_ms=round(exc.work_s * 1e3, 3))
+                            fault(k)
+                            backend.error()
+                        if safety_cfg.on_fault == "exit":
+                            break
         progress.update(tel[max(rows - 1, 0), TEL["time_s"]], sync_max, force=True)
+    except BaseException as exc:
+        # Whatever broke, the valves get the safe command before the process goes on or ends.
+        backend.error()
+        if not isinstance(exc, (KeyboardInterrupt, SystemExit, hal.HardwareError)):
+            monitor.trip(max(rows - 1, 0), "internal_error", error=repr(exc))
+            logger.error("fault", **monitor.faults[-1], exc_info=True)
+        raise
     finally:
         progress.done()
+        if state != FAULT:
+            enter(STOPPING, max(rows - 1, 0))
         backend.deactivate()
         if writer is not None:
             writer.close()
             if ring.dropped:
-                print(f"warning: {ring.dropped} telemetry rows did not reach the disk (the "
-                      "writer fell a whole ring behind)", file=sys.stderr)
+                logger.warning("telemetry_dropped", rows=ring.dropped,
+                               reason="the writer fell a whole ring behind")
         if recorder is not None:
             recorder.close()
         backend.shutdown()
         if sim_node is not None:
             sim_node.bus.shutdown()
-    faults.extend(backend.faults())
     result = SimResult(case=options.case, controller=options.controller,
                        gains=config.gains.name, period_s=period, telemetry=tel[:rows])
     timing_summary = timing.summary(scheduler.overruns, scheduler.overruns_own_work,
@@ -337,8 +440,11 @@ def run(config: Config, options: RunOptions) -> RunResult:
     timing_summary["startup_to_first_cycle_s"] = round(startup_s, 3)
     timing_summary["peak_rss_mb"] = round(peak_rss_mb(), 1)
     return RunResult(result=result, cycles=rows, stats=backend.stats,
-                     bus_load_percent=load.percent, faults=faults, held_cycles=held,
-                     timing=timing_summary, timing_log=timing)
+                     bus_load_percent=load.percent, faults=list(monitor.faults),
+                     held_cycles=held, timing=timing_summary, timing_log=timing,
+                     states=states[:rows], final_state=STATE_NAMES[state],
+                     bus_events=list(backend.faults()), warnings=monitor.warnings,
+                     sim_node=sim_node.stats.as_dict() if sim_node is not None else None)
 
 
 def process_age_s() -> float:
@@ -359,9 +465,8 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _warn(message: str, **values: object) -> None:
-    print(f"\nwarning: {message}: " + ", ".join(f"{k}={v}" for k, v in values.items()),
-          file=sys.stderr)
+def _overrun_warning(message: str, **values: object) -> None:
+    log.get().warning("overrun", message=message, **values)
 
 
 def _json_safe(value: object) -> object:

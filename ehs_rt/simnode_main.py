@@ -8,23 +8,34 @@ import threading
 import time
 from dataclasses import replace
 
+from ehs_rt import log
 from ehs_rt.config.schema import Config
 
 
 def serve(config: Config, interface: str, channel: str | None, timing: str | None,
-          duration_s: float | None, stats_json: str | None = None) -> int:
+          duration_s: float | None, stats_json: str | None = None,
+          inject: tuple[str, ...] = ()) -> int:
     from drivers.can_backend import open_bus
     from drivers.codec import FrameMap
     from drivers.simnode import SimNode
 
     hardware = config.hardware
     channel = channel or hardware.channel
-    sim_cfg = replace(hardware.sim_node, timing=timing or hardware.sim_node.timing)
+    sim_cfg = replace(hardware.sim_node, timing=timing or hardware.sim_node.timing,
+                      inject=hardware.sim_node.inject + tuple(inject))
     frame_map = FrameMap(config.dbc_path)
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
     bus = open_bus(interface, channel, listen)
     node = SimNode(bus, frame_map, config.plant, sim_cfg, config.period_s)
+    logger = log.get()
+
+    def on_failsafe(axis: int, time_s: float, last_frame_s: float) -> None:
+        logger.warning("valve_failsafe", axis=axis + 1, time_s=round(time_s, 6),
+                       last_valve_frame_s=round(last_frame_s, 6),
+                       silent_s=round(time_s - last_frame_s, 6))
+
+    node.on_failsafe = on_failsafe
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -421,7 +421,9 @@ def test_heartbeats_are_recorded_not_rejected(rig):
 
     devices.script = script
     assert backend.read(0, 0.0).control_valid()
-    assert set(backend.heartbeat_rx_s) == {"AXIS2_HEARTBEAT"}
+    names = backend.heartbeat_names
+    assert backend.heartbeat_cycle[names.index("AXIS2_HEARTBEAT")] == 0
+    assert backend.heartbeat_cycle[names.index("AXIS1_HEARTBEAT")] == -1
     assert backend.stats.rejected == 0
 
 
@@ -627,7 +629,7 @@ def test_an_unknown_python_can_interface_is_a_hardware_error():
 def test_unknown_backend_names_the_known_ones():
     with pytest.raises(HardwareError, match="unknown hardware backend 'nope'") as info:
         hal.backend_class("nope")
-    assert "known: socketcan, virtual" in str(info.value)
+    assert "known: socketcan, udp_multicast, virtual" in str(info.value)
 
 
 def test_known_backends_are_the_can_backend():

@@ -863,7 +863,7 @@ def test_slow_controller_faults_with_own_work_overruns_and_safe_state(config: Co
     slow_config = replace(config, runtime=replace(config.runtime, loop=loop))
     opts = runtime.RunOptions(case="sine", controller="pid", backend="virtual",
                               channel=f"loop-{request.node.name}", lockstep=False,
-                              duration_s=5.0, progress=False)
+                              duration_s=5.0, progress=False, on_fault="exit")
     outcome = runtime.run(slow_config, opts)
 
     loop_faults = [f for f in outcome.faults if f["cause"] == "loop_overruns"]

@@ -24,11 +24,14 @@ def test_every_cycle_is_on_disk_as_in_memory(config, request, tmp_path):
     outcome = runtime.run(config, opts)
     data = read_telemetry(tmp_path / runtime.TELEMETRY_FILE)
     assert not data.truncated and data.missing_rows == 0
-    assert data.columns == TEL_COLUMNS + TIMING_COLUMNS
+    assert data.columns == TEL_COLUMNS + runtime.SAFETY_COLUMNS + TIMING_COLUMNS
     assert len(data) == outcome.cycles == 600
     np.testing.assert_array_equal(data.rows[:, : len(TEL_COLUMNS)], outcome.result.telemetry)
-    np.testing.assert_array_equal(data.rows[:, len(TEL_COLUMNS):],
+    n_tel, n_safety = len(TEL_COLUMNS), len(runtime.SAFETY_COLUMNS)
+    np.testing.assert_array_equal(data.rows[:, n_tel:n_tel + n_safety], outcome.states)
+    np.testing.assert_array_equal(data.rows[:, n_tel + n_safety:],
                                   outcome.timing_log.rows[: outcome.cycles])
+    assert set(data["state"]) == {runtime.ACTIVE}  # a healthy run: active throughout
     assert data.meta["case"] == "square" and data.meta["period_s"] == config.period_s
 
 

@@ -147,10 +147,11 @@ def test_missing_sensor_goes_to_safe_state_and_latches(config, request, monkeypa
         return original(self, msg)
 
     monkeypatch.setattr(simnode.SimNode, "handle", drop_after)
-    outcome = runtime.run(config, _options(request, duration_s=2.0))
+    outcome = runtime.run(config, _options(request, duration_s=2.0, on_fault="exit"))
     assert outcome.cycles < 400
-    assert outcome.faults and outcome.faults[0]["cause"] == "sensor_frames_missing"
-    assert "position1_m" in outcome.faults[0]["signals"]
+    assert outcome.faults and outcome.faults[0]["cause"] == "sensor_missing"
+    assert outcome.faults[0]["signal"] == "position1_m"
+    assert outcome.final_state == "fault"
 
 
 def test_cli_run_writes_metrics_and_exit_code(tmp_path):

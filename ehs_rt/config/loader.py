@@ -36,6 +36,7 @@ from ehs_rt.config.schema import (
     PidGains,
     PlantConfig,
     RuntimeConfig,
+    SafetyConfig,
     SimNodeConfig,
     TrajectoryConfig,
     check_value,
@@ -400,6 +401,22 @@ def load_runtime(file: Path) -> RuntimeConfig:
     return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop)
 
 
+def _injections(raw: Any, path: str, problems: _Problems) -> tuple[str, ...]:
+    from ehs_rt.config.inject import InjectionError, parse_injection
+
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        problems.add(path, f"expected a list of KIND:TARGET@TIME[:ARGS], got {_describe(raw)}")
+        return ()
+    for j, spec in enumerate(raw):
+        try:
+            parse_injection(spec)
+        except InjectionError as exc:
+            problems.add(f"{path}[{j}]", str(exc))
+    return tuple(str(spec) for spec in raw)
+
+
 def load_hardware(file: Path) -> HardwareConfig:
     problems = _Problems(file)
     data = _mapping(read_yaml(file), "", problems)
@@ -408,8 +425,13 @@ def load_hardware(file: Path) -> HardwareConfig:
     data = dict(data)
     sim = data.pop("sim_node", None)
     sim_node = None
+    if isinstance(sim, dict) and "inject" in sim:
+        sim = dict(sim)
+        inject = _injections(sim.pop("inject"), "sim_node.inject", problems)
+    else:
+        inject = ()
     if sim is not None:
-        sim_node = build_flat(SimNodeConfig, sim, "sim_node", problems)
+        sim_node = build_flat(SimNodeConfig, sim, "sim_node", problems, inject=inject)
     hardware = build_flat(HardwareConfig, data, "", problems, sim_node=sim_node)
     if hardware is not None and not (file.parent / hardware.dbc_file).is_file():
         problems.add("dbc_file", f"expected a DBC file, {file.parent / hardware.dbc_file} "
@@ -417,6 +439,35 @@ def load_hardware(file: Path) -> HardwareConfig:
     if problems.items:
         raise ConfigError(problems.items)
     return hardware
+
+
+def load_safety(file: Path) -> SafetyConfig:
+    problems = _Problems(file)
+    safety = build_flat(SafetyConfig, read_yaml(file), "", problems)
+    if safety is not None and not safety.soft_stroke_min_m < safety.soft_stroke_max_m:
+        problems.add("soft_stroke_min_m", f"expected less than soft_stroke_max_m "
+                                          f"({safety.soft_stroke_max_m:g}), got "
+                                          f"{safety.soft_stroke_min_m:g}")
+    if problems.items:
+        raise ConfigError(problems.items)
+    return safety
+
+
+def _cross_file_problems(base: Path, parts: dict[str, Any]) -> list[str]:
+    """Problems that involve two files: the soft stroke must lie inside the end stops."""
+    problems = []
+    safety, plant = parts.get("safety"), parts.get("plant")
+    if safety is not None and plant is not None:
+        low = max(c.stroke_min_m for c in plant.cylinders)
+        high = min(c.stroke_max_m for c in plant.cylinders)
+        file = base / "safety.yaml"
+        if safety.soft_stroke_min_m < low:
+            problems.append(f"{file}: soft_stroke_min_m: expected >= the end stop stroke_min_m "
+                            f"of plant.yaml ({low:g}), got {safety.soft_stroke_min_m:g}")
+        if safety.soft_stroke_max_m > high:
+            problems.append(f"{file}: soft_stroke_max_m: expected <= the end stop stroke_max_m "
+                            f"of plant.yaml ({high:g}), got {safety.soft_stroke_max_m:g}")
+    return problems
 
 
 # --- the whole directory ------------------------------------------------------------------
@@ -435,17 +486,19 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
         "cases": (load_cases, base / "cases.yaml"),
         "runtime": (load_runtime, base / "runtime.yaml"),
         "hardware": (load_hardware, base / "hardware.yaml"),
+        "safety": (load_safety, base / "safety.yaml"),
     }
     for key, (loader, file) in loaders.items():
         try:
             parts[key] = loader(file)
         except ConfigError as exc:
             problems.extend(exc.problems)
+    problems.extend(_cross_file_problems(base, parts))
     if problems:
         raise ConfigError(problems)
     return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],
                   cases=types.MappingProxyType(parts["cases"]), runtime=parts["runtime"],
-                  hardware=parts["hardware"])
+                  hardware=parts["hardware"], safety=parts["safety"])
 
 
 def check_directory(directory: str | Path | None = None) -> list[str]:

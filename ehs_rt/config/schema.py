@@ -212,23 +212,53 @@ class SimNodeConfig:
     seed: int = rule("int>=0", "random seed of the noise", 0)
     heartbeat_period_s: float = rule(
         "nonnegative", "override of the heartbeat period that the DBC's GenMsgCycleTime gives", 0.0)
+    inject: tuple[str, ...] = ()  # faults to inject, KIND:TARGET@TIME[:ARGS] (docs/safety.md)
 
 
 @dataclass(frozen=True)
 class HardwareConfig:
     """Which backend carries the frames, and how (config/hardware.yaml)."""
 
-    backend: str = rule("choice:virtual|socketcan", "python-can interface")
+    backend: str = rule("choice:virtual|socketcan|udp_multicast", "hardware backend")
     channel: str = rule("str", "virtual channel name, or the CAN interface (vcan0, can0)")
     bitrate_bit_s: float = rule("positive", "CAN bitrate, for the bus-load figure")
     dbc_file: str = rule("str", "the frame map, relative to the config directory")
     receive_window: float = rule("fraction", "share of the period to wait for sensor frames")
     safe_command_v: float = rule("finite", "valve command of the safe state (both valves)")
-    max_missing_cycles: int = rule(
-        "int>=0", "consecutive cycles a sensor frame may be missing or rejected before the "
-                  "run faults; in such a cycle the controller does not step and no valve "
-                  "frame is sent, so the amplifiers hold their last set-point", 0)
     sim_node: SimNodeConfig | None = None
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Watchdogs and limits checked every cycle (config/safety.yaml, ehs_rt/safety)."""
+
+    soft_stroke_min_m: float = rule("finite", "soft stroke limit, both rods")
+    soft_stroke_max_m: float = rule("finite", "soft stroke limit, both rods")
+    pressure_max_pa: float = rule("positive", "chamber pressure limit, every chamber")
+    following_error_max_m: float = rule("positive", "limit of |r - y| per cylinder")
+    sync_error_max_m: float = rule("positive", "limit of |y1 - y2|")
+    heartbeat_timeout_s: float = rule(
+        "nonnegative", "a node's heartbeat older than this faults (0: not checked)")
+    max_missing_cycles: int = rule(
+        "int>=0", "cycles in a row a sensor frame may be missing, late or rejected; in such a "
+                  "cycle the controller does not step and no valve frame is sent", 3)
+    max_stale_cycles: int = rule(
+        "int>=0", "cycles in a row a sensor may repeat its counter (0: the first repeat faults)", 0)
+    frozen_position_cycles: int = rule(
+        "int>=1", "cycles a position may stay bit-identical while its valve is driven", 20)
+    frozen_min_command_v: float = rule(
+        "positive", "valve command magnitude that must move the rod within those cycles", 1.0)
+    max_bus_errors_per_s: float = rule(
+        "nonnegative", "error frames, send and receive errors: more than this many in a second "
+                       "(leaky bucket) fault; bus-off faults at once", 10.0)
+    activation_timeout_s: float = rule(
+        "positive", "the loop must see every sensor plausible within this time of start", 1.0)
+    on_fault: str = rule("choice:hold|exit",
+                         "hold: keep cycling in the safe state until reset or stop; exit: end "
+                         "the run", "hold")
+    warn_fraction: float = rule("fraction", "warn when a value passes this share of its limit",
+                                0.8)
+    warn_interval_s: float = rule("positive", "at most one warning of a kind per interval", 1.0)
 
 
 @dataclass(frozen=True)
@@ -241,6 +271,7 @@ class Config:
     cases: Mapping[str, CaseConfig]  # read-only view
     runtime: RuntimeConfig
     hardware: HardwareConfig | None = None
+    safety: SafetyConfig | None = None
 
     @property
     def dbc_path(self) -> str:

@@ -34,6 +34,17 @@ SIGNAL_NAMES = ("position1_m", "position2_m", "p1_cyl1_pa", "p2_cyl1_pa", "p1_cy
                 "p2_cyl2_pa", "force_n", "velocity1_m_s", "velocity2_m_s")
 
 
+# Per-signal status of one cycle (Measurements.status): why a signal is not valid.
+OK = 0
+MISSING = 1  # no frame in the receive window
+LATE = 2  # no frame in the window, but the last cycle's came after its window closed
+STALE = 3  # the frame repeated its counter: a stuck sensor
+COUNTER_JUMP = 4  # the counter skipped: frames were lost
+WRONG_DLC = 5
+OUT_OF_RANGE = 6  # a value outside its DBC range
+STATUS_NAMES = ("ok", "missing", "late", "stale", "counter_jump", "wrong_dlc", "out_of_range")
+
+
 class Measurements:
     """One cycle's sensor values with, per signal, its receive time, counter and validity.
 
@@ -47,17 +58,21 @@ class Measurements:
         self.rx_time_s = np.full(N_SIGNALS, np.nan)
         self.counter = np.full(N_SIGNALS, -1, dtype=np.int64)
         self.valid = np.zeros(N_SIGNALS, dtype=bool)
+        self.status = [MISSING] * N_SIGNALS  # plain list: the safety checks read it in Python
+        # The value an OUT_OF_RANGE frame carried (meaningful only where status says so).
+        self.rejected_value = [float("nan")] * N_SIGNALS
         self.cycle = -1
         self.sync_time_s = float("nan")
         self._control_ok = False
 
     def publish(self, values: list[float], rx_time_s: list[float], counter: list[int],
-                valid: list[bool]) -> None:
+                valid: list[bool], status: list[int]) -> None:
         """A backend hands over one cycle's measurements (plain lists, one numpy call each)."""
         self.values[:] = values
         self.rx_time_s[:] = rx_time_s
         self.counter[:] = counter
         self.valid[:] = valid
+        self.status[:] = status
         self._control_ok = all(valid[:N_CONTROL])
 
     def control_valid(self) -> bool:
@@ -100,7 +115,9 @@ class FrameStats:
     missing: int = 0
     rejected: int = 0
     send_errors: int = 0
+    receive_errors: int = 0
     error_frames: int = 0
+    bus_off: int = 0  # bus-off error frames among error_frames
     rejected_by_cause: dict[str, int] = field(default_factory=dict)
 
     def reject(self, cause: str) -> None:
@@ -110,7 +127,8 @@ class FrameStats:
     def as_dict(self) -> dict:
         return {"sent": self.sent, "received": self.received, "missing": self.missing,
                 "rejected": self.rejected, "send_errors": self.send_errors,
-                "error_frames": self.error_frames,
+                "receive_errors": self.receive_errors, "error_frames": self.error_frames,
+                "bus_off": self.bus_off,
                 "rejected_by_cause": dict(sorted(self.rejected_by_cause.items()))}
 
 
@@ -127,6 +145,9 @@ class HardwareInterface(ABC):
         # its own work. Stays 0 for real hardware.
         self.peer_time_s = 0.0
         self.peer_cpu_s = 0.0
+        # Per device heartbeat (drivers.codec.HEARTBEATS order): the cycle of the last one
+        # received, -1 before the first. Empty when the frame map has no heartbeats.
+        self.heartbeat_cycle: list[int] = []
 
     # --- lifecycle ------------------------------------------------------------------------
     def configure(self) -> None:
@@ -151,6 +172,13 @@ class HardwareInterface(ABC):
         if self.state in (LifecycleState.ACTIVE, LifecycleState.INACTIVE):
             self.state = LifecycleState.ERROR
             self.write_safe()
+
+    def recover(self) -> None:
+        """Leave the error state after a reset: back to inactive (safe command), from where
+        activate() may follow."""
+        self._expect(LifecycleState.ERROR, "recover")
+        self.state = LifecycleState.INACTIVE
+        self.write_safe()
 
     def shutdown(self) -> None:
         if self.state is LifecycleState.FINALIZED:

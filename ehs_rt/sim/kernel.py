@@ -80,13 +80,14 @@ MEAS_COLUMNS = np.array([TEL[n] for n in (
 
 @njit(cache=True)
 def loop_control(c: np.ndarray, st: np.ndarray, values: np.ndarray, tr: np.ndarray,
-                 t_s: float, dt_s: float, out: np.ndarray, valve_v: np.ndarray,
+                 t_s: float, t_ref_s: float, dt_s: float, out: np.ndarray, valve_v: np.ndarray,
                  tel: np.ndarray, index: int, meas_columns: np.ndarray) -> float:
-    """The numeric part of one real-time cycle in a single call: reference at t_s, the
-    controller on the measurement slots ``values`` (whose first entries are the controller's
-    measurement layout), the valve commands into ``valve_v``, telemetry row ``index``. Returns
-    |y1 - y2|. One dispatch instead of a dozen small numpy operations per cycle."""
-    r = reference_m(tr, t_s)
+    """The numeric part of one real-time cycle in a single call: reference at t_ref_s (the
+    trajectory's own time, from activation), the controller on the measurement slots
+    ``values`` (whose first entries are the controller's measurement layout), the valve
+    commands into ``valve_v``, telemetry row ``index`` (time column: the cycle's t_s).
+    Returns |y1 - y2|. One dispatch instead of a dozen small numpy operations per cycle."""
+    r = reference_m(tr, t_ref_s)
     ck.controller_step(c, st, values, r, dt_s, out)
     valve_v[0] = out[ck.OUT_U1_V]
     valve_v[1] = out[ck.OUT_U2_V]

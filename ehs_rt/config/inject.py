@@ -1,0 +1,141 @@
+"""Fault-injection specs for the simulated plant: ``KIND:TARGET@TIME[:ARGS]``.
+
+Given with ``--inject`` (``ehs-rt run`` with the in-process plant, ``ehs-rt sim-node``) or in
+``hardware.yaml`` (``sim_node.inject``). TIME is the sim node's time in seconds (lockstep:
+k * period at SYNC k). ARGS are comma-separated: a positional value where the kind takes
+one, and ``for=S`` to end the fault after S seconds (default: it lasts). Examples::
+
+    drop:position1@2.0               position 1's frames stop
+    drop:heartbeat1@2.0:for=0.5      node 1's heartbeat stops for half a second
+    freeze:position2@1.0             value stuck, counter still running
+    freeze:position2@1.0:counter=stop   the whole frame repeats (counter stuck too)
+    bias:pressure1@3.0:2e5           +0.2 MPa on both chambers of axis 1 (SI units)
+    noise:force@3.0:50               Gaussian noise, standard deviation 50 N
+    delay:position1@1.0:0.004        frames 4 ms late (lockstep: after the receive window)
+    corrupt:pressure2@1.0:dlc        frames one byte short; corrupt:...:range -> value out
+                                     of its DBC range
+    silence:all@2.0                  the plant stops answering entirely
+    busoff:bus@2.0                   a bus-off error frame (as the CAN controller reports it)
+    error_frames:bus@2.0:50          50 error frames a second
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+SENSOR_TARGETS = {
+    "position1": "AXIS1_POSITION",
+    "position2": "AXIS2_POSITION",
+    "pressure1": "AXIS1_PRESSURE",
+    "pressure2": "AXIS2_PRESSURE",
+    "force": "LOADCELL_FORCE",
+}
+HEARTBEAT_TARGETS = {
+    "heartbeat1": "AXIS1_HEARTBEAT",
+    "heartbeat2": "AXIS2_HEARTBEAT",
+    "heartbeat3": "LOADCELL_HEARTBEAT",
+}
+# kind -> (targets it takes, what its positional argument is: None = no argument)
+KINDS: dict[str, tuple[tuple[str, ...], str | None]] = {
+    "drop": (tuple(SENSOR_TARGETS) + tuple(HEARTBEAT_TARGETS), None),
+    "freeze": (tuple(SENSOR_TARGETS), None),
+    "bias": (tuple(SENSOR_TARGETS), "offset in SI units (m, Pa, N)"),
+    "noise": (tuple(SENSOR_TARGETS), "standard deviation in SI units (m, Pa, N)"),
+    "delay": (tuple(SENSOR_TARGETS), "delay in s"),
+    "corrupt": (tuple(SENSOR_TARGETS), "dlc or range"),
+    "silence": (("all",), None),
+    "busoff": (("bus",), None),
+    "error_frames": (("bus",), "error frames per second"),
+}
+CORRUPT_MODES = ("dlc", "range")
+
+
+class InjectionError(ValueError):
+    """A fault-injection spec that cannot be parsed; the message says what is expected."""
+
+
+@dataclass(frozen=True)
+class Injection:
+    kind: str
+    target: str
+    time_s: float
+    duration_s: float = math.inf
+    value: float = math.nan  # bias, noise, delay, error-frame rate
+    mode: str = ""  # corrupt: dlc | range; freeze: run | stop (the counter)
+    spec: str = ""
+
+    @property
+    def frame(self) -> str:
+        """The frame-map message this injection acts on ('' for all / bus)."""
+        return SENSOR_TARGETS.get(self.target) or HEARTBEAT_TARGETS.get(self.target, "")
+
+    def active(self, t_s: float) -> bool:
+        return self.time_s <= t_s + 1e-9 and t_s < self.time_s + self.duration_s - 1e-9
+
+
+def _number(text: str, what: str, spec: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise InjectionError(f"{spec!r}: expected {what} as a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise InjectionError(f"{spec!r}: expected {what} as a finite number, got {text!r}")
+    return value
+
+
+def parse_injection(spec: object) -> Injection:
+    """One ``KIND:TARGET@TIME[:ARGS]`` spec; InjectionError says what is wrong."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise InjectionError(f"expected a string KIND:TARGET@TIME[:ARGS], got {spec!r}")
+    text = spec.strip()
+    kind, sep, rest = text.partition(":")
+    if not sep or "@" not in rest:
+        raise InjectionError(f"{text!r}: expected KIND:TARGET@TIME[:ARGS], e.g. "
+                             "drop:position1@2.0")
+    if kind not in KINDS:
+        raise InjectionError(f"{text!r}: unknown kind {kind!r} (known: {', '.join(KINDS)})")
+    targets, positional = KINDS[kind]
+    target, _, rest = rest.partition("@")
+    if target not in targets:
+        raise InjectionError(f"{text!r}: {kind} takes a target among {', '.join(targets)}, "
+                             f"got {target!r}")
+    time_text, _, args_text = rest.partition(":")
+    time_s = _number(time_text, "the start time in s", text)
+    if time_s < 0:
+        raise InjectionError(f"{text!r}: the start time must be >= 0 s, got {time_s:g}")
+    duration_s = math.inf
+    value = math.nan
+    mode = "run" if kind == "freeze" else ""
+    given = None
+    for arg in filter(None, (a.strip() for a in args_text.split(","))):
+        key, eq, val = arg.partition("=")
+        if eq and key == "for":
+            duration_s = _number(val, "a duration in s", text)
+            if duration_s <= 0:
+                raise InjectionError(f"{text!r}: for= must be > 0 s, got {duration_s:g}")
+        elif eq and key == "counter" and kind == "freeze":
+            if val not in ("run", "stop"):
+                raise InjectionError(f"{text!r}: counter= must be run or stop, got {val!r}")
+            mode = val
+        elif eq:
+            known = "for" + (", counter" if kind == "freeze" else "")
+            raise InjectionError(f"{text!r}: unknown argument {key!r} (known: {known})")
+        elif positional is None or given is not None:
+            raise InjectionError(f"{text!r}: unexpected argument {arg!r}")
+        else:
+            given = arg
+    if positional is not None and given is None and kind != "error_frames":
+        raise InjectionError(f"{text!r}: {kind} needs an argument: {positional}")
+    if kind == "corrupt":
+        if given not in CORRUPT_MODES:
+            raise InjectionError(f"{text!r}: corrupt takes dlc or range, got {given!r}")
+        mode = given
+    elif given is not None:
+        value = _number(given, positional, text)
+        if kind in ("noise", "delay", "error_frames") and value <= 0:
+            raise InjectionError(f"{text!r}: {positional} must be > 0, got {value:g}")
+    if kind == "error_frames" and given is None:
+        value = 100.0
+    return Injection(kind=kind, target=target, time_s=time_s, duration_s=duration_s,
+                     value=value, mode=mode, spec=text)

@@ -1,0 +1,347 @@
+"""Watchdogs, limits and the fault latch, checked every cycle (config/safety.yaml).
+
+The runtime calls :meth:`SafetyMonitor.check_inputs` right after ``read()`` and
+:meth:`SafetyMonitor.check_outputs` right after the control law, both before anything is
+sent, so a fault found in cycle k puts the safe command on the bus in cycle k. A fault is
+latched: the monitor reports it once, with its cause code and the values that triggered it,
+and the runtime holds the safe state until :meth:`SafetyMonitor.reset` (an explicit reset).
+
+Each check is a plain comparison on this cycle's values; nothing is allocated on the
+fault-free path, and warnings (a value past ``warn_fraction`` of its limit, an isolated
+missing frame) go to ``warn`` at most once per ``warn_interval_s`` per kind, with the number
+of warnings held back meanwhile.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ehs_rt import hal
+from ehs_rt.config.schema import SafetyConfig
+
+HOLD = -1  # check_inputs: no fault, but this cycle's measurements cannot be used
+
+
+@dataclass(frozen=True)
+class Cause:
+    code: int
+    name: str
+    check: str  # what is compared
+    detection: str  # when it trips, in cycles (filled in from the config by describe())
+
+
+CAUSES = (
+    Cause(1, "sensor_missing", "a sensor frame did not arrive in the receive window",
+          "max_missing_cycles + 1 cycles in a row"),
+    Cause(2, "sensor_late", "a sensor frame arrives, but after the receive window closed",
+          "max_missing_cycles + 1 cycles in a row"),
+    Cause(3, "sensor_frame_invalid", "a sensor frame with the wrong DLC or a counter that "
+          "jumped (frames lost)", "max_missing_cycles + 1 cycles in a row"),
+    Cause(4, "sensor_stale", "a sensor frame repeats its counter (stuck sensor)",
+          "max_stale_cycles + 1 cycles in a row"),
+    Cause(5, "sensor_out_of_range", "a value outside its DBC range, or NaN", "the first cycle"),
+    Cause(6, "position_frozen", "a position bit-identical while its valve is driven at >= "
+          "frozen_min_command_v (frozen sensor, blocked axis)", "frozen_position_cycles cycles"),
+    Cause(7, "soft_stroke_limit", "a position outside [soft_stroke_min_m, soft_stroke_max_m]",
+          "the first cycle"),
+    Cause(8, "pressure_limit", "a chamber pressure above pressure_max_pa", "the first cycle"),
+    Cause(9, "following_error", "|r - y| of a cylinder above following_error_max_m",
+          "the first cycle"),
+    Cause(10, "sync_error", "|y1 - y2| above sync_error_max_m", "the first cycle"),
+    Cause(11, "heartbeat_lost", "no heartbeat from a node for heartbeat_timeout_s",
+          "ceil(heartbeat_timeout_s / T) cycles after the last one"),
+    Cause(12, "bus_off", "the CAN controller reports bus-off", "the cycle it is received"),
+    Cause(13, "bus_errors", "error frames, send and receive errors above "
+          "max_bus_errors_per_s (leaky bucket)", "max_bus_errors_per_s + 1 errors faster "
+          "than the bucket leaks"),
+    Cause(14, "controller_output_invalid", "a valve command that is NaN or infinite",
+          "the first cycle"),
+    Cause(15, "activation_timeout", "the sensors did not all report plausibly after start",
+          "activation_timeout_s"),
+    Cause(16, "loop_overruns", "cycles ending past the next deadline",
+          "max_consecutive_overruns (runtime.yaml) in a row"),
+    Cause(17, "internal_error", "an unhandled exception in the loop", "the cycle it happens"),
+)
+CAUSE = {c.name: c for c in CAUSES}
+CAUSE_NAMES = ("", *(c.name for c in CAUSES))  # by code
+
+_POSITIONS = ((hal.POSITION1_M, "position1_m"), (hal.POSITION2_M, "position2_m"))
+_PRESSURES = tuple((i, hal.SIGNAL_NAMES[i]) for i in (hal.P1_CYL1_PA, hal.P2_CYL1_PA,
+                                                      hal.P1_CYL2_PA, hal.P2_CYL2_PA))
+# The status that names the cause when a signal stays invalid too long.
+_STATUS_CAUSE = {hal.MISSING: "sensor_missing", hal.LATE: "sensor_late",
+                 hal.COUNTER_JUMP: "sensor_frame_invalid", hal.WRONG_DLC: "sensor_frame_invalid"}
+
+
+class SafetyMonitor:
+    """The per-cycle checks of config/safety.yaml, and the fault latch.
+
+    ``heartbeat_names`` are the devices whose heartbeat is watched (the backend's
+    ``heartbeat_cycle`` slots, in that order). ``warn(kind, **values)`` receives the
+    rate-limited warnings.
+    """
+
+    def __init__(self, config: SafetyConfig, period_s: float,
+                 heartbeat_names: tuple[str, ...] = (),
+                 warn: Callable[..., None] | None = None):
+        self.config = config
+        self.period_s = float(period_s)
+        self.heartbeat_names = tuple(heartbeat_names)
+        self.warn = warn or (lambda kind, **values: None)
+        c = config
+        self.heartbeat_timeout_cycles = (math.ceil(c.heartbeat_timeout_s / period_s - 1e-9)
+                                         if c.heartbeat_timeout_s > 0 else 0)
+        self.activation_timeout_cycles = max(1, math.ceil(c.activation_timeout_s / period_s
+                                                          - 1e-9))
+        self._leak = c.max_bus_errors_per_s * period_s  # errors the bucket drains per cycle
+        self._warn_cycles = max(1, round(c.warn_interval_s / period_s))
+        f = c.warn_fraction
+        self._warn_stroke = (c.soft_stroke_min_m * f if c.soft_stroke_min_m < 0
+                             else c.soft_stroke_min_m / f,
+                             c.soft_stroke_max_m * f if c.soft_stroke_max_m > 0
+                             else c.soft_stroke_max_m / f)
+        self._warn_pressure = c.pressure_max_pa * f
+        self._warn_following = c.following_error_max_m * f
+        self._warn_sync = c.sync_error_max_m * f
+        self._warned_at: dict[str, int] = {}
+        self._held_back: dict[str, int] = {}
+        self.fault: dict | None = None  # the latched fault, None when clear
+        self.faults: list[dict] = []  # every fault of the run, in order
+        self.warnings = 0
+        self._invalid_run = [0] * hal.N_CONTROL
+        self._stale_run = [0] * hal.N_CONTROL
+        self._any_invalid = False
+        self._frozen_value = [math.nan, math.nan]
+        self._frozen_run = [0, 0]
+        self._bus_errors_seen = 0
+        self._bucket = 0.0
+        self._bus_off_seen = 0
+        self._armed_cycle = 0
+
+    # --- latch ------------------------------------------------------------------------------
+    @property
+    def latched(self) -> bool:
+        return self.fault is not None
+
+    def trip(self, cycle: int, cause: str, **values: object) -> int:
+        """Latch a fault (any layer may: the loop for overruns, the runtime for exceptions)."""
+        code = CAUSE[cause].code
+        if self.fault is None:
+            self.fault = {"time_s": round(cycle * self.period_s, 9), "cycle": cycle,
+                          "cause": cause, "code": code, **values}
+            self.faults.append(self.fault)
+        return code
+
+    def reset(self) -> bool:
+        """The explicit reset: clears the latch (the checks trip again if the cause is still
+        there); False if nothing was latched."""
+        if self.fault is None:
+            return False
+        self.fault = None
+        return True
+
+    def arm(self, cycle: int, stats: hal.FrameStats) -> None:
+        """Start watching at activation: counters from zero, heartbeats and bus errors from
+        now (a device whose heartbeat has not come yet has its timeout from this cycle)."""
+        self._invalid_run = [0] * hal.N_CONTROL
+        self._stale_run = [0] * hal.N_CONTROL
+        self._any_invalid = False
+        self._frozen_value = [math.nan, math.nan]
+        self._frozen_run = [0, 0]
+        self._bus_errors_seen = stats.error_frames + stats.send_errors + stats.receive_errors
+        self._bus_off_seen = stats.bus_off
+        self._bucket = 0.0
+        self._armed_cycle = cycle
+
+    # --- activation ---------------------------------------------------------------------------
+    def implausible(self, m: hal.Measurements) -> list[str]:
+        """Why these measurements cannot start the loop ([] when every sensor reported
+        plausibly: valid, in range, inside the soft stroke and the pressure limit)."""
+        c = self.config
+        out = [f"{hal.SIGNAL_NAMES[i]} {hal.STATUS_NAMES[m.status[i]]}"
+               for i in range(hal.N_CONTROL) if m.status[i] != hal.OK]
+        if out:
+            return out
+        v = m.values.tolist()
+        for i, name in _POSITIONS:
+            if not c.soft_stroke_min_m <= v[i] <= c.soft_stroke_max_m:
+                out.append(f"{name} {v[i]:.6g} m outside the soft stroke")
+        for i, name in _PRESSURES:
+            if not v[i] <= c.pressure_max_pa:
+                out.append(f"{name} {v[i]:.6g} Pa above the limit")
+        for i in range(hal.N_CONTROL):
+            if not math.isfinite(v[i]):
+                out.append(f"{hal.SIGNAL_NAMES[i]} not finite")
+        return out
+
+    # --- every cycle ----------------------------------------------------------------------------
+    def check_inputs(self, cycle: int, m: hal.Measurements, command_v: tuple[float, float],
+                     heartbeat_cycle: list[int], stats: hal.FrameStats) -> int:
+        """The checks on what read() brought: 0 (use the measurements), HOLD (do not use
+        them, no fault yet) or a fault code (latched; details in ``self.fault``).
+        ``command_v`` is the valve command in force (the last one sent)."""
+        c = self.config
+        # Bus: bus-off at once, other errors through the leaky bucket.
+        if stats.bus_off != self._bus_off_seen:
+            self._bus_off_seen = stats.bus_off
+            return self.trip(cycle, "bus_off", error_frames=stats.error_frames)
+        errors = stats.error_frames + stats.send_errors + stats.receive_errors
+        if errors != self._bus_errors_seen:
+            self._bucket += errors - self._bus_errors_seen
+            self._bus_errors_seen = errors
+            if self._bucket > c.max_bus_errors_per_s:
+                return self.trip(cycle, "bus_errors", error_frames=stats.error_frames,
+                                 send_errors=stats.send_errors,
+                                 receive_errors=stats.receive_errors,
+                                 limit_per_s=c.max_bus_errors_per_s)
+            self._warn(cycle, "bus_errors", error_frames=stats.error_frames,
+                       send_errors=stats.send_errors, receive_errors=stats.receive_errors)
+        if self._bucket > 0.0:
+            self._bucket = max(0.0, self._bucket - self._leak)
+        # Heartbeats: the device's last one, or activation if none came yet.
+        timeout = self.heartbeat_timeout_cycles
+        if timeout:
+            for j, last in enumerate(heartbeat_cycle):
+                age = cycle - max(last, self._armed_cycle)
+                if age > timeout:
+                    return self.trip(cycle, "heartbeat_lost", device=self.heartbeat_names[j],
+                                     age_cycles=age, age_s=round(age * self.period_s, 6),
+                                     timeout_s=c.heartbeat_timeout_s,
+                                     last_cycle=last)
+        # Sensor frames.
+        status = m.status
+        if m.control_valid():
+            if self._any_invalid:
+                self._any_invalid = False
+                for i in range(hal.N_CONTROL):
+                    self._invalid_run[i] = 0
+                    self._stale_run[i] = 0
+        else:
+            code = self._check_status(cycle, m, status)
+            if code:
+                return code
+            return HOLD
+        return self._check_values(cycle, m.values.tolist(), command_v)
+
+    def _check_status(self, cycle: int, m: hal.Measurements, status: list[int]) -> int:
+        c = self.config
+        self._any_invalid = True
+        for i in range(hal.N_CONTROL):
+            s = status[i]
+            name = hal.SIGNAL_NAMES[i]
+            if s == hal.OK:
+                self._invalid_run[i] = 0
+                self._stale_run[i] = 0
+                continue
+            if s == hal.OUT_OF_RANGE:
+                return self.trip(cycle, "sensor_out_of_range", signal=name,
+                                 value=m.rejected_value[i])
+            self._invalid_run[i] += 1
+            if s == hal.STALE:
+                self._stale_run[i] += 1
+                if self._stale_run[i] > c.max_stale_cycles:
+                    return self.trip(cycle, "sensor_stale", signal=name,
+                                     consecutive_cycles=self._stale_run[i])
+            else:
+                self._stale_run[i] = 0
+            if self._invalid_run[i] > c.max_missing_cycles:
+                return self.trip(cycle, _STATUS_CAUSE.get(s, "sensor_missing"), signal=name,
+                                 status=hal.STATUS_NAMES[s],
+                                 consecutive_cycles=self._invalid_run[i])
+            self._warn(cycle, "sensor_frame_" + hal.STATUS_NAMES[s], signal=name,
+                       consecutive_cycles=self._invalid_run[i])
+        return 0
+
+    def _check_values(self, cycle: int, v: list[float], command_v: tuple[float, float]) -> int:
+        c = self.config
+        for i in range(hal.N_CONTROL):
+            x = v[i]
+            if x != x or x in (math.inf, -math.inf):
+                return self.trip(cycle, "sensor_out_of_range", signal=hal.SIGNAL_NAMES[i],
+                                 value=x)
+        for axis, (i, name) in enumerate(_POSITIONS):
+            y = v[i]
+            if not c.soft_stroke_min_m <= y <= c.soft_stroke_max_m:
+                return self.trip(cycle, "soft_stroke_limit", signal=name, position_m=y,
+                                 limit_m=(c.soft_stroke_min_m if y < c.soft_stroke_min_m
+                                          else c.soft_stroke_max_m))
+            if not self._warn_stroke[0] <= y <= self._warn_stroke[1]:
+                self._warn(cycle, "soft_stroke_limit", signal=name, position_m=y)
+            if y == self._frozen_value[axis] and abs(command_v[axis]) >= c.frozen_min_command_v:
+                self._frozen_run[axis] += 1
+                if self._frozen_run[axis] >= c.frozen_position_cycles:
+                    return self.trip(cycle, "position_frozen", signal=name, position_m=y,
+                                     command_v=command_v[axis],
+                                     cycles=self._frozen_run[axis])
+            else:
+                self._frozen_run[axis] = 0
+                self._frozen_value[axis] = y
+        for i, name in _PRESSURES:
+            p = v[i]
+            if p > self._warn_pressure:
+                if p > c.pressure_max_pa:
+                    return self.trip(cycle, "pressure_limit", signal=name, pressure_pa=p,
+                                     limit_pa=c.pressure_max_pa)
+                self._warn(cycle, "pressure_limit", signal=name, pressure_pa=p)
+        sync = abs(v[hal.POSITION1_M] - v[hal.POSITION2_M])
+        if sync > self._warn_sync:
+            if sync > c.sync_error_max_m:
+                return self.trip(cycle, "sync_error", sync_error_m=sync,
+                                 position1_m=v[hal.POSITION1_M],
+                                 position2_m=v[hal.POSITION2_M], limit_m=c.sync_error_max_m)
+            self._warn(cycle, "sync_error", sync_error_m=sync)
+        return 0
+
+    def check_outputs(self, cycle: int, reference_m: float, position1_m: float,
+                      position2_m: float, command1_v: float, command2_v: float) -> int:
+        """The checks on the control step: the following error against the reference it
+        used, and valve commands that are numbers. 0 or a fault code."""
+        c = self.config
+        for name, y in (("position1_m", position1_m), ("position2_m", position2_m)):
+            error = abs(reference_m - y)
+            if error > self._warn_following:
+                if error > c.following_error_max_m:
+                    return self.trip(cycle, "following_error", signal=name,
+                                     reference_m=reference_m, position_m=y,
+                                     error_m=error, limit_m=c.following_error_max_m)
+                self._warn(cycle, "following_error", signal=name, error_m=error)
+        for name, u in (("command1_v", command1_v), ("command2_v", command2_v)):
+            if not math.isfinite(u):
+                return self.trip(cycle, "controller_output_invalid", signal=name, value=u)
+        return 0
+
+    # --- warnings -------------------------------------------------------------------------------
+    def _warn(self, cycle: int, kind: str, **values: object) -> None:
+        self.warnings += 1
+        last = self._warned_at.get(kind)
+        if last is not None and cycle - last < self._warn_cycles:
+            self._held_back[kind] = self._held_back.get(kind, 0) + 1
+            return
+        self._warned_at[kind] = cycle
+        held = self._held_back.pop(kind, 0)
+        self.warn(kind, cycle=cycle, time_s=round(cycle * self.period_s, 6),
+                  **values, **({"held_back": held} if held else {}))
+
+
+def describe(config: SafetyConfig, period_s: float) -> list[dict]:
+    """The fault table: cause, what is checked, detection time in cycles at this config and
+    period, reaction (docs/safety.md is made from it by ``ehs-rt safety-table``)."""
+    c = config
+    cycles = {
+        "sensor_missing": c.max_missing_cycles + 1,
+        "sensor_late": c.max_missing_cycles + 1,
+        "sensor_frame_invalid": c.max_missing_cycles + 1,
+        "sensor_stale": c.max_stale_cycles + 1,
+        "sensor_out_of_range": 1, "position_frozen": c.frozen_position_cycles,
+        "soft_stroke_limit": 1, "pressure_limit": 1, "following_error": 1, "sync_error": 1,
+        "heartbeat_lost": (math.ceil(c.heartbeat_timeout_s / period_s - 1e-9) + 1
+                           if c.heartbeat_timeout_s > 0 else None),
+        "bus_off": 1, "bus_errors": None, "controller_output_invalid": 1,
+        "activation_timeout": max(1, math.ceil(c.activation_timeout_s / period_s - 1e-9)) + 1,
+        "loop_overruns": None, "internal_error": 1,
+    }
+    return [{"code": cause.code, "cause": cause.name, "check": cause.check,
+             "detection": cause.detection, "detection_cycles": cycles[cause.name]}
+            for cause in CAUSES]
