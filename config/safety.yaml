@@ -8,10 +8,10 @@ max_missing_cycles: 3            # a sensor frame missing / late / rejected in u
                                  # amplifiers keep their last set-point); the 4th faults
 max_stale_cycles: 0              # a repeated counter is a stuck sensor: the first faults
 frozen_position_cycles: 20       # a position bit-identical for 20 cycles (0.1 s) while its
-frozen_min_command_v: 1.0        # valve is driven at >= 1 V (~0.25 m/s): frozen sensor or
+frozen_min_command_v: 0.5        # valve is driven at >= 0.5 V (~0.13 m/s): frozen sensor or
                                  # blocked axis
-soft_stroke_min_m: -1.3          # inside the end stops of plant.yaml (+-1.5 m); the sine
-soft_stroke_max_m: 1.3           # case reaches 1.05 m
+soft_stroke_min_m: -1.35         # inside the end stops of plant.yaml (+-1.5 m); the sine
+soft_stroke_max_m: 1.35          # case reaches 1.05 m, below the 80 % warning
 pressure_max_pa: 6.5e6           # supply is 7 MPa; the paper's cases stay below 5.1 MPa
 following_error_max_m: 0.3       # |r - y|: the square wave's 0.2 m steps reach 0.21 m
 sync_error_max_m: 0.005          # |y1 - y2|: the cases stay below 1.8 mm with every controller

@@ -150,9 +150,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         outcome = runtime.run(config, options)
     except (HardwareError, ValueError):
         raise  # cannot start: main() prints the advice, exit 2
-    except Exception as exc:  # the runtime sent the safe command before this came up
-        print(f"ehs-rt: internal error in the loop: {exc!r}; the safe command was sent",
-              file=sys.stderr)
+    except Exception as exc:  # in the loop, the runtime sent the safe command first
+        print(f"ehs-rt: internal error: {exc!r} (the internal_error log event has the "
+              "traceback)", file=sys.stderr)
         return runtime.EXIT_INTERNAL
     finally:
         for sig, handler in previous.items():
@@ -196,6 +196,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     config = load_config(args.config, args.gains)
     reproduce(config, Path(args.out), figures=not args.no_figures)
     return 0
+
+
+def cmd_safety_table(args: argparse.Namespace) -> int:
+    from ehs_rt.safety_table import safety_table
+
+    return safety_table(load_config(args.config, args.gains),
+                        Path(args.out) if args.out else None)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -318,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="out/reproduce")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("safety-table",
+                       help="inject every fault through the simulated plant, measure its "
+                            "detection and check the reaction; the table of docs/safety.md")
+    _add_config_args(p)
+    p.add_argument("--out", metavar="FILE.md", default=None, help="write the table here")
+    p.set_defaults(func=cmd_safety_table)
 
     p = sub.add_parser("bench", help="benchmarks (ratios against a baseline in the same run)")
     _add_config_args(p)

@@ -63,6 +63,7 @@ class RunOptions:
     duration_s: float | None = None
     record_path: str | None = None
     progress: bool = True
+    announce: bool = True  # the one-line summary of the setup on stderr
     run_dir: str | None = None  # telemetry.ehst (ehs_rt.telemetry) goes here
     stop: threading.Event | None = None  # set it (SIGTERM, SIGINT) to end the run cleanly
     reset: threading.Event | None = None  # set it (SIGUSR1) to reset a latched fault
@@ -224,11 +225,12 @@ def run(config: Config, options: RunOptions) -> RunResult:
                        advice="a real bus cannot carry it; raise bitrate_bit_s in "
                               "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate")
     mode = "lockstep" if options.lockstep else "realtime"
-    print(f"backend {options.backend or hardware.backend} ({name}:{channel}), {mode}, "
-          f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
-          f"{options.controller}, gains {config.gains.name}; bus load "
-          f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
-          f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr, flush=True)
+    if options.announce:
+        print(f"backend {options.backend or hardware.backend} ({name}:{channel}), {mode}, "
+              f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
+              f"{options.controller}, gains {config.gains.name}; bus load "
+              f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
+              f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr, flush=True)
     monitor = SafetyMonitor(safety_cfg, period, backend.heartbeat_names,
                             warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
     tel = np.full((n, len(TEL_COLUMNS)), np.nan)
@@ -262,6 +264,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
     k_active = 0  # cycle of the last activation: the trajectory starts there
     stats = backend.stats
     heartbeat_cycle = backend.heartbeat_cycle
+    start_m = reference_m(traj, 0.0)  # where the trajectory starts, at each activation
 
     def enter(new_state: int, k: int, **why: object) -> None:
         nonlocal state
@@ -326,7 +329,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 row = tel[index]
                 send = SEND_SAFE
                 if state == CONFIGURED:
-                    problems = monitor.implausible(m)
+                    problems = monitor.implausible(m, start_m)
                     if not problems:
                         backend.activate()
                         monitor.arm(k, stats)
@@ -444,7 +447,9 @@ def run(config: Config, options: RunOptions) -> RunResult:
                      held_cycles=held, timing=timing_summary, timing_log=timing,
                      states=states[:rows], final_state=STATE_NAMES[state],
                      bus_events=list(backend.faults()), warnings=monitor.warnings,
-                     sim_node=sim_node.stats.as_dict() if sim_node is not None else None)
+                     sim_node=(dict(sim_node.stats.as_dict(),
+                                    valve_input_v=sim_node.valve_input_v.tolist())
+                               if sim_node is not None else None))
 
 
 def process_age_s() -> float:

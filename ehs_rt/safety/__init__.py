@@ -156,9 +156,11 @@ class SafetyMonitor:
         self._armed_cycle = cycle
 
     # --- activation ---------------------------------------------------------------------------
-    def implausible(self, m: hal.Measurements) -> list[str]:
+    def implausible(self, m: hal.Measurements, start_m: float) -> list[str]:
         """Why these measurements cannot start the loop ([] when every sensor reported
-        plausibly: valid, in range, inside the soft stroke and the pressure limit)."""
+        plausibly: valid, in range, inside the soft stroke and the pressure limit, and each
+        rod within following_error_max_m of the trajectory's start ``start_m``, so that
+        activating never asks for a jump; after a reset, move the rig there first)."""
         c = self.config
         out = [f"{hal.SIGNAL_NAMES[i]} {hal.STATUS_NAMES[m.status[i]]}"
                for i in range(hal.N_CONTROL) if m.status[i] != hal.OK]
@@ -171,6 +173,11 @@ class SafetyMonitor:
         for i, name in _PRESSURES:
             if not v[i] <= c.pressure_max_pa:
                 out.append(f"{name} {v[i]:.6g} Pa above the limit")
+        for i, name in _POSITIONS:
+            if not abs(v[i] - start_m) <= c.following_error_max_m:
+                out.append(f"{name} {v[i]:.6g} m is {abs(v[i] - start_m):.3g} m from the "
+                           f"trajectory's start {start_m:.6g} m (following_error_max_m "
+                           f"{c.following_error_max_m:g})")
         for i in range(hal.N_CONTROL):
             if not math.isfinite(v[i]):
                 out.append(f"{hal.SIGNAL_NAMES[i]} not finite")

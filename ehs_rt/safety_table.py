@@ -1,0 +1,320 @@
+"""``ehs-rt safety-table``: every fault injected through the simulated plant, the detection
+time measured, and the reaction checked; writes docs/safety.md.
+
+Each scenario runs the controller against the in-process plant over the CAN bus in lockstep
+(deterministic: cycle k is simulated time k T), injects its fault at ``t_inject_s`` with the
+sim node's ``--inject`` machinery, and holds the fault state to the end of the run. The
+detection time is counted in cycles from the first cycle the fault affects to the cycle the
+fault is latched (1 = in the same cycle). The reaction is checked on what went out: every
+valve command from the fault cycle on is the safe command, the runtime stays in the fault
+state although the injection may have ended, and the plant's valve inputs end at the safe
+command.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ehs_rt import runtime
+from ehs_rt.config.schema import Config
+from ehs_rt.safety import describe
+from ehs_rt.sim.kernel import TEL
+
+
+@dataclass(frozen=True)
+class Scenario:
+    title: str  # the fault as a user would name it
+    inject: tuple[str, ...]
+    cause: str  # the cause the safety layer must report
+    t_inject_s: float = 1.0
+    case: str = "sine"
+    duration_s: float = 2.0
+    safety: dict = field(default_factory=dict)  # overrides of safety.yaml
+    note: str = ""
+    # When the fault shows first: "inject" (the injection's cycle), "next" (the cycle after:
+    # a frozen frame repeats the one sampled at the injection), "command" (from "next", the
+    # first cycle whose valve command reaches frozen_min_command_v: the frozen check's start).
+    start: str = "inject"
+    bounded: bool = True  # False: found by another check, whose bound counts from elsewhere
+
+
+SCENARIOS = (
+    Scenario("position frames stop", ("drop:position1@1.0",), "sensor_missing"),
+    Scenario("plant stops answering", ("silence:all@1.0",), "sensor_missing"),
+    Scenario("position frames 4 ms late", ("delay:position1@1.0:0.004",), "sensor_late"),
+    Scenario("pressure frames one byte short", ("corrupt:pressure2@1.0:dlc",),
+             "sensor_frame_invalid"),
+    Scenario("sensor stuck, counter stuck", ("freeze:position2@1.0:counter=stop",),
+             "sensor_stale", start="next"),
+    Scenario("force value outside its DBC range", ("corrupt:force@1.0:range",),
+             "sensor_out_of_range"),
+    Scenario("both positions stuck, counters running",
+             ("freeze:position1@1.0", "freeze:position2@1.0"), "position_frozen",
+             start="command", note="counted from the first cycle the valve is driven at "
+                                   ">= frozen_min_command_v"),
+    Scenario("one position stuck, counter running", ("freeze:position2@1.0",), "sync_error",
+             start="next", bounded=False,
+             note="the synchronization check trips before the frozen-value check"),
+    Scenario("position reads 0.5 m high", ("bias:position1@1.0:0.5",), "soft_stroke_limit"),
+    Scenario("chamber pressure reads 4 MPa high", ("bias:pressure1@1.0:4e6",),
+             "pressure_limit"),
+    Scenario("both positions read 0.35 m high",
+             ("bias:position1@1.0:0.35", "bias:position2@1.0:0.35"), "following_error"),
+    Scenario("one position reads 10 mm high", ("bias:position1@1.0:0.01",), "sync_error"),
+    Scenario("pressure noise 3 MPa", ("noise:pressure1@1.0:3e6",), "pressure_limit",
+             bounded=False, note="trips on the first sample past the limit"),
+    Scenario("valve amplifier 1 heartbeat stops", ("drop:heartbeat1@1.0",), "heartbeat_lost",
+             note="counted from the injection; the bound counts from the last heartbeat"),
+    Scenario("bus-off", ("busoff:bus@1.0",), "bus_off"),
+    Scenario("50 error frames a second", ("error_frames:bus@1.0:50",), "bus_errors"),
+    Scenario("no sensor ever answers", ("silence:all@0.0",), "activation_timeout",
+             t_inject_s=0.0, duration_s=1.5),
+)
+# Faults that the bus cannot cause; each has its own test.
+NOT_INJECTED = {
+    "controller_output_invalid": "tests/test_safety.py::test_nan_controller_output_faults",
+    "loop_overruns": "tests/test_loop.py::test_slow_controller_faults_with_own_work_overruns_"
+                     "and_safe_state",
+    "internal_error": "tests/test_safety.py::test_exception_in_the_loop_sends_the_safe_command",
+}
+
+
+class ResetAfter:
+    """A reset request (RunOptions.reset) that comes on the n-th cycle spent in the fault
+    state: deterministic, for tests."""
+
+    def __init__(self, fault_cycles: int):
+        self.left = fault_cycles
+        self.resets = 0
+
+    def is_set(self) -> bool:
+        self.left -= 1
+        return self.left == 0
+
+    def clear(self) -> None:
+        self.resets += 1
+
+
+@dataclass
+class ScenarioResult:
+    scenario: Scenario
+    outcome: runtime.RunResult
+    inject_cycle: int
+    fault: dict | None
+    detection_cycles: int | None
+    bound_cycles: int | None
+    safe_from_fault: bool  # every command from the fault cycle on was the safe command
+    latched: bool  # the fault state held to the end
+
+    @property
+    def ok(self) -> bool:
+        return (self.fault is not None and self.fault["cause"] == self.scenario.cause
+                and self.safe_from_fault and self.latched
+                and (self.bound_cycles is None or self.detection_cycles <= self.bound_cycles))
+
+
+def run_scenario(config: Config, scenario: Scenario, reset: object | None = None,
+                 channel: str | None = None) -> ScenarioResult:
+    if scenario.safety:
+        config = replace(config, safety=replace(config.safety, **scenario.safety))
+    options = runtime.RunOptions(
+        case=scenario.case, controller="pid_rise", backend="virtual", lockstep=True,
+        duration_s=scenario.duration_s, progress=False, announce=False, on_fault="hold",
+        inject=scenario.inject, reset=reset,
+        channel=channel or f"safety-{'-'.join(scenario.inject)}")
+    outcome = runtime.run(config, options)
+    period = config.period_s
+    inject_cycle = round(scenario.t_inject_s / period)
+    fault = outcome.faults[0] if outcome.faults else None
+    bounds = {row["cause"]: row["detection_cycles"] for row in describe(config.safety, period)}
+    bound = bounds.get(scenario.cause) if scenario.bounded else None
+    if scenario.cause == "bus_errors":
+        bound = bus_error_bound(config, scenario)
+    tel = outcome.result.telemetry
+    start = inject_cycle + (scenario.start != "inject")
+    if scenario.start == "command":
+        # The command in force while sample k was taken is the one of cycle k - 1.
+        driven = np.flatnonzero(np.max(np.abs(
+            tel[start - 1:-1, [TEL["command1_v"], TEL["command2_v"]]]), axis=1)
+            >= config.safety.frozen_min_command_v)
+        start += int(driven[0]) if driven.size else 0
+    detection = safe = latched = None
+    if fault is not None:
+        k = fault["cycle"]
+        detection = k - start + 1
+        safe_v = config.hardware.safe_command_v
+        commands = tel[k:, [TEL["command1_v"], TEL["command2_v"]]]
+        safe = bool(np.all(commands == safe_v))
+        if outcome.sim_node is not None:
+            safe = safe and all(v == safe_v for v in outcome.sim_node["valve_input_v"])
+        latched = bool(np.all(outcome.states[k:, 0] == runtime.FAULT))
+    return ScenarioResult(scenario=scenario, outcome=outcome, inject_cycle=inject_cycle,
+                          fault=fault, detection_cycles=detection, bound_cycles=bound,
+                          safe_from_fault=bool(safe), latched=bool(latched))
+
+
+def bus_error_bound(config: Config, scenario: Scenario) -> int:
+    """Cycles an ``error_frames`` injection of rate r needs to overflow the leaky bucket (limit
+    B, leak L per s): more than B errors in the bucket, which grows by r - L per second, plus
+    one cycle for the frame to be received."""
+    from ehs_rt.config.inject import parse_injection
+
+    rate = max(parse_injection(s).value for s in scenario.inject)
+    limit = config.safety.max_bus_errors_per_s
+    net = rate - limit
+    if net <= 0:
+        return 0  # never: the bucket leaks faster than it fills
+    return math.ceil((math.floor(limit) + 1) / net / config.period_s) + 1
+
+
+def _config_line(config: Config) -> str:
+    c = config.safety
+    return (f"max_missing_cycles {c.max_missing_cycles}, max_stale_cycles "
+            f"{c.max_stale_cycles}, frozen_position_cycles {c.frozen_position_cycles}, "
+            f"heartbeat_timeout_s {c.heartbeat_timeout_s:g}, max_bus_errors_per_s "
+            f"{c.max_bus_errors_per_s:g}, activation_timeout_s {c.activation_timeout_s:g}, "
+            f"{config.runtime.rate_hz:g} Hz")
+
+
+def markdown(config: Config, results: list[ScenarioResult]) -> str:
+    period_ms = config.period_s * 1e3
+    safe_v = config.hardware.safe_command_v
+    lines = [
+        "# Safety: faults, detection, reaction",
+        "",
+        "Generated by `ehs-rt safety-table --out docs/safety.md` (ehs_rt/safety_table.py); "
+        "`tests/test_safety.py` checks that this file is what the code gives. Every row "
+        "injects its fault through the simulated plant on the CAN bus (`--inject`, lockstep, "
+        "case sine, controller pid_rise, fault at t = 1 s), with config/safety.yaml "
+        f"({_config_line(config)}).",
+        "",
+        "**Detected in** counts cycles from the first cycle the fault affects to the cycle "
+        "the fault is latched (1 = the same cycle); **bound** is what the config "
+        "guarantees (ehs_rt.safety.describe; `-` where another check finds the fault "
+        "first, or where it trips on a random sample). **Reaction** is checked on what went out: "
+        f"from the fault cycle on every valve command is the safe command ({safe_v:g} V, "
+        "`safe_command_v`), the plant's valves end there, and the runtime stays in the "
+        "`fault` state to the end of the run (2 s), after the injection has ended too.",
+        "",
+        "| fault injected | `--inject` | cause | detected in / cycles | bound / cycles | "
+        "detected after / ms | reaction |",
+        "|---|---|---|---:|---:|---:|---|",
+    ]
+    for r in results:
+        s = r.scenario
+        got = r.fault["cause"] if r.fault else "none"
+        reaction = ("safe command, held, latched" if r.safe_from_fault and r.latched
+                    else "NOT SAFE")
+        bound = "-" if r.bound_cycles is None else str(r.bound_cycles)
+        detected = "-" if r.detection_cycles is None else str(r.detection_cycles)
+        after = ("-" if r.detection_cycles is None
+                 else f"{(r.detection_cycles - 1) * period_ms:g}")
+        title = s.title + (f" ({s.note})" if s.note else "")
+        lines.append(f"| {title} | `{' '.join(s.inject)}` | `{got}` | {detected} | {bound} | "
+                     f"{after} | {reaction} |")
+    lines += [
+        "",
+        "Not injectable through the bus, each with its own test:",
+        "",
+        "| cause | check | bound / cycles | test |",
+        "|---|---|---:|---|",
+    ]
+    for row in describe(config.safety, config.period_s):
+        if row["cause"] in NOT_INJECTED:
+            bound = row["detection_cycles"] if row["detection_cycles"] is not None else (
+                row["detection"])
+            lines.append(f"| `{row['cause']}` | {row['check']} | {bound} | "
+                         f"`{NOT_INJECTED[row['cause']]}` |")
+    lines += [
+        "",
+        "## Every check",
+        "",
+        "| code | cause | check | trips after |",
+        "|---:|---|---|---|",
+    ]
+    for row in describe(config.safety, config.period_s):
+        lines.append(f"| {row['code']} | `{row['cause']}` | {row['check']} | "
+                     f"{row['detection']} |")
+    lines += ["", *_PROSE]
+    return "\n".join(lines) + "\n"
+
+
+_PROSE = """## Reaction and reset
+
+- **Same cycle.** The checks run on what `read()` brought and on the control step's output,
+  before anything is sent; a fault found in cycle k puts `safe_command_v` on both valves in
+  cycle k (`HardwareInterface.error()`).
+- **Held.** With `on_fault: hold` (default) the loop goes on cycling in the `fault` state:
+  it reads the sensors and writes telemetry, and sends the safe command every cycle. With
+  `on_fault: exit` (`--on-fault exit`) the run ends at once. Either way `ehs-rt run` exits
+  with status 3 when it ends in the fault state.
+- **Latched until reset.** SIGUSR1 to `ehs-rt run` (`RunOptions.reset`) clears the latch:
+  the runtime goes to `configured`, sends the safe command until every sensor reports
+  plausibly again and each rod is within `following_error_max_m` of the trajectory's start,
+  then activates with a fresh controller and the trajectory from its start. A cause still
+  present trips again in the first active cycle; a rig that is not at the start faults with
+  `activation_timeout` (move it there first).
+- **Below the limits** a value past `warn_fraction` of its limit, and each cycle held on a
+  missing frame, is logged as a `warning` event, at most once per `warn_interval_s` per
+  kind, with the number held back.
+- **Hold, not fault, for a short gap.** A sensor frame missing, late or rejected for up to
+  `max_missing_cycles` cycles in a row holds the loop: no controller step and no valve frame,
+  so the amplifiers keep their last set-point (and go fail-safe by themselves after their
+  communication timeout, `sim_node.valve_timeout_s`).
+
+## States
+
+`configured` -> `active` -> `fault` -> (reset) `configured`, and `stopping` at the end; in the
+`state` log events and in the telemetry's `state` column (0 configured, 1 active, 2 fault,
+3 stopping; `fault_code` is the code above). SIGTERM / SIGINT end the run: safe command,
+telemetry flushed, exit 0 (3 if it was in the fault state). An unhandled exception in the
+loop sends the safe command before the process ends, logs `internal_error` and exits 4.
+
+## Fault injection
+
+`--inject KIND:TARGET@TIME[:ARGS]` on `ehs-rt run` (in-process plant) and `ehs-rt sim-node`,
+or `sim_node.inject` in hardware.yaml; TIME is the sim node's time in s, `for=S` ends it
+after S seconds. Kinds: `drop`, `freeze` (`counter=run|stop`), `bias`, `noise`, `delay`,
+`corrupt` (`dlc|range`), `silence`, `busoff`, `error_frames`; targets `position1`,
+`position2`, `pressure1`, `pressure2`, `force`, `heartbeat1..3`, `all`, `bus` (see
+ehs_rt/config/inject.py). On socketcan the sim node's `busoff` and `error_frames` are error
+frames it sends; a real bus-off comes from the CAN controller's driver.
+""".splitlines()
+
+
+def run_all(config: Config, progress: bool = True) -> list[ScenarioResult]:
+    results = []
+    for j, scenario in enumerate(SCENARIOS, 1):
+        if progress:
+            print(f"\r  scenario {j}/{len(SCENARIOS)}: {scenario.title:<45}", end="",
+                  file=sys.stderr, flush=True)
+        results.append(run_scenario(config, scenario))
+    if progress:
+        print(file=sys.stderr)
+    return results
+
+
+def safety_table(config: Config, out: Path | None) -> int:
+    import structlog
+
+    # The scenarios log every fault on purpose: keep those events out of the table's output.
+    structlog.configure(logger_factory=structlog.ReturnLoggerFactory())
+    results = run_all(config)
+    text = markdown(config, results)
+    print(text)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        print(f"written to {out}", file=sys.stderr)
+    failed = [r.scenario.title for r in results if not r.ok]
+    if failed:
+        print(f"{len(failed)} scenario(s) not as specified: {', '.join(failed)}",
+              file=sys.stderr)
+        return 1
+    return 0
+
