@@ -257,3 +257,13 @@ def test_hal_recover_leaves_the_error_state_with_the_safe_command(config):
     with pytest.raises(hal.LifecycleError):
         backend.recover()
     backend.shutdown()
+
+
+def test_the_value_kernel_uses_the_cause_codes():
+    from ehs_rt.safety import kernel as sk
+
+    names = ("sensor_out_of_range", "position_frozen", "soft_stroke_limit", "pressure_limit",
+             "sync_error")
+    kernel_codes = (sk.OUT_OF_RANGE, sk.FROZEN, sk.STROKE, sk.PRESSURE, sk.SYNC)
+    assert tuple(CAUSE[n].code for n in names) == kernel_codes
+    assert hal.N_SIGNALS < sk.SYNC_SLOT < sk.FAULT_SHIFT

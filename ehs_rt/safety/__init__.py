@@ -18,8 +18,11 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from ehs_rt import hal
 from ehs_rt.config.schema import SafetyConfig
+from ehs_rt.safety import kernel as sk
 
 HOLD = -1  # check_inputs: no fault, but this cycle's measurements cannot be used
 
@@ -98,13 +101,19 @@ class SafetyMonitor:
         self._leak = c.max_bus_errors_per_s * period_s  # errors the bucket drains per cycle
         self._warn_cycles = max(1, round(c.warn_interval_s / period_s))
         f = c.warn_fraction
-        self._warn_stroke = (c.soft_stroke_min_m * f if c.soft_stroke_min_m < 0
-                             else c.soft_stroke_min_m / f,
-                             c.soft_stroke_max_m * f if c.soft_stroke_max_m > 0
-                             else c.soft_stroke_max_m / f)
-        self._warn_pressure = c.pressure_max_pa * f
+        # Warning levels: the same share of each limit (of the distance from 0 for the
+        # stroke, so a stroke limit on the other side of 0 warns inside it too).
+        warn_stroke = (c.soft_stroke_min_m * f if c.soft_stroke_min_m < 0
+                       else c.soft_stroke_min_m / f,
+                       c.soft_stroke_max_m * f if c.soft_stroke_max_m > 0
+                       else c.soft_stroke_max_m / f)
         self._warn_following = c.following_error_max_m * f
-        self._warn_sync = c.sync_error_max_m * f
+        self._limits = sk.pack_limits(c.soft_stroke_min_m, c.soft_stroke_max_m, *warn_stroke,
+                                      c.pressure_max_pa, c.pressure_max_pa * f,
+                                      c.sync_error_max_m, c.sync_error_max_m * f,
+                                      c.frozen_position_cycles, c.frozen_min_command_v)
+        self._kstate = sk.new_state()
+        sk.check_values(self._limits, sk.new_state(), np.zeros(hal.N_SIGNALS), 0.0, 0.0)
         self._warned_at: dict[str, int] = {}
         self._held_back: dict[str, int] = {}
         self.fault: dict | None = None  # the latched fault, None when clear
@@ -113,8 +122,6 @@ class SafetyMonitor:
         self._invalid_run = [0] * hal.N_CONTROL
         self._stale_run = [0] * hal.N_CONTROL
         self._any_invalid = False
-        self._frozen_value = [math.nan, math.nan]
-        self._frozen_run = [0, 0]
         self._bus_errors_seen = 0
         self._bucket = 0.0
         self._bus_off_seen = 0
@@ -148,8 +155,7 @@ class SafetyMonitor:
         self._invalid_run = [0] * hal.N_CONTROL
         self._stale_run = [0] * hal.N_CONTROL
         self._any_invalid = False
-        self._frozen_value = [math.nan, math.nan]
-        self._frozen_run = [0, 0]
+        self._kstate[:] = sk.new_state()
         self._bus_errors_seen = stats.error_frames + stats.send_errors + stats.receive_errors
         self._bus_off_seen = stats.bus_off
         self._bucket = 0.0
@@ -230,7 +236,7 @@ class SafetyMonitor:
             if code:
                 return code
             return HOLD
-        return self._check_values(cycle, m.values.tolist(), command_v)
+        return self._check_values(cycle, m.values, command_v)
 
     def _check_status(self, cycle: int, m: hal.Measurements, status: list[int]) -> int:
         c = self.config
@@ -261,45 +267,44 @@ class SafetyMonitor:
                        consecutive_cycles=self._invalid_run[i])
         return 0
 
-    def _check_values(self, cycle: int, v: list[float], command_v: tuple[float, float]) -> int:
+    def _check_values(self, cycle: int, values: np.ndarray,
+                      command_v: tuple[float, float]) -> int:
+        r = sk.check_values(self._limits, self._kstate, values, command_v[0], command_v[1])
+        if r == 0:
+            return 0
+        if r < sk.FAULT_SHIFT:  # warnings only
+            v = values.tolist()
+            if r & sk.WARN_STROKE:
+                self._warn(cycle, "soft_stroke_limit", position1_m=v[hal.POSITION1_M],
+                           position2_m=v[hal.POSITION2_M])
+            if r & sk.WARN_PRESSURE:
+                self._warn(cycle, "pressure_limit",
+                           pressure_pa=max(v[i] for i, _ in _PRESSURES))
+            if r & sk.WARN_SYNC:
+                self._warn(cycle, "sync_error",
+                           sync_error_m=abs(v[hal.POSITION1_M] - v[hal.POSITION2_M]))
+            return 0
         c = self.config
-        for i in range(hal.N_CONTROL):
-            x = v[i]
-            if x != x or x in (math.inf, -math.inf):
-                return self.trip(cycle, "sensor_out_of_range", signal=hal.SIGNAL_NAMES[i],
-                                 value=x)
-        for axis, (i, name) in enumerate(_POSITIONS):
-            y = v[i]
-            if not c.soft_stroke_min_m <= y <= c.soft_stroke_max_m:
-                return self.trip(cycle, "soft_stroke_limit", signal=name, position_m=y,
-                                 limit_m=(c.soft_stroke_min_m if y < c.soft_stroke_min_m
-                                          else c.soft_stroke_max_m))
-            if not self._warn_stroke[0] <= y <= self._warn_stroke[1]:
-                self._warn(cycle, "soft_stroke_limit", signal=name, position_m=y)
-            if y == self._frozen_value[axis] and abs(command_v[axis]) >= c.frozen_min_command_v:
-                self._frozen_run[axis] += 1
-                if self._frozen_run[axis] >= c.frozen_position_cycles:
-                    return self.trip(cycle, "position_frozen", signal=name, position_m=y,
-                                     command_v=command_v[axis],
-                                     cycles=self._frozen_run[axis])
-            else:
-                self._frozen_run[axis] = 0
-                self._frozen_value[axis] = y
-        for i, name in _PRESSURES:
-            p = v[i]
-            if p > self._warn_pressure:
-                if p > c.pressure_max_pa:
-                    return self.trip(cycle, "pressure_limit", signal=name, pressure_pa=p,
-                                     limit_pa=c.pressure_max_pa)
-                self._warn(cycle, "pressure_limit", signal=name, pressure_pa=p)
-        sync = abs(v[hal.POSITION1_M] - v[hal.POSITION2_M])
-        if sync > self._warn_sync:
-            if sync > c.sync_error_max_m:
-                return self.trip(cycle, "sync_error", sync_error_m=sync,
-                                 position1_m=v[hal.POSITION1_M],
-                                 position2_m=v[hal.POSITION2_M], limit_m=c.sync_error_max_m)
-            self._warn(cycle, "sync_error", sync_error_m=sync)
-        return 0
+        code, slot = divmod(r, sk.FAULT_SHIFT)
+        v = values.tolist()
+        if code == sk.SYNC:
+            return self.trip(cycle, "sync_error", sync_error_m=abs(v[0] - v[1]),
+                             position1_m=v[0], position2_m=v[1], limit_m=c.sync_error_max_m)
+        name = hal.SIGNAL_NAMES[slot]
+        x = v[slot]
+        if code == sk.OUT_OF_RANGE:
+            return self.trip(cycle, "sensor_out_of_range", signal=name, value=x)
+        if code == sk.STROKE:
+            return self.trip(cycle, "soft_stroke_limit", signal=name, position_m=x,
+                             limit_m=(c.soft_stroke_min_m if x < c.soft_stroke_min_m
+                                      else c.soft_stroke_max_m))
+        if code == sk.FROZEN:
+            axis = 0 if slot == hal.POSITION1_M else 1
+            return self.trip(cycle, "position_frozen", signal=name, position_m=x,
+                             command_v=command_v[axis],
+                             cycles=int(self._kstate[sk.S_FROZEN_RUN + axis]))
+        return self.trip(cycle, "pressure_limit", signal=name, pressure_pa=x,
+                         limit_pa=c.pressure_max_pa)
 
     def check_outputs(self, cycle: int, reference_m: float, position1_m: float,
                       position2_m: float, command1_v: float, command2_v: float) -> int:
