@@ -144,6 +144,7 @@ class CanBackend(hal.HardwareInterface):
             self._valves.append((codec, [0.0] * len(codec.signals), codec.signal("Command"),
                                  codec.signal("Counter"), msg))
         self._valve_counter = 0
+        self._tx_ids = frozenset([self._sync.frame_id] + [v[0].frame_id for v in self._valves])
         self.sent_saturated = 0
         self._vals = list(_NAN_ROW)
         self._rx = list(_NAN_ROW)
@@ -253,6 +254,8 @@ class CanBackend(hal.HardwareInterface):
                 cause = "error_frame"
             self._fault(cause, error_class=hex(msg.arbitration_id))
             return False
+        if msg.arbitration_id in self._tx_ids:
+            return False  # our own SYNC or valve frame, echoed by the bus (udp_multicast)
         self.stats.received += 1
         entry = self._by_id.get(msg.arbitration_id)
         if entry is not None and msg.is_extended_id != entry[0].is_extended:

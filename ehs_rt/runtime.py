@@ -290,14 +290,18 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 "states": list(STATE_NAMES), "causes": list(CAUSE_NAMES)})
         for line in apply_rt_settings(rt_settings):
             print(f"rt: {line}", file=sys.stderr)
-        backend.configure()
         if options.record_path:
             recorder = Recorder(name, channel, options.record_path)
-        logger.info("state", to=STATE_NAMES[CONFIGURED], backend=options.backend or
-                    hardware.backend, channel=channel, mode=mode, rate_hz=config.runtime.rate_hz,
-                    case=options.case, controller=options.controller, gains=config.gains.name,
-                    on_fault=safety_cfg.on_fault, bus_load_percent=round(load.percent, 1))
+        # The heap is prepared (collect, freeze) before the bus is configured: the collection
+        # takes tens of ms, which between configure's safe command and the first cycle would
+        # let the amplifiers' communication timeout expire at every start.
         with FrozenGc(loop_cfg.freeze_gc):
+            backend.configure()
+            logger.info("state", to=STATE_NAMES[CONFIGURED], backend=options.backend or
+                        hardware.backend, channel=channel, mode=mode,
+                        rate_hz=config.runtime.rate_hz, case=options.case,
+                        controller=options.controller, gains=config.gains.name,
+                        on_fault=safety_cfg.on_fault, bus_load_percent=round(load.percent, 1))
             scheduler.start()
             k_prev = -1
             last_wake = float("nan")

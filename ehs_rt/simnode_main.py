@@ -43,8 +43,11 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    timer = None
     if duration_s is not None:
-        threading.Timer(duration_s, stop.set).start()
+        timer = threading.Timer(duration_s, stop.set)
+        timer.daemon = True  # a SIGTERM before the duration must not wait for it
+        timer.start()
     print(f"sim node on {interface}:{channel}, {sim_cfg.timing}, period "
           f"{config.period_s * 1e3:g} ms, valve timeout {sim_cfg.valve_timeout_s:g} s",
           file=sys.stderr, flush=True)
@@ -52,6 +55,8 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     try:
         node.run(stop)
     finally:
+        if timer is not None:
+            timer.cancel()
         bus.shutdown()
     print(f"sim node stopped after {time.monotonic() - start:.1f} s: {node.stats}",
           file=sys.stderr)
