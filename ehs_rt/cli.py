@@ -278,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="seconds (default: the case's duration)")
+                   help="seconds (default: the case's duration; 0: until stopped)")
     p.add_argument("--lockstep", action="store_true",
                    help="each SYNC advances the simulated plant by one period; run as fast "
                         "as it answers")

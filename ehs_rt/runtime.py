@@ -20,6 +20,7 @@ The runtime's states (logged, and a telemetry column):
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import threading
@@ -38,6 +39,7 @@ from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
 from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog
 from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.notify import Notifier
 from ehs_rt.safety import CAUSE_NAMES, HOLD, SafetyMonitor
 from ehs_rt.sim.kernel import MEAS_COLUMNS, TEL, TEL_COLUMNS, loop_control
 from ehs_rt.sim.offline import SimResult, n_periods
@@ -50,6 +52,8 @@ CONFIGURED, ACTIVE, FAULT, STOPPING = 0, 1, 2, 3
 STATE_NAMES = ("configured", "active", "fault", "stopping")
 SAFETY_COLUMNS = ("state", "fault_code")  # telemetry: STATE_NAMES index, safety.CAUSES code
 SEND_NOTHING, SEND_CONTROL, SEND_SAFE, SEND_ERROR = 0, 1, 2, 3
+UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
+MEMORY_WINDOW_S = 300.0  # an endless run keeps this much telemetry in memory
 TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
 
 
@@ -152,7 +156,8 @@ class Progress:
         if not force and now < self.next_wall_s:
             return
         self.next_wall_s = now + 0.25
-        print(f"\r  t = {t_s:6.2f} / {self.total_s:.2f} s   max |y1 - y2| so far "
+        total = "" if math.isinf(self.total_s) else f" / {self.total_s:.2f}"
+        print(f"\r  t = {t_s:6.2f}{total} s   max |y1 - y2| so far "
               f"{sync_max_m:.3e} m", end="", file=sys.stderr, flush=True)
 
     def done(self) -> None:
@@ -209,7 +214,15 @@ def run(config: Config, options: RunOptions) -> RunResult:
     frame_map = FrameMap(config.dbc_path)
     spec = config.cases[options.case]
     period = config.period_s
-    n = n_periods(options.duration_s or spec.duration_s, period)
+    duration_s = spec.duration_s if options.duration_s is None else options.duration_s
+    if not (duration_s >= 0 and math.isfinite(duration_s)):
+        raise ValueError(f"duration must be a number of seconds >= 0 (0: until stopped), "
+                         f"got {duration_s!r}")
+    until_stopped = duration_s == 0
+    n = UNTIL_STOPPED_CYCLES if until_stopped else n_periods(duration_s, period)
+    # Rows kept in memory: the whole run, or the last MEMORY_WINDOW_S of an endless one (a
+    # ring; the run directory's telemetry file has every cycle).
+    capacity = n_periods(MEMORY_WINDOW_S, period) if until_stopped else n
     load = bus_load(frame_map, config.runtime.rate_hz, hardware.bitrate_bit_s)
     controller = Controller(options.controller, config.gains, config.plant.cylinders)
     controller.warm_up()
@@ -233,12 +246,12 @@ def run(config: Config, options: RunOptions) -> RunResult:
               f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr, flush=True)
     monitor = SafetyMonitor(safety_cfg, period, backend.heartbeat_names,
                             warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
-    tel = np.full((n, len(TEL_COLUMNS)), np.nan)
-    states = np.zeros((n, len(SAFETY_COLUMNS)))
-    timing = TimingLog(n)
+    tel = np.full((capacity, len(TEL_COLUMNS)), np.nan)
+    states = np.zeros((capacity, len(SAFETY_COLUMNS)))
+    timing = TimingLog(capacity)
     commands = hal.Commands()
     recorder = None
-    progress = Progress(options.progress, n * period)
+    progress = Progress(options.progress, math.inf if until_stopped else n * period)
     loop_cfg = config.runtime.loop
     scheduler = FixedRateScheduler(period, spin_s=loop_cfg.spin_s,
                                    max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
@@ -266,11 +279,23 @@ def run(config: Config, options: RunOptions) -> RunResult:
     heartbeat_cycle = backend.heartbeat_cycle
     start_m = reference_m(traj, 0.0)  # where the trajectory starts, at each activation
 
+    notifier = Notifier()
+    watchdog_on = notifier.watchdog_interval_s > 0
+    ready_sent = False
+
     def enter(new_state: int, k: int, **why: object) -> None:
-        nonlocal state
+        nonlocal state, ready_sent
         logger.info("state", **{"from": STATE_NAMES[state]}, to=STATE_NAMES[new_state],
                     cycle=k, time_s=round(k * period, 6), **why)
         state = new_state
+        status = STATE_NAMES[new_state] + "".join(f" {k}={v}" for k, v in why.items())
+        if new_state == ACTIVE and not ready_sent:
+            notifier.ready(status)  # warmed up and every sensor plausible
+            ready_sent = True
+        elif new_state == STOPPING:
+            notifier.stopping(status)
+        else:
+            notifier.status(status)
 
     def fault(k: int) -> int:
         logger.error("fault", **monitor.fault)
@@ -309,6 +334,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
             while scheduler.cycle < n:
                 k = scheduler.cycle
                 wake = clock() if options.lockstep else scheduler.wait()
+                if watchdog_on:
+                    notifier.watchdog(wake)  # only while cycles run: a stalled loop is killed
                 if first_wake is None:
                     first_wake = wake
                     startup_s = process_age_s()
@@ -328,7 +355,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 m = backend.read(k, t)
                 t_read = clock()
                 plant_read = backend.peer_time_s - plant_before
-                index = rows
+                index = rows % capacity
                 rows += 1
                 row = tel[index]
                 send = SEND_SAFE
@@ -397,7 +424,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 if ring is not None:
                     disk_row[:n_tel] = row
                     disk_row[n_tel:n_tel + 2] = states[index]
-                    disk_row[n_tel + 2:] = timing.rows[timing.count - 1]
+                    disk_row[n_tel + 2:] = timing.last()
                     ring.push(disk_row)
                 progress.update(t, sync_max)
                 if stop is not None and stop.is_set():
@@ -417,7 +444,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                             backend.error()
                         if safety_cfg.on_fault == "exit":
                             break
-        progress.update(tel[max(rows - 1, 0), TEL["time_s"]], sync_max, force=True)
+        progress.update(max(rows - 1, 0) * period, sync_max, force=True)
     except BaseException as exc:
         # Whatever broke, the valves get the safe command before the process goes on or ends.
         backend.error()
@@ -429,6 +456,9 @@ def run(config: Config, options: RunOptions) -> RunResult:
         progress.done()
         if state != FAULT:
             enter(STOPPING, max(rows - 1, 0))
+        else:
+            notifier.stopping(f"fault {monitor.fault['cause'] if monitor.fault else ''}")
+        notifier.close()
         backend.deactivate()
         if writer is not None:
             writer.close()
@@ -441,7 +471,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
         if sim_node is not None:
             sim_node.bus.shutdown()
     result = SimResult(case=options.case, controller=options.controller,
-                       gains=config.gains.name, period_s=period, telemetry=tel[:rows])
+                       gains=config.gains.name, period_s=period,
+                       telemetry=_in_order(tel, rows))
     timing_summary = timing.summary(scheduler.overruns, scheduler.overruns_own_work,
                                     scheduler.missed_cycles)
     timing_summary["startup_to_first_cycle_s"] = round(startup_s, 3)
@@ -449,11 +480,18 @@ def run(config: Config, options: RunOptions) -> RunResult:
     return RunResult(result=result, cycles=rows, stats=backend.stats,
                      bus_load_percent=load.percent, faults=list(monitor.faults),
                      held_cycles=held, timing=timing_summary, timing_log=timing,
-                     states=states[:rows], final_state=STATE_NAMES[state],
+                     states=_in_order(states, rows), final_state=STATE_NAMES[state],
                      bus_events=list(backend.faults()), warnings=monitor.warnings,
                      sim_node=(dict(sim_node.stats.as_dict(),
                                     valve_input_v=sim_node.valve_input_v.tolist())
                                if sim_node is not None else None))
+
+
+def _in_order(ring: np.ndarray, rows: int) -> np.ndarray:
+    """The rows written so far, oldest first (a ring that wrapped keeps its last rows)."""
+    if rows <= ring.shape[0]:
+        return ring[:rows]
+    return np.roll(ring, -(rows % ring.shape[0]), axis=0)
 
 
 def process_age_s() -> float:

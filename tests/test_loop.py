@@ -514,14 +514,14 @@ def test_summary_percentiles_are_ordered(samples: list[float]) -> None:
     assert s["max"] == pytest.approx(max(samples) * 1e6)
 
 
-def test_timing_log_drops_rows_beyond_capacity() -> None:
+def test_timing_log_keeps_the_last_rows_beyond_capacity() -> None:
     log = TimingLog(3)
     assert log.rows.shape == (3, len(TIMING_COLUMNS))
     for i in range(5):
-        log.record(i, i, i, i, i, i, i)  # rows 3 and 4 are dropped, not raising
-    assert log.count == 3
-    assert log.rows.tolist() == [[0.0] * 7, [1.0] * 7, [2.0] * 7]
-    assert log.column(TIMING_COLUMNS.index("work_s")).tolist() == [0.0, 1.0, 2.0]
+        log.record(i, i, i, i, i, i, i)  # a ring: rows 0 and 1 are overwritten
+    assert log.count == 5
+    assert log.last().tolist() == [4.0] * 7
+    assert sorted(log.column(TIMING_COLUMNS.index("work_s")).tolist()) == [2.0, 3.0, 4.0]
     empty = TimingLog(0)
     empty.record(1, 1, 1, 1, 1, 1)
     assert empty.count == 0

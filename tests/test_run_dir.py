@@ -83,3 +83,37 @@ def test_after_sigkill_the_file_reads_back_consecutive_cycles(tmp_path):
     assert t[0] == 0.0 and np.all(np.diff(t) > 0)
     k = np.round(t / 0.005)
     np.testing.assert_allclose(t, k * 0.005, atol=1e-12)
+
+
+class StopAfter:
+    """A stop request (RunOptions.stop) on the n-th cycle: deterministic in lockstep."""
+
+    def __init__(self, cycles: int):
+        self.left = cycles
+
+    def is_set(self) -> bool:
+        self.left -= 1
+        return self.left <= 0
+
+
+def test_duration_0_runs_until_stopped_keeping_the_last_rows_in_memory(config, request,
+                                                                      tmp_path, monkeypatch):
+    monkeypatch.setattr(runtime, "MEMORY_WINDOW_S", 1.0)  # 200 rows in memory
+    opts = runtime.RunOptions(case="sine", controller="pid_rise", backend="virtual",
+                              channel=f"rd-{request.node.name}", lockstep=True, duration_s=0.0,
+                              progress=False, run_dir=str(tmp_path), stop=StopAfter(730))
+    outcome = runtime.run(config, opts)
+    assert outcome.cycles == 730
+    t = outcome.result.telemetry[:, 0]
+    assert len(t) == 200
+    np.testing.assert_allclose(t, np.arange(530, 730) * config.period_s)  # the last, in order
+    assert outcome.states.shape == (200, 2)
+    data = read_telemetry(tmp_path / runtime.TELEMETRY_FILE)
+    assert len(data) == 730  # every cycle on disk
+    np.testing.assert_array_equal(data.rows[-200:, : len(TEL_COLUMNS)], outcome.result.telemetry)
+    assert outcome.timing_log.count == 730
+
+
+def test_a_negative_duration_is_a_clear_error(config):
+    with pytest.raises(ValueError, match="duration must be a number of seconds >= 0"):
+        runtime.run(config, runtime.RunOptions(case="sine", controller="pid", duration_s=-1.0))

@@ -26,22 +26,28 @@ def summarize_us(samples_s: np.ndarray) -> dict[str, float]:
 
 
 class TimingLog:
-    """Timing rows for up to ``capacity`` cycles, allocated once."""
+    """Timing rows of the last ``capacity`` cycles, allocated once: a ring once it is full
+    (``count`` goes on counting; the statistics are over the rows kept)."""
 
     def __init__(self, capacity: int):
         self.rows = np.full((capacity, len(TIMING_COLUMNS)), np.nan)
+        self.capacity = capacity
         self.count = 0
 
     def record(self, wake_latency_s: float, read_s: float, control_s: float, write_s: float,
                work_s: float, period_s: float, plant_s: float = 0.0) -> None:
-        if self.count < self.rows.shape[0]:
-            # One assignment of a tuple: a single call into numpy instead of seven.
-            self.rows[self.count] = (wake_latency_s, read_s, control_s, write_s, work_s,
-                                     period_s, plant_s)
-            self.count += 1
+        if not self.capacity:
+            return
+        # One assignment of a tuple: a single call into numpy instead of seven.
+        self.rows[self.count % self.capacity] = (wake_latency_s, read_s, control_s, write_s,
+                                                 work_s, period_s, plant_s)
+        self.count += 1
+
+    def last(self) -> np.ndarray:
+        return self.rows[(self.count - 1) % self.capacity]
 
     def column(self, index: int) -> np.ndarray:
-        return self.rows[: self.count, index]
+        return self.rows[: min(self.count, self.capacity), index]
 
     def summary(self, overruns: int, overruns_own_work: int, missed_cycles: int) -> dict:
         return {

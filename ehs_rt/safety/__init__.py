@@ -316,8 +316,8 @@ class SafetyMonitor:
             if error > self._warn_following:
                 if error > c.following_error_max_m:
                     return self.trip(cycle, "following_error", signal=name,
-                                     reference_m=reference_m, position_m=y,
-                                     error_m=error, limit_m=c.following_error_max_m)
+                                     reference_m=float(reference_m), position_m=float(y),
+                                     error_m=float(error), limit_m=c.following_error_max_m)
                 self._warn(cycle, "following_error", signal=name, error_m=error)
         for name, u in (("command1_v", command1_v), ("command2_v", command2_v)):
             if not math.isfinite(u):
