@@ -314,7 +314,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 "gains": config.gains.name, "period_s": period, "lockstep": options.lockstep,
                 "states": list(STATE_NAMES), "causes": list(CAUSE_NAMES)})
         for line in apply_rt_settings(rt_settings):
-            print(f"rt: {line}", file=sys.stderr)
+            logger.info("rt_setup", step=line)
         if options.record_path:
             recorder = Recorder(name, channel, options.record_path)
         # The heap is prepared (collect, freeze) before the bus is configured: the collection

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import socket
 import subprocess
@@ -81,7 +82,9 @@ def test_run_rejects_bad_loop_flags(flags, message, capsys):
 def test_run_loop_flags_reach_the_rt_setup(capsys):
     assert main(["run", "--backend", "virtual", "--duration", "0.2", "--quiet",
                  "--cpus", "0", "--spin", "0.0005"]) == 0
-    err = capsys.readouterr().err
-    assert "rt: CPU affinity [0]" in err
+    out = capsys.readouterr().out  # the log: JSON lines (stdout is not a terminal here)
+    steps = [json.loads(line)["step"] for line in out.splitlines()
+             if line.startswith("{") and json.loads(line)["event"] == "rt_setup"]
+    assert any(step.startswith("CPU affinity [0]") for step in steps), steps
     import os
     os.sched_setaffinity(0, range(os.cpu_count()))  # leave the test process as it was
