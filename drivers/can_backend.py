@@ -144,7 +144,8 @@ class CanBackend(hal.HardwareInterface):
             self._valves.append((codec, [0.0] * len(codec.signals), codec.signal("Command"),
                                  codec.signal("Counter"), msg))
         self._valve_counter = 0
-        self._tx_ids = frozenset([self._sync.frame_id] + [v[0].frame_id for v in self._valves])
+        self._tx_keys = frozenset([(self._sync.frame_id, self._sync.is_extended)]
+                                  + [(v[0].frame_id, v[0].is_extended) for v in self._valves])
         self.sent_saturated = 0
         self._vals = list(_NAN_ROW)
         self._rx = list(_NAN_ROW)
@@ -254,7 +255,7 @@ class CanBackend(hal.HardwareInterface):
                 cause = "error_frame"
             self._fault(cause, error_class=hex(msg.arbitration_id))
             return False
-        if msg.arbitration_id in self._tx_ids:
+        if (msg.arbitration_id, msg.is_extended_id) in self._tx_keys:
             return False  # our own SYNC or valve frame, echoed by the bus (udp_multicast)
         self.stats.received += 1
         entry = self._by_id.get(msg.arbitration_id)
@@ -263,11 +264,14 @@ class CanBackend(hal.HardwareInterface):
             self.stats.reject("unknown_id")
             return False
         if entry is None:
-            node = self._heartbeat_ids.get(msg.arbitration_id)
-            if node is not None:
-                self.heartbeat_cycle[node] = self.measurements.cycle
-            elif msg.arbitration_id not in self.frame_map.by_id:
+            known = self.frame_map.by_id.get(msg.arbitration_id)
+            if known is None or known.is_extended != msg.is_extended_id:
                 self.stats.reject("unknown_id")
+                return False
+            node = self._heartbeat_ids.get(msg.arbitration_id)
+            # A remote frame on a heartbeat ID is a node-guarding request, not a heartbeat.
+            if node is not None and not msg.is_remote_frame and msg.dlc >= 1:
+                self.heartbeat_cycle[node] = self.measurements.cycle
             return False
         codec, values, slots, counter_index, last_counter, arrived = entry[:6]
         if msg.dlc != codec.dlc or len(msg.data) != codec.dlc:
@@ -280,20 +284,30 @@ class CanBackend(hal.HardwareInterface):
         flags = codec.decode(msg.data, values)
         counter = int(values[counter_index])
         entry[4] = counter
+        expected = (self._syncs + entry[7]) & 0xFF
         if entry[7] < 0:
+            entry[7] = (counter - self._syncs) & 0xFF  # the first frame: learn the offset
+        elif counter == expected:
+            pass
+        elif counter == last_counter:
+            self.stats.reject("counter_repeat")
+            self._set_status(slots, hal.STALE)
+            return False
+        elif self.state is not hal.LifecycleState.ACTIVE:
+            # Not cycling yet (or after a fault): learn the sensor's offset from this frame.
             entry[7] = (counter - self._syncs) & 0xFF
-        elif counter != (self._syncs + entry[7]) & 0xFF:
-            if counter == last_counter:
-                self.stats.reject("counter_repeat")
-                self._set_status(slots, hal.STALE)
-            elif counter == (self._syncs + entry[7] - 1) & 0xFF:
-                self.stats.reject("late")  # sampled on the SYNC before this one
-                entry[6] = True
-                self._set_status(slots, hal.LATE)
-            else:
-                self.stats.reject("counter_jump")
-                entry[7] = (counter - self._syncs) & 0xFF
-                self._set_status(slots, hal.COUNTER_JUMP)
+        elif 0 < (expected - counter) & 0xFF < 128:
+            # Behind: sampled on an earlier SYNC. Never taken, and the offset stays, so a
+            # sensor that stays behind stays rejected (a fault after max_missing_cycles).
+            self.stats.reject("late")
+            entry[6] = True
+            self._set_status(slots, hal.LATE)
+            return False
+        else:
+            # Ahead: frames were lost, this one is new; it is taken from the next cycle on.
+            self.stats.reject("counter_jump")
+            entry[7] = (counter - self._syncs) & 0xFF
+            self._set_status(slots, hal.COUNTER_JUMP)
             return False
         if flags:
             self.stats.reject("out_of_range")
@@ -313,7 +327,8 @@ class CanBackend(hal.HardwareInterface):
 
     def _set_status(self, slots: tuple[tuple[int, int], ...], status: int) -> None:
         for _, slot in slots:
-            self._st[slot] = status
+            if self._st[slot] != hal.OK:  # a frame already taken this cycle stays taken
+                self._st[slot] = status
 
     def send_commands(self, commands: hal.Commands) -> None:
         self._valve_counter = (self._valve_counter + 1) & 0xFF

@@ -61,21 +61,47 @@ def _signal_codec(sig: cantools.database.can.Signal, frame_bytes: int) -> Signal
         raise FrameMapError(f"signal {sig.name} does not fit in its {frame_bytes}-byte frame")
     scale = float(sig.scale)
     offset = float(sig.offset)
+    if scale == 0 or not (math.isfinite(scale) and math.isfinite(offset)):
+        raise FrameMapError(f"signal {sig.name}: scale {sig.scale} and offset {sig.offset} "
+                            "must be finite, the scale not 0")
     if sig.is_signed:
         type_min, type_max = -(1 << (length - 1)), (1 << (length - 1)) - 1
     else:
         type_min, type_max = 0, (1 << length) - 1
     minimum = float(sig.minimum) if sig.minimum is not None else type_min * scale + offset
     maximum = float(sig.maximum) if sig.maximum is not None else type_max * scale + offset
+    if minimum > maximum:
+        raise FrameMapError(f"signal {sig.name}: its minimum {minimum} is above its maximum "
+                            f"{maximum}")
     lo, hi = sorted(((minimum - offset) / scale, (maximum - offset) / scale))
-    raw_min = max(type_min, math.ceil(lo - 1e-9))
-    raw_max = min(type_max, math.floor(hi + 1e-9))
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise FrameMapError(f"signal {sig.name}: its range [{minimum}, {maximum}] with scale "
+                            f"{scale} is not a finite range of raw values")
+    raw_min = max(type_min, _ceil_near(lo))
+    raw_max = min(type_max, _floor_near(hi))
     if raw_min > raw_max:
         raise FrameMapError(f"signal {sig.name}: its range [{minimum}, {maximum}] holds no "
                             f"value its {length} bits can carry")
     return SignalCodec(name=sig.name, unit=sig.unit or "", shift=shift, length_bits=length,
                        signed=bool(sig.is_signed), scale=scale, offset=offset,
                        minimum=minimum, maximum=maximum, raw_min=raw_min, raw_max=raw_max)
+
+
+def _near_integer(x: float) -> int | None:
+    """The integer x is, up to float rounding of a decimal scale and range (range - offset
+    cancels digits: [-40|-39.999999] at scale 1e-6 gives 0.9999999975), or None."""
+    n = round(x)
+    return n if abs(x - n) <= 1e-6 + 1e-12 * abs(x) else None
+
+
+def _ceil_near(x: float) -> int:
+    n = _near_integer(x)
+    return n if n is not None else math.ceil(x)
+
+
+def _floor_near(x: float) -> int:
+    n = _near_integer(x)
+    return n if n is not None else math.floor(x)
 
 
 def _raw(s: SignalCodec, value: float) -> tuple[int, bool]:

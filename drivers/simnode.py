@@ -300,6 +300,9 @@ class SimNode:
         self._frozen: dict[tuple[int, int], object] = {}  # (injection, frame) -> values/bytes
         self._delayed: deque[tuple[float, can.Message]] = deque()  # (due, frame); lockstep: 0
         self._error_frames_sent: dict[int, int] = {}
+        # Injection times count from the first SYNC (the controller's first cycle), in both
+        # modes: node time at the first SYNC (lockstep: 0; realtime: since construction).
+        self._first_sync_s = 0.0 if self.lockstep else math.inf
 
         # --- time --------------------------------------------------------------------------
         self._sync_count = 0
@@ -391,6 +394,8 @@ class SimNode:
         else:
             now_s = self._clock()
             self._advance_realtime(now_s)
+            if self._sync_count == 0:
+                self._first_sync_s = self._time_s
             self._sync_count += 1
             latency_s = self.sim.latency_s
             self._sample_and_send(now_s + latency_s if latency_s > 0 else None)
@@ -464,8 +469,8 @@ class SimNode:
             self._noise *= self._sigma
             s += self._noise
         if self._injections:
-            active = [(j, inj) for j, inj in enumerate(self._injections)
-                      if inj.active(self._time_s)]
+            t_s = self._time_s - self._first_sync_s
+            active = [(j, inj) for j, inj in enumerate(self._injections) if inj.active(t_s)]
             if active:
                 self._inject_and_send(s, active)
                 return
@@ -552,6 +557,7 @@ class SimNode:
 
     def _heartbeat_blocked(self, msg: can.Message, t_s: float) -> bool:
         name = self._heartbeat_index.get(msg.arbitration_id)
+        t_s -= self._first_sync_s
         for inj in self._injections:
             if inj.active(t_s) and (inj.kind == "silence"
                                     or (inj.kind == "drop" and inj.frame == name)):
@@ -645,7 +651,8 @@ class SimNode:
                                            is_extended_id=False, dlc=8, data=bytes(8)))
                     self._count(inj)
             elif inj.kind == "error_frames":
-                due = math.floor((self._time_s - inj.time_s) * inj.value + 1 + _TIME_EPS_S)
+                t_s = self._time_s - self._first_sync_s
+                due = math.floor((t_s - inj.time_s) * inj.value + 1 + _TIME_EPS_S)
                 while self._error_frames_sent.get(i, 0) < due:
                     self._error_frames_sent[i] = self._error_frames_sent.get(i, 0) + 1
                     self._send(can.Message(arbitration_id=_CAN_ERR_PROT, is_error_frame=True,

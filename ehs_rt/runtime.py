@@ -344,14 +344,17 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 cpu_wake = thread_time()
                 latency = float("nan") if options.lockstep else wake - scheduler.deadline(k)
                 t = k * period
-                if state == FAULT and reset is not None and reset.is_set():
+                if reset is not None and reset.is_set():
                     reset.clear()
-                    cleared = monitor.faults[-1]["cause"]
-                    monitor.reset()
-                    backend.recover()
-                    controller.reset()
-                    configured_at = k
-                    enter(CONFIGURED, k, reset=cleared)
+                    if state == FAULT:
+                        cleared = monitor.faults[-1]["cause"]
+                        monitor.reset()
+                        backend.recover()
+                        controller.reset()
+                        configured_at = k
+                        enter(CONFIGURED, k, reset=cleared)
+                    else:  # nothing latched: a reset must not be kept for a later fault
+                        logger.info("reset_ignored", cycle=k, state=STATE_NAMES[state])
                 m = backend.read(k, t)
                 t_read = clock()
                 plant_read = backend.peer_time_s - plant_before
@@ -394,10 +397,12 @@ def run(config: Config, options: RunOptions) -> RunResult:
                         send = SEND_NOTHING
                         row[0] = t
                         row[1] = reference_m(traj, (k - k_active) * period)
+                        row[MEAS_COLUMNS] = m.values  # what did arrive (NaN: did not)
                     if code > 0:
                         send = fault(k)
                 if state != ACTIVE:  # the safe command, every cycle: held until reset
                     row[0] = t
+                    row[MEAS_COLUMNS] = m.values  # the sensors are still read and recorded
                     row[11] = safe_v[0]
                     row[12] = safe_v[1]
                     command_v = safe_v

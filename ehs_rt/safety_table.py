@@ -84,17 +84,18 @@ NOT_INJECTED = {
 }
 
 
-class ResetAfter:
-    """A reset request (RunOptions.reset) that comes on the n-th cycle spent in the fault
-    state: deterministic, for tests."""
+class ResetAt:
+    """A reset request (RunOptions.reset) that comes at cycle ``cycle`` of the run (the
+    runtime asks once per cycle): deterministic in lockstep, for tests."""
 
-    def __init__(self, fault_cycles: int):
-        self.left = fault_cycles
+    def __init__(self, cycle: int):
+        self.calls = 0
+        self.cycle = cycle
         self.resets = 0
 
     def is_set(self) -> bool:
-        self.left -= 1
-        return self.left == 0
+        self.calls += 1
+        return self.calls == self.cycle + 1
 
     def clear(self) -> None:
         self.resets += 1

@@ -61,8 +61,7 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     print(f"sim node stopped after {time.monotonic() - start:.1f} s: {node.stats}",
           file=sys.stderr)
     if stats_json:
-        import json
-        from pathlib import Path
+        from ehs_rt.runtime import write_metrics
 
-        Path(stats_json).write_text(json.dumps(node.stats.as_dict(), indent=2) + "\n")
+        write_metrics(stats_json, node.stats.as_dict())  # strict JSON: NaN as null
     return 0

@@ -19,7 +19,7 @@ from ehs_rt.safety import CAUSE, CAUSES
 from ehs_rt.safety_table import (
     NOT_INJECTED,
     SCENARIOS,
-    ResetAfter,
+    ResetAt,
     markdown,
     run_scenario,
 )
@@ -84,16 +84,16 @@ def test_a_transient_fault_stays_latched_until_reset_then_the_loop_runs_again(co
     # Position 1 drops out for 50 ms early in the sine (rods near the trajectory's start, so
     # re-activation is allowed); the fault must hold far beyond that, until the reset.
     scenario = replace(SCENARIOS[0], inject=("drop:position1@0.2:for=0.05",), t_inject_s=0.2)
-    reset = ResetAfter(100)
+    reset = ResetAt(150)
     r = run_scenario(config, scenario, reset=reset, channel="ts-reset")
     assert r.fault["cause"] == "sensor_missing"
     k = r.fault["cycle"]
     states = r.outcome.states[:, 0]
     injection_end = round(0.25 / config.period_s)
-    assert k < injection_end
-    assert np.all(states[k:k + 100] == runtime.FAULT)  # long after the frames came back
+    assert k < injection_end < 150 - 90
+    assert np.all(states[k:150] == runtime.FAULT)  # long after the frames came back
     assert reset.resets == 1
-    after = states[k + 100:]
+    after = states[150:]
     assert after[0] in (runtime.CONFIGURED, runtime.ACTIVE)
     assert np.all(after[np.argmax(after == runtime.ACTIVE):] == runtime.ACTIVE)
     assert r.outcome.final_state == "stopping"
@@ -110,7 +110,7 @@ def test_a_transient_fault_stays_latched_until_reset_then_the_loop_runs_again(co
 def test_a_reset_while_the_cause_persists_does_not_drive_the_valves(config):
     scenario = replace(SCENARIOS[0], inject=("drop:position1@0.2",), t_inject_s=0.2,
                        duration_s=2.0)
-    r = run_scenario(config, scenario, reset=ResetAfter(10), channel="ts-persist")
+    r = run_scenario(config, scenario, reset=ResetAt(60), channel="ts-persist")
     first, second = r.outcome.faults
     assert first["cause"] == "sensor_missing"
     assert second["cause"] == "activation_timeout"
@@ -124,7 +124,7 @@ def test_a_reset_while_the_cause_persists_does_not_drive_the_valves(config):
 def test_a_reset_away_from_the_trajectory_start_is_refused(config):
     # At t = 1 s of the sine the rods are near 0.84 m; the trajectory starts at 0.
     scenario = replace(SCENARIOS[0], inject=("drop:position1@1.0:for=0.05",), duration_s=3.0)
-    r = run_scenario(config, scenario, reset=ResetAfter(20), channel="ts-away")
+    r = run_scenario(config, scenario, reset=ResetAt(230), channel="ts-away")
     first, second = r.outcome.faults
     assert second["cause"] == "activation_timeout"
     assert any("from the trajectory's start" in p for p in second["implausible"])
@@ -267,3 +267,9 @@ def test_the_value_kernel_uses_the_cause_codes():
     kernel_codes = (sk.OUT_OF_RANGE, sk.FROZEN, sk.STROKE, sk.PRESSURE, sk.SYNC)
     assert tuple(CAUSE[n].code for n in names) == kernel_codes
     assert hal.N_SIGNALS < sk.SYNC_SLOT < sk.FAULT_SHIFT
+
+
+def test_a_reset_while_nothing_is_latched_is_not_kept_for_a_later_fault(config):
+    r = run_scenario(config, SCENARIOS[0], reset=ResetAt(10), channel="ts-early-reset")
+    assert r.fault["cause"] == "sensor_missing" and r.latched
+    assert r.outcome.final_state == "fault"

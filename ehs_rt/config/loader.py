@@ -54,8 +54,11 @@ class _Loader(yaml.SafeLoader):
     error (PyYAML keeps the last one silently, so a stale line would win)."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        # Only the keys written in this mapping count as duplicates: merged ones (<<: *anchor)
+        # may be overridden, as YAML wants and safe_load does.
+        own = [(k, v) for k, v in node.value if k.tag != "tag:yaml.org,2002:merge"]
         seen: set = set()
-        for key_node, _ in node.value:
+        for key_node, _ in own:
             key = self.construct_object(key_node, deep=deep)
             try:
                 hash(key)
@@ -66,6 +69,7 @@ class _Loader(yaml.SafeLoader):
                     "while constructing a mapping", node.start_mark,
                     f"duplicate key {key!r}", key_node.start_mark)
             seen.add(key)
+        self.flatten_mapping(node)
         return super().construct_mapping(node, deep=deep)
 
 
@@ -103,6 +107,8 @@ def read_yaml(file: Path) -> Any:
         return yaml.load(text, Loader=_Loader)
     except yaml.YAMLError as exc:
         raise ConfigError([f"{file}: not valid YAML: {exc}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{file}: not valid YAML: nested too deeply"]) from None
 
 
 def _mapping(data: Any, path: str, problems: _Problems) -> dict | None:
@@ -417,6 +423,13 @@ def _injections(raw: Any, path: str, problems: _Problems) -> tuple[str, ...]:
     return tuple(str(spec) for spec in raw)
 
 
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except (OSError, ValueError):  # a name too long, a NUL byte: not a file either
+        return False
+
+
 def load_hardware(file: Path) -> HardwareConfig:
     problems = _Problems(file)
     data = _mapping(read_yaml(file), "", problems)
@@ -433,7 +446,7 @@ def load_hardware(file: Path) -> HardwareConfig:
     if sim is not None:
         sim_node = build_flat(SimNodeConfig, sim, "sim_node", problems, inject=inject)
     hardware = build_flat(HardwareConfig, data, "", problems, sim_node=sim_node)
-    if hardware is not None and not (file.parent / hardware.dbc_file).is_file():
+    if hardware is not None and not _is_file(file.parent / hardware.dbc_file):
         problems.add("dbc_file", f"expected a DBC file, {file.parent / hardware.dbc_file} "
                                  "does not exist")
     if problems.items:

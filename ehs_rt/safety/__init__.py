@@ -43,7 +43,7 @@ CAUSES = (
     Cause(3, "sensor_frame_invalid", "a sensor frame with the wrong DLC or a counter that "
           "jumped (frames lost)", "max_missing_cycles + 1 cycles in a row"),
     Cause(4, "sensor_stale", "a sensor frame repeats its counter (stuck sensor)",
-          "max_stale_cycles + 1 cycles in a row"),
+          "min(max_stale_cycles, max_missing_cycles) + 1 cycles in a row"),
     Cause(5, "sensor_out_of_range", "a value outside its DBC range, or NaN", "the first cycle"),
     Cause(6, "position_frozen", "a position bit-identical while its valve is driven at >= "
           "frozen_min_command_v (frozen sensor, blocked axis)", "frozen_position_cycles cycles"),
@@ -75,6 +75,7 @@ _PRESSURES = tuple((i, hal.SIGNAL_NAMES[i]) for i in (hal.P1_CYL1_PA, hal.P2_CYL
                                                       hal.P1_CYL2_PA, hal.P2_CYL2_PA))
 # The status that names the cause when a signal stays invalid too long.
 _STATUS_CAUSE = {hal.MISSING: "sensor_missing", hal.LATE: "sensor_late",
+                 hal.STALE: "sensor_stale",
                  hal.COUNTER_JUMP: "sensor_frame_invalid", hal.WRONG_DLC: "sensor_frame_invalid"}
 
 
@@ -345,7 +346,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "sensor_missing": c.max_missing_cycles + 1,
         "sensor_late": c.max_missing_cycles + 1,
         "sensor_frame_invalid": c.max_missing_cycles + 1,
-        "sensor_stale": c.max_stale_cycles + 1,
+        "sensor_stale": min(c.max_stale_cycles, c.max_missing_cycles) + 1,
         "sensor_out_of_range": 1, "position_frozen": c.frozen_position_cycles,
         "soft_stroke_limit": 1, "pressure_limit": 1, "following_error": 1, "sync_error": 1,
         "heartbeat_lost": (math.ceil(c.heartbeat_timeout_s / period_s - 1e-9) + 1
