@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from ehs_rt import monitor, plot
 from ehs_rt.config import ConfigError, check_directory, load_config
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.hal import BACKENDS, HardwareError
@@ -253,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Synchronous control of a dual electro-hydraulic servo system "
                     "(PID + RISE internal-force adjustment).")
     sub = parser.add_subparsers(dest="command", required=True)
+    plot.add_parser(sub)
+    monitor.add_parser(sub)
 
     p = sub.add_parser("check-config", help="check a config directory; prints ok or the problems")
     p.add_argument("dir", nargs="?", default=None, help="config directory (default: built-in)")

@@ -1,0 +1,534 @@
+"""``ehs-rt plot RUN``: the figures a control engineer asks for first, from one run's telemetry.
+
+RUN is a run directory (``ehs-rt run --run-dir DIR``), its ``telemetry.ehst`` file, or the
+``.npz`` of ``ehs-rt run/simulate --out`` (the TEL columns only: no states, faults or timing).
+The figures are built first as matplotlib Figures (:func:`build_figures`, so tests look at
+their axes and lines) and then written as PNGs (:func:`save_figures`):
+
+``run-positions``  reference and both positions       ``run-tracking``  r - y1, r - y2
+``run-sync``       y1 - y2                            ``run-force``     internal force
+``run-commands``   valve commands (and u_F)           ``run-pressures`` the four chambers
+``run-timing``     wake-up latency and work histograms (log counts), overruns marked
+``run-summary``    one page: the key panels and a text box (case, controller, gains,
+                   cycles, max |y1 - y2| per window, timing p50 / p99, faults)
+
+Every time plot shades the runtime's states (configured / active / fault / stopping) and
+marks each fault with a vertical line at its cycle, labelled with the cause.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import zipfile
+import zlib
+from dataclasses import dataclass, field
+from itertools import pairwise
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # matplotlib is the 'figures' extra: imported where figures are built
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+FIGURES = ("positions", "tracking", "sync", "force", "commands", "pressures", "timing",
+           "summary")
+FILE_PREFIX = "run-"
+STATE_COLORS = {"configured": "gold", "active": "tab:green", "fault": "tab:red",
+                "stopping": "tab:gray"}
+STATE_ALPHA = {"active": 0.06}  # the normal state: barely tinted; the others 0.15
+FAULT_COLOR = "tab:red"
+AXIS_STYLE = ({"color": "tab:blue"}, {"color": "tab:orange", "ls": "--"})  # cylinder 1, 2
+
+
+class RunFileError(ValueError):
+    """RUN cannot be plotted: missing, empty, not telemetry, or without the columns."""
+
+
+@dataclass
+class RunData:
+    """One run's columns (by TEL / SAFETY / TIMING column name) and what is known of it."""
+
+    source: Path
+    kind: str  # "telemetry" or "npz"
+    columns: dict[str, np.ndarray]
+    meta: dict
+    truncated: bool = False
+    lost_rows: int | None = 0  # rows in a damaged or cut tail (None: not known exactly)
+    missing_rows: int = 0  # gaps inside the file (the writer fell a ring behind)
+    row_index: np.ndarray | None = None  # the telemetry file's push number of each row
+    notes: list[str] = field(default_factory=list)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    def has(self, name: str) -> bool:
+        return name in self.columns
+
+    def __len__(self) -> int:
+        return len(self.columns["time_s"])
+
+    @property
+    def period_s(self) -> float:
+        period = self.meta.get("period_s")
+        if period:
+            return float(period)
+        t = self.columns["time_s"]
+        return float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.columns["time_s"]
+
+
+# --- loading ------------------------------------------------------------------------------
+
+def _lost_in_tail(path: Path, valid_bytes: int) -> tuple[int, bool]:
+    """Rows in the part of a telemetry file after its readable prefix, and whether that count
+    is exact: the row counts of the chunk headers still intact there (a chunk cut short
+    keeps its header); what follows a damaged header cannot be counted."""
+    from ehs_rt import telemetry as tm
+
+    raw = path.read_bytes()
+    pos, lost = valid_bytes, 0
+    while pos + tm.CHUNK_HEADER_BYTES <= len(raw):
+        magic, n, _first, cols, _crc, _reserved, hcrc = tm._CHUNK_HEADER.unpack_from(raw, pos)
+        if magic != tm.CHUNK_MAGIC or zlib.crc32(raw[pos:pos + tm.CHUNK_HEADER_BYTES - 4]) != hcrc:
+            break
+        lost += n
+        pos += tm.CHUNK_HEADER_BYTES + n * cols * 8
+    return lost, pos >= len(raw)
+
+
+def _load_telemetry(path: Path) -> RunData:
+    from ehs_rt.sim.kernel import TEL_COLUMNS
+    from ehs_rt.telemetry import read_telemetry
+
+    try:
+        data = read_telemetry(path)
+    except ValueError as exc:
+        raise RunFileError(f"{exc} (corrupt, or another kind of file)") from None
+    except OSError as exc:
+        raise RunFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if data.file_bytes == 0:
+        raise RunFileError(f"{path}: empty file (0 bytes): the run wrote nothing")
+    if not data.columns:
+        raise RunFileError(f"{path}: the file ends inside its header ({data.file_bytes} "
+                           "bytes): the run stopped as it started; nothing to plot")
+    missing = [c for c in TEL_COLUMNS if c not in data.columns]
+    if missing:
+        raise RunFileError(f"{path}: not the runtime's telemetry: no column(s) "
+                           f"{', '.join(missing)}")
+    lost, exact = _lost_in_tail(path, data.valid_bytes) if data.truncated else (0, True)
+    what = f"{lost} row(s)" if exact else f"at least {lost} row(s)"  # in the headers left
+    if len(data) == 0:
+        raise RunFileError(f"{path}: no rows: the run wrote its header but no complete "
+                           f"chunk of telemetry ({what} in a cut or damaged chunk)")
+    run = RunData(path, "telemetry", data.as_dict(), dict(data.meta), data.truncated,
+                  lost if exact else None, data.missing_rows, row_index=data.row_index)
+    if data.truncated:
+        run.notes.append(f"truncated file: {len(data)} rows read; lost: the {what} of the "
+                         f"cut or damaged chunk(s) in the last "
+                         f"{data.file_bytes - data.valid_bytes} bytes, and any written after")
+    if data.missing_rows:
+        run.notes.append(f"{data.missing_rows} row(s) missing inside the file (the writer "
+                         "fell a ring behind)")
+    return run
+
+
+def _load_npz(path: Path) -> RunData:
+    from ehs_rt.sim.kernel import TEL_COLUMNS
+
+    if path.stat().st_size == 0:
+        raise RunFileError(f"{path}: empty file (0 bytes)")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise RunFileError(f"{path}: not a readable .npz file: {exc}") from None
+    missing = [c for c in TEL_COLUMNS if c not in arrays]
+    if missing:
+        raise RunFileError(f"{path}: not the telemetry of ehs-rt run/simulate --out: no "
+                           f"column(s) {', '.join(missing)}")
+    columns = {c: np.asarray(arrays[c], dtype=float) for c in TEL_COLUMNS}
+    if len(columns["time_s"]) == 0:
+        raise RunFileError(f"{path}: no rows")
+    meta = {k: v.item() for k, v in arrays.items() if k not in columns and v.ndim == 0}
+    run = RunData(path, "npz", columns, meta)
+    run.notes.append(".npz: the TEL columns only (no states, faults or timing)")
+    return run
+
+
+def load_run(run: str | Path) -> RunData:
+    """RUN as a run directory, a telemetry file or an .npz; RunFileError says what is wrong."""
+    from ehs_rt.runtime import TELEMETRY_FILE
+
+    path = Path(run)
+    if path.is_dir():
+        if not (path / TELEMETRY_FILE).exists():
+            raise RunFileError(f"{path}: no {TELEMETRY_FILE} in this directory (a run "
+                               "directory is written by ehs-rt run --run-dir DIR)")
+        path = path / TELEMETRY_FILE
+    elif not path.exists():
+        raise RunFileError(f"{path}: no such file or directory")
+    return _load_npz(path) if path.suffix == ".npz" else _load_telemetry(path)
+
+
+# --- what the figures mark ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class FaultMark:
+    time_s: float
+    code: int
+    cause: str
+
+
+def _cause_name(run: RunData, code: int) -> str:
+    from ehs_rt.safety import CAUSE_NAMES
+
+    names = run.meta.get("causes") or CAUSE_NAMES
+    return names[code] if 0 <= code < len(names) else f"code {code}"
+
+
+def fault_marks(run: RunData) -> list[FaultMark]:
+    """Each fault of the run: the first row whose fault_code is set (or changes to another
+    code), e.g. after a reset."""
+    if not run.has("fault_code"):
+        return []
+    code = np.nan_to_num(run["fault_code"]).astype(int)
+    previous = np.concatenate(([0], code[:-1]))
+    starts = np.flatnonzero((code != 0) & (code != previous))
+    return [FaultMark(float(run.time_s[i]), int(code[i]), _cause_name(run, int(code[i])))
+            for i in starts]
+
+
+def state_spans(run: RunData) -> list[tuple[float, float, str]]:
+    """(start, end, state name) of every stretch of rows in one state."""
+    if not run.has("state") or len(run) == 0:
+        return []
+    from ehs_rt.runtime import STATE_NAMES
+
+    names = run.meta.get("states") or STATE_NAMES
+    state = np.nan_to_num(run["state"], nan=-1).astype(int)
+    t = run.time_s
+    edges = np.flatnonzero(np.diff(state)) + 1
+    bounds = np.concatenate(([0], edges, [len(state)]))
+    period = run.period_s if np.isfinite(run.period_s) else 0.0
+    spans = []
+    for a, b in pairwise(bounds):
+        s = state[a]
+        name = names[s] if 0 <= s < len(names) else f"state {s}"
+        end = float(t[b]) if b < len(t) else float(t[-1]) + period
+        spans.append((float(t[a]), end, name))
+    return spans
+
+
+def overrun_rows(run: RunData) -> np.ndarray:
+    """Indices of the cycles that ended past the next deadline: the scheduler then skips at
+    least one cycle, so the next row's cycle number jumps (rows read consecutively)."""
+    if not run.has("wake_latency_s") or len(run) < 2 or run.meta.get("lockstep"):
+        return np.zeros(0, dtype=int)
+    cycle = np.round(run.time_s / run.period_s).astype(np.int64)
+    jump = np.diff(cycle) > 1
+    if run.row_index is not None:  # rows lost between two file rows are not overruns
+        jump &= np.diff(run.row_index) == 1
+    return np.flatnonzero(jump)
+
+
+# --- panels -----------------------------------------------------------------------------------
+
+def _decorate(ax: Axes, run: RunData, faults: list[FaultMark],
+              spans: list[tuple[float, float, str]], legend: bool = True) -> None:
+    """The common part of every time plot: state shading, fault lines, grid, labels."""
+    from matplotlib.transforms import blended_transform_factory
+
+    # In the legend only when the run changed state (a run active throughout says so in
+    # its summary).
+    shaded: set[str] = set() if len({name for _, _, name in spans}) > 1 else {"all"}
+    for start, end, name in spans:
+        ax.axvspan(start, end, color=STATE_COLORS.get(name, "tab:purple"), lw=0,
+                   alpha=STATE_ALPHA.get(name, 0.15),
+                   label="_nolegend_" if shaded & {name, "all"} else f"state: {name}")
+        shaded.add(name)
+    top = blended_transform_factory(ax.transData, ax.transAxes)
+    for f in faults:
+        ax.axvline(f.time_s, color=FAULT_COLOR, lw=1.2, ls="--",
+                   label=f"fault at {f.time_s:.3f} s: {f.cause}")
+        ax.text(f.time_s, 0.97, f" {f.cause}", transform=top, color=FAULT_COLOR, fontsize=7,
+                rotation=90, ha="right", va="top")
+    t = run.time_s
+    if len(t) > 1:
+        ax.set_xlim(t[0], t[-1])
+    ax.set_xlabel("time / s")
+    ax.grid(True, alpha=0.3)
+    if legend:
+        ax.legend(loc="best", fontsize=7)
+
+
+def panel_positions(ax: Axes, run: RunData) -> None:
+    t = run.time_s
+    ax.plot(t, run["reference_m"], color="k", lw=1.0, label="reference r")
+    ax.plot(t, run["position1_m"], lw=1.0, label="y1", **AXIS_STYLE[0])
+    ax.plot(t, run["position2_m"], lw=1.0, label="y2", **AXIS_STYLE[1])
+    ax.set_ylabel("position / m")
+    ax.set_title("reference and positions")
+
+
+def panel_tracking(ax: Axes, run: RunData) -> None:
+    t, r = run.time_s, run["reference_m"]
+    ax.plot(t, (r - run["position1_m"]) * 1e3, lw=1.0, label="r - y1", **AXIS_STYLE[0])
+    ax.plot(t, (r - run["position2_m"]) * 1e3, lw=1.0, label="r - y2", **AXIS_STYLE[1])
+    ax.set_ylabel("tracking error / mm")
+    ax.set_title("tracking errors")
+
+
+def panel_sync(ax: Axes, run: RunData) -> None:
+    ax.plot(run.time_s, (run["position1_m"] - run["position2_m"]) * 1e3, color="tab:purple",
+            lw=1.0, label="y1 - y2")
+    ax.set_ylabel("y1 - y2 / mm")
+    ax.set_title("synchronization error")
+
+
+def panel_force(ax: Axes, run: RunData) -> None:
+    ax.plot(run.time_s, run["internal_force_n"], color="tab:brown", lw=1.0,
+            label="internal force")
+    ax.set_ylabel("internal force / N")
+    ax.set_title("internal force (load cell)")
+
+
+def panel_commands(ax: Axes, run: RunData) -> None:
+    t = run.time_s
+    ax.plot(t, run["command1_v"], lw=1.0, label="u1 (valve 1)", **AXIS_STYLE[0])
+    ax.plot(t, run["command2_v"], lw=1.0, label="u2 (valve 2)", **AXIS_STYLE[1])
+    if np.isfinite(run["force_adjust_v"]).any() and np.nanmax(np.abs(run["force_adjust_v"])):
+        ax.plot(t, run["force_adjust_v"], color="tab:green", lw=0.8,
+                label="u_F (force adjustment)")
+    ax.set_ylabel("valve command / V")
+    ax.set_title("valve commands")
+
+
+# Colour by chamber, line by cylinder (1 wide and light, 2 thin and dashed on top): the two
+# cylinders run close together, and both stay visible.
+PRESSURES = (("p1_cyl1_pa", "cyl. 1 cap P1", {"color": "tab:blue", "lw": 2.2, "alpha": 0.5}),
+             ("p2_cyl1_pa", "cyl. 1 rod P2", {"color": "tab:green", "lw": 2.2, "alpha": 0.5}),
+             ("p1_cyl2_pa", "cyl. 2 cap P1", {"color": "tab:blue", "lw": 1.0, "ls": "--"}),
+             ("p2_cyl2_pa", "cyl. 2 rod P2", {"color": "tab:green", "lw": 1.0, "ls": "--"}))
+
+
+def panel_pressures(ax: Axes, run: RunData) -> None:
+    for column, label, style in PRESSURES:
+        ax.plot(run.time_s, run[column] / 1e6, label=label, **style)
+    ax.set_ylabel("chamber pressure / MPa")
+    ax.set_title("chamber pressures")
+
+
+TIME_PANELS = {"positions": panel_positions, "tracking": panel_tracking, "sync": panel_sync,
+               "force": panel_force, "commands": panel_commands, "pressures": panel_pressures}
+
+
+def _histogram(ax: Axes, run: RunData, column: str, label: str, color: str,
+               overruns: np.ndarray) -> bool:
+    """A log-log histogram of one timing column in µs; False when it has no samples."""
+    values = run[column] * 1e6
+    finite = values[np.isfinite(values) & (values > 0)]
+    if finite.size == 0:
+        return False
+    lo, hi = finite.min(), max(finite.max(), run.period_s * 1e6 * 1.05)
+    bins = np.geomspace(lo, hi * 1.001, 60) if hi > lo else np.array([lo * 0.9, lo * 1.1])
+    ax.hist(finite, bins=bins, color=color, alpha=0.75, label=f"{label} ({finite.size})")
+    late = values[overruns]
+    late = late[np.isfinite(late) & (late > 0)]
+    if late.size:
+        ax.hist(late, bins=bins, color=FAULT_COLOR, alpha=0.9,
+                label=f"overrun cycles ({late.size})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    return True
+
+
+def panel_timing(ax: Axes, run: RunData, columns: tuple[tuple[str, str, str], ...]) -> None:
+    """Histograms of the timing columns on one axes, the period T and the overruns marked."""
+    overruns = overrun_rows(run)
+    drawn = [label for column, label, color in columns
+             if _histogram(ax, run, column, label, color, overruns)]
+    lockstep_note = ("lockstep: no deadlines, no wake-up latency"
+                     if run.meta.get("lockstep") else "")
+    if not drawn:
+        ax.set_title(" and ".join(label for _, label, _ in columns))
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.text(0.5, 0.5, lockstep_note or "no samples", ha="center", va="center",
+                transform=ax.transAxes)
+        return
+    if lockstep_note and any(c == "wake_latency_s" for c, _, _ in columns):
+        ax.text(0.02, 0.97, lockstep_note, fontsize=7, transform=ax.transAxes, va="top")
+    ax.axvline(run.period_s * 1e6, color="k", ls="--", lw=1.0,
+               label=f"period T = {run.period_s * 1e3:g} ms")
+    ax.set_xlabel("time / µs")
+    ax.set_ylabel("cycles (log)")
+    ax.set_title(f"{' and '.join(drawn)}; overruns: {overruns.size}")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=7)
+
+
+TIMING_HISTOGRAMS = (("wake_latency_s", "wake-up latency", "tab:blue"),
+                     ("work_s", "work", "tab:green"))
+
+
+# --- the figures ------------------------------------------------------------------------------
+
+def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> str:
+    """The summary page's text: setup, cycles, per-window errors, timing, faults."""
+    from ehs_rt.cli import _format_window_table
+    from ehs_rt.loop.stats import summarize_us
+    from ehs_rt.metrics import sync_and_tracking
+
+    meta = run.meta
+    t = run.time_s
+    mode = " (lockstep)" if meta.get("lockstep") else ""
+    lines = [f"case {meta.get('case', '?')}, controller {meta.get('controller', '?')}, "
+             f"gains {meta.get('gains', '?')}{mode}",
+             f"{run.source.name}: {len(run)} cycles, {t[0]:.3f} - {t[-1]:.3f} s, "
+             f"T = {run.period_s * 1e3:g} ms"]
+    lines += run.notes
+    if run.has("state"):
+        from ehs_rt.runtime import STATE_NAMES
+
+        names = meta.get("states") or STATE_NAMES
+        codes, counts = np.unique(np.nan_to_num(run["state"], nan=-1).astype(int),
+                                  return_counts=True)
+        lines.append("cycles by state: " + ", ".join(
+            f"{names[c] if 0 <= c < len(names) else c} {n}"
+            for c, n in zip(codes, counts, strict=True)))
+    metrics = sync_and_tracking(t, run["reference_m"], run["position1_m"], run["position2_m"],
+                                windows_s)
+    lines += ["", _format_window_table(metrics)]
+    if run.has("work_s"):
+        lines += ["", f"{'timing / us':>16} {'p50':>9} {'p99':>9} {'max':>9}"]
+        for column, label, _ in TIMING_HISTOGRAMS:
+            s = summarize_us(run[column])
+            lines.append(f"{label:>16}" + "".join(f" {s[k]:>9.1f}" if np.isfinite(s[k])
+                                                  else f" {'-':>9}" for k in ("p50", "p99", "max")))
+        lines.append(f"overruns {overrun_rows(run).size}" + (" (lockstep: no deadlines)"
+                                                             if meta.get("lockstep") else ""))
+    faults = fault_marks(run)
+    lines.append("")
+    lines += ([f"FAULT at t = {f.time_s:.3f} s: {f.cause} (code {f.code})" for f in faults]
+              or (["faults: none"] if run.has("fault_code") else []))
+    return "\n".join(lines)
+
+
+def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
+                  ) -> dict[str, Figure]:
+    """Every figure of the run, by name (FIGURES; no timing figure for an .npz)."""
+    import matplotlib.pyplot as plt
+
+    from ehs_rt import figures  # noqa: F401  (the Agg backend, set where figures live)
+
+    faults = fault_marks(run)
+    spans = state_spans(run)
+    title = f"{run.meta.get('case', '?')}, {run.meta.get('controller', '?')}"
+    out: dict[str, Figure] = {}
+    for name, panel in TIME_PANELS.items():
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        panel(ax, run)
+        ax.set_title(f"{title}: {ax.get_title()}")
+        _decorate(ax, run, faults, spans)
+        out[name] = fig
+    has_timing = run.has("work_s")
+    if has_timing:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+        for ax, column in zip(axes, TIMING_HISTOGRAMS, strict=True):
+            panel_timing(ax, run, (column,))
+        fig.suptitle(f"{title}: loop timing per cycle")
+        out["timing"] = fig
+    fig = plt.figure(figsize=(12, 13))
+    grid = fig.add_gridspec(4, 2)
+    for j, name in enumerate(("positions", "sync", "tracking", "force", "commands",
+                              "pressures")):
+        ax = fig.add_subplot(grid[j // 2, j % 2])
+        TIME_PANELS[name](ax, run)
+        _decorate(ax, run, faults, spans, legend=j < 2 or name == "commands")
+    if has_timing:
+        panel_timing(fig.add_subplot(grid[3, 0]), run, TIMING_HISTOGRAMS)
+        text_ax = fig.add_subplot(grid[3, 1])
+    else:
+        text_ax = fig.add_subplot(grid[3, :])
+    text_ax.axis("off")
+    text_ax.text(0.0, 1.0, summary_text(run, windows_s), family="monospace", fontsize=8.5,
+                 va="top", ha="left", transform=text_ax.transAxes, gid="summary-text",
+                 bbox={"boxstyle": "round", "facecolor": "whitesmoke", "alpha": 0.9})
+    fig.suptitle(f"run summary: {title} ({run.source})")
+    out["summary"] = fig
+    return out
+
+
+def save_figures(figures: dict[str, Figure], out_dir: str | Path) -> list[Path]:
+    """Write each figure as out_dir/run-NAME.png (closing it); the paths written."""
+    from ehs_rt.figures import _save
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names: list[str] = []
+    for name, fig in figures.items():
+        _save(fig, out, f"{FILE_PREFIX}{name}.png", names)
+    return [out / n for n in names]
+
+
+# --- the command ------------------------------------------------------------------------------
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from ehs_rt.config import ConfigError, load_config
+
+    try:
+        run = load_run(args.run)
+    except RunFileError as exc:
+        print(f"ehs-rt plot: {exc}", file=sys.stderr)
+        return 2
+    try:
+        windows = load_config(args.config).runtime.windows_s
+    except ConfigError as exc:
+        print("\n".join(exc.problems), file=sys.stderr)
+        return 2
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as exc:
+        print(f"ehs-rt plot: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
+        return 2
+    for note in run.notes:
+        print(f"ehs-rt plot: {run.source}: {note}", file=sys.stderr)
+    out_dir = Path(args.out) if args.out else run.source.parent
+    for path in save_figures(build_figures(run, windows), out_dir):
+        print(path)
+    return 0
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``plot`` on the ``ehs-rt`` subcommands."""
+    p = subparsers.add_parser(
+        "plot", help="PNG figures of one run: positions, errors, force, commands, pressures, "
+                     "timing, faults, and a one-page summary",
+        description="Figures of a run directory (ehs-rt run --run-dir), its telemetry.ehst, "
+                    "or an .npz of run/simulate --out. Prints the paths written.")
+    p.add_argument("run", metavar="RUN",
+                   help="a run directory, a telemetry.ehst file or an .npz file")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="where the PNGs go (default: beside the telemetry file)")
+    p.add_argument("--config", metavar="DIR", default=None,
+                   help="config directory for the evaluation windows (default: built-in)")
+    p.set_defaults(func=cmd_plot)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ehs_rt.plot RUN [--out DIR]``, the same as ``ehs-rt plot``."""
+    parser = argparse.ArgumentParser(prog="ehs-rt")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["plot", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
