@@ -127,6 +127,7 @@ class SimNodeStats:
     # Per axis, node time of the last fail-safe engagement and of the valve frame before it.
     failsafe_time_s: list[float] = field(default_factory=lambda: [math.nan, math.nan])
     failsafe_last_frame_s: list[float] = field(default_factory=lambda: [math.nan, math.nan])
+    last_valve_frame_s: list[float] = field(default_factory=lambda: [math.nan, math.nan])
     injected: dict[str, int] = field(default_factory=dict)  # frames affected, by injection
 
     def reject(self, cause: str) -> None:
@@ -144,6 +145,7 @@ class SimNodeStats:
                 "failsafe_engagements": list(self.failsafe_engagements),
                 "failsafe_time_s": list(self.failsafe_time_s),
                 "failsafe_last_frame_s": list(self.failsafe_last_frame_s),
+                "last_valve_frame_s": list(self.last_valve_frame_s),
                 "injected": dict(self.injected)}
 
 
@@ -425,6 +427,8 @@ class SimNode:
         self._u_v[axis] = values[self._valve_cmd_idx[axis]]
         self._failsafe[axis] = False
         self.stats.valve_accepted[axis] += 1
+        self.stats.last_valve_frame_s[axis] = (self._rx_time_s[axis] if self.lockstep
+                                               else self._rx_time_s[axis] - self._t0_s)
 
     def _engage_failsafe(self, axis: int, at_s: float | None = None) -> None:
         self._failsafe[axis] = True
