@@ -15,6 +15,7 @@ Every problem found is collected, and all of them are reported together, each as
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import types
 from pathlib import Path
@@ -42,7 +43,20 @@ from ehs_rt.config.schema import (
     check_value,
 )
 
-DEFAULT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+
+def _default_config_dir() -> Path:
+    """$EHS_RT_CONFIG, else the checkout's config/ (a source or editable install), else
+    /etc/ehs-rt (where tools/install.sh puts it for an installed package)."""
+    env = os.environ.get("EHS_RT_CONFIG")
+    if env:
+        return Path(env)
+    checkout = Path(__file__).resolve().parents[2] / "config"
+    if checkout.is_dir() or not Path("/etc/ehs-rt").is_dir():
+        return checkout
+    return Path("/etc/ehs-rt")
+
+
+DEFAULT_CONFIG_DIR = _default_config_dir()
 MIN_RATE_HZ = 100.0
 MAX_RATE_HZ = 1000.0
 MAX_CPU = 4095  # CPU numbers beyond a kernel's CPU mask size are not CPUs
