@@ -43,6 +43,17 @@ def _with_rate(config, rate_hz: float | None):
     return replace(config, runtime=replace(config.runtime, rate_hz=rate_hz))
 
 
+def _add_loop_args(p: argparse.ArgumentParser) -> None:
+    """The real-time setup of the loop, overriding runtime.yaml (run, bench --loop)."""
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="SCHED_FIFO priority 1..99 (0: default scheduler; default: runtime.yaml)")
+    p.add_argument("--cpus", default=None, metavar="LIST",
+                   help="CPU affinity, e.g. 1 or 0,1 (default: runtime.yaml)")
+    p.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE)")
+    p.add_argument("--spin", type=float, default=None, metavar="S",
+                   help="spin on the clock this long before each deadline")
+
+
 def _with_loop_flags(config, args: argparse.Namespace):
     """runtime.yaml's loop settings, with what the command line overrides."""
     from dataclasses import replace
@@ -212,7 +223,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if not (args.sim or args.bus or args.loop):
         print("nothing to benchmark: give --sim, --bus and/or --loop", file=sys.stderr)
         return 2
-    config = load_config(args.config, args.gains)
+    config = _with_loop_flags(load_config(args.config, args.gains), args)
     if args.loop:
         from ehs_rt.bench_loop import bench_loop
 
@@ -287,13 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "as it answers")
     p.add_argument("--rate", type=float, default=None, metavar="HZ",
                    help="control rate, 100 to 1000 Hz (default: runtime.yaml)")
-    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
-                   help="SCHED_FIFO priority 1..99 (0: default scheduler; default: runtime.yaml)")
-    p.add_argument("--cpus", default=None, metavar="LIST",
-                   help="CPU affinity, e.g. 1 or 0,1 (default: runtime.yaml)")
-    p.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE)")
-    p.add_argument("--spin", type=float, default=None, metavar="S",
-                   help="spin on the clock this long before each deadline")
+    _add_loop_args(p)
     p.add_argument("--record", metavar="FILE", default=None,
                    help="record every frame (.log candump, .asc or .blf by suffix)")
     p.add_argument("--metrics-json", metavar="FILE", default=None)
@@ -354,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, metavar="S",
                    help="--loop: seconds of each, baseline and runtime")
     p.add_argument("--bus-json", metavar="FILE", default=None, help="--bus figures as JSON")
+    _add_loop_args(p)
     p.set_defaults(func=cmd_bench)
     return parser
 
