@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from ehs_rt import monitor, plot
+from ehs_rt import monitor, plot, robustness, tune
 from ehs_rt.config import ConfigError, check_directory, load_config
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.hal import BACKENDS, HardwareError
@@ -206,6 +206,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from ehs_rt.reproduce import reproduce
 
     config = load_config(args.config, args.gains)
+    if args.robustness:
+        from ehs_rt import robustness
+
+        return robustness.run_from_args(config, args)
     reproduce(config, Path(args.out), figures=not args.no_figures)
     return 0
 
@@ -332,7 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--out", metavar="DIR", default="out/reproduce")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    robustness.add_arguments(p)
     p.set_defaults(func=cmd_reproduce)
+
+    tune.add_parser(sub)
 
     p = sub.add_parser("safety-table",
                        help="inject every fault through the simulated plant, measure its "

@@ -1,0 +1,731 @@
+"""``ehs-rt tune``: sweep gain sets by offline simulation; the synchronization / tracking trade-off.
+
+Each sample multiplies the chosen gains of the base set (``--gains``, default
+``gains/default.yaml``) by factors drawn log-uniformly in [1/span, span] (a Latin hypercube or
+plain random draws, from ``--seed``). A sample is simulated only if it meets the paper's
+stability conditions (:func:`ehs_rt.config.stability_problems` returns nothing: kr, k1, K, k2
+> 0 and Λ of eq. (24) positive definite, k1 kr > 1/4); the others are kept in the results as
+rejected. Every simulated sample is scored by two errors over the chosen evaluation windows
+(default 10-30 s and 30-50 s):
+
+- sync: the largest max |y1 - y2| of those windows;
+- track: the largest max(|r - y1|, |r - y2|) of those windows;
+
+the same numbers ``ehs-rt simulate --metrics-json`` reports, because each sample runs through
+:func:`ehs_rt.sim.offline.simulate` itself (the fused numba loop; the plant vector is packed
+once per task, the controller vector once per sample) and is scored by
+:meth:`~ehs_rt.sim.offline.SimResult.metrics`.
+
+The Pareto front of (sync, track) is printed and saved. The gain set written for ``--gains``
+is chosen by one rule: **the lowest sync error among the sets whose tracking error is at most
+the base set's plus ``--tracking-tolerance`` percent** (the base set itself takes part, so the
+rule always has an answer; that answer is on the front).
+
+Samples run in chunks on a process pool (all usable cores by default), or on any
+``concurrent.futures.Executor``; ``--executor dask://HOST:PORT`` hands the same chunks to a
+dask.distributed scheduler through ``Client.get_executor()`` (``pip install 'ehs-rt[dask]'``).
+Results do not depend on where or in how many chunks they ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import resource
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from ehs_rt.config.loader import load_gains, stability_problems
+from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains
+from ehs_rt.metrics import window_label
+from ehs_rt.plant.params import plant_vector
+from ehs_rt.sim.offline import simulate
+
+# Every gain tune can sample: name -> section of the gain set (the YAML's top-level key).
+PARAMS = {
+    "kp_v_m": "pid",
+    "ki_v_m_s": "pid",
+    "kd_v_s_m": "pid",
+    "k2_v_n": "force_adjust",
+    "kr": "force_adjust",
+    "k1_1_s": "force_adjust",
+    "robust_gain_v_s": "force_adjust",
+}
+# What each controller uses (kd is 0 in the default set, so there is nothing to scale).
+DEFAULT_PARAMS = {
+    "pid": ("kp_v_m", "ki_v_m_s"),
+    "pid_prop": ("kp_v_m", "ki_v_m_s", "k2_v_n"),
+    "pid_rise": ("kp_v_m", "ki_v_m_s", "k2_v_n", "kr", "k1_1_s", "robust_gain_v_s"),
+}
+DEFAULT_WINDOWS = ("10-30", "30-50")
+DASK_HINT = "pip install 'ehs-rt[dask]'"
+CHUNKS_PER_WORKER = 8  # enough chunks for a steady progress bar and load balance
+
+
+# --- running chunks: in this process, on a process pool, or on any executor ---------------
+
+def usable_cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its children that have ended (pool workers count once
+    the pool has shut down)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def split(items: Sequence, workers: int, chunks_per_worker: int = CHUNKS_PER_WORKER
+          ) -> list[list]:
+    """``items`` cut into consecutive chunks, about ``chunks_per_worker`` per worker."""
+    if not items:
+        return []
+    size = max(1, math.ceil(len(items) / (max(1, workers) * chunks_per_worker)))
+    return [list(items[i:i + size]) for i in range(0, len(items), size)]
+
+
+class Progress:
+    """A progress bar on stderr, advanced as chunks finish: redrawn in place on a terminal,
+    a line per tenth of the work elsewhere (logs, pipes)."""
+
+    def __init__(self, total: int, label: str, unit: str = "samples",
+                 stream: TextIO | None = None, enabled: bool = True):
+        self.total = max(1, total)
+        self.label = label
+        self.unit = unit
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled
+        self.done = 0
+        self.start = time.perf_counter()
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_tenth = -1
+
+    def advance(self, n: int) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        tenth = 10 * self.done // self.total
+        if not self._tty and tenth == self._last_tenth and self.done < self.total:
+            return
+        self._last_tenth = tenth
+        elapsed = time.perf_counter() - self.start
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        filled = 30 * self.done // self.total
+        line = (f"{self.label}: [{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total} "
+                f"{self.unit}, {elapsed:.1f} s, {rate:.0f} {self.unit}/s")
+        end = "" if self._tty and self.done < self.total else "\n"
+        self.stream.write(("\r" if self._tty else "") + line + end)
+        self.stream.flush()
+
+
+def warm_worker(config: Config, case: str) -> None:
+    """Compile the closed loop, or load it from numba's disk cache, before the first chunk.
+    (A forked worker inherits the parent's compiled code and returns at once.)"""
+    simulate(config, case, "pid", duration_s=config.period_s)
+
+
+def run_chunks(fn: Callable[[Any], list], chunks: Sequence, *, workers: int = 1,
+               executor: Executor | None = None, progress: Progress | None = None,
+               warm: tuple = ()) -> list:
+    """``fn(chunk)`` for every chunk, the results concatenated in chunk order.
+
+    ``executor`` (any concurrent.futures executor: threads, dask's ``Client.get_executor()``)
+    runs them if given; else ``workers`` > 1 a process pool whose workers first call
+    ``warm_worker(*warm)``; else this process, one chunk after the other.
+    """
+    results: list[list | None] = [None] * len(chunks)
+
+    def collect(futures: dict) -> None:
+        for future in as_completed(futures):
+            j = futures[future]
+            results[j] = future.result()
+            if progress is not None:
+                progress.advance(len(chunks[j]))
+
+    if executor is not None:
+        collect({executor.submit(fn, chunk): j for j, chunk in enumerate(chunks)})
+    elif workers > 1 and len(chunks) > 1:
+        with ProcessPoolExecutor(max_workers=min(workers, len(chunks)),
+                                 initializer=warm_worker if warm else None,
+                                 initargs=warm) as pool:
+            futures = {pool.submit(fn, chunk): j for j, chunk in enumerate(chunks)}
+            try:
+                collect(futures)
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
+    else:
+        for j, chunk in enumerate(chunks):
+            results[j] = fn(chunk)
+            if progress is not None:
+                progress.advance(len(chunk))
+    return [item for part in results for item in part]
+
+
+def portable(config: Config) -> Config:
+    """The config with its cases as a plain dict, so that it pickles (a mappingproxy does not)
+    and can travel to a worker process or another machine."""
+    return replace(config, cases=dict(config.cases))
+
+
+def open_executor(spec: str) -> tuple[Any, Executor]:
+    """(client, executor) for ``dask://HOST:PORT``: a dask.distributed scheduler."""
+    if not spec.startswith("dask://") or len(spec) <= len("dask://"):
+        raise ValueError(f"--executor takes dask://HOST:PORT (a dask.distributed scheduler), "
+                         f"got {spec!r}")
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ValueError(f"--executor {spec} needs dask.distributed, which is not installed: "
+                         f"{DASK_HINT}") from None
+    address = spec[len("dask://"):]
+    if "://" not in address:
+        address = "tcp://" + address
+    client = Client(address, timeout="30s")
+    return client, client.get_executor()
+
+
+def execute(fn: Callable[[Any], list], make_chunks: Callable[[int], list], *,
+            workers: int | None, executor_spec: str | None = None,
+            progress: Progress | None = None, warm: tuple = ()) -> list:
+    """Run ``fn`` over ``make_chunks(slots)`` where the options say: on the dask scheduler
+    of ``executor_spec`` (slots: its worker threads), else on ``workers`` processes (default:
+    every usable CPU; 1: this process)."""
+    if executor_spec:
+        client, executor = open_executor(executor_spec)
+        try:
+            slots = sum(client.nthreads().values()) or 1
+            return run_chunks(fn, make_chunks(slots), executor=executor, progress=progress)
+        finally:
+            client.close()
+    workers = usable_cpus() if workers is None else workers
+    if workers < 1:
+        raise ValueError(f"--workers takes a number >= 1, got {workers}")
+    return run_chunks(fn, make_chunks(workers), workers=workers, progress=progress, warm=warm)
+
+
+# --- sampling ------------------------------------------------------------------------------
+
+def log_factors(n: int, dims: int, seed: int, span: float = 10.0, method: str = "lhs"
+                ) -> np.ndarray:
+    """(n, dims) factors, log-uniform in [1/span, span]: a Latin hypercube (each dimension's
+    n strata hit once, in a random order) or independent random draws."""
+    if span < 1.0:
+        raise ValueError(f"--span takes a factor >= 1, got {span:g}")
+    rng = np.random.default_rng(seed)
+    if method == "lhs":
+        strata = np.argsort(rng.random((dims, n)), axis=1).T
+        u = (strata + rng.random((n, dims))) / n
+    elif method == "random":
+        u = rng.random((n, dims))
+    else:
+        raise ValueError(f"unknown sampling method {method!r}; known: lhs, random")
+    return span ** (2.0 * u - 1.0)
+
+
+def gain_value(gains: GainSet, param: str) -> float:
+    return getattr(getattr(gains, PARAMS[param]), param)
+
+
+def with_values(base: GainSet, values: dict[str, float], name: str) -> GainSet:
+    """``base`` with the named gains replaced."""
+    changes: dict[str, dict[str, float]] = {"pid": {}, "force_adjust": {}}
+    for param, value in values.items():
+        changes[PARAMS[param]][param] = float(value)
+    return replace(base, name=name, pid=replace(base.pid, **changes["pid"]),
+                   force_adjust=replace(base.force_adjust, **changes["force_adjust"]))
+
+
+def lambda_matrix(fa: ForceAdjustGains) -> np.ndarray:
+    """Λ of eq. (24)."""
+    return np.array([[fa.k1_1_s, -0.5], [-0.5, fa.kr]])
+
+
+# --- evaluating ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Sample:
+    index: int  # -1: the base set
+    gains: GainSet
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Self-contained work for one worker: everything pickles, nothing is read from disk."""
+
+    config: Config  # portable(): cases as a dict
+    case: str
+    controller: str
+    duration_s: float | None
+    plant_vec: np.ndarray
+    samples: tuple[Sample, ...]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+
+def evaluate_chunk(chunk: Chunk) -> list[tuple[int, dict[str, dict[str, float]], bool]]:
+    """(index, metrics as simulate --metrics-json writes them, telemetry all finite) per
+    sample."""
+    out = []
+    for sample in chunk.samples:
+        result = simulate(replace(chunk.config, gains=sample.gains), chunk.case,
+                          chunk.controller, chunk.duration_s, plant_vec=chunk.plant_vec)
+        metrics = result.metrics(chunk.config.runtime.windows_s)
+        out.append((sample.index, metrics, bool(np.isfinite(result.telemetry).all())))
+    return out
+
+
+def chunked(samples: Sequence[Sample], config: Config, case: str, controller: str,
+            duration_s: float | None, workers: int) -> list[Chunk]:
+    cfg = portable(config)
+    p = plant_vector(config.plant)
+    return [Chunk(cfg, case, controller, duration_s, p, tuple(part))
+            for part in split(samples, workers)]
+
+
+def _scores(metrics: dict[str, dict[str, float]], windows: Sequence[str]) -> tuple[float, float]:
+    """(sync, track): the largest of the windows' maxima."""
+    sync = metrics["sync_error_max_m"]
+    track = metrics["tracking_error_max_m"]
+    missing = [w for w in windows if w not in sync]
+    if missing:
+        raise ValueError(f"window(s) {', '.join(missing)} not covered by this run (it covers "
+                         f"{', '.join(sync) or 'none'}); choose others with --windows")
+    return max(sync[w] for w in windows), max(track[w] for w in windows)
+
+
+def pareto_front(points: np.ndarray) -> np.ndarray:
+    """Indices of the non-dominated rows of ``points`` (n, 2), both objectives minimized,
+    ordered by the first; of identical points the first one stands for all."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=int)
+    order = np.lexsort((np.arange(len(points)), points[:, 1], points[:, 0]))
+    front = []
+    best = math.inf
+    for i in order:
+        if points[i, 1] < best:
+            front.append(int(i))
+            best = points[i, 1]
+    return np.array(front, dtype=int)
+
+
+def choose(rows: list[dict], base: dict, tolerance_pct: float) -> tuple[dict, str]:
+    """The chosen trade-off among ``rows`` (candidates, base included) and the rule's words."""
+    limit = base["track_m"] * (1.0 + tolerance_pct / 100.0)
+    eligible = [r for r in rows if r["track_m"] <= limit]
+    rule = (f"lowest max |y1-y2| among the gain sets whose max |r-y| is at most the base "
+            f"set's + {tolerance_pct:g} % ({limit:.4g} m)")
+    if not eligible:  # the base set is unstable or diverged: no reference to stay near
+        eligible = [min(rows, key=lambda r: (r["track_m"], r["sync_m"]))]
+        rule += "; none qualified, so the lowest max |r-y|"
+    return min(eligible, key=lambda r: (r["sync_m"], r["track_m"])), rule
+
+
+# --- the YAML a user passes to --gains -----------------------------------------------------
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)  # the shortest text that reads back as the same float
+    return str(value)
+
+
+def gains_yaml(gains: GainSet, comment: Sequence[str] = ()) -> str:
+    """A gain-set file in the layout of config/gains/default.yaml."""
+    lines = [f"# {line}" if line else "#" for line in comment]
+    for section, cls in (("pid", PidGains), ("force_adjust", ForceAdjustGains)):
+        lines += ["", f"{section}:"]
+        values = getattr(gains, section)
+        for f in dataclasses.fields(cls):
+            lines.append(f"  {f.name}: {_yaml_value(getattr(values, f.name))}")
+    return "\n".join(lines) + "\n"
+
+
+def write_gains(path: Path, gains: GainSet, comment: Sequence[str] = ()) -> GainSet:
+    """Write ``gains`` as YAML and read it back through the config loader: the set a later
+    ``--gains path`` will load, checked to be the very same values."""
+    path.write_text(gains_yaml(gains, comment))
+    loaded = load_gains(path)
+    if (loaded.pid, loaded.force_adjust) != (gains.pid, gains.force_adjust):
+        raise RuntimeError(f"{path} does not read back as the gains written")
+    return loaded
+
+
+# --- the sweep -----------------------------------------------------------------------------
+
+@dataclass
+class TuneResult:
+    rows: list[dict]  # one per sample, in sample order
+    base: dict  # the base gain set, scored the same way
+    front: list[dict]  # the Pareto front, by increasing sync error
+    chosen: dict
+    rule: str
+    gains_file: Path | None
+    meta: dict
+    timing: dict
+
+
+def _row(index: int, factors: dict[str, float], gains: GainSet, params: Sequence[str]) -> dict:
+    problems = stability_problems(gains.force_adjust)
+    return {
+        "sample": index,
+        "factors": factors,
+        "gains": {p: gain_value(gains, p) for p in params},
+        "stable": not problems,
+        "problems": [message for _key, message in problems],
+        "finite": None,
+        "sync_error_max_m": None,
+        "tracking_error_max_m": None,
+        "sync_m": None,
+        "track_m": None,
+        "pareto": False,
+        "chosen": False,
+    }
+
+
+def _score_rows(rows: dict[int, dict], results: list, windows: Sequence[str]) -> None:
+    for index, metrics, finite in results:
+        row = rows[index]
+        row["finite"] = finite
+        row["sync_error_max_m"] = metrics["sync_error_max_m"]
+        row["tracking_error_max_m"] = metrics["tracking_error_max_m"]
+        row["sync_m"], row["track_m"] = _scores(metrics, windows)
+
+
+def _check_request(config: Config, case: str, controller: str, params: Sequence[str],
+                   samples: int, windows: Sequence[str]) -> None:
+    if case not in config.cases:
+        raise ValueError(f"unknown case {case!r}; known: {', '.join(config.cases)}")
+    if controller not in DEFAULT_PARAMS:
+        raise ValueError(f"unknown controller {controller!r}; known: "
+                         f"{', '.join(DEFAULT_PARAMS)}")
+    for p in params:
+        if p not in PARAMS:
+            raise ValueError(f"unknown gain {p!r}; known: {', '.join(PARAMS)}")
+        if not gain_value(config.gains, p) > 0:
+            raise ValueError(f"{p} is {gain_value(config.gains, p):g} in gain set "
+                             f"'{config.gains.name}': a log-uniform factor cannot move it")
+    if samples < 1:
+        raise ValueError(f"--samples takes a number >= 1, got {samples}")
+    known_windows = [window_label(*w) for w in config.runtime.windows_s]
+    for w in windows:
+        if w not in known_windows:
+            raise ValueError(f"unknown window {w!r}; runtime.yaml has {', '.join(known_windows)}")
+
+
+def tune(config: Config, case: str, controller: str, *, samples: int = 1000, seed: int = 0,
+         span: float = 10.0, method: str = "lhs", params: Sequence[str] | None = None,
+         windows: Sequence[str] = DEFAULT_WINDOWS, tolerance_pct: float = 10.0,
+         duration_s: float | None = None, workers: int | None = None,
+         executor: str | None = None, serial_baseline: bool = False,
+         progress: bool = True, gains_file: Path | None = None) -> TuneResult:
+    """Sample, filter by the stability conditions, simulate, and pick the trade-off; writes
+    the chosen gain set to ``gains_file`` if given."""
+    params = tuple(params) if params else DEFAULT_PARAMS.get(controller, ())
+    _check_request(config, case, controller, params, samples, windows)
+    base_gains = config.gains
+    factors = log_factors(samples, len(params), seed, span, method)
+    gain_sets = {-1: base_gains}
+    rows: dict[int, dict] = {}
+    for i in range(samples):
+        f = {p: float(factors[i, j]) for j, p in enumerate(params)}
+        gain_sets[i] = with_values(base_gains, {p: gain_value(base_gains, p) * f[p]
+                                                for p in params}, name=f"tune-{i}")
+        rows[i] = _row(i, f, gain_sets[i], params)
+    todo = [Sample(i, gain_sets[i]) for i, r in rows.items() if r["stable"]]
+    base = _row(-1, dict.fromkeys(params, 1.0), base_gains, params)
+    # The base set in this process first: warms numba here, so forked workers start warm.
+    _score_rows({-1: base}, evaluate_chunk(chunked([Sample(-1, base_gains)], config, case,
+                                                   controller, duration_s, 1)[0]), windows)
+
+    def make_chunks(slots: int) -> list[Chunk]:
+        return chunked(todo, config, case, controller, duration_s, slots)
+
+    warm = (portable(config), case)
+    start, cpu = time.perf_counter(), cpu_seconds()
+    results = execute(evaluate_chunk, make_chunks, workers=workers, executor_spec=executor,
+                      progress=Progress(len(todo), "tune", enabled=progress), warm=warm)
+    wall = time.perf_counter() - start
+    _score_rows(rows, results, windows)
+    timing: dict[str, Any] = {
+        "evaluated": len(todo), "wall_s": wall,
+        "samples_per_s": len(todo) / wall if wall > 0 else math.inf,
+        "workers": executor or (usable_cpus() if workers is None else workers),
+        # CPU used on this machine (not the dask workers'): wall x the cores the run got
+        "cpu_s": None if executor else cpu_seconds() - cpu}
+    if serial_baseline:
+        start, cpu = time.perf_counter(), cpu_seconds()
+        serial = execute(evaluate_chunk, make_chunks, workers=1)
+        timing["serial_wall_s"] = time.perf_counter() - start
+        timing["serial_cpu_s"] = cpu_seconds() - cpu
+        timing["serial_samples_per_s"] = len(todo) / timing["serial_wall_s"]
+        timing["speedup_vs_serial"] = timing["serial_wall_s"] / wall
+        timing["serial_identical"] = serial == results
+
+    candidates = [r for r in rows.values() if r["stable"] and r["finite"]]
+    if base["stable"] and base["finite"]:
+        candidates.append(base)
+    if not candidates:
+        raise ValueError("no sample met the stability conditions and ran to a finite result")
+    front = [candidates[i] for i in pareto_front(
+        np.array([[r["sync_m"], r["track_m"]] for r in candidates]))]
+    for r in front:
+        r["pareto"] = True
+    chosen, rule = choose(candidates, base, tolerance_pct)
+    chosen["chosen"] = True
+    meta = {"case": case, "controller": controller, "samples": samples, "seed": seed,
+            "method": method, "span": span, "params": list(params), "windows": list(windows),
+            "tracking_tolerance_pct": tolerance_pct, "duration_s": duration_s,
+            "config": str(config.directory), "base_gains": base_gains.name,
+            "kept": sum(r["stable"] for r in rows.values()),
+            "rejected": sum(not r["stable"] for r in rows.values()),
+            "diverged": sum(r["finite"] is False for r in rows.values())}
+    if gains_file is not None:
+        chosen_gains = gain_sets[chosen["sample"]]
+        write_gains(gains_file, replace(chosen_gains, force_adjust=replace(
+            chosen_gains.force_adjust, enforce_stability_conditions=True)),
+            _yaml_comment(meta, base, chosen, rule))
+    return TuneResult(rows=list(rows.values()), base=base, front=front, chosen=chosen,
+                      rule=rule, gains_file=gains_file, meta=meta, timing=timing)
+
+
+def _yaml_comment(meta: dict, base: dict, chosen: dict, rule: str) -> list[str]:
+    label = "the base set" if chosen["sample"] < 0 else f"sample {chosen['sample']}"
+    return [f"Chosen by ehs-rt tune (case {meta['case']}, controller {meta['controller']}, "
+            f"{meta['samples']} samples, {meta['method']}, seed {meta['seed']}, "
+            f"x1/{meta['span']:g}..x{meta['span']:g} on {', '.join(meta['params'])} around "
+            f"gain set '{meta['base_gains']}'): {label}.",
+            f"Rule: {rule}.",
+            f"Over the windows {', '.join(meta['windows'])} s: max |y1-y2| = "
+            f"{chosen['sync_m']:.6g} m (base {base['sync_m']:.6g}), max |r-y| = "
+            f"{chosen['track_m']:.6g} m (base {base['track_m']:.6g}).",
+            "Tuned on one case: check the others (ehs-rt reproduce --gains THIS_FILE)."]
+
+
+# --- output --------------------------------------------------------------------------------
+
+def write_results(out_dir: Path, result: TuneResult) -> list[Path]:
+    """results.json (everything), results.csv (a row per sample, the base set first)."""
+    meta = result.meta
+    tag = f"{meta['case']}_{meta['controller']}"
+    json_path = out_dir / f"tune_{tag}.json"
+    doc = {**meta, "rule": result.rule, "gains_file": str(result.gains_file or ""),
+           "base": result.base, "chosen": result.chosen, "pareto": result.front,
+           "timing": result.timing, "rows": result.rows}
+    json_path.write_text(json.dumps(doc, indent=1) + "\n")
+    csv_path = out_dir / f"tune_{tag}.csv"
+    windows = list(result.base["sync_error_max_m"] or {})
+    params = meta["params"]
+    with csv_path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["sample", "stable", "finite", "pareto", "chosen", "sync_m", "track_m",
+                    *[f"factor_{p}" for p in params], *params,
+                    *[f"sync_{x}" for x in windows], *[f"track_{x}" for x in windows],
+                    "problems"])
+        for r in [result.base, *result.rows]:
+            sync = r["sync_error_max_m"] or {}
+            track = r["tracking_error_max_m"] or {}
+            w.writerow([r["sample"], r["stable"], r["finite"], r["pareto"], r["chosen"],
+                        _num(r["sync_m"]), _num(r["track_m"]),
+                        *[repr(r["factors"][p]) for p in params],
+                        *[repr(r["gains"][p]) for p in params],
+                        *[_num(sync.get(x)) for x in windows],
+                        *[_num(track.get(x)) for x in windows], "; ".join(r["problems"])])
+    return [json_path, csv_path]
+
+
+def _num(value: float | None) -> str:
+    return "" if value is None else repr(value)
+
+
+def pareto_figure(path: Path, result: TuneResult) -> None:
+    """All kept samples (log-log, left) and the neighbourhood of the front (linear, right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    m = result.meta
+    ok = [r for r in result.rows if r["stable"] and r["finite"]]
+    b, c, front = result.base, result.chosen, result.front
+    limit = b["track_m"] * (1 + m["tracking_tolerance_pct"] / 100)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax in axes:
+        ax.scatter([r["track_m"] * 1e3 for r in ok], [r["sync_m"] * 1e3 for r in ok], s=6,
+                   color="0.65", label=f"kept samples ({len(ok)} of {m['samples']})")
+        ax.plot([r["track_m"] * 1e3 for r in front], [r["sync_m"] * 1e3 for r in front],
+                "o-", color="tab:blue", ms=4, lw=1.2, label=f"Pareto front ({len(front)})")
+        ax.plot(b["track_m"] * 1e3, b["sync_m"] * 1e3, "s", color="tab:red", ms=8,
+                label=f"base set '{m['base_gains']}'")
+        ax.axvline(limit * 1e3, color="tab:red", ls=":", lw=1,
+                   label=f"base tracking + {m['tracking_tolerance_pct']:g} %")
+        ax.plot(c["track_m"] * 1e3, c["sync_m"] * 1e3, "*", color="tab:green", ms=14,
+                label="chosen")
+        ax.set_xlabel(f"max |r - y| over {', '.join(m['windows'])} s / mm")
+        ax.set_ylabel(f"max |y1 - y2| over {', '.join(m['windows'])} s / mm")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_xscale("log")
+    axes[0].set_yscale("log")
+    for axis in (axes[0].xaxis, axes[0].yaxis):
+        axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+        axis.set_minor_formatter(NullFormatter())
+    axes[0].set_title("all kept samples")
+    axes[0].legend(fontsize=8)
+    x_hi = max(limit, max(r["track_m"] for r in front)) * 1.15
+    x_lo = min(r["track_m"] for r in front) * 0.9
+    near = [r for r in [*ok, b] if r["track_m"] <= x_hi]
+    y_lo = min(r["sync_m"] for r in near)
+    y_hi = min(max(r["sync_m"] for r in near), 1.5 * max(b["sync_m"], c["sync_m"]))
+    pad = 0.05 * (y_hi - y_lo) or 0.05 * y_hi
+    axes[1].set_xlim(x_lo * 1e3, x_hi * 1e3)
+    axes[1].set_ylim((y_lo - pad) * 1e3, (y_hi + pad) * 1e3)
+    axes[1].set_title("near the front")
+    fig.suptitle(f"tune: {m['case']}, {m['controller']}, {m['samples']} samples "
+                 f"({m['method']}, seed {m['seed']})", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _format_row(r: dict, params: Sequence[str]) -> str:
+    label = "base" if r["sample"] < 0 else str(r["sample"])
+    return (f"{label:>6} {r['sync_m']:>11.4e} {r['track_m']:>11.4e} "
+            + " ".join(f"{r['gains'][p]:>11.4g}" for p in params))
+
+
+def print_summary(result: TuneResult, out: TextIO | None = None, most: int = 20) -> None:
+    out = out if out is not None else sys.stdout
+    m, t, b, c = result.meta, result.timing, result.base, result.chosen
+    print(f"tune: case {m['case']}, controller {m['controller']}, {m['samples']} samples "
+          f"({m['method']}, seed {m['seed']}) of {', '.join(m['params'])}, "
+          f"x1/{m['span']:g}..x{m['span']:g} around gain set '{m['base_gains']}'", file=out)
+    print(f"  {m['kept']} meet the stability conditions, {m['rejected']} rejected; "
+          f"{m['diverged']} diverged", file=out)
+    print(f"Pareto front of max |y1-y2| vs max |r-y| over {', '.join(m['windows'])} s "
+          f"({len(result.front)} point{'s' if len(result.front) != 1 else ''}):", file=out)
+    params = m["params"]
+    print(f"{'sample':>6} {'sync / m':>11} {'track / m':>11} "
+          + " ".join(f"{p:>11}" for p in params), file=out)
+    front = result.front
+    shown = front if len(front) <= most else [
+        front[round(i * (len(front) - 1) / (most - 1))] for i in range(most)]
+    for r in shown:
+        print(_format_row(r, params) + ("   <- chosen" if r is c or r["chosen"] else ""),
+              file=out)
+    if len(shown) < len(front):
+        print(f"  ({len(front) - len(shown)} more in the JSON)", file=out)
+    print(f"base:   max |y1-y2| {b['sync_m']:.4e} m, max |r-y| {b['track_m']:.4e} m", file=out)
+    label = "the base set" if c["sample"] < 0 else f"sample {c['sample']}"
+    print(f"chosen: {label}: max |y1-y2| {c['sync_m']:.4e} m "
+          f"({100 * (c['sync_m'] / b['sync_m'] - 1):+.1f} %), max |r-y| {c['track_m']:.4e} m "
+          f"({100 * (c['track_m'] / b['track_m'] - 1):+.1f} %)", file=out)
+    print(f"  rule: {result.rule}", file=out)
+    cores = (f" (CPU {t['cpu_s']:.2f} s: {t['cpu_s'] / t['wall_s']:.2f} cores busy)"
+             if t.get("cpu_s") is not None and t["wall_s"] > 0 else "")
+    print(f"{t['evaluated']} simulations in {t['wall_s']:.2f} s on {t['workers']} worker(s): "
+          f"{t['samples_per_s']:.0f} samples/s{cores}", file=out)
+    if "serial_wall_s" in t:
+        print(f"single process, same samples, same run: {t['serial_wall_s']:.2f} s, "
+              f"{t['serial_samples_per_s']:.0f} samples/s (CPU {t['serial_cpu_s']:.2f} s); "
+              f"parallel / single {t['speedup_vs_serial']:.2f}x; results identical: "
+              f"{'yes' if t['serial_identical'] else 'NO'}", file=out)
+
+
+# --- the command ---------------------------------------------------------------------------
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from ehs_rt.config.loader import load_config
+
+    config = load_config(args.config, args.gains)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    gains_file = out_dir / f"tuned_{args.case}_{args.controller}.yaml"
+    params = [p.strip() for p in args.params.split(",") if p.strip()] if args.params else None
+    windows = [w.strip() for w in args.windows.split(",") if w.strip()]
+    result = tune(config, args.case, args.controller, samples=args.samples, seed=args.seed,
+                  span=args.span, method=args.method, params=params, windows=windows,
+                  tolerance_pct=args.tracking_tolerance, duration_s=args.duration,
+                  workers=args.workers, executor=args.executor,
+                  serial_baseline=args.serial_baseline, progress=not args.quiet,
+                  gains_file=gains_file)
+    if config.cases[args.case].trajectory.kind == "square":
+        print("tune: warning: on a square wave max |r-y| is set by the steps, and a loop too "
+              "slow to reach the next level before the edge scores lower than one that "
+              "follows; read the tracking axis with care (docs/tuning.md)", file=sys.stderr)
+    files = write_results(out_dir, result)
+    if not args.no_figures:
+        try:
+            figure = out_dir / f"tune-pareto-{args.case}-{args.controller}.png"
+            pareto_figure(figure, result)
+            files.append(figure)
+        except ImportError as exc:
+            print(f"figure skipped: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
+    print_summary(result)
+    print("wrote " + ", ".join(str(f) for f in [gains_file, *files]))
+    replay = (f"ehs-rt simulate --case {args.case} --controller {args.controller} "
+              f"--gains {gains_file}")
+    if args.config:
+        replay += f" --config {args.config}"
+    if args.duration is not None:
+        replay += f" --duration {args.duration:g}"
+    print(f"replay: {replay} --metrics-json FILE")
+    return 0
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """The ``tune`` subcommand on the ``ehs-rt`` parser."""
+    from ehs_rt.cli import _add_config_args
+
+    p = subparsers.add_parser(
+        "tune", help="sweep gain sets offline; the sync / tracking Pareto front and a gain "
+                     "set for --gains")
+    _add_config_args(p)
+    p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
+    p.add_argument("--controller", choices=sorted(DEFAULT_PARAMS), default="pid_rise")
+    p.add_argument("--samples", type=int, default=1000, metavar="N", help="gain sets to draw")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws")
+    p.add_argument("--out", metavar="DIR", default="out/tune")
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="processes (default: every usable CPU; 1: this process only)")
+    p.add_argument("--executor", default=None, metavar="dask://HOST:PORT",
+                   help=f"run the chunks on a dask.distributed scheduler ({DASK_HINT})")
+    p.add_argument("--params", default=None, metavar="LIST",
+                   help="gains to vary, comma-separated (default for pid_rise: "
+                        f"{','.join(DEFAULT_PARAMS['pid_rise'])}; pid: kp, ki; pid_prop: "
+                        "kp, ki, k2)")
+    p.add_argument("--span", type=float, default=10.0, metavar="F",
+                   help="factors log-uniform in [1/F, F] (default 10)")
+    p.add_argument("--method", choices=["lhs", "random"], default="lhs",
+                   help="Latin hypercube (default) or independent random draws")
+    p.add_argument("--windows", default=",".join(DEFAULT_WINDOWS), metavar="LIST",
+                   help="evaluation windows scored, e.g. 10-30,30-50 (runtime.yaml labels)")
+    p.add_argument("--tracking-tolerance", type=float, default=10.0, metavar="PCT",
+                   help="choice rule: the lowest sync error whose tracking error is at most "
+                        "the base set's + PCT %% (default 10)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds simulated (default: the case's duration)")
+    p.add_argument("--serial-baseline", action="store_true",
+                   help="also run the same samples in this process alone and report the "
+                        "speed ratio")
+    p.add_argument("--no-figures", action="store_true", help="skip the Pareto PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_tune)
+    return p
