@@ -115,6 +115,7 @@ class SimNodeStats:
     frames_sent: int = 0  # sensor frames and heartbeats the bus accepted
     heartbeats_sent: int = 0
     send_errors: int = 0  # bus.send raised (queue full, bus-off, ...): the frame is lost
+    receive_errors: int = 0  # bus.recv raised (the interface went down, ...)
     valve_accepted: list[int] = field(default_factory=lambda: [0, 0])
     rejected: int = 0
     rejected_by_cause: dict[str, int] = field(
@@ -137,7 +138,8 @@ class SimNodeStats:
     def as_dict(self) -> dict:
         return {"syncs": self.syncs, "frames_received": self.frames_received,
                 "frames_sent": self.frames_sent, "heartbeats_sent": self.heartbeats_sent,
-                "send_errors": self.send_errors, "valve_accepted": list(self.valve_accepted),
+                "send_errors": self.send_errors, "receive_errors": self.receive_errors,
+                "valve_accepted": list(self.valve_accepted),
                 "rejected": self.rejected, "rejected_by_cause": dict(self.rejected_by_cause),
                 "ignored": self.ignored, "error_frames": self.error_frames,
                 "sensor_saturations": self.sensor_saturations,
@@ -197,6 +199,7 @@ class SimNode:
         self._thread: threading.Thread | None = None
         self._thread_stop: threading.Event | None = None
         self.thread_error: BaseException | None = None
+        self.last_bus_error = ""
         # Called as on_failsafe(axis, node_time_s, last_valve_frame_s) on each engagement.
         self.on_failsafe: Callable[[int, float, float], None] | None = None
 
@@ -689,14 +692,18 @@ class SimNode:
         return handled
 
     def run(self, stop_event: threading.Event, poll_s: float = 0.02) -> None:
-        """Poll until stop_event is set (the body of a thread or of a sim-node process)."""
+        """Poll until stop_event is set (the body of a thread or of a sim-node process).
+        A bus that fails under it (the interface set down: ENETDOWN) is counted in
+        ``stats.receive_errors`` and ridden out, as a device on a real bus would."""
         while not stop_event.is_set():
             try:
                 self.poll(poll_s)
-            except can.CanOperationError:
+            except (can.CanOperationError, OSError) as exc:
                 if stop_event.is_set():
                     return  # the bus was shut down under us as part of stopping
-                raise
+                self.stats.receive_errors += 1
+                self.last_bus_error = str(exc)
+                stop_event.wait(poll_s)  # not a busy loop while the interface is down
 
     def start_thread(self) -> threading.Thread:
         """Run the node in a daemon thread (in-process realtime mode); stop() ends it."""

@@ -1,0 +1,654 @@
+"""Real SocketCAN: ``ehs-rt run --backend socketcan`` and ``ehs-rt sim-node --interface
+socketcan`` as two processes on vcan0, with candump (can-utils) recording the bus.
+
+The kernel here has no CAN support (DESIGN.md), so the tests marked ``socketcan`` run inside
+the VM of ``tools/vcan-vm`` (Debian's kernel in qemu, vcan0 up, this checkout and Python
+shared read-only); anywhere without vcan0 they skip. One host-side test boots the VM and
+runs them there:
+
+    tools/vcan-vm python3 -m pytest -m socketcan -q -p no:cacheprovider tests/test_socketcan_vm.py
+
+(it runs them with ``sys.executable``, the interpreter that has the project installed, not
+whatever ``python3`` is on PATH: a pyenv shim costs ~10 s a call under TCG.)
+
+Scenarios, each with a fresh sim node (its plant starts from the initial state):
+
+* **lockstep**: the sim node in ``--timing lockstep``, the controller ``--lockstep``: every
+  SYNC advances the plant by one period, so the run over the bus must give the offline
+  simulation's synchronization table (as tests/test_run_virtual.py checks on the in-process
+  bus), and candump's record, decoded with the DBC, must show every frame in its place.
+* **link down**: ``ip link set vcan0 down`` while the lockstep loop runs: the controller
+  faults with ``sensor_missing`` (no frame can arrive; the SYNC sends fail with ENETDOWN, but
+  one a cycle is too few for ``bus_errors``), and sends the safe command once the link is
+  back; the sim node rides the ENETDOWN out (counted in its receive_errors).
+* **SIGKILL**: the controller at 100 Hz in real time against the sim node in realtime
+  timing, then SIGKILLed: valve frames stop and each amplifier goes fail-safe.
+
+Python under TCG is many times slower than on the host: the runs are short, the time limits
+only stop a broken run, and no time is asserted (DESIGN.md); ``pytest -rP`` prints the figures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import errno
+import itertools
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import pytest
+
+from drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameMap
+
+REPO = Path(__file__).resolve().parents[1]
+VCAN_VM = REPO / "tools" / "vcan-vm"
+CLI = [sys.executable, "-m", "ehs_rt.cli"]  # the ehs-rt console script's entry point
+CHANNEL = "vcan0"
+LOCKSTEP_S = 2.0  # simulated seconds of the lockstep run: 400 cycles at 200 Hz
+REALTIME_RATE_HZ = 100.0  # the SIGKILL scenario's control rate (the minimum)
+CYCLING_S = 3.0  # that scenario's controller cycles this long before the SIGKILL
+AFTER_KILL_S = 1.0  # ... and the sim node runs on this long after it
+# Bounds that only stop a broken run (a cold numba cache compiles for minutes under TCG).
+START_LIMIT_S = 900.0
+RUN_LIMIT_S = 900.0
+EXIT_LIMIT_S = 60.0
+PROBE_ID = 0x7FF  # not in the DBC: candump's readiness probe
+PR_SET_PDEATHSIG = 1
+CANDUMP_LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]*)$")
+
+socketcan = pytest.mark.socketcan
+
+
+# --- vcan0 ---------------------------------------------------------------------------------
+def _no_vcan_reason() -> str | None:
+    """Why the socketcan tests cannot run here, or None."""
+    where = "run them inside the VM: tools/vcan-vm python3 -m pytest -m socketcan ..."
+    if not hasattr(socket, "AF_CAN"):
+        return f"this Python has no socket.AF_CAN; {where}"
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT:
+            return f"this kernel has no SocketCAN (AF_CAN: {exc.strerror}); {where}"
+        return f"cannot open a CAN_RAW socket ({exc}); {where}"
+    with sock:
+        try:
+            sock.bind((CHANNEL,))
+        except OSError as exc:
+            return f"no {CHANNEL} here ({exc.strerror}); {where}"
+    return None
+
+
+def _ip() -> str:
+    return shutil.which("ip") or "/sbin/ip"
+
+
+def _no_tools_reason() -> str | None:
+    """The tools the VM uses from the host's filesystem (inside, the host's / is its /)."""
+    if shutil.which("candump") is None:
+        return "candump not found (apt-get install can-utils)"
+    if not Path(_ip()).exists():
+        return "ip not found (apt-get install iproute2)"
+    return None
+
+
+def _set_link(up: bool) -> None:
+    subprocess.run([_ip(), "link", "set", "dev", CHANNEL, "up" if up else "down"],
+                   check=True, timeout=30)
+
+
+@pytest.fixture(scope="module")
+def vcan0() -> str:
+    reason = _no_vcan_reason()
+    if reason:
+        pytest.skip(reason)
+    reason = _no_tools_reason()
+    if reason:
+        pytest.skip(reason)
+    _set_link(True)  # an earlier test may have left it down
+    return CHANNEL
+
+
+@pytest.fixture(scope="module")
+def frame_map(config) -> FrameMap:
+    return FrameMap(config.dbc_path)
+
+
+# --- processes -----------------------------------------------------------------------------
+def _die_with_parent() -> None:
+    # If pytest itself dies, nothing of a scenario runs on (the sim node has no end of its own).
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+class Proc:
+    """A process with its stdout and stderr in files of the scenario's directory."""
+
+    def __init__(self, work: Path, name: str, args: list[str]):
+        self.name = name
+        self.out = work / f"{name}.out"
+        self.err = work / f"{name}.err"
+        with self.out.open("w") as out, self.err.open("w") as err:
+            self.popen = subprocess.Popen(args, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
+                                          cwd=REPO, preexec_fn=_die_with_parent)
+        self.t_start = time.monotonic()
+
+    def text(self, which: str = "err") -> str:
+        path = self.err if which == "err" else self.out
+        return path.read_text() if path.exists() else ""
+
+    def wait_for(self, text: str, which: str = "err", limit_s: float = START_LIMIT_S) -> float:
+        """Seconds until the process printed ``text``; fails if it ends first."""
+        give_up = time.monotonic() + limit_s
+        while time.monotonic() < give_up:
+            if text in self.text(which):
+                return time.monotonic() - self.t_start
+            if self.popen.poll() is not None:
+                pytest.fail(f"{self.name} ended ({self.popen.returncode}) before printing "
+                            f"{text!r}:\n{self.text('err')[-3000:]}")
+            time.sleep(0.05)
+        pytest.fail(f"{self.name} did not print {text!r} within {limit_s:g} s:\n"
+                    f"{self.text('err')[-3000:]}")
+
+    def events(self) -> list[dict]:
+        """The structlog JSON events on its stdout."""
+        out = []
+        for line in self.text("out").splitlines():
+            if line.startswith("{"):
+                with contextlib.suppress(ValueError):  # a line the logger did not write
+                    out.append(json.loads(line))
+        return out
+
+    def stop(self, sig: int = signal.SIGTERM, limit_s: float = EXIT_LIMIT_S) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(sig)
+        try:
+            return self.popen.wait(limit_s)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait()
+            pytest.fail(f"{self.name} did not exit within {limit_s:g} s of signal {sig}")
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.wait()
+
+
+class Processes(list):
+    """Every process of a scenario, killed at the end whatever happens."""
+
+    def __init__(self, work: Path):
+        super().__init__()
+        self.work = work
+        work.mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, args: list[str]) -> Proc:
+        proc = Proc(self.work, name, args)
+        self.append(proc)
+        return proc
+
+    def __enter__(self) -> Processes:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for proc in self:
+            proc.kill()
+
+
+def _send_probe(data: bytes = b"\x01") -> None:
+    with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+        sock.bind((CHANNEL,))
+        sock.send(struct.pack("=IB3x8s", PROBE_ID, len(data), data))
+
+
+def start_candump(procs: Processes, name: str) -> Proc:
+    """candump -L on vcan0 (it flushes every line), returned once it records: a probe frame
+    (an ID the DBC does not have) is sent until it shows in the file."""
+    proc = procs.start(name, ["candump", "-L", CHANNEL])
+    give_up = time.monotonic() + START_LIMIT_S
+    while f" {PROBE_ID:03X}#" not in proc.text("out"):
+        if proc.popen.poll() is not None:
+            pytest.fail(f"candump ended ({proc.popen.returncode}): {proc.text('err')}")
+        if time.monotonic() > give_up:
+            pytest.fail("candump did not record the probe frame")
+        _send_probe()
+        time.sleep(0.2)
+    return proc
+
+
+@dataclass
+class Frame:
+    t: float  # kernel receive time, wall clock (as time.time())
+    frame_id: int
+    data: bytes
+
+
+def read_candump(path: Path) -> list[Frame]:
+    """The frames of a candump -L file (other lines, e.g. "read: Network is down", skipped)."""
+    frames = []
+    for line in path.read_text().splitlines():
+        m = CANDUMP_LINE.match(line.strip())
+        if m:
+            frames.append(Frame(float(m[1]), int(m[3], 16), bytes.fromhex(m[4])))
+    return frames
+
+
+def decode(frame_map: FrameMap, frames: list[Frame]) -> list[tuple[Frame, str, dict]]:
+    """(frame, message name, signals) for every frame of the DBC; a frame whose DLC or
+    values do not fit the DBC fails the test."""
+    out = []
+    for f in frames:
+        codec = frame_map.by_id.get(f.frame_id)
+        if codec is None:
+            assert f.frame_id == PROBE_ID, f"frame ID 0x{f.frame_id:X} is not in the DBC"
+            continue
+        assert len(f.data) == codec.dlc, (codec.name, f.data.hex())
+        values = [0.0] * len(codec.signals)
+        flags = codec.decode(f.data, values)
+        assert flags == 0, f"{codec.name} {f.data.hex()}: a value outside its DBC range"
+        out.append((f, codec.name, {s.name: values[i] for i, s in enumerate(codec.signals)}))
+    return out
+
+
+def _wall(event: dict) -> float:
+    """A structlog event's ISO timestamp (UTC) as time.time()."""
+    return datetime.fromisoformat(event["timestamp"].replace("Z", "+00:00")).timestamp()
+
+
+def _in_sequence(counters: list[int]) -> bool:
+    return all((b - a) & 0xFF == 1 for a, b in itertools.pairwise(counters))
+
+
+# --- the offline reference and a warm numba cache --------------------------------------------
+@pytest.fixture(scope="module")
+def offline(vcan0, tmp_path_factory) -> dict:
+    """``ehs-rt simulate`` of the lockstep run's case and duration (its sync table), run beside
+    a short in-process ``ehs-rt run``: between them they compile every kernel of the
+    controller, the sim node and the offline loop into the numba cache once, so the
+    scenarios' processes load them instead of compiling them twice at once."""
+    work = tmp_path_factory.mktemp("offline")
+    with Processes(work) as procs:
+        t0 = time.monotonic()
+        sim = procs.start("simulate", [*CLI, "simulate", "--case", "sine", "--controller",
+                                       "pid_rise", "--duration", str(LOCKSTEP_S),
+                                       "--metrics-json", str(work / "offline.json")])
+        warm = procs.start("warm-up", [*CLI, "run", "--backend", "virtual", "--lockstep",
+                                       "--duration", "0.05", "--quiet"])
+        for proc in (sim, warm):
+            try:
+                rc = proc.popen.wait(START_LIMIT_S)
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"{proc.name} did not finish within {START_LIMIT_S:g} s")
+            assert rc == 0, proc.text("err")
+        print(f"offline simulate and warm-up: {time.monotonic() - t0:.0f} s")
+    return json.loads((work / "offline.json").read_text())
+
+
+# --- lockstep --------------------------------------------------------------------------------
+@dataclass
+class LockstepRun:
+    controller_rc: int
+    sim_rc: int
+    metrics: dict
+    stats: dict
+    frames: list[Frame]
+    controller: Proc
+    sim: Proc
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(vcan0, offline, tmp_path_factory) -> LockstepRun:
+    work = tmp_path_factory.mktemp("lockstep")
+    with Processes(work) as procs:
+        candump = start_candump(procs, "candump")
+        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
+                                  CHANNEL, "--timing", "lockstep",
+                                  "--stats-json", str(work / "stats.json")])
+        sim_up_s = sim.wait_for("sim node on")
+        controller = procs.start("controller", [
+            *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL, "--lockstep",
+            "--case", "sine", "--controller", "pid_rise", "--duration", str(LOCKSTEP_S),
+            "--quiet", "--metrics-json", str(work / "metrics.json")])
+        try:
+            controller_rc = controller.popen.wait(START_LIMIT_S + RUN_LIMIT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the lockstep run did not end:\n{controller.text()[-3000:]}")
+        run_s = time.monotonic() - controller.t_start
+        sim_rc = sim.stop()
+        candump.stop()
+    events = controller.events()
+    configured = next(e for e in events if e.get("to") == "configured")
+    stopping = next((e for e in events if e.get("to") == "stopping"), None)
+    loop_s = _wall(stopping) - _wall(configured) if stopping else float("nan")
+    print(f"sim node up in {sim_up_s:.0f} s; controller ran {run_s:.0f} s, of it the loop "
+          f"{loop_s:.1f} s ({LOCKSTEP_S * 200 / loop_s:.0f} cycles/s)")
+    return LockstepRun(controller_rc=controller_rc, sim_rc=sim_rc,
+                       metrics=json.loads((work / "metrics.json").read_text()),
+                       stats=json.loads((work / "stats.json").read_text()),
+                       frames=read_candump(candump.out), controller=controller, sim=sim)
+
+
+@socketcan
+def test_lockstep_run_over_vcan0_ends_cleanly(lockstep_run, config):
+    run = lockstep_run
+    m = run.metrics
+    print(f"cycles {m['cycles']}, frames {m['frames']}, held {m['held_cycles']}, final state "
+          f"{m['final_state']}; sim node {run.stats}")
+    assert run.controller_rc == 0, run.controller.text()
+    assert run.sim_rc == 0, run.sim.text()
+    assert m["faults"] == [] and m["final_state"] == "stopping"
+    assert m["cycles"] == round(LOCKSTEP_S * config.runtime.rate_hz)
+    assert m["held_cycles"] == 0
+    assert m["frames"]["missing"] == 0 and m["frames"]["rejected"] == 0
+    assert run.stats["syncs"] == m["cycles"]
+    assert run.stats["rejected"] == 0 and run.stats["send_errors"] == 0
+
+
+@socketcan
+def test_lockstep_sync_table_matches_the_offline_simulation(lockstep_run, offline):
+    ours = lockstep_run.metrics["sync_error_max_m"]
+    theirs = offline["sync_error_max_m"]
+    print(f"max |y1 - y2| per window: over vcan0 {ours}, offline {theirs}")
+    assert set(ours) == set(theirs) and ours
+    for window, value in theirs.items():
+        # The only difference is the frames' quantization (1 um, 0.01 bar, 0.01 N, 1 mV).
+        assert ours[window] == pytest.approx(value, rel=0.02), window
+    for window, value in offline["tracking_error_max_m"].items():
+        assert lockstep_run.metrics["tracking_error_max_m"][window] == pytest.approx(
+            value, rel=0.02), window
+
+
+@socketcan
+def test_candump_record_decodes_with_the_dbc_every_frame_in_its_place(lockstep_run,
+                                                                      frame_map):
+    run = lockstep_run
+    decoded = decode(frame_map, run.frames)
+    names = [name for _, name, _ in decoded]
+    counts = {n: names.count(n) for n in sorted(set(names))}
+    print(f"candump: {len(run.frames)} frames; {counts}")
+    cycles = run.metrics["cycles"]
+    by_name: dict[str, list[dict]] = {}
+    for _, name, values in decoded:
+        by_name.setdefault(name, []).append(values)
+    # SYNC: one per cycle, counter = cycle number mod 256.
+    assert [int(v["Counter"]) for v in by_name["SYNC"]] == [k & 0xFF for k in range(cycles)]
+    # Each sensor: one frame per SYNC, its counter +1 per frame.
+    for name in SENSOR_FRAMES:
+        counters = [int(v["Counter"]) for v in by_name[name]]
+        assert len(counters) == cycles, name
+        assert _in_sequence(counters), name
+    # Valves: one frame per cycle plus the safe command on configure, deactivate and
+    # shutdown; both axes carry the same counter, +1 per period.
+    valve_counters = [[int(v["Counter"]) for v in by_name[name]] for name in VALVE_FRAMES]
+    assert valve_counters[0] == valve_counters[1]
+    assert len(valve_counters[0]) == cycles + 3
+    assert _in_sequence(valve_counters[0])
+    # Lockstep on the wire: after each SYNC, the five sensor frames, then the two valve frames,
+    # before the next SYNC (heartbeats may come anywhere).
+    cycle_frames: list[list[str]] = []
+    for name in names:
+        if name == "SYNC":
+            cycle_frames.append([])
+        elif cycle_frames and not name.endswith("_HEARTBEAT"):
+            cycle_frames[-1].append(name)
+    expected = sorted(SENSOR_FRAMES)
+    for k, seen in enumerate(cycle_frames):
+        assert sorted(seen[:5]) == expected, (k, seen)
+        tail = seen[5:]
+        if k < cycles - 1:
+            assert tail == list(VALVE_FRAMES), (k, seen)
+        else:  # the last cycle's valve frames, then deactivate's and shutdown's safe command
+            assert tail == list(VALVE_FRAMES) * 3, (k, seen)
+    # The controller and the sim node sent what the bus carried, and took all of it.
+    sent = run.metrics["frames"]["sent"]
+    assert sent == counts["SYNC"] + counts["AXIS1_VALVE"] + counts["AXIS2_VALVE"]
+    heartbeats = sum(c for n, c in counts.items() if n.endswith("_HEARTBEAT"))
+    assert run.stats["frames_sent"] == cycles * len(SENSOR_FRAMES) + heartbeats
+    assert heartbeats >= 3 * int(LOCKSTEP_S / 0.1)  # three nodes, every 100 ms of node time
+    assert run.stats["valve_accepted"] == [cycles + 3, cycles + 3]
+    received = run.metrics["frames"]["received"]
+    assert cycles * len(SENSOR_FRAMES) <= received <= cycles * len(SENSOR_FRAMES) + heartbeats
+
+
+# --- vcan0 down mid-run ----------------------------------------------------------------------
+@dataclass
+class LinkDownRun:
+    controller_rc: int
+    metrics: dict
+    events: list[dict]
+    t_down: float  # wall clock
+    t_up: float
+    sim_alive_at_up: bool
+    sim_rc: int | None
+    sim_err: str
+    frames_after_up: list[Frame]
+    controller_err: str
+
+
+@pytest.fixture(scope="module")
+def link_down_run(vcan0, offline, tmp_path_factory) -> LinkDownRun:
+    work = tmp_path_factory.mktemp("link-down")
+    with Processes(work) as procs:
+        start_candump(procs, "candump")
+        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
+                                  CHANNEL, "--timing", "lockstep"])
+        sim.wait_for("sim node on")
+        controller = procs.start("controller", [
+            *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL, "--lockstep",
+            "--duration", "600", "--on-fault", "hold", "--quiet",
+            "--metrics-json", str(work / "metrics.json")])
+        controller.wait_for('"to": "active"', which="out", limit_s=START_LIMIT_S)
+        time.sleep(2.0)  # cycling in the active state
+        assert controller.popen.poll() is None, controller.text()
+        t_down = time.time()
+        _set_link(False)
+        try:
+            controller.wait_for('"event": "fault"', which="out", limit_s=RUN_LIMIT_S)
+        finally:
+            t_up = time.time()
+            _set_link(True)
+        sim_alive = sim.popen.poll() is None
+        candump = start_candump(procs, "candump-after-up")
+        give_up = time.monotonic() + RUN_LIMIT_S
+        while candump.text("out").count(" 202#") < 3 and time.monotonic() < give_up:
+            time.sleep(0.2)  # the controller cycling on in the fault state
+        candump.stop()
+        controller_rc = controller.stop(signal.SIGTERM)
+        sim_rc = sim.stop() if sim.popen.poll() is None else sim.popen.returncode
+    return LinkDownRun(controller_rc=controller_rc,
+                       metrics=json.loads((work / "metrics.json").read_text()),
+                       events=controller.events(), t_down=t_down, t_up=t_up,
+                       sim_alive_at_up=sim_alive, sim_rc=sim_rc, sim_err=sim.text(),
+                       frames_after_up=read_candump(candump.out),
+                       controller_err=controller.text())
+
+
+@socketcan
+def test_vcan0_down_mid_run_faults_with_the_cause_named_and_holds_the_safe_state(
+        link_down_run, frame_map, config):
+    run = link_down_run
+    faults = run.metrics["faults"]
+    bus_causes = sorted({e["cause"] for e in run.metrics["bus_events"]})
+    fault_events = [e for e in run.events if e.get("event") == "fault"]
+    print(f"after vcan0 down: faults {faults}; the backend saw {bus_causes}; "
+          f"fault logged {_wall(fault_events[0]) - run.t_down:.1f} s after the link went down")
+    # Ended by SIGTERM in the latched fault state: status 3 (docs/safety.md).
+    assert run.controller_rc == 3, run.controller_err
+    assert run.metrics["final_state"] == "fault"
+    assert len(faults) == 1, faults
+    # No sensor frame can arrive on a link that is down: the frame watchdog names it.
+    assert faults[0]["cause"] == "sensor_missing", faults
+    assert fault_events and fault_events[0]["cause"] == "sensor_missing"
+    assert run.t_down <= _wall(fault_events[0]) <= run.t_up
+    state_changes = [(e.get("from"), e["to"]) for e in run.events if e.get("event") == "state"]
+    assert ("active", "fault") in state_changes, state_changes
+    assert state_changes.index(("active", "fault")) == len(state_changes) - 1
+    # The backend saw the link go: its socket reported ENETDOWN, on a send (SYNC) and, if the
+    # controller was waiting in recv when the link went, on that receive too.
+    assert any("Network is down" in e.get("detail", "") for e in run.metrics["bus_events"])
+    assert "send_error" in bus_causes and set(bus_causes) <= {"send_error", "receive_error"}
+    # Back up, the controller, latched in the fault state, sends the safe command every cycle.
+    valves = [(name, v) for _, name, v in decode(frame_map, run.frames_after_up)
+              if name in VALVE_FRAMES]
+    assert len(valves) >= 6, run.frames_after_up
+    assert all(v["Command"] == pytest.approx(config.hardware.safe_command_v, abs=1e-9)
+               for _, v in valves), valves
+
+
+@socketcan
+def test_sim_node_survives_vcan0_down(link_down_run):
+    run = link_down_run
+    print(f"sim node alive when vcan0 came back: {run.sim_alive_at_up}; exit {run.sim_rc}; "
+          f"stderr tail: {run.sim_err[-400:]}")
+    assert run.sim_alive_at_up, run.sim_err
+    assert run.sim_rc == 0
+
+
+# --- SIGKILL ---------------------------------------------------------------------------------
+@dataclass
+class KillRun:
+    controller_rc: int
+    sim_rc: int
+    t_kill: float  # wall clock, just before the signal
+    t_gone: float  # the controller reaped: it cannot send any more
+    stats: dict
+    sim_events: list[dict]
+    frames: list[Frame]
+    controller_events: list[dict]
+    controller_err: str
+    sim_err: str
+
+
+@pytest.fixture(scope="module")
+def kill_run(vcan0, offline, tmp_path_factory) -> KillRun:
+    work = tmp_path_factory.mktemp("sigkill")
+    with Processes(work) as procs:
+        candump = start_candump(procs, "candump")
+        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
+                                  CHANNEL, "--timing", "realtime",
+                                  "--stats-json", str(work / "stats.json")])
+        sim.wait_for("sim node on")
+        controller = procs.start("controller", [
+            *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL,
+            "--rate", f"{REALTIME_RATE_HZ:g}", "--duration", "600", "--quiet",
+            "--metrics-json", str(work / "metrics.json")])
+        controller.wait_for('"to": "configured"', which="out")
+        time.sleep(CYCLING_S)
+        assert controller.popen.poll() is None, controller.text()
+        t_kill = time.time()
+        controller_rc = controller.stop(signal.SIGKILL)
+        t_gone = time.time()
+        time.sleep(AFTER_KILL_S)
+        sim_rc = sim.stop()
+        candump.stop()
+    return KillRun(controller_rc=controller_rc, sim_rc=sim_rc, t_kill=t_kill, t_gone=t_gone,
+                   stats=json.loads((work / "stats.json").read_text()),
+                   sim_events=sim.events(), frames=read_candump(candump.out),
+                   controller_events=controller.events(), controller_err=controller.text(),
+                   sim_err=sim.text())
+
+
+@socketcan
+def test_sigkilled_controller_leaves_the_amplifiers_fail_safe(kill_run, frame_map, config):
+    run = kill_run
+    # What the controller did in its seconds of real time under TCG (printed, not asserted).
+    print("controller before the SIGKILL: " + "; ".join(
+        f"{e['event']} {e.get('to') or e.get('cause') or e.get('kind') or ''}".strip()
+        for e in run.controller_events if e.get("event") in ("state", "fault", "overrun")))
+    assert run.controller_rc == -signal.SIGKILL, run.controller_err
+    assert run.sim_rc == 0, run.sim_err
+    assert run.stats["rejected"] == 0, run.stats
+    timeout_s = config.hardware.sim_node.valve_timeout_s
+    failsafe = [e for e in run.sim_events if e.get("event") == "valve_failsafe"]
+    decoded = decode(frame_map, run.frames)
+    for axis, name in enumerate(VALVE_FRAMES, start=1):
+        times = [f.t for f, n, _ in decoded if n == name]
+        assert times, f"axis {axis}: no valve frame on the bus"
+        # Nothing after the controller was gone, and the sim node took all that was sent.
+        assert times[-1] <= run.t_gone
+        assert run.stats["valve_accepted"][axis - 1] == len(times)
+        events = [e for e in failsafe if e["axis"] == axis]
+        assert events, f"axis {axis}: no valve_failsafe event"
+        last = events[-1]
+        print(f"axis {axis}: {len(times)} valve frames, the last "
+              f"{(times[-1] - run.t_kill) * 1e3:+.0f} ms from the SIGKILL; {len(events)} "
+              f"fail-safe engagements, the last {(_wall(last) - run.t_kill) * 1e3:+.0f} ms "
+              f"from it, {last['silent_s'] * 1e3:.0f} ms after the amplifier's last valve "
+              f"frame (timeout {timeout_s * 1e3:g} ms)")
+        # The amplifier went fail-safe after the last valve frame: it ended in fail-safe
+        # because the frames stopped, whatever pauses the controller made before.
+        assert _wall(last) >= times[-1], (axis, last, times[-1])
+        assert last["silent_s"] >= timeout_s - 1e-6
+        assert run.stats["failsafe_engagements"][axis - 1] == len(events)
+
+
+# --- from the host: the subset above, in the VM ----------------------------------------------
+def _socketcan_tests() -> tuple[int, int]:
+    """(tests expected to pass, tests expected to xfail) among this module's socketcan ones."""
+    passed = xfailed = 0
+    for name, obj in globals().items():
+        marks = [m.name for m in getattr(obj, "pytestmark", [])]
+        if name.startswith("test_") and "socketcan" in marks:
+            if "xfail" in marks:
+                xfailed += 1
+            else:
+                passed += 1
+    return passed, xfailed
+
+
+def _no_vm_reason() -> str | None:
+    if shutil.which("qemu-system-x86_64") is None:
+        return "qemu-system-x86_64 not found (apt-get install qemu-system-x86)"
+    kernels = [k for k in Path("/boot").glob("vmlinuz-*")
+               if (Path("/lib/modules") / k.name.removeprefix("vmlinuz-") / "modules.dep")
+               .exists()]
+    if not kernels:
+        return ("no Debian kernel with modules, /boot/vmlinuz-VERSION and /lib/modules/"
+                "VERSION (apt-get install linux-image-amd64)")
+    if not any(os.access(k, os.R_OK) for k in kernels):
+        return f"{kernels[0]} is not readable (needs root)"
+    if not Path("/bin/busybox").exists():
+        return "no /bin/busybox (apt-get install busybox-static)"
+    return _no_tools_reason()
+
+
+@pytest.mark.slow
+def test_socketcan_subset_passes_in_the_vm():
+    reason = _no_vm_reason()
+    if reason:
+        pytest.skip(reason)
+    if os.environ.get("VCAN_VM"):
+        pytest.skip("already inside tools/vcan-vm")
+    passed, xfailed = _socketcan_tests()
+    t0 = time.monotonic()
+    proc = subprocess.run([str(VCAN_VM), "--timeout", "1800", sys.executable, "-m", "pytest",
+                           "-m", "socketcan", "-q", "-rA", "-p", "no:cacheprovider",
+                           "tests/test_socketcan_vm.py"],
+                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, errors="replace", cwd=REPO,
+                          timeout=2000)
+    print(proc.stdout)
+    print(f"VM run: {time.monotonic() - t0:.0f} s")
+    boot = re.search(r"vcan-vm: booted in ([\d.]+) s", proc.stdout)
+    assert boot, "the VM did not boot"
+    assert proc.returncode == 0, proc.stdout[-5000:]
+    summary = [line for line in proc.stdout.splitlines()
+               if re.search(r"\d+ (passed|failed|skipped|xfailed|error)", line)]
+    assert summary, proc.stdout[-3000:]
+    counts = {k: int(n) for n, k in re.findall(r"(\d+) (\w+)", summary[-1])}
+    assert counts.get("passed") == passed, summary[-1]
+    assert counts.get("xfailed", 0) == xfailed, summary[-1]
+    for bad in ("failed", "skipped", "error", "errors", "xpassed"):
+        assert counts.get(bad, 0) == 0, summary[-1]
