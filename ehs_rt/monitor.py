@@ -606,14 +606,3 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.set_defaults(func=cmd_monitor)
     return p
 
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m ehs_rt.monitor ...``, the same as ``ehs-rt monitor ...``."""
-    parser = argparse.ArgumentParser(prog="ehs-rt")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["monitor", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

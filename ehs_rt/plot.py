@@ -521,14 +521,3 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.set_defaults(func=cmd_plot)
     return p
 
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m ehs_rt.plot RUN [--out DIR]``, the same as ``ehs-rt plot``."""
-    parser = argparse.ArgumentParser(prog="ehs-rt")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["plot", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

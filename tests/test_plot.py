@@ -9,7 +9,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from ehs_rt import plot, runtime
+from ehs_rt import cli, plot, runtime
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.sim.kernel import TEL_COLUMNS
 from ehs_rt.telemetry import (
@@ -68,7 +68,7 @@ def _fault_lines(ax):
 
 def test_the_command_writes_every_png_and_prints_the_paths(faulted, tmp_path, capsys):
     _outcome, run_dir = faulted
-    assert plot.main([str(run_dir), "--out", str(tmp_path)]) == 0  # python -m ehs_rt.plot
+    assert cli.main(["plot", str(run_dir), "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out.split()
     expected = [str(tmp_path / f"run-{name}.png") for name in plot.FIGURES]
     assert printed == expected
