@@ -293,12 +293,12 @@ def test_bad_inputs_say_what_is_wrong(tmp_path, capsys):
     assert "--refresh must be > 0" in capsys.readouterr().err
 
 
-def test_python_m_ehs_rt_monitor_in_its_own_process(recorded):
+def test_ehs_rt_monitor_in_its_own_process(recorded):
     import subprocess
     import sys
 
     _outcome, path, _frames = recorded
-    proc = subprocess.run([sys.executable, "-m", "ehs_rt.monitor", "--replay", str(path),
+    proc = subprocess.run([sys.executable, "-m", "ehs_rt.cli", "monitor", "--replay", str(path),
                            "--once", "--sync-clock"], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
