@@ -479,7 +479,7 @@ class SimNode:
             t_s = self._time_s - self._first_sync_s
             active = [(j, inj) for j, inj in enumerate(self._injections) if inj.active(t_s)]
             if active:
-                self._inject_and_send(s, active)
+                self._inject_and_send(s, active, t_s)
                 return
         if due_s is None:
             batch = self._immediate
@@ -578,9 +578,10 @@ class SimNode:
         top = (1 << (sig.length_bits - 1)) - 1 if sig.signed else (1 << sig.length_bits) - 1
         return top if top > sig.raw_max else None
 
-    def _inject_and_send(self, s: np.ndarray, active: list[tuple[int, Injection]]) -> None:
+    def _inject_and_send(self, s: np.ndarray, active: list[tuple[int, Injection]],
+                         t_s: float) -> None:
         """The sensor frames of one SYNC with the active injections applied (the slow path:
-        only while a fault is being injected)."""
+        only while a fault is being injected); t_s is the time since the first SYNC."""
         now_s = self._clock() if not self.lockstep else 0.0
         if any(inj.kind == "silence" for _, inj in active):
             for j in range(len(self._sensor_frames)):
@@ -589,7 +590,7 @@ class SimNode:
                 if inj.kind == "silence":
                     self._count(inj)
             return
-        self._bus_injections(active)
+        self._bus_injections(active, t_s)
         counters = self._sensor_counters
         for j, (codec, values, slots, counter_idx) in enumerate(self._sensor_frames):
             mine = [(i, inj) for i, inj in active if inj.frame == codec.name]
@@ -648,7 +649,7 @@ class SimNode:
                 break
         msg.data[:] = v.to_bytes(codec.dlc, order)
 
-    def _bus_injections(self, active: list[tuple[int, Injection]]) -> None:
+    def _bus_injections(self, active: list[tuple[int, Injection]], t_s: float) -> None:
         """Error frames as the controller's CAN controller would report them."""
         for i, inj in active:
             if inj.kind == "busoff":
@@ -658,7 +659,6 @@ class SimNode:
                                            is_extended_id=False, dlc=8, data=bytes(8)))
                     self._count(inj)
             elif inj.kind == "error_frames":
-                t_s = self._time_s - self._first_sync_s
                 due = math.floor((t_s - inj.time_s) * inj.value + 1 + _TIME_EPS_S)
                 while self._error_frames_sent.get(i, 0) < due:
                     self._error_frames_sent[i] = self._error_frames_sent.get(i, 0) + 1

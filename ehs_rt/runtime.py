@@ -51,10 +51,29 @@ EXIT_INTERNAL = 4  # an unhandled exception (the safe command was sent first)
 CONFIGURED, ACTIVE, FAULT, STOPPING = 0, 1, 2, 3
 STATE_NAMES = ("configured", "active", "fault", "stopping")
 SAFETY_COLUMNS = ("state", "fault_code")  # telemetry: STATE_NAMES index, safety.CAUSES code
+COMMAND1, COMMAND2 = TEL["command1_v"], TEL["command2_v"]
 SEND_NOTHING, SEND_CONTROL, SEND_SAFE, SEND_ERROR = 0, 1, 2, 3
 UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
 MEMORY_WINDOW_S = 300.0  # an endless run keeps this much telemetry in memory
 TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
+
+
+class AtCycle:
+    """A request for RunOptions.stop or .reset (anything with is_set() and clear()) that comes
+    at cycle ``cycle`` of the run: the loop asks once per cycle, so it is deterministic in
+    lockstep (tests, scripted runs)."""
+
+    def __init__(self, cycle: int):
+        self.cycle = cycle
+        self.calls = 0
+        self.cleared = 0
+
+    def is_set(self) -> bool:
+        self.calls += 1
+        return self.calls == self.cycle + 1
+
+    def clear(self) -> None:
+        self.cleared += 1
 
 
 @dataclass
@@ -269,6 +288,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
     stop = options.stop
     reset = options.reset
     n_tel = len(TEL_COLUMNS)
+    n_safety = n_tel + len(SAFETY_COLUMNS)  # where the timing columns start on disk
     disk_row = np.zeros(n_tel + len(SAFETY_COLUMNS) + len(TIMING_COLUMNS))
     safe_v = float(backend.safe_commands()[0]), float(backend.safe_commands()[1])
     command_v = safe_v  # the valve command in force
@@ -403,8 +423,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 if state != ACTIVE:  # the safe command, every cycle: held until reset
                     row[0] = t
                     row[MEAS_COLUMNS] = m.values  # the sensors are still read and recorded
-                    row[11] = safe_v[0]
-                    row[12] = safe_v[1]
+                    row[COMMAND1] = safe_v[0]
+                    row[COMMAND2] = safe_v[1]
                     command_v = safe_v
                 t_control = clock()
                 if send == SEND_CONTROL:
@@ -414,8 +434,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 elif send == SEND_ERROR:
                     backend.error()
                 t_end = clock()
-                states[index, 0] = state
-                states[index, 1] = monitor.fault["code"] if monitor.fault is not None else 0
+                # One assignment of a tuple: a single call into numpy instead of two.
+                states[index] = (state, monitor.fault["code"] if monitor.fault is not None else 0)
                 plant = backend.peer_time_s - plant_before
                 # Own work: this thread's CPU time in the cycle, less the in-process plant's.
                 # Waiting for frames and time the machine took the CPU away do not count;
@@ -428,8 +448,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
                 last_wake = wake
                 if ring is not None:
                     disk_row[:n_tel] = row
-                    disk_row[n_tel:n_tel + 2] = states[index]
-                    disk_row[n_tel + 2:] = timing.last()
+                    disk_row[n_tel:n_safety] = states[index]
+                    disk_row[n_safety:] = timing.last()
                     ring.push(disk_row)
                 progress.update(t, sync_max)
                 if stop is not None and stop.is_set():

@@ -84,23 +84,6 @@ NOT_INJECTED = {
 }
 
 
-class ResetAt:
-    """A reset request (RunOptions.reset) that comes at cycle ``cycle`` of the run (the
-    runtime asks once per cycle): deterministic in lockstep, for tests."""
-
-    def __init__(self, cycle: int):
-        self.calls = 0
-        self.cycle = cycle
-        self.resets = 0
-
-    def is_set(self) -> bool:
-        self.calls += 1
-        return self.calls == self.cycle + 1
-
-    def clear(self) -> None:
-        self.resets += 1
-
-
 @dataclass
 class ScenarioResult:
     scenario: Scenario

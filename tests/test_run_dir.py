@@ -85,23 +85,12 @@ def test_after_sigkill_the_file_reads_back_consecutive_cycles(tmp_path):
     np.testing.assert_allclose(t, k * 0.005, atol=1e-12)
 
 
-class StopAfter:
-    """A stop request (RunOptions.stop) on the n-th cycle: deterministic in lockstep."""
-
-    def __init__(self, cycles: int):
-        self.left = cycles
-
-    def is_set(self) -> bool:
-        self.left -= 1
-        return self.left <= 0
-
-
 def test_duration_0_runs_until_stopped_keeping_the_last_rows_in_memory(config, request,
                                                                       tmp_path, monkeypatch):
     monkeypatch.setattr(runtime, "MEMORY_WINDOW_S", 1.0)  # 200 rows in memory
     opts = runtime.RunOptions(case="sine", controller="pid_rise", backend="virtual",
                               channel=f"rd-{request.node.name}", lockstep=True, duration_s=0.0,
-                              progress=False, run_dir=str(tmp_path), stop=StopAfter(730))
+                              progress=False, run_dir=str(tmp_path), stop=runtime.AtCycle(729))
     outcome = runtime.run(config, opts)
     assert outcome.cycles == 730
     t = outcome.result.telemetry[:, 0]

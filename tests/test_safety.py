@@ -19,7 +19,6 @@ from ehs_rt.safety import CAUSE, CAUSES
 from ehs_rt.safety_table import (
     NOT_INJECTED,
     SCENARIOS,
-    ResetAt,
     markdown,
     run_scenario,
 )
@@ -84,7 +83,7 @@ def test_a_transient_fault_stays_latched_until_reset_then_the_loop_runs_again(co
     # Position 1 drops out for 50 ms early in the sine (rods near the trajectory's start, so
     # re-activation is allowed); the fault must hold far beyond that, until the reset.
     scenario = replace(SCENARIOS[0], inject=("drop:position1@0.2:for=0.05",), t_inject_s=0.2)
-    reset = ResetAt(150)
+    reset = runtime.AtCycle(150)
     r = run_scenario(config, scenario, reset=reset, channel="ts-reset")
     assert r.fault["cause"] == "sensor_missing"
     k = r.fault["cycle"]
@@ -92,7 +91,7 @@ def test_a_transient_fault_stays_latched_until_reset_then_the_loop_runs_again(co
     injection_end = round(0.25 / config.period_s)
     assert k < injection_end < 150 - 90
     assert np.all(states[k:150] == runtime.FAULT)  # long after the frames came back
-    assert reset.resets == 1
+    assert reset.cleared == 1
     after = states[150:]
     assert after[0] in (runtime.CONFIGURED, runtime.ACTIVE)
     assert np.all(after[np.argmax(after == runtime.ACTIVE):] == runtime.ACTIVE)
@@ -110,7 +109,7 @@ def test_a_transient_fault_stays_latched_until_reset_then_the_loop_runs_again(co
 def test_a_reset_while_the_cause_persists_does_not_drive_the_valves(config):
     scenario = replace(SCENARIOS[0], inject=("drop:position1@0.2",), t_inject_s=0.2,
                        duration_s=2.0)
-    r = run_scenario(config, scenario, reset=ResetAt(60), channel="ts-persist")
+    r = run_scenario(config, scenario, reset=runtime.AtCycle(60), channel="ts-persist")
     first, second = r.outcome.faults
     assert first["cause"] == "sensor_missing"
     assert second["cause"] == "activation_timeout"
@@ -124,7 +123,7 @@ def test_a_reset_while_the_cause_persists_does_not_drive_the_valves(config):
 def test_a_reset_away_from_the_trajectory_start_is_refused(config):
     # At t = 1 s of the sine the rods are near 0.84 m; the trajectory starts at 0.
     scenario = replace(SCENARIOS[0], inject=("drop:position1@1.0:for=0.05",), duration_s=3.0)
-    r = run_scenario(config, scenario, reset=ResetAt(230), channel="ts-away")
+    r = run_scenario(config, scenario, reset=runtime.AtCycle(230), channel="ts-away")
     first, second = r.outcome.faults
     assert second["cause"] == "activation_timeout"
     assert any("from the trajectory's start" in p for p in second["implausible"])
@@ -270,6 +269,6 @@ def test_the_value_kernel_uses_the_cause_codes():
 
 
 def test_a_reset_while_nothing_is_latched_is_not_kept_for_a_later_fault(config):
-    r = run_scenario(config, SCENARIOS[0], reset=ResetAt(10), channel="ts-early-reset")
+    r = run_scenario(config, SCENARIOS[0], reset=runtime.AtCycle(10), channel="ts-early-reset")
     assert r.fault["cause"] == "sensor_missing" and r.latched
     assert r.outcome.final_state == "fault"

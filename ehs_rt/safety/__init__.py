@@ -342,6 +342,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
     """The fault table: cause, what is checked, detection time in cycles at this config and
     period, reaction (docs/safety.md is made from it by ``ehs-rt safety-table``)."""
     c = config
+    monitor = SafetyMonitor(config, period_s)  # the cycle counts the checks use
     cycles = {
         "sensor_missing": c.max_missing_cycles + 1,
         "sensor_late": c.max_missing_cycles + 1,
@@ -349,10 +350,10 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "sensor_stale": min(c.max_stale_cycles, c.max_missing_cycles) + 1,
         "sensor_out_of_range": 1, "position_frozen": c.frozen_position_cycles,
         "soft_stroke_limit": 1, "pressure_limit": 1, "following_error": 1, "sync_error": 1,
-        "heartbeat_lost": (math.ceil(c.heartbeat_timeout_s / period_s - 1e-9) + 1
-                           if c.heartbeat_timeout_s > 0 else None),
+        "heartbeat_lost": (monitor.heartbeat_timeout_cycles + 1
+                           if monitor.heartbeat_timeout_cycles else None),
         "bus_off": 1, "bus_errors": None, "controller_output_invalid": 1,
-        "activation_timeout": max(1, math.ceil(c.activation_timeout_s / period_s - 1e-9)) + 1,
+        "activation_timeout": monitor.activation_timeout_cycles + 1,
         "loop_overruns": None, "internal_error": 1,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
