@@ -10,6 +10,7 @@ that cycle: nothing is carried over from an earlier one.
 
 from __future__ import annotations
 
+import array
 import errno
 import time
 from collections.abc import Callable
@@ -17,6 +18,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 
+from drivers import frame_kernel as fk
 from drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 from ehs_rt import hal
 from ehs_rt.config.schema import HardwareConfig
@@ -31,10 +33,6 @@ SENSOR_SLOTS = {
 }
 CAN_ERR_BUSOFF = 0x00000040  # error class bit of a SocketCAN error frame (linux/can/error.h)
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
-_NAN_ROW = (float("nan"),) * hal.N_SIGNALS
-_NO_COUNTER_ROW = (-1,) * hal.N_SIGNALS
-_INVALID_ROW = (False,) * hal.N_SIGNALS
-_MISSING_ROW = (hal.MISSING,) * hal.N_SIGNALS
 
 
 def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> can.BusABC:
@@ -112,52 +110,78 @@ class CanBackend(hal.HardwareInterface):
         self.window_s = hardware.receive_window * period_s
         self._safe = np.full(2, hardware.safe_command_v)
         self._faults: list[dict] = []
-        # Per sensor frame: codec, value buffer, slots, counter index, last counter received,
-        # arrived this cycle, a frame came late this cycle, counter offset. A sensor sends
-        # one frame per SYNC, so its counter is the SYNC count plus a constant offset (learnt
-        # from its first frame, again after a jump): a frame one behind is a late one, from
-        # the SYNC before, and is never taken for this cycle's.
-        self._sensors = []
-        for name in SENSOR_FRAMES:
-            codec = frame_map[name]
-            slots = tuple((codec.index[sig], slot) for sig, slot in SENSOR_SLOTS[name]
-                          if sig in codec.index)
-            self._sensors.append([codec, [0.0] * len(codec.signals), slots,
-                                  codec.signal("Counter"), -1, False, False, -1])
-        self._by_id = {entry[0].frame_id: entry for entry in self._sensors}
+        # The sensor frames, decoded and checked by one numba call per cycle
+        # (drivers/frame_kernel.py): the receive loop only copies each frame into the batch.
+        # A sensor sends one frame per SYNC, so its counter is the SYNC count plus a constant
+        # offset (learnt from its first frame, again after a jump): a frame one behind is a
+        # late one, from the SYNC before, and is never taken for this cycle's.
+        sensors = [frame_map[name] for name in SENSOR_FRAMES]
+        slots = [{codec.index[sig]: slot for sig, slot in SENSOR_SLOTS[codec.name]
+                  if sig in codec.index} for codec in sensors]
+        self._sensor_tables = fk.sensor_tables(sensors, slots)
+        self._sensor_state = fk.new_state(len(sensors))
+        self._sensor_of = {codec.frame_id: j for j, codec in enumerate(sensors)}
+        self._sensor_ext = tuple(codec.is_extended for codec in sensors)
+        self._sensor_dlc = tuple(codec.dlc for codec in sensors)
+        self._all_sensors = (1 << len(sensors)) - 1
+        self._batch = bytearray(fk.BATCH_FRAMES * fk.FRAME_BYTES)
+        self._batch_view = np.frombuffer(self._batch, dtype=np.uint8).reshape(
+            fk.BATCH_FRAMES, fk.FRAME_BYTES)
+        self._batch_times = array.array("d", bytes(8 * fk.BATCH_FRAMES))
+        self._batch_times_view = np.frombuffer(self._batch_times, dtype=np.float64)
+        self._batch_n = 0
+        self._first_call = True  # the cycle's first accept_frames call clears the arrays
+        self._taken = 0  # accept_frames' last result
+        self._scratch = np.zeros(self._sensor_tables[1].shape[1])
+        self._rejects = np.zeros(len(fk.REJECT_CAUSES), dtype=np.int64)
+        self._rejects_seen = [0] * len(fk.REJECT_CAUSES)
         present = [n for n in HEARTBEATS if n in frame_map.by_name]
         self._heartbeat_ids = {frame_map[n].frame_id: j for j, n in enumerate(present)}
         self.heartbeat_names = tuple(present)
         self.heartbeat_cycle = [-1] * len(present)
         self._sync = frame_map["SYNC"]
-        self._sync_values = [0.0] * len(self._sync.signals)
-        # The DBC decides: SYNC with DLC 1 carries the counter, with DLC 0 nothing.
-        self._sync_counter = self._sync.index.get("Counter")
         self._sync_msg = can.Message(
             arbitration_id=self._sync.frame_id, is_extended_id=self._sync.is_extended,
             data=bytearray(self._sync.dlc))
-        self._valves = []
-        for name in VALVE_FRAMES:
-            codec = frame_map[name]
-            msg = can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
-                              data=bytearray(codec.dlc))
-            self._valves.append((codec, [0.0] * len(codec.signals), codec.signal("Command"),
-                                 codec.signal("Counter"), msg))
+        # The DBC decides: SYNC with DLC 1 carries the counter, with DLC 0 nothing. Its 256
+        # payloads are encoded once.
+        self._sync_payloads = None
+        if "Counter" in self._sync.index:
+            values = [0.0] * len(self._sync.signals)
+            self._sync_payloads = []
+            for count in range(256):
+                values[self._sync.index["Counter"]] = count
+                payload = bytearray(self._sync.dlc)
+                self._sync.encode(values, payload)
+                self._sync_payloads.append(bytes(payload))
+        valves = [frame_map[name] for name in VALVE_FRAMES]
+        self._valve_tables = fk.encode_tables(valves)
+        self._valve_values = np.zeros((len(valves), self._valve_tables[1].shape[1]))
+        self._valve_command_index = np.array([c.signal("Command") for c in valves])
+        self._valve_msgs = [can.Message(arbitration_id=c.frame_id, is_extended_id=c.is_extended,
+                                        data=bytearray(c.dlc)) for c in valves]
+        # The kernel writes the payloads into the messages' own bytes.
+        self._valve_views = [np.frombuffer(msg.data, dtype=np.uint8) for msg in self._valve_msgs]
         self._valve_counter = 0
         self._tx_keys = frozenset([(self._sync.frame_id, self._sync.is_extended)]
-                                  + [(v[0].frame_id, v[0].is_extended) for v in self._valves])
+                                  + [(c.frame_id, c.is_extended) for c in valves])
         self.sent_saturated = 0
-        self._vals = list(_NAN_ROW)
-        self._rx = list(_NAN_ROW)
-        self._cnt = list(_NO_COUNTER_ROW)
-        self._ok = list(_INVALID_ROW)
-        self._st = list(_MISSING_ROW)
         self._syncs = 0  # SYNCs sent
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or compile) the frame kernels now, not in the first cycle."""
+        self._process()
+        self._first_call = True
+        fi, si, sf = self._valve_tables
+        outs = [np.zeros(len(view), dtype=np.uint8) for view in self._valve_views]
+        fk.encode_valves(fi, si, sf, self._valve_values.copy(), np.zeros(2), 0,
+                         self._valve_command_index, outs[0], outs[1])
 
     # --- lifecycle hooks ------------------------------------------------------------------
     def on_configure(self) -> None:
         if self.bus is None:
-            frames = [(e[0].frame_id, e[0].is_extended) for e in self._sensors]
+            frames = [(i, self._sensor_ext[j]) for i, j in self._sensor_of.items()]
             frames += [(i, self.frame_map.by_id[i].is_extended) for i in self._heartbeat_ids]
             self.bus = open_bus(self.interface, self.channel, frames)
 
@@ -176,26 +200,19 @@ class CanBackend(hal.HardwareInterface):
     def read(self, cycle: int, now_s: float) -> hal.Measurements:
         m = self.measurements
         m.cycle = cycle
-        # Collected in plain lists and handed to the numpy arrays once at the end: a numpy
-        # element write costs more than the list's, and there are up to 36 per cycle.
-        self._vals[:] = _NAN_ROW
-        self._rx[:] = _NAN_ROW
-        self._cnt[:] = _NO_COUNTER_ROW
-        self._ok[:] = _INVALID_ROW
-        self._st[:] = _MISSING_ROW
-        for entry in self._sensors:
-            entry[5] = False
-            entry[6] = False
-        if self._sync_counter is not None:
-            self._sync_values[self._sync_counter] = cycle & 0xFF
-            self._sync.encode(self._sync_values, self._sync_msg.data)
+        if self._sync_payloads is not None:
+            self._sync_msg.data[:] = self._sync_payloads[cycle & 0xFF]
+        self._first_call = True
+        self._batch_n = 0
         self._drain_late()
         m.sync_time_s = self.clock()
         self._syncs += 1
         self._send(self._sync_msg)
         if self.peer is not None:
             self._call_peer()
-        pending = len(self._sensors)
+        pending = self._all_sensors  # sensors without a frame taken
+        candidates = 0  # pending sensors with a frame in the batch
+        sensor_of = self._sensor_of
         deadline = m.sync_time_s + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
         while pending:
             timeout = 0.0 if self.peer is not None else max(0.0, deadline - self.clock())
@@ -207,17 +224,63 @@ class CanBackend(hal.HardwareInterface):
                 break
             if msg is None:
                 break
-            if self._accept(msg):
-                pending -= 1
+            j = sensor_of.get(msg.arbitration_id)
+            if j is None or msg.is_error_frame or msg.is_extended_id != self._sensor_ext[j]:
+                self._accept(msg)
+                continue
+            self.stats.received += 1
+            self._put(j, msg, 0)
+            candidates |= 1 << j
+            # Decoded once every sensor still pending has a frame in the batch: if one was
+            # rejected (stale, late, ...) the loop waits on for it, as long as the window.
+            if candidates & pending == pending:
+                pending &= ~self._process()
+                candidates = 0
+        if self._batch_n or self._first_call:
+            pending &= ~self._process()
         if pending:
-            self.stats.missing += pending
-            for entry in self._sensors:
-                if not entry[5] and entry[6]:
-                    for _, slot in entry[2]:
-                        if self._st[slot] == hal.MISSING:
-                            self._st[slot] = hal.LATE
-        m.publish(self._vals, self._rx, self._cnt, self._ok, self._st)
+            self.stats.missing += bin(pending).count("1")
+        m.control_ok = bool(self._taken & fk.CONTROL_OK)
         return m
+
+    def _put(self, j: int, msg: can.Message, flags: int) -> None:
+        """Sensor frame j into the batch (a full batch is decoded first)."""
+        if self._batch_n == fk.BATCH_FRAMES:
+            self._process()
+        n = self._batch_n
+        data = msg.data
+        dlc = len(data)
+        at = n * fk.FRAME_BYTES
+        batch = self._batch
+        batch[at] = j | flags
+        if dlc == msg.dlc == self._sensor_dlc[j]:
+            batch[at + 1] = 1
+            batch[at + 8:at + 8 + dlc] = data
+        else:
+            batch[at + 1] = 0
+        self._batch_times[n] = self.clock()  # the backend's clock, as sync_time_s
+        self._batch_n = n + 1
+
+    def _process(self) -> int:
+        """Decode and check the batch into the measurements; the sensors with a frame taken
+        this cycle (bit j: sensor j)."""
+        m = self.measurements
+        fi, si, sf = self._sensor_tables
+        result = fk.accept_frames(fi, si, sf, self._sensor_state, self._batch_view,
+                                  self._batch_times_view, self._batch_n, self._first_call,
+                                  self._syncs, self.state is hal.LifecycleState.ACTIVE,
+                                  self._scratch, m.values, m.rx_time_s, m.counter, m.valid,
+                                  m.status, m.rejected_value, self._rejects)
+        self._batch_n = 0
+        self._first_call = False
+        self._taken = result
+        if result & fk.REJECTED:
+            for i, cause in enumerate(fk.REJECT_CAUSES):
+                count = int(self._rejects[i])
+                if count != self._rejects_seen[i]:
+                    self.stats.reject(cause, count - self._rejects_seen[i])
+                    self._rejects_seen[i] = count
+        return result & self._all_sensors
 
     def _drain_late(self) -> None:
         """Frames still queued from an earlier cycle answered after its window closed: they
@@ -231,21 +294,16 @@ class CanBackend(hal.HardwareInterface):
                 return
             if msg is None:
                 return
-            if msg.is_error_frame or msg.arbitration_id not in self._by_id:
+            j = self._sensor_of.get(msg.arbitration_id)
+            if j is None or msg.is_error_frame or msg.is_extended_id != self._sensor_ext[j]:
                 self._accept(msg)  # heartbeats, error frames: as usual
                 continue
             self.stats.received += 1
-            self.stats.reject("late")
-            entry = self._by_id[msg.arbitration_id]
-            entry[6] = True
-            if msg.dlc == entry[0].dlc and len(msg.data) == entry[0].dlc:
-                # The last counter received: a frame repeating it is a stale one.
-                entry[0].decode(msg.data, entry[1])
-                entry[4] = int(entry[1][entry[3]])
+            self._put(j, msg, fk.DRAINED)  # its counter only: a repeat of it is stale
 
-    def _accept(self, msg: can.Message) -> bool:
-        """Decode one received frame into this cycle's values; True if it was an expected
-        sensor frame."""
+    def _accept(self, msg: can.Message) -> None:
+        """Any frame but a sensor frame of the right ID and ID length: error frames, our own
+        echoed frames, heartbeats, unknown IDs."""
         if msg.is_error_frame:
             self.stats.error_frames += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:
@@ -254,89 +312,27 @@ class CanBackend(hal.HardwareInterface):
             else:
                 cause = "error_frame"
             self._fault(cause, error_class=hex(msg.arbitration_id))
-            return False
+            return
         if (msg.arbitration_id, msg.is_extended_id) in self._tx_keys:
-            return False  # our own SYNC or valve frame, echoed by the bus (udp_multicast)
+            return  # our own SYNC or valve frame, echoed by the bus (udp_multicast)
         self.stats.received += 1
-        entry = self._by_id.get(msg.arbitration_id)
-        if entry is not None and msg.is_extended_id != entry[0].is_extended:
-            entry = None
+        known = self.frame_map.by_id.get(msg.arbitration_id)
+        if known is None or known.is_extended != msg.is_extended_id:
             self.stats.reject("unknown_id")
-            return False
-        if entry is None:
-            known = self.frame_map.by_id.get(msg.arbitration_id)
-            if known is None or known.is_extended != msg.is_extended_id:
-                self.stats.reject("unknown_id")
-                return False
-            node = self._heartbeat_ids.get(msg.arbitration_id)
-            # A remote frame on a heartbeat ID is a node-guarding request, not a heartbeat.
-            if node is not None and not msg.is_remote_frame and msg.dlc >= 1:
-                self.heartbeat_cycle[node] = self.measurements.cycle
-            return False
-        codec, values, slots, counter_index, last_counter, arrived = entry[:6]
-        if msg.dlc != codec.dlc or len(msg.data) != codec.dlc:
-            self.stats.reject("wrong_dlc")
-            self._set_status(slots, hal.WRONG_DLC)
-            return False
-        if arrived:
-            self.stats.reject("duplicate")
-            return False
-        flags = codec.decode(msg.data, values)
-        counter = int(values[counter_index])
-        entry[4] = counter
-        expected = (self._syncs + entry[7]) & 0xFF
-        if entry[7] < 0:
-            entry[7] = (counter - self._syncs) & 0xFF  # the first frame: learn the offset
-        elif counter == expected:
-            pass
-        elif counter == last_counter:
-            self.stats.reject("counter_repeat")
-            self._set_status(slots, hal.STALE)
-            return False
-        elif self.state is not hal.LifecycleState.ACTIVE:
-            # Not cycling yet (or after a fault): learn the sensor's offset from this frame.
-            entry[7] = (counter - self._syncs) & 0xFF
-        elif 0 < (expected - counter) & 0xFF < 128:
-            # Behind: sampled on an earlier SYNC. Never taken, and the offset stays, so a
-            # sensor that stays behind stays rejected (a fault after max_missing_cycles).
-            self.stats.reject("late")
-            entry[6] = True
-            self._set_status(slots, hal.LATE)
-            return False
-        else:
-            # Ahead: frames were lost, this one is new; it is taken from the next cycle on.
-            self.stats.reject("counter_jump")
-            entry[7] = (counter - self._syncs) & 0xFF
-            self._set_status(slots, hal.COUNTER_JUMP)
-            return False
-        if flags:
-            self.stats.reject("out_of_range")
-            self._set_status(slots, hal.OUT_OF_RANGE)
-            for index, slot in slots:
-                self.measurements.rejected_value[slot] = values[index]
-            return False
-        entry[5] = True
-        rx_time_s = self.clock()  # the backend's clock, as sync_time_s (not the bus's stamp)
-        for index, slot in slots:
-            self._vals[slot] = values[index]
-            self._rx[slot] = rx_time_s
-            self._cnt[slot] = counter
-            self._ok[slot] = True
-            self._st[slot] = hal.OK
-        return True
-
-    def _set_status(self, slots: tuple[tuple[int, int], ...], status: int) -> None:
-        for _, slot in slots:
-            if self._st[slot] != hal.OK:  # a frame already taken this cycle stays taken
-                self._st[slot] = status
+            return
+        node = self._heartbeat_ids.get(msg.arbitration_id)
+        # A remote frame on a heartbeat ID is a node-guarding request, not a heartbeat.
+        if node is not None and not msg.is_remote_frame and msg.dlc >= 1:
+            self.heartbeat_cycle[node] = self.measurements.cycle
 
     def send_commands(self, commands: hal.Commands) -> None:
         self._valve_counter = (self._valve_counter + 1) & 0xFF
-        for i, (codec, values, command_index, counter_index, msg) in enumerate(self._valves):
-            values[command_index] = commands.valve_v[i]
-            values[counter_index] = self._valve_counter
-            if codec.encode(values, msg.data):
-                self.sent_saturated += 1
+        fi, si, sf = self._valve_tables
+        views = self._valve_views
+        self.sent_saturated += fk.encode_valves(fi, si, sf, self._valve_values, commands.valve_v,
+                                                self._valve_counter, self._valve_command_index,
+                                                views[0], views[1])
+        for msg in self._valve_msgs:
             self._send(msg)
         if self.peer is not None:
             self._call_peer()

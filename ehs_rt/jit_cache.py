@@ -3,9 +3,9 @@
 numba's ``cache=True`` checks only the timestamp of the file that defines a function, not of
 the functions it calls in other modules: after an edit (or an upgrade) of, say,
 ``control/kernels.py``, the fused loop in ``sim/kernel.py`` would load a stale machine-code
-copy of the old controller. Keying the cache directory by a hash of the kernel packages'
-sources (plant, control, sim) and the numba version makes any change to a kernel start from a
-fresh cache.
+copy of the old controller. Keying the cache directory by a hash of the kernels' sources
+(plant, control, sim, safety, the hal's constants, drivers/frame_kernel.py) and the numba
+version makes any change to a kernel start from a fresh cache.
 
 ``EHS_RT_NUMBA_CACHE`` (or numba's own ``NUMBA_CACHE_DIR``) chooses the parent directory;
 the default is ``$XDG_CACHE_HOME/ehs-rt`` or ``~/.cache/ehs-rt``.
@@ -18,8 +18,11 @@ import os
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
-# Every numba kernel lives in these packages and calls only into them.
-KERNEL_PACKAGES = ("plant", "control", "sim")
+# Every numba kernel lives in these packages and files and calls only into them (the hal's
+# constants are compiled into the kernels that read them).
+KERNEL_PACKAGES = ("plant", "control", "sim", "safety")
+KERNEL_FILES = (PACKAGE_DIR / "hal" / "__init__.py",
+                PACKAGE_DIR.parent / "drivers" / "frame_kernel.py")
 
 
 def source_digest() -> str:
@@ -28,8 +31,8 @@ def source_digest() -> str:
 
     h = hashlib.sha256(numba.__version__.encode())
     files = [p for pkg in KERNEL_PACKAGES for p in (PACKAGE_DIR / pkg).rglob("*.py")]
-    for path in sorted(files):
-        h.update(path.relative_to(PACKAGE_DIR).as_posix().encode())
+    for path in sorted(files) + [p for p in KERNEL_FILES if p.exists()]:
+        h.update(path.relative_to(PACKAGE_DIR.parent).as_posix().encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
 

@@ -38,11 +38,13 @@ from pathlib import Path
 
 import can
 import cantools
+import numpy as np
 import pytest
 import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from drivers import frame_kernel as fk
 from drivers.can_backend import SENSOR_SLOTS, CanBackend
 from drivers.codec import (
     DEFAULT_DBC,
@@ -318,6 +320,61 @@ def test_the_dbc_range_ends_are_in_range(signal):
         out = [NAN]
         assert codec.decode(frame, out) == 0
         assert out[0] == pytest.approx(end, abs=s.scale / 2)
+
+
+def _kernel_decode(codec: FrameCodec, frame: bytes) -> tuple[list[float], int]:
+    fi, si, sf = fk.sensor_tables([codec], [{}])
+    batch = np.zeros(fk.FRAME_BYTES, dtype=np.uint8)
+    batch[8:8 + len(frame)] = np.frombuffer(frame, dtype=np.uint8)
+    out = np.full(si.shape[1], NAN)
+    flags = fk._decode(fi, si, sf, 0, batch, out)
+    return out[:len(codec.signals)].tolist(), flags
+
+
+def _kernel_encode(codec: FrameCodec, values: list[float]) -> tuple[bytes, int]:
+    fi, si, sf = fk.encode_tables([codec])
+    out = np.zeros(codec.dlc, dtype=np.uint8)
+    flags = fk.encode_frame(fi, si, sf, 0, np.array(values, dtype=float), out)
+    return out.tobytes(), flags
+
+
+_ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                       st.floats(-1e6, 1e6), st.integers(-(1 << 40), 1 << 40).map(float))
+
+
+@fuzz(150)
+@given(_layouts(), st.data())
+def test_the_frame_kernel_decodes_as_the_codec_bit_for_bit(layout, data):
+    """drivers/frame_kernel.py (the cycle's hot path) against FrameCodec (the reference)."""
+    dlc, _, text = layout
+    _, codec = _codec_of(text)
+    frame = data.draw(st.binary(min_size=dlc, max_size=dlc))
+    ours = [NAN] * len(codec.signals)
+    flags = codec.decode(frame, ours)
+    assert _kernel_decode(codec, frame) == (ours, flags)
+
+
+@fuzz(150)
+@given(_layouts(), st.data())
+def test_the_frame_kernel_encodes_as_the_codec_bit_for_bit(layout, data):
+    dlc, _, text = layout
+    _, codec = _codec_of(text)
+    values = [data.draw(_ANY_FLOAT) for _ in codec.signals]
+    frame = bytearray(dlc)
+    flags = codec.encode(values, frame)
+    assert _kernel_encode(codec, values) == (bytes(frame), flags)
+
+
+@fuzz(100)
+@given(st.sampled_from(CODECS), st.data())
+def test_the_frame_kernel_matches_the_codec_on_the_default_dbc(codec, data):
+    values = [data.draw(_ANY_FLOAT) for _ in codec.signals]
+    frame = bytearray(codec.dlc)
+    flags = codec.encode(values, frame)
+    assert _kernel_encode(codec, values) == (bytes(frame), flags)
+    raw = data.draw(st.binary(min_size=codec.dlc, max_size=codec.dlc))
+    ours = [NAN] * len(codec.signals)
+    assert _kernel_decode(codec, raw) == (ours, codec.decode(raw, ours))
 
 
 # ============================================================================================

@@ -58,12 +58,13 @@ class Measurements:
         self.rx_time_s = np.full(N_SIGNALS, np.nan)
         self.counter = np.full(N_SIGNALS, -1, dtype=np.int64)
         self.valid = np.zeros(N_SIGNALS, dtype=bool)
-        self.status = [MISSING] * N_SIGNALS  # plain list: the safety checks read it in Python
+        self.status = np.full(N_SIGNALS, MISSING, dtype=np.int64)
         # The value an OUT_OF_RANGE frame carried (meaningful only where status says so).
-        self.rejected_value = [float("nan")] * N_SIGNALS
+        self.rejected_value = np.full(N_SIGNALS, np.nan)
         self.cycle = -1
         self.sync_time_s = float("nan")
-        self._control_ok = False
+        # Every signal the controller needs is valid: set by publish() or by the backend.
+        self.control_ok = False
 
     def publish(self, values: list[float], rx_time_s: list[float], counter: list[int],
                 valid: list[bool], status: list[int]) -> None:
@@ -73,11 +74,11 @@ class Measurements:
         self.counter[:] = counter
         self.valid[:] = valid
         self.status[:] = status
-        self._control_ok = all(valid[:N_CONTROL])
+        self.control_ok = all(valid[:N_CONTROL])
 
     def control_valid(self) -> bool:
         """All signals the controller needs arrived and were plausible."""
-        return self._control_ok
+        return self.control_ok
 
     def missing(self) -> list[str]:
         return [SIGNAL_NAMES[i] for i in range(N_CONTROL) if not self.valid[i]]
@@ -120,9 +121,9 @@ class FrameStats:
     bus_off: int = 0  # bus-off error frames among error_frames
     rejected_by_cause: dict[str, int] = field(default_factory=dict)
 
-    def reject(self, cause: str) -> None:
-        self.rejected += 1
-        self.rejected_by_cause[cause] = self.rejected_by_cause.get(cause, 0) + 1
+    def reject(self, cause: str, count: int = 1) -> None:
+        self.rejected += count
+        self.rejected_by_cause[cause] = self.rejected_by_cause.get(cause, 0) + count
 
     def as_dict(self) -> dict:
         return {"sent": self.sent, "received": self.received, "missing": self.missing,

@@ -239,11 +239,11 @@ class SafetyMonitor:
             return HOLD
         return self._check_values(cycle, m.values, command_v)
 
-    def _check_status(self, cycle: int, m: hal.Measurements, status: list[int]) -> int:
+    def _check_status(self, cycle: int, m: hal.Measurements, status: np.ndarray) -> int:
         c = self.config
         self._any_invalid = True
         for i in range(hal.N_CONTROL):
-            s = status[i]
+            s = int(status[i])
             name = hal.SIGNAL_NAMES[i]
             if s == hal.OK:
                 self._invalid_run[i] = 0
@@ -251,7 +251,7 @@ class SafetyMonitor:
                 continue
             if s == hal.OUT_OF_RANGE:
                 return self.trip(cycle, "sensor_out_of_range", signal=name,
-                                 value=m.rejected_value[i])
+                                 value=float(m.rejected_value[i]))
             self._invalid_run[i] += 1
             if s == hal.STALE:
                 self._stale_run[i] += 1
