@@ -118,7 +118,7 @@ class CanBackend(hal.HardwareInterface):
         sensors = [frame_map[name] for name in SENSOR_FRAMES]
         slots = [{codec.index[sig]: slot for sig, slot in SENSOR_SLOTS[codec.name]
                   if sig in codec.index} for codec in sensors]
-        self._sensor_tables = fk.sensor_tables(sensors, slots)
+        self._sensor_table = fk.frame_table(sensors, slots)
         self._sensor_state = fk.new_state(len(sensors))
         self._sensor_of = {codec.frame_id: j for j, codec in enumerate(sensors)}
         self._sensor_ext = tuple(codec.is_extended for codec in sensors)
@@ -132,7 +132,6 @@ class CanBackend(hal.HardwareInterface):
         self._batch_n = 0
         self._first_call = True  # the cycle's first accept_frames call clears the arrays
         self._taken = 0  # accept_frames' last result
-        self._scratch = np.zeros(self._sensor_tables[1].shape[1])
         self._rejects = np.zeros(len(fk.REJECT_CAUSES), dtype=np.int64)
         self._rejects_seen = [0] * len(fk.REJECT_CAUSES)
         present = [n for n in HEARTBEATS if n in frame_map.by_name]
@@ -155,9 +154,8 @@ class CanBackend(hal.HardwareInterface):
                 self._sync.encode(values, payload)
                 self._sync_payloads.append(bytes(payload))
         valves = [frame_map[name] for name in VALVE_FRAMES]
-        self._valve_tables = fk.encode_tables(valves)
-        self._valve_values = np.zeros((len(valves), self._valve_tables[1].shape[1]))
-        self._valve_command_index = np.array([c.signal("Command") for c in valves])
+        self._valve_table = fk.frame_table(valves)
+        self._valve_values = np.zeros((len(valves), self._valve_table.shape[1] - 1))
         self._valve_msgs = [can.Message(arbitration_id=c.frame_id, is_extended_id=c.is_extended,
                                         data=bytearray(c.dlc)) for c in valves]
         # The kernel writes the payloads into the messages' own bytes.
@@ -173,10 +171,9 @@ class CanBackend(hal.HardwareInterface):
         """Load (or compile) the frame kernels now, not in the first cycle."""
         self._process()
         self._first_call = True
-        fi, si, sf = self._valve_tables
         outs = [np.zeros(len(view), dtype=np.uint8) for view in self._valve_views]
-        fk.encode_valves(fi, si, sf, self._valve_values.copy(), np.zeros(2), 0,
-                         self._valve_command_index, outs[0], outs[1])
+        fk.encode_valves(self._valve_table, self._valve_values.copy(), np.zeros(2), 0, outs[0],
+                         outs[1])
 
     # --- lifecycle hooks ------------------------------------------------------------------
     def on_configure(self) -> None:
@@ -265,12 +262,11 @@ class CanBackend(hal.HardwareInterface):
         """Decode and check the batch into the measurements; the sensors with a frame taken
         this cycle (bit j: sensor j)."""
         m = self.measurements
-        fi, si, sf = self._sensor_tables
-        result = fk.accept_frames(fi, si, sf, self._sensor_state, self._batch_view,
-                                  self._batch_times_view, self._batch_n, self._first_call,
-                                  self._syncs, self.state is hal.LifecycleState.ACTIVE,
-                                  self._scratch, m.values, m.rx_time_s, m.counter, m.valid,
-                                  m.status, m.rejected_value, self._rejects)
+        result = fk.accept_frames(self._sensor_table, self._sensor_state, self._rejects,
+                                  self._batch_view, self._batch_times_view, self._batch_n,
+                                  self._first_call, self._syncs,
+                                  self.state is hal.LifecycleState.ACTIVE, m.float_rows,
+                                  m.int_rows, m.valid)
         self._batch_n = 0
         self._first_call = False
         self._taken = result
@@ -327,10 +323,9 @@ class CanBackend(hal.HardwareInterface):
 
     def send_commands(self, commands: hal.Commands) -> None:
         self._valve_counter = (self._valve_counter + 1) & 0xFF
-        fi, si, sf = self._valve_tables
         views = self._valve_views
-        self.sent_saturated += fk.encode_valves(fi, si, sf, self._valve_values, commands.valve_v,
-                                                self._valve_counter, self._valve_command_index,
+        self.sent_saturated += fk.encode_valves(self._valve_table, self._valve_values,
+                                                commands.valve_v, self._valve_counter,
                                                 views[0], views[1])
         for msg in self._valve_msgs:
             self._send(msg)

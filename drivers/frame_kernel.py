@@ -8,11 +8,11 @@ back. Here the receive loop only copies each frame's bytes into a batch buffer a
 does what ``CanBackend`` documents: DLC, duplicate, counter (locked to the SYNC count), DBC
 range, and the measurement slots.
 
-The tables come from ``drivers.codec.FrameCodec`` (:func:`sensor_tables`,
-:func:`encode_tables`), so the DBC stays the one source of the layout, and the results are
-those of ``FrameCodec.decode`` / ``encode`` bit for bit (tests/test_fuzz.py checks both
-against it on random layouts and values). Raw values are int64 and exact in float64: a
-hot-path signal may have at most :data:`MAX_BITS` bits.
+The tables come from ``drivers.codec.FrameCodec`` (:func:`frame_table`), so the DBC stays
+the one source of the layout, and the results are those of ``FrameCodec.decode`` /
+``encode`` bit for bit (tests/test_fuzz.py checks both against it on random layouts and
+values). Raw values are int64 and exact in float64: a hot-path signal may have at most
+:data:`MAX_BITS` bits.
 """
 
 from __future__ import annotations
@@ -27,15 +27,12 @@ BATCH_FRAMES = 32  # frames one call takes; a receive loop with more calls again
 FRAME_BYTES = 16  # per batch frame: [0] sensor index | DRAINED, [1] DLC ok, [8:16] data
 DRAINED = 0x80  # the frame was queued from an earlier cycle: late, only its counter counts
 
-# Per frame (int table ``fi``).
-F_NSIG, F_DLC, F_BIG, F_COUNTER = 0, 1, 2, 3
-N_FI = 4
-# Per signal (int table ``si``).
-S_SHIFT, S_LEN, S_SIGNED, S_SLOT, S_RMIN, S_RMAX = 0, 1, 2, 3, 4, 5
-N_SI = 6
-# Per signal (float table ``sf``).
-S_SCALE, S_OFFSET = 0, 1
-N_SF = 2
+# The table ``tab[j]`` of frame j (float64; integers are exact): row 0 describes the frame,
+# row 1 + i its signal i. One array, so that a call has few arguments: on a cold cache each
+# argument costs.
+F_NSIG, F_DLC, F_BIG, F_COUNTER, F_COMMAND = 0, 1, 2, 3, 4  # row 0 (F_COMMAND: valves)
+S_SHIFT, S_LEN, S_SIGNED, S_SLOT, S_RMIN, S_RMAX, S_SCALE, S_OFFSET = range(8)  # rows 1..
+N_COLUMNS = 8
 # Per sensor state (``st``): the last counter received, a frame taken this cycle, a frame
 # came late this cycle, the counter offset to the SYNC count (-1: not learnt).
 ST_LAST, ST_ARRIVED, ST_LATE, ST_OFFSET = 0, 1, 2, 3
@@ -47,37 +44,28 @@ R_LATE, R_REPEAT, R_JUMP, R_RANGE, R_DUPLICATE, R_DLC = range(len(REJECT_CAUSES)
 # What accept_frames returns, besides the bit set of the sensors that have a frame taken.
 CONTROL_OK = 1 << 8  # every signal the controller needs is valid
 REJECTED = 1 << 9  # this call rejected a frame (rej changed)
+_VALUES, _RX, _REJECTED = hal.ROW_VALUES, hal.ROW_RX_TIME_S, hal.ROW_REJECTED_VALUE
+_COUNTER, _STATUS = hal.ROW_COUNTER, hal.ROW_STATUS
 
 
-def sensor_tables(codecs: list, slots: list[dict[int, int]]) -> tuple[np.ndarray, ...]:
-    """``fi``, ``si``, ``sf`` for the sensor frames: ``codecs[j]`` is frame j's FrameCodec,
-    ``slots[j]`` maps its signal indices to measurement slots (signals not in it are
-    decoded but go nowhere)."""
-    n_sig = max(len(c.signals) for c in codecs)
-    fi = np.zeros((len(codecs), N_FI), dtype=np.int64)
-    si = np.zeros((len(codecs), n_sig, N_SI), dtype=np.int64)
-    sf = np.zeros((len(codecs), n_sig, N_SF))
-    for j, codec in enumerate(codecs):
-        fi[j] = (len(codec.signals), codec.dlc, codec.big_endian, codec.index.get("Counter", -1))
-        for i, s in enumerate(codec.signals):
-            _check_bits(codec, s)
-            si[j, i] = (s.shift, s.length_bits, s.signed, slots[j].get(i, -1), s.raw_min,
-                        s.raw_max)
-            sf[j, i] = (s.scale, s.offset)
-    return fi, si, sf
-
-
-def encode_tables(codecs: list) -> tuple[np.ndarray, ...]:
-    """``fi``, ``si``, ``sf`` for frames to encode (the valves); S_SLOT unused."""
-    return sensor_tables(codecs, [{} for _ in codecs])
-
-
-def _check_bits(codec, s) -> None:
+def frame_table(codecs: list, slots: list[dict[int, int]] | None = None) -> np.ndarray:
+    """``tab`` for these frames: ``codecs[j]`` is frame j's FrameCodec, ``slots[j]`` maps its
+    signal indices to measurement slots (signals not in it are decoded but go nowhere)."""
     from drivers.codec import FrameMapError
 
-    if s.length_bits > MAX_BITS:
-        raise FrameMapError(f"signal {s.name} of {codec.name} has {s.length_bits} bits; the "
-                            f"cycle's frames take at most {MAX_BITS}")
+    slots = slots if slots is not None else [{} for _ in codecs]
+    n_sig = max(len(c.signals) for c in codecs)
+    tab = np.zeros((len(codecs), 1 + n_sig, N_COLUMNS))
+    for j, codec in enumerate(codecs):
+        tab[j, 0, :5] = (len(codec.signals), codec.dlc, codec.big_endian,
+                         codec.index.get("Counter", -1), codec.index.get("Command", -1))
+        for i, s in enumerate(codec.signals):
+            if s.length_bits > MAX_BITS:
+                raise FrameMapError(f"signal {s.name} of {codec.name} has {s.length_bits} "
+                                    f"bits; the cycle's frames take at most {MAX_BITS}")
+            tab[j, 1 + i] = (s.shift, s.length_bits, s.signed, slots[j].get(i, -1), s.raw_min,
+                             s.raw_max, s.scale, s.offset)
+    return tab
 
 
 def new_state(n_sensors: int) -> np.ndarray:
@@ -88,52 +76,73 @@ def new_state(n_sensors: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def _decode(fi, si, sf, j, frame, out) -> int:
-    """Frame j's physical values into out[0:n]; the bit set of raw values out of range."""
-    dlc = fi[j, F_DLC]
+def _frame_int(tab, j, frame) -> np.uint64:
+    """The frame's data bytes (frame[8:8 + dlc]) as one integer in the frame's byte order."""
+    dlc = int(tab[j, 0, F_DLC])
+    big = tab[j, 0, F_BIG] != 0.0
     v = np.uint64(0)
     for b in range(dlc):
-        byte = np.uint64(frame[8 + b])
-        if fi[j, F_BIG]:
-            v |= byte << np.uint64(8 * (dlc - 1 - b))
-        else:
-            v |= byte << np.uint64(8 * b)
+        shift = 8 * (dlc - 1 - b) if big else 8 * b
+        v |= np.uint64(frame[8 + b]) << np.uint64(shift)
+    return v
+
+
+@njit(cache=True)
+def _raw_of(tab, j, i, v) -> int:
+    """Signal i's raw integer in the frame integer v (sign-extended when signed)."""
+    sig = tab[j, 1 + i]
+    length = int(sig[S_LEN])
+    mask = (np.uint64(1) << np.uint64(length)) - np.uint64(1)
+    raw = np.int64((v >> np.uint64(int(sig[S_SHIFT]))) & mask)
+    if sig[S_SIGNED] != 0.0 and raw >= (np.int64(1) << (length - 1)):
+        raw -= np.int64(1) << length
+    return raw
+
+
+@njit(cache=True)
+def _physical(tab, j, i, raw) -> float:
+    return float(raw) * tab[j, 1 + i, S_SCALE] + tab[j, 1 + i, S_OFFSET]
+
+
+@njit(cache=True)
+def decode(tab, j, frame, out) -> int:
+    """Frame j's physical values into out[0:n] (as FrameCodec.decode); the bit set of raw
+    values out of range."""
+    v = _frame_int(tab, j, frame)
     flags = 0
-    for i in range(fi[j, F_NSIG]):
-        length = si[j, i, S_LEN]
-        raw = np.int64((v >> np.uint64(si[j, i, S_SHIFT])) & ((np.uint64(1) << np.uint64(length))
-                                                             - np.uint64(1)))
-        if si[j, i, S_SIGNED] and raw >= (np.int64(1) << (length - 1)):
-            raw -= np.int64(1) << length
-        if raw < si[j, i, S_RMIN] or raw > si[j, i, S_RMAX]:
+    for i in range(int(tab[j, 0, F_NSIG])):
+        raw = _raw_of(tab, j, i, v)
+        if raw < tab[j, 1 + i, S_RMIN] or raw > tab[j, 1 + i, S_RMAX]:
             flags |= 1 << i
-        out[i] = float(raw) * sf[j, i, S_SCALE] + sf[j, i, S_OFFSET]
+        out[i] = _physical(tab, j, i, raw)
     return flags
 
 
 @njit(cache=True)
-def _set_status(si, j, nsig, status, code) -> None:
-    for i in range(nsig):
-        slot = si[j, i, S_SLOT]
+def _set_status(tab, j, status, code) -> None:
+    for i in range(int(tab[j, 0, F_NSIG])):
+        slot = int(tab[j, 1 + i, S_SLOT])
         if slot >= 0 and status[slot] != hal.OK:  # a frame already taken stays taken
             status[slot] = code
 
 
 @njit(cache=True)
-def accept_frames(fi, si, sf, st, frames, times_s, n, first, syncs, active, scratch, values,
-                  rx_time_s, counter, valid, status, rejected_value, rej) -> int:
-    """Take frames[0:n] in order into the measurement arrays; ``first``: the cycle's first
-    call (the arrays and the per-cycle state are cleared). ``syncs``: SYNCs sent so far;
-    ``active``: the backend is cycling (otherwise a counter that does not follow re-learns
-    the offset). Returns the bit set of sensors with a frame taken, | CONTROL_OK, | REJECTED."""
-    n_sensors = fi.shape[0]
+def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi,
+                  valid) -> int:
+    """Take frames[0:n] in order into the measurements (``mf``, ``mi``, ``valid``: the
+    blocks of ehs_rt.hal.Measurements); ``first``: the cycle's first call (the measurements
+    and the per-cycle state are cleared). ``syncs``: SYNCs sent so far; ``active``: the
+    backend is cycling (otherwise a counter that does not follow re-learns the offset).
+    Returns the bit set of sensors with a frame taken, | CONTROL_OK, | REJECTED."""
+    n_sensors = tab.shape[0]
+    status = mi[_STATUS]
     if first:
-        for slot in range(values.shape[0]):
-            values[slot] = np.nan
-            rx_time_s[slot] = np.nan
-            counter[slot] = -1
-            valid[slot] = False
+        for slot in range(valid.shape[0]):
+            mf[_VALUES, slot] = np.nan
+            mf[_RX, slot] = np.nan
+            mi[_COUNTER, slot] = -1
             status[slot] = hal.MISSING
+            valid[slot] = False
         for j in range(n_sensors):
             st[j, ST_ARRIVED] = 0
             st[j, ST_LATE] = 0
@@ -141,27 +150,34 @@ def accept_frames(fi, si, sf, st, frames, times_s, n, first, syncs, active, scra
     for k in range(n):
         frame = frames[k]
         j = frame[0] & 0x7F
-        nsig = fi[j, F_NSIG]
+        nsig = int(tab[j, 0, F_NSIG])
         dlc_ok = frame[1] != 0
         if frame[0] & DRAINED:
             rej[R_LATE] += 1
             rejected = REJECTED
             st[j, ST_LATE] = 1
             if dlc_ok:  # its counter: a frame that repeats it is a stale one
-                _decode(fi, si, sf, j, frame, scratch)
-                st[j, ST_LAST] = _counter(scratch[fi[j, F_COUNTER]])
+                i = int(tab[j, 0, F_COUNTER])
+                st[j, ST_LAST] = _counter(_physical(tab, j, i,
+                                                    _raw_of(tab, j, i, _frame_int(tab, j, frame))))
             continue
         if not dlc_ok:
             rej[R_DLC] += 1
             rejected = REJECTED
-            _set_status(si, j, nsig, status, hal.WRONG_DLC)
+            _set_status(tab, j, status, hal.WRONG_DLC)
             continue
         if st[j, ST_ARRIVED]:
             rej[R_DUPLICATE] += 1
             rejected = REJECTED
             continue
-        flags = _decode(fi, si, sf, j, frame, scratch)
-        c = _counter(scratch[fi[j, F_COUNTER]])
+        v = _frame_int(tab, j, frame)
+        in_range = True
+        for i in range(nsig):
+            raw = _raw_of(tab, j, i, v)
+            if raw < tab[j, 1 + i, S_RMIN] or raw > tab[j, 1 + i, S_RMAX]:
+                in_range = False
+        ci = int(tab[j, 0, F_COUNTER])
+        c = _counter(_physical(tab, j, ci, _raw_of(tab, j, ci, v)))
         last = st[j, ST_LAST]
         st[j, ST_LAST] = c
         offset = st[j, ST_OFFSET]
@@ -173,7 +189,7 @@ def accept_frames(fi, si, sf, st, frames, times_s, n, first, syncs, active, scra
         elif c == last:
             rej[R_REPEAT] += 1
             rejected = REJECTED
-            _set_status(si, j, nsig, status, hal.STALE)
+            _set_status(tab, j, status, hal.STALE)
             continue
         elif not active:
             st[j, ST_OFFSET] = (c - syncs) & 0xFF
@@ -183,31 +199,31 @@ def accept_frames(fi, si, sf, st, frames, times_s, n, first, syncs, active, scra
             rej[R_LATE] += 1
             rejected = REJECTED
             st[j, ST_LATE] = 1
-            _set_status(si, j, nsig, status, hal.LATE)
+            _set_status(tab, j, status, hal.LATE)
             continue
         else:
             # Ahead: frames were lost; this one is taken from the next cycle on.
             rej[R_JUMP] += 1
             rejected = REJECTED
             st[j, ST_OFFSET] = (c - syncs) & 0xFF
-            _set_status(si, j, nsig, status, hal.COUNTER_JUMP)
+            _set_status(tab, j, status, hal.COUNTER_JUMP)
             continue
-        if flags:
+        if not in_range:
             rej[R_RANGE] += 1
             rejected = REJECTED
-            _set_status(si, j, nsig, status, hal.OUT_OF_RANGE)
+            _set_status(tab, j, status, hal.OUT_OF_RANGE)
             for i in range(nsig):
-                slot = si[j, i, S_SLOT]
+                slot = int(tab[j, 1 + i, S_SLOT])
                 if slot >= 0:
-                    rejected_value[slot] = scratch[i]
+                    mf[_REJECTED, slot] = _physical(tab, j, i, _raw_of(tab, j, i, v))
             continue
         st[j, ST_ARRIVED] = 1
         for i in range(nsig):
-            slot = si[j, i, S_SLOT]
+            slot = int(tab[j, 1 + i, S_SLOT])
             if slot >= 0:
-                values[slot] = scratch[i]
-                rx_time_s[slot] = times_s[k]
-                counter[slot] = c
+                mf[_VALUES, slot] = _physical(tab, j, i, _raw_of(tab, j, i, v))
+                mf[_RX, slot] = times_s[k]
+                mi[_COUNTER, slot] = c
                 valid[slot] = True
                 status[slot] = hal.OK
     taken = 0
@@ -215,8 +231,8 @@ def accept_frames(fi, si, sf, st, frames, times_s, n, first, syncs, active, scra
         if st[j, ST_ARRIVED]:
             taken |= 1 << j
         elif st[j, ST_LATE]:  # no frame this cycle, but the last one came after its window
-            for i in range(fi[j, F_NSIG]):
-                slot = si[j, i, S_SLOT]
+            for i in range(int(tab[j, 0, F_NSIG])):
+                slot = int(tab[j, 1 + i, S_SLOT])
                 if slot >= 0 and status[slot] == hal.MISSING:
                     status[slot] = hal.LATE
     control_ok = CONTROL_OK
@@ -236,58 +252,59 @@ def _counter(value: float) -> int:
 
 
 @njit(cache=True)
-def _raw(si, sf, j, i, x) -> tuple:
+def _raw_for(tab, j, i, x) -> tuple:
     """The raw integer for physical x, saturated to the signal's range, and whether it had
     to be (FrameCodec.encode's rules; NaN encodes as the in-range value closest to 0)."""
-    rmin = si[j, i, S_RMIN]
-    rmax = si[j, i, S_RMAX]
-    scale = sf[j, i, S_SCALE]
-    offset = sf[j, i, S_OFFSET]
+    sig = tab[j, 1 + i]
+    rmin = sig[S_RMIN]
+    rmax = sig[S_RMAX]
     if x != x:
-        z = np.rint(-offset / scale)
-        return np.int64(min(max(z, float(rmin)), float(rmax))), True
-    r = (x - offset) / scale
+        z = np.rint(-sig[S_OFFSET] / sig[S_SCALE])
+        return np.int64(min(max(z, rmin), rmax)), True
+    r = (x - sig[S_OFFSET]) / sig[S_SCALE]
     if rmin <= r <= rmax:
         return np.int64(np.rint(r)), False
     if r < rmin - 0.5:
-        return rmin, True
+        return np.int64(rmin), True
     if r > rmax + 0.5:
-        return rmax, True
-    raw = np.int64(np.rint(r))
+        return np.int64(rmax), True
+    raw = np.rint(r)
     if raw < rmin:
-        return rmin, True
+        return np.int64(rmin), True
     if raw > rmax:
-        return rmax, True
-    return raw, False
+        return np.int64(rmax), True
+    return np.int64(raw), False
 
 
 @njit(cache=True)
-def encode_frame(fi, si, sf, j, values, out) -> int:
-    """Frame j from values[0:n] into out[0:dlc]; the bit set of the signals it saturated."""
+def encode(tab, j, values, out) -> int:
+    """Frame j from values[0:n] into out[0:dlc] (as FrameCodec.encode); the bit set of the
+    signals it saturated."""
     v = np.uint64(0)
     flags = 0
-    for i in range(fi[j, F_NSIG]):
-        raw, saturated = _raw(si, sf, j, i, values[i])
+    for i in range(int(tab[j, 0, F_NSIG])):
+        raw, saturated = _raw_for(tab, j, i, values[i])
         if saturated:
             flags |= 1 << i
-        mask = (np.int64(1) << si[j, i, S_LEN]) - 1
-        v |= np.uint64(raw & mask) << np.uint64(si[j, i, S_SHIFT])
-    dlc = fi[j, F_DLC]
+        mask = (np.int64(1) << int(tab[j, 1 + i, S_LEN])) - 1
+        v |= np.uint64(raw & mask) << np.uint64(int(tab[j, 1 + i, S_SHIFT]))
+    dlc = int(tab[j, 0, F_DLC])
+    big = tab[j, 0, F_BIG] != 0.0
     for b in range(dlc):
-        shift = 8 * (dlc - 1 - b) if fi[j, F_BIG] else 8 * b
+        shift = 8 * (dlc - 1 - b) if big else 8 * b
         out[b] = (v >> np.uint64(shift)) & np.uint64(0xFF)
     return flags
 
 
 @njit(cache=True)
-def encode_valves(fi, si, sf, values, valve_v, counter, command_index, out0, out1) -> int:
-    """Both valve frames: command ``valve_v[j]`` and ``counter`` into frame j's values (its
-    signal indices in ``command_index[j]`` and ``fi[j, F_COUNTER]``), encoded into out0 and
-    out1. Returns the number of frames with a saturated signal."""
+def encode_valves(tab, values, valve_v, counter, out0, out1) -> int:
+    """Both valve frames: command ``valve_v[j]`` and ``counter`` into frame j's values
+    ``values[j]``, encoded into out0 and out1. The number of frames with a saturated
+    signal."""
     saturated = 0
     for j in range(2):
-        values[j, command_index[j]] = valve_v[j]
-        values[j, fi[j, F_COUNTER]] = counter
-        if encode_frame(fi, si, sf, j, values[j], out0 if j == 0 else out1):
+        values[j, int(tab[j, 0, F_COMMAND])] = valve_v[j]
+        values[j, int(tab[j, 0, F_COUNTER])] = counter
+        if encode(tab, j, values[j], out0 if j == 0 else out1):
             saturated += 1
     return saturated

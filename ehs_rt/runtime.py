@@ -52,6 +52,7 @@ CONFIGURED, ACTIVE, FAULT, STOPPING = 0, 1, 2, 3
 STATE_NAMES = ("configured", "active", "fault", "stopping")
 SAFETY_COLUMNS = ("state", "fault_code")  # telemetry: STATE_NAMES index, safety.CAUSES code
 COMMAND1, COMMAND2 = TEL["command1_v"], TEL["command2_v"]
+REFERENCE_AND_POSITIONS = slice(TEL["reference_m"], TEL["position2_m"] + 1)  # r, y1, y2
 SEND_NOTHING, SEND_CONTROL, SEND_SAFE, SEND_ERROR = 0, 1, 2, 3
 UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
 MEMORY_WINDOW_S = 300.0  # an endless run keeps this much telemetry in memory
@@ -402,7 +403,9 @@ def run(config: Config, options: RunOptions) -> RunResult:
                                             controller.output, commands.valve_v, tel, index,
                                             MEAS_COLUMNS)
                         u1, u2 = commands.valve_v.tolist()
-                        code = monitor.check_outputs(k, row[1], row[2], row[3], u1, u2)
+                        # One conversion to Python floats: cheaper math than numpy scalars.
+                        reference, y1, y2 = row[REFERENCE_AND_POSITIONS].tolist()
+                        code = monitor.check_outputs(k, reference, y1, y2, u1, u2)
                         if code == 0:
                             send = SEND_CONTROL
                             command_v = (u1, u2)

@@ -21,8 +21,8 @@ import can
 import numpy as np
 import pytest
 
-from drivers.can_backend import _advice, open_bus
-from drivers.codec import FrameMap
+from drivers.can_backend import CanBackend, _advice, open_bus
+from drivers.codec import FrameMap, FrameMapError
 from ehs_rt import hal
 from ehs_rt.hal import Commands, HardwareError, LifecycleError, LifecycleState
 
@@ -248,6 +248,28 @@ def test_sync_without_counter_has_dlc_0(config, rig, tmp_path):
     m = backend.read(7, 0.0)
     assert [(s.arbitration_id, s.dlc) for s in devices.syncs] == [(SYNC_ID, 0)]
     assert m.control_valid()
+
+
+@pytest.mark.parametrize("bits, refused", [(53, False), (54, True)])
+def test_a_cycle_frame_signal_longer_than_53_bits_is_refused_at_start(config, tmp_path, bits,
+                                                                      refused):
+    # The cycle's frames are decoded in numba (drivers/frame_kernel.py), where a raw value
+    # must be exact in a float64.
+    dbc = tmp_path / "long.dbc"
+    dbc.write_text(Path(config.dbc_path).read_text().replace(
+        "BO_ 385 AXIS1_POSITION: 4 AXIS1\n SG_ Position : 0|24@1- (1E-006,0) [-2|2]",
+        f"BO_ 385 AXIS1_POSITION: 8 AXIS1\n SG_ Position : 0|{bits}@1- (1E-006,0) [-2|2]").replace(
+        " SG_ Counter : 24|8@1+ (1,0) [0|255] \"\" CONTROLLER\n\nBO_ 386",
+        " SG_ Counter : 56|8@1+ (1,0) [0|255] \"\" CONTROLLER\n\nBO_ 386"))
+    frame_map = FrameMap(dbc)  # the DBC itself is fine
+    assert frame_map["AXIS1_POSITION"].signals[0].length_bits == bits
+    build = lambda: CanBackend(config.hardware, frame_map, config.period_s,  # noqa: E731
+                               interface="inprocess", channel=f"long-{bits}")
+    if refused:
+        with pytest.raises(FrameMapError, match=r"Position of AXIS1_POSITION has 54 bits"):
+            build()
+    else:
+        build()
 
 
 def test_read_fills_all_seven_control_signals(rig):

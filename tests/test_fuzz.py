@@ -323,18 +323,16 @@ def test_the_dbc_range_ends_are_in_range(signal):
 
 
 def _kernel_decode(codec: FrameCodec, frame: bytes) -> tuple[list[float], int]:
-    fi, si, sf = fk.sensor_tables([codec], [{}])
     batch = np.zeros(fk.FRAME_BYTES, dtype=np.uint8)
     batch[8:8 + len(frame)] = np.frombuffer(frame, dtype=np.uint8)
-    out = np.full(si.shape[1], NAN)
-    flags = fk._decode(fi, si, sf, 0, batch, out)
-    return out[:len(codec.signals)].tolist(), flags
+    out = np.full(len(codec.signals), NAN)
+    flags = fk.decode(fk.frame_table([codec]), 0, batch, out)
+    return out.tolist(), flags
 
 
 def _kernel_encode(codec: FrameCodec, values: list[float]) -> tuple[bytes, int]:
-    fi, si, sf = fk.encode_tables([codec])
     out = np.zeros(codec.dlc, dtype=np.uint8)
-    flags = fk.encode_frame(fi, si, sf, 0, np.array(values, dtype=float), out)
+    flags = fk.encode(fk.frame_table([codec]), 0, np.array(values, dtype=float), out)
     return out.tobytes(), flags
 
 

@@ -58,13 +58,12 @@ def main() -> int:
     outs = [[0.0] * len(c.signals) for c in codecs]
     slots = [{c.index[sig]: slot for sig, slot in SENSOR_SLOTS[c.name] if sig in c.index}
              for c in codecs]
-    fi, si, sf = fk.sensor_tables(codecs, slots)
+    table = fk.frame_table(codecs, slots)
     state = fk.new_state(len(codecs))
     batch = bytearray(fk.BATCH_FRAMES * fk.FRAME_BYTES)
     batch_view = np.frombuffer(batch, dtype=np.uint8).reshape(fk.BATCH_FRAMES, fk.FRAME_BYTES)
     times = np.zeros(fk.BATCH_FRAMES)
     m = hal.Measurements()
-    scratch = np.zeros(si.shape[1])
     rejects = np.zeros(len(fk.REJECT_CAUSES), dtype=np.int64)
 
     def step() -> None:
@@ -81,9 +80,8 @@ def main() -> int:
             batch[at] = j
             batch[at + 1] = 1
             batch[at + 8:at + 8 + len(frame)] = frame
-        fk.accept_frames(fi, si, sf, state, batch_view, times, len(frames), True, 0, False,
-                         scratch, m.values, m.rx_time_s, m.counter, m.valid, m.status,
-                         m.rejected_value, rejects)
+        fk.accept_frames(table, state, rejects, batch_view, times, len(frames), True, 0, False,
+                         m.float_rows, m.int_rows, m.valid)
 
     pieces = {"Controller.step": (step, 10), "5 frames, FrameCodec.decode": (codec_decode, 1),
               "5 frames, frame_kernel.accept_frames": (kernel_decode, 1)}

@@ -44,6 +44,12 @@ WRONG_DLC = 5
 OUT_OF_RANGE = 6  # a value outside its DBC range
 STATUS_NAMES = ("ok", "missing", "late", "stale", "counter_jump", "wrong_dlc", "out_of_range")
 
+# Measurements.float_rows and .int_rows
+ROW_VALUES, ROW_RX_TIME_S, ROW_REJECTED_VALUE = 0, 1, 2
+N_FLOAT_ROWS = 3
+ROW_COUNTER, ROW_STATUS = 0, 1
+N_INT_ROWS = 2
+
 
 class Measurements:
     """One cycle's sensor values with, per signal, its receive time, counter and validity.
@@ -54,13 +60,19 @@ class Measurements:
     """
 
     def __init__(self) -> None:
-        self.values = np.full(N_SIGNALS, np.nan)
-        self.rx_time_s = np.full(N_SIGNALS, np.nan)
-        self.counter = np.full(N_SIGNALS, -1, dtype=np.int64)
-        self.valid = np.zeros(N_SIGNALS, dtype=bool)
-        self.status = np.full(N_SIGNALS, MISSING, dtype=np.int64)
+        # Rows of two blocks, so that a backend's kernel takes all of them in two arguments
+        # (drivers/frame_kernel.py); the named arrays below are views of them.
+        self.float_rows = np.full((N_FLOAT_ROWS, N_SIGNALS), np.nan)
+        self.int_rows = np.zeros((N_INT_ROWS, N_SIGNALS), dtype=np.int64)
+        self.values = self.float_rows[ROW_VALUES]
+        self.rx_time_s = self.float_rows[ROW_RX_TIME_S]
         # The value an OUT_OF_RANGE frame carried (meaningful only where status says so).
-        self.rejected_value = np.full(N_SIGNALS, np.nan)
+        self.rejected_value = self.float_rows[ROW_REJECTED_VALUE]
+        self.counter = self.int_rows[ROW_COUNTER]
+        self.counter[:] = -1
+        self.status = self.int_rows[ROW_STATUS]
+        self.status[:] = MISSING
+        self.valid = np.zeros(N_SIGNALS, dtype=bool)
         self.cycle = -1
         self.sync_time_s = float("nan")
         # Every signal the controller needs is valid: set by publish() or by the backend.

@@ -214,9 +214,11 @@ class SafetyMonitor:
                        send_errors=stats.send_errors, receive_errors=stats.receive_errors)
         if self._bucket > 0.0:
             self._bucket = max(0.0, self._bucket - self._leak)
-        # Heartbeats: the device's last one, or activation if none came yet.
+        # Heartbeats: the device's last one, or activation if none came yet. The oldest one
+        # first (one call), the device only when it is too old.
         timeout = self.heartbeat_timeout_cycles
-        if timeout:
+        if (timeout and heartbeat_cycle
+                and cycle - max(min(heartbeat_cycle), self._armed_cycle) > timeout):
             for j, last in enumerate(heartbeat_cycle):
                 age = cycle - max(last, self._armed_cycle)
                 if age > timeout:
@@ -225,19 +227,19 @@ class SafetyMonitor:
                                      timeout_s=c.heartbeat_timeout_s,
                                      last_cycle=last)
         # Sensor frames.
-        status = m.status
-        if m.control_valid():
+        if m.control_ok:
             if self._any_invalid:
                 self._any_invalid = False
                 for i in range(hal.N_CONTROL):
                     self._invalid_run[i] = 0
                     self._stale_run[i] = 0
         else:
-            code = self._check_status(cycle, m, status)
+            code = self._check_status(cycle, m, m.status)
             if code:
                 return code
             return HOLD
-        return self._check_values(cycle, m.values, command_v)
+        r = sk.check_values(self._limits, self._kstate, m.values, command_v[0], command_v[1])
+        return self._values_problem(cycle, r, m.values, command_v) if r else 0
 
     def _check_status(self, cycle: int, m: hal.Measurements, status: np.ndarray) -> int:
         c = self.config
@@ -268,11 +270,9 @@ class SafetyMonitor:
                        consecutive_cycles=self._invalid_run[i])
         return 0
 
-    def _check_values(self, cycle: int, values: np.ndarray,
-                      command_v: tuple[float, float]) -> int:
-        r = sk.check_values(self._limits, self._kstate, values, command_v[0], command_v[1])
-        if r == 0:
-            return 0
+    def _values_problem(self, cycle: int, r: int, values: np.ndarray,
+                        command_v: tuple[float, float]) -> int:
+        """The warnings or the fault that check_values' result ``r`` (not 0) stands for."""
         if r < sk.FAULT_SHIFT:  # warnings only
             v = values.tolist()
             if r & sk.WARN_STROKE:
@@ -311,6 +311,12 @@ class SafetyMonitor:
                       position2_m: float, command1_v: float, command2_v: float) -> int:
         """The checks on the control step: the following error against the reference it
         used, and valve commands that are numbers. 0 or a fault code."""
+        warn = self._warn_following
+        # The common case in as few operations as possible (x - x is 0.0 only for a finite
+        # x; a NaN error fails the comparison): the cycle runs this with cold caches.
+        if (abs(reference_m - position1_m) <= warn and abs(reference_m - position2_m) <= warn
+                and command1_v - command1_v == 0.0 and command2_v - command2_v == 0.0):
+            return 0
         c = self.config
         for name, y in (("position1_m", position1_m), ("position2_m", position2_m)):
             error = abs(reference_m - y)
