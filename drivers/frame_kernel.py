@@ -2,11 +2,10 @@
 encode both valve frames in another (pure: arrays in, arrays out; no I/O, no clock).
 
 Why: on a shared VM each cycle starts after a sleep with cold caches, and there every distinct
-piece of Python code the cycle runs costs 10-20 µs the first time (docs/performance.md):
-decoding five frames one by one in Python took 43 µs after a 5 ms sleep and 6 µs back to
-back. Here the receive loop only copies each frame's bytes into a batch buffer and one call
-does what ``CanBackend`` documents: DLC, duplicate, counter (locked to the SYNC count), DBC
-range, and the measurement slots.
+piece of Python the cycle runs costs several µs the first time (docs/performance.md,
+``tools/cold_step.py``). Here the receive loop only copies each frame's bytes into a batch
+buffer, and one call does what ``CanBackend`` documents: DLC, duplicate, counter (locked to
+the SYNC count), DBC range, and the measurement slots.
 
 The tables come from ``drivers.codec.FrameCodec`` (:func:`frame_table`), so the DBC stays
 the one source of the layout, and the results are those of ``FrameCodec.decode`` /
