@@ -14,6 +14,7 @@ encoding saturates them and flags the signal, decoding flags them for rejection.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -150,7 +151,10 @@ class FrameCodec:
         self._dec = tuple((s.shift, s.mask, s.signed, 1 << (s.length_bits - 1), 1 << s.length_bits,
                            s.scale, s.offset, s.raw_min, s.raw_max) for s in self.signals)
         self._enc = tuple((s.shift, s.mask, s) for s in self.signals)
-        self.cycle_time_s = (message.cycle_time / 1000.0) if message.cycle_time else None
+        # GenMsgCycleTime, ms: a number only where the DBC defines the attribute as one.
+        cycle_time = message.cycle_time
+        self.cycle_time_s = (cycle_time / 1000.0 if isinstance(cycle_time, int | float)
+                             and math.isfinite(cycle_time) and cycle_time > 0 else None)
 
     def __repr__(self) -> str:
         return f"FrameCodec({self.name}, 0x{self.frame_id:03X}, dlc={self.dlc})"
@@ -215,15 +219,40 @@ VALVE_FRAMES = ("AXIS1_VALVE", "AXIS2_VALVE")
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "config" / "ehs.dbc"
 
 
+MAX_FRAME_BYTES = 64  # CAN FD's largest frame; classical CAN carries 8
+_BO_LINE = re.compile(rb"^[ \t]*BO_[ \t]+\d+[ \t]+(\w+)[ \t]*:[ \t]*(\d+)", re.M)
+_SG_LINE = re.compile(rb"^[ \t]*SG_[ \t]+(\w+)[^:\n]*:[ \t]*(\d+)[ \t]*\|[ \t]*(\d+)", re.M)
+
+
+def _check_sizes(path: Path, text: bytes) -> None:
+    """Refuse a message longer than a CAN frame, or a signal beyond one, before cantools
+    reads the file: its checks build per-bit tables, and a DLC or bit length in the
+    billions takes minutes and tens of GB (found by tests/test_fuzz.py)."""
+    bits = 8 * MAX_FRAME_BYTES
+    for m in _BO_LINE.finditer(text):
+        if int(m[2]) > MAX_FRAME_BYTES:
+            raise FrameMapError(f"{path}: message {m[1].decode(errors='replace')} has DLC "
+                                f"{int(m[2])}; a CAN frame carries at most "
+                                f"{MAX_FRAME_BYTES} bytes")
+    for m in _SG_LINE.finditer(text):
+        if int(m[2]) >= bits or int(m[3]) > bits:
+            raise FrameMapError(f"{path}: signal {m[1].decode(errors='replace')} at bit "
+                                f"{int(m[2])}, {int(m[3])} bits long, lies beyond a "
+                                f"{MAX_FRAME_BYTES}-byte frame")
+
+
 class FrameMap:
     """The whole frame map: every message of the DBC as a codec, by name and by ID."""
 
     def __init__(self, dbc_path: str | Path = DEFAULT_DBC):
         self.path = Path(dbc_path)
         try:
+            _check_sizes(self.path, self.path.read_bytes())
             db = cantools.database.load_file(str(self.path), strict=True)
         except FileNotFoundError:
             raise FrameMapError(f"{self.path}: DBC file not found") from None
+        except FrameMapError:
+            raise
         except Exception as exc:  # cantools raises several parser error types
             raise FrameMapError(f"{self.path}: not a valid DBC file: {exc}") from None
         self.database = db

@@ -511,6 +511,15 @@ def test_a_mutated_dbc_loads_or_raises_frame_map_error_naming_the_file(config, o
     ("GenMsgCycleTime", 'BA_ "GenMsgCycleTime" BO_ 1794 100;\n', ""),
     ("does not fit", "BO_ 513 AXIS1_VALVE: 3", "BO_ 513 AXIS1_VALVE: 2"),
     ("not a valid DBC", "BO_ 128 SYNC: 1", "BO_ 128 SYNC 1"),
+    # Found by the mutation property: cantools took minutes and tens of GB on these.
+    ("AXIS1_POSITION has DLC 8589934592", "BO_ 385 AXIS1_POSITION: 4",
+     "BO_ 385 AXIS1_POSITION: 8589934592"),
+    ("signal Position at bit 0, 8589934592 bits long", "Position : 0|24@1-",
+     "Position : 0|8589934592@1-"),
+    ("signal Position at bit 2147484033", "Position : 0|24@1-", "Position : 2147484033|24@1-"),
+    # The attribute's type unknown: cantools gives its values as strings.
+    ("GenMsgCycleTime", 'BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',
+     'BA_DEF_ BO_ "GenMsgCycleTime" AXIS1 0 65535;'),
 ])
 def test_a_broken_dbc_names_the_problem(tmp_path, what, old, new):
     assert old in DBC_TEXT
