@@ -151,10 +151,11 @@ class FrameCodec:
         self._dec = tuple((s.shift, s.mask, s.signed, 1 << (s.length_bits - 1), 1 << s.length_bits,
                            s.scale, s.offset, s.raw_min, s.raw_max) for s in self.signals)
         self._enc = tuple((s.shift, s.mask, s) for s in self.signals)
-        # GenMsgCycleTime, ms: a number only where the DBC defines the attribute as one.
+        # GenMsgCycleTime, ms: a number only where the DBC defines the attribute as one, and
+        # a plausible one (compared before dividing: an int of 1E999 has no float).
         cycle_time = message.cycle_time
         self.cycle_time_s = (cycle_time / 1000.0 if isinstance(cycle_time, int | float)
-                             and math.isfinite(cycle_time) and cycle_time > 0 else None)
+                             and 0 < cycle_time <= MAX_CYCLE_TIME_MS else None)
 
     def __repr__(self) -> str:
         return f"FrameCodec({self.name}, 0x{self.frame_id:03X}, dlc={self.dlc})"
@@ -220,6 +221,7 @@ DEFAULT_DBC = Path(__file__).resolve().parents[1] / "config" / "ehs.dbc"
 
 
 MAX_FRAME_BYTES = 64  # CAN FD's largest frame; classical CAN carries 8
+MAX_CYCLE_TIME_MS = 3_600_000  # a GenMsgCycleTime above an hour is taken for none
 _BO_LINE = re.compile(rb"^[ \t]*BO_[ \t]+\d+[ \t]+(\w+)[ \t]*:[ \t]*(\d+)", re.M)
 _SG_LINE = re.compile(rb"^[ \t]*SG_[ \t]+(\w+)[^:\n]*:[ \t]*(\d+)[ \t]*\|[ \t]*(\d+)", re.M)
 

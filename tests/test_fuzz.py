@@ -520,6 +520,8 @@ def test_a_mutated_dbc_loads_or_raises_frame_map_error_naming_the_file(config, o
     # The attribute's type unknown: cantools gives its values as strings.
     ("GenMsgCycleTime", 'BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',
      'BA_DEF_ BO_ "GenMsgCycleTime" AXIS1 0 65535;'),
+    ("GenMsgCycleTime", 'BA_ "GenMsgCycleTime" BO_ 1793 100;',
+     'BA_ "GenMsgCycleTime" BO_ 1793 1E999;'),
 ])
 def test_a_broken_dbc_names_the_problem(tmp_path, what, old, new):
     assert old in DBC_TEXT
@@ -922,10 +924,14 @@ def _apply_tree_ops(directory: Path, ops) -> set[str]:
                 node[key] = value
         except (KeyError, IndexError, TypeError):
             continue  # an earlier op changed what this path leads to
+    written = set()
     for name, tree in trees.items():
+        if (directory / name).is_dir():
+            continue  # an earlier op made the file a directory: that is the change to check
         (directory / name).write_text(yaml.safe_dump(tree, allow_unicode=True, sort_keys=False),
                                       encoding="utf-8")
-    return set(trees)
+        written.add(name)
+    return written
 
 
 _raw_op = st.one_of(
