@@ -35,6 +35,14 @@ CAN_ERR_BUSOFF = 0x00000040  # error class bit of a SocketCAN error frame (linux
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
 
 
+def sensor_table(codecs: list) -> np.ndarray:
+    """The frame kernel's table of the sensor frames (SENSOR_FRAMES order), each signal
+    mapped to its Measurements slot."""
+    slots = [{codec.index[sig]: slot for sig, slot in SENSOR_SLOTS[codec.name]
+              if sig in codec.index} for codec in codecs]
+    return fk.frame_table(codecs, slots)
+
+
 def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> can.BusABC:
     """Open a python-can bus that receives exactly ``frames`` ((ID, extended) pairs; kernel
     filters on socketcan); on failure, a HardwareError that says what to do."""
@@ -116,9 +124,7 @@ class CanBackend(hal.HardwareInterface):
         # offset (learnt from its first frame, again after a jump): a frame one behind is a
         # late one, from the SYNC before, and is never taken for this cycle's.
         sensors = [frame_map[name] for name in SENSOR_FRAMES]
-        slots = [{codec.index[sig]: slot for sig, slot in SENSOR_SLOTS[codec.name]
-                  if sig in codec.index} for codec in sensors]
-        self._sensor_table = fk.frame_table(sensors, slots)
+        self._sensor_table = sensor_table(sensors)
         self._sensor_state = fk.new_state(len(sensors))
         self._sensor_of = {codec.frame_id: j for j, codec in enumerate(sensors)}
         self._sensor_ext = tuple(codec.is_extended for codec in sensors)
@@ -170,7 +176,6 @@ class CanBackend(hal.HardwareInterface):
     def _warm_up(self) -> None:
         """Load (or compile) the frame kernels now, not in the first cycle."""
         self._process()
-        self._first_call = True
         outs = [np.zeros(len(view), dtype=np.uint8) for view in self._valve_views]
         fk.encode_valves(self._valve_table, self._valve_values.copy(), np.zeros(2), 0, outs[0],
                          outs[1])

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from drivers.codec import FrameMapError
 from ehs_rt import hal
 
 MAX_BITS = 53  # float64 holds every integer up to 2**53 exactly, as the Python codec's ints
@@ -50,8 +51,6 @@ _COUNTER, _STATUS = hal.ROW_COUNTER, hal.ROW_STATUS
 def frame_table(codecs: list, slots: list[dict[int, int]] | None = None) -> np.ndarray:
     """``tab`` for these frames: ``codecs[j]`` is frame j's FrameCodec, ``slots[j]`` maps its
     signal indices to measurement slots (signals not in it are decoded but go nowhere)."""
-    from drivers.codec import FrameMapError
-
     slots = slots if slots is not None else [{} for _ in codecs]
     n_sig = max(len(c.signals) for c in codecs)
     tab = np.zeros((len(codecs), 1 + n_sig, N_COLUMNS))
@@ -99,22 +98,30 @@ def _raw_of(tab, j, i, v) -> int:
 
 
 @njit(cache=True)
-def _physical(tab, j, i, raw) -> float:
-    return float(raw) * tab[j, 1 + i, S_SCALE] + tab[j, 1 + i, S_OFFSET]
+def _value(tab, j, i, v) -> float:
+    """Signal i's physical value in the frame integer v."""
+    return float(_raw_of(tab, j, i, v)) * tab[j, 1 + i, S_SCALE] + tab[j, 1 + i, S_OFFSET]
 
 
 @njit(cache=True)
-def decode(tab, j, frame, out) -> int:
-    """Frame j's physical values into out[0:n] (as FrameCodec.decode); the bit set of raw
-    values out of range."""
-    v = _frame_int(tab, j, frame)
+def _out_of_range(tab, j, v) -> int:
+    """The bit set of frame j's signals whose raw value in v is outside the DBC range."""
     flags = 0
     for i in range(int(tab[j, 0, F_NSIG])):
         raw = _raw_of(tab, j, i, v)
         if raw < tab[j, 1 + i, S_RMIN] or raw > tab[j, 1 + i, S_RMAX]:
             flags |= 1 << i
-        out[i] = _physical(tab, j, i, raw)
     return flags
+
+
+@njit(cache=True)
+def decode(tab, j, frame, out) -> int:
+    """Frame j's physical values into out[0:n] (as FrameCodec.decode); the bit set of raw
+    values out of range. accept_frames works with the same pieces."""
+    v = _frame_int(tab, j, frame)
+    for i in range(int(tab[j, 0, F_NSIG])):
+        out[i] = _value(tab, j, i, v)
+    return _out_of_range(tab, j, v)
 
 
 @njit(cache=True)
@@ -156,9 +163,8 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
             rejected = REJECTED
             st[j, ST_LATE] = 1
             if dlc_ok:  # its counter: a frame that repeats it is a stale one
-                i = int(tab[j, 0, F_COUNTER])
-                st[j, ST_LAST] = _counter(_physical(tab, j, i,
-                                                    _raw_of(tab, j, i, _frame_int(tab, j, frame))))
+                st[j, ST_LAST] = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]),
+                                                 _frame_int(tab, j, frame)))
             continue
         if not dlc_ok:
             rej[R_DLC] += 1
@@ -170,13 +176,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
             rejected = REJECTED
             continue
         v = _frame_int(tab, j, frame)
-        in_range = True
-        for i in range(nsig):
-            raw = _raw_of(tab, j, i, v)
-            if raw < tab[j, 1 + i, S_RMIN] or raw > tab[j, 1 + i, S_RMAX]:
-                in_range = False
-        ci = int(tab[j, 0, F_COUNTER])
-        c = _counter(_physical(tab, j, ci, _raw_of(tab, j, ci, v)))
+        c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]), v))
         last = st[j, ST_LAST]
         st[j, ST_LAST] = c
         offset = st[j, ST_OFFSET]
@@ -207,20 +207,20 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
             st[j, ST_OFFSET] = (c - syncs) & 0xFF
             _set_status(tab, j, status, hal.COUNTER_JUMP)
             continue
-        if not in_range:
+        if _out_of_range(tab, j, v):
             rej[R_RANGE] += 1
             rejected = REJECTED
             _set_status(tab, j, status, hal.OUT_OF_RANGE)
             for i in range(nsig):
                 slot = int(tab[j, 1 + i, S_SLOT])
                 if slot >= 0:
-                    mf[_REJECTED, slot] = _physical(tab, j, i, _raw_of(tab, j, i, v))
+                    mf[_REJECTED, slot] = _value(tab, j, i, v)
             continue
         st[j, ST_ARRIVED] = 1
         for i in range(nsig):
             slot = int(tab[j, 1 + i, S_SLOT])
             if slot >= 0:
-                mf[_VALUES, slot] = _physical(tab, j, i, _raw_of(tab, j, i, v))
+                mf[_VALUES, slot] = _value(tab, j, i, v)
                 mf[_RX, slot] = times_s[k]
                 mi[_COUNTER, slot] = c
                 valid[slot] = True

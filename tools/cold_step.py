@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers import frame_kernel as fk
-from drivers.can_backend import SENSOR_SLOTS
+from drivers.can_backend import sensor_table
 from drivers.codec import SENSOR_FRAMES, FrameMap
 from ehs_rt import hal
 from ehs_rt.config import load_config
@@ -56,9 +56,7 @@ def main() -> int:
     meas = np.zeros(7)
     codecs, frames = _frames(FrameMap(config.dbc_path))
     outs = [[0.0] * len(c.signals) for c in codecs]
-    slots = [{c.index[sig]: slot for sig, slot in SENSOR_SLOTS[c.name] if sig in c.index}
-             for c in codecs]
-    table = fk.frame_table(codecs, slots)
+    table = sensor_table(codecs)
     state = fk.new_state(len(codecs))
     batch = bytearray(fk.BATCH_FRAMES * fk.FRAME_BYTES)
     batch_view = np.frombuffer(batch, dtype=np.uint8).reshape(fk.BATCH_FRAMES, fk.FRAME_BYTES)
