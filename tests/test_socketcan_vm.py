@@ -228,6 +228,15 @@ def start_candump(procs: Processes, name: str) -> Proc:
     return proc
 
 
+def start_sim_node(procs: Processes, timing: str, stats_json: Path | None = None) -> Proc:
+    """``ehs-rt sim-node`` on vcan0, returned once it is on the bus."""
+    extra = ["--stats-json", str(stats_json)] if stats_json is not None else []
+    sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
+                              CHANNEL, "--timing", timing, *extra])
+    sim.wait_for("sim node on")
+    return sim
+
+
 @dataclass
 class Frame:
     t: float  # kernel receive time, wall clock (as time.time())
@@ -313,10 +322,8 @@ def lockstep_run(vcan0, offline, tmp_path_factory) -> LockstepRun:
     work = tmp_path_factory.mktemp("lockstep")
     with Processes(work) as procs:
         candump = start_candump(procs, "candump")
-        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
-                                  CHANNEL, "--timing", "lockstep",
-                                  "--stats-json", str(work / "stats.json")])
-        sim_up_s = sim.wait_for("sim node on")
+        sim = start_sim_node(procs, "lockstep", work / "stats.json")
+        sim_up_s = time.monotonic() - sim.t_start
         controller = procs.start("controller", [
             *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL, "--lockstep",
             "--case", "sine", "--controller", "pid_rise", "--duration", str(LOCKSTEP_S),
@@ -442,9 +449,7 @@ def link_down_run(vcan0, offline, tmp_path_factory) -> LinkDownRun:
     work = tmp_path_factory.mktemp("link-down")
     with Processes(work) as procs:
         start_candump(procs, "candump")
-        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
-                                  CHANNEL, "--timing", "lockstep"])
-        sim.wait_for("sim node on")
+        sim = start_sim_node(procs, "lockstep")
         controller = procs.start("controller", [
             *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL, "--lockstep",
             "--duration", "600", "--on-fault", "hold", "--quiet",
@@ -536,10 +541,7 @@ def kill_run(vcan0, offline, tmp_path_factory) -> KillRun:
     work = tmp_path_factory.mktemp("sigkill")
     with Processes(work) as procs:
         candump = start_candump(procs, "candump")
-        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
-                                  CHANNEL, "--timing", "realtime",
-                                  "--stats-json", str(work / "stats.json")])
-        sim.wait_for("sim node on")
+        sim = start_sim_node(procs, "realtime", work / "stats.json")
         controller = procs.start("controller", [
             *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL,
             "--rate", f"{REALTIME_RATE_HZ:g}", "--duration", "600", "--quiet",
