@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameCodec, FrameMap
+from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameCodec, FrameMap
 
 
 def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:

@@ -18,10 +18,10 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from drivers import frame_kernel as fk
-from drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 from ehs_rt import hal
 from ehs_rt.config.schema import HardwareConfig
+from ehs_rt.drivers import frame_kernel as fk
+from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 
 # Which Measurements slot each sensor signal fills.
 SENSOR_SLOTS = {
@@ -67,7 +67,7 @@ INPROCESS = "inprocess"  # drivers/inprocess.py: the simulation's lean in-proces
 def make_bus(interface: str, channel: str) -> can.BusABC:
     """A bus that receives everything on ``channel`` (a recorder, a simulated plant)."""
     if interface == INPROCESS:
-        from drivers.inprocess import InProcessBus
+        from ehs_rt.drivers.inprocess import InProcessBus
 
         return InProcessBus(channel=channel, receive_own_messages=False)
     return can.Bus(interface=interface, channel=channel, receive_own_messages=False)

@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.codec import FrameMapError
 from ehs_rt import hal
+from ehs_rt.drivers.codec import FrameMapError
 
 MAX_BITS = 53  # float64 holds every integer up to 2**53 exactly, as the Python codec's ints
 BATCH_FRAMES = 32  # frames one call takes; a receive loop with more calls again

@@ -69,10 +69,10 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from drivers.codec import HEARTBEATS, FrameCodec, FrameMap, FrameMapError
 from ehs_rt.config.inject import Injection, parse_injection
 from ehs_rt.config.schema import PlantConfig, SimNodeConfig
 from ehs_rt.control import kernels as ck
+from ehs_rt.drivers.codec import HEARTBEATS, FrameCodec, FrameMap, FrameMapError
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state, plant_vector
 from ehs_rt.sim import kernel as sk

@@ -100,7 +100,7 @@ def _format_timing(timing: dict) -> str:
 def cmd_check_config(args: argparse.Namespace) -> int:
     problems = check_directory(args.dir)
     if not problems:
-        from drivers.codec import FrameMap, FrameMapError
+        from ehs_rt.drivers.codec import FrameMap, FrameMapError
 
         try:
             FrameMap(load_config(args.dir).dbc_path)

@@ -21,7 +21,9 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 # Every numba kernel lives in these packages and files and calls only into them (the hal's
 # constants are compiled into the kernels that read them).
 KERNEL_PACKAGES = ("plant", "control", "sim", "safety")
+# drivers/ installs as ehs_rt/drivers; in a source checkout it stands beside ehs_rt/.
 KERNEL_FILES = (PACKAGE_DIR / "hal" / "__init__.py",
+                PACKAGE_DIR / "drivers" / "frame_kernel.py",
                 PACKAGE_DIR.parent / "drivers" / "frame_kernel.py")
 
 

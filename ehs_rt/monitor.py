@@ -41,8 +41,8 @@ from typing import TYPE_CHECKING, TextIO
 if TYPE_CHECKING:
     import can
 
-    from drivers.codec import FrameCodec, FrameMap
     from ehs_rt.config import Config
+    from ehs_rt.drivers.codec import FrameCodec, FrameMap
 
 HEARTBEAT_LOST_PERIODS = 2.5  # a heartbeat is lost after this many of its DBC periods
 DEFAULT_WINDOW_S = 1.0
@@ -98,8 +98,8 @@ class MonitorState:
     def __init__(self, frame_map: FrameMap, bitrate_bit_s: float, *,
                  window_s: float = DEFAULT_WINDOW_S, sync_period_s: float | None = None,
                  rate_hz: float | None = None, source: str = ""):
-        from drivers.busload import bus_load
-        from drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES
+        from ehs_rt.drivers.busload import bus_load
+        from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES
 
         self.frame_map = frame_map
         self.bitrate_bit_s = float(bitrate_bit_s)
@@ -143,7 +143,7 @@ class MonitorState:
     # --- feeding ----------------------------------------------------------------------------
     def update(self, msg: can.Message) -> None:
         """One frame off the bus (or a recording)."""
-        from drivers.busload import frame_bits_worst_case
+        from ehs_rt.drivers.busload import frame_bits_worst_case
 
         stats = self._by_id.get(msg.arbitration_id)
         if msg.is_error_frame:
@@ -511,7 +511,7 @@ def open_listen_only(interface: str, channel: str) -> can.BusABC:
     monitor never sends on it); a HardwareError with advice when it cannot be opened."""
     import can
 
-    from drivers.can_backend import _advice, make_bus
+    from ehs_rt.drivers.can_backend import _advice, make_bus
     from ehs_rt.hal import HardwareError
 
     try:
@@ -526,7 +526,7 @@ def open_listen_only(interface: str, channel: str) -> can.BusABC:
 
 def new_state(args: argparse.Namespace, config: Config, source: str) -> MonitorState:
     """The state for the command line's DBC and clock and the config's bitrate and rate."""
-    from drivers.codec import FrameMap
+    from ehs_rt.drivers.codec import FrameMap
 
     return MonitorState(FrameMap(args.dbc or config.dbc_path), config.hardware.bitrate_bit_s,
                         window_s=args.window,
@@ -535,8 +535,8 @@ def new_state(args: argparse.Namespace, config: Config, source: str) -> MonitorS
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from drivers.codec import FrameMapError
     from ehs_rt.config import ConfigError, load_config
+    from ehs_rt.drivers.codec import FrameMapError
     from ehs_rt.hal import HardwareError
 
     for flag, value in (("--refresh", args.refresh), ("--window", args.window)):

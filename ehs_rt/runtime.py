@@ -138,7 +138,7 @@ class Recorder:
     frames from that bus to the file; close() drains what is left, so nothing is lost."""
 
     def __init__(self, interface: str, channel: str, path: str):
-        from drivers.can_backend import make_bus
+        from ehs_rt.drivers.can_backend import make_bus
 
         self.bus = make_bus(interface, channel)
         self.logger = can.Logger(path)
@@ -187,7 +187,7 @@ class Progress:
 
 def build_backend(config: Config, options: RunOptions, frame_map):
     """The hardware backend, and the in-process simulated plant when the bus is virtual."""
-    from drivers.simnode import SimNode
+    from ehs_rt.drivers.simnode import SimNode
 
     hardware = config.hardware
     name = options.backend or hardware.backend
@@ -200,7 +200,7 @@ def build_backend(config: Config, options: RunOptions, frame_map):
         # In-process simulation: the controller and the simulated plant share the lean
         # in-process bus (drivers/inprocess.py), not python-can's virtual one, whose deep
         # copies and locked queues were a fifth of a cycle's work.
-        from drivers.can_backend import INPROCESS, make_bus
+        from ehs_rt.drivers.can_backend import INPROCESS, make_bus
 
         interface = INPROCESS
         sim_cfg = replace(hardware.sim_node,
@@ -221,8 +221,8 @@ def build_backend(config: Config, options: RunOptions, frame_map):
 
 
 def run(config: Config, options: RunOptions) -> RunResult:
-    from drivers.busload import bus_load
-    from drivers.codec import FrameMap
+    from ehs_rt.drivers.busload import bus_load
+    from ehs_rt.drivers.codec import FrameMap
 
     if options.case not in config.cases:
         raise ValueError(f"unknown case {options.case!r}; known: {', '.join(config.cases)}")

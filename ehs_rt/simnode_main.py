@@ -15,9 +15,9 @@ from ehs_rt.config.schema import Config
 def serve(config: Config, interface: str, channel: str | None, timing: str | None,
           duration_s: float | None, stats_json: str | None = None,
           inject: tuple[str, ...] = ()) -> int:
-    from drivers.can_backend import open_bus
-    from drivers.codec import FrameMap
-    from drivers.simnode import SimNode
+    from ehs_rt.drivers.can_backend import open_bus
+    from ehs_rt.drivers.codec import FrameMap
+    from ehs_rt.drivers.simnode import SimNode
 
     hardware = config.hardware
     channel = channel or hardware.channel

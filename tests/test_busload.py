@@ -5,8 +5,8 @@ from __future__ import annotations
 import cantools
 import pytest
 
-from drivers.busload import bus_load, frame_bits_worst_case
-from drivers.codec import DEFAULT_DBC, FrameMap
+from ehs_rt.drivers.busload import bus_load, frame_bits_worst_case
+from ehs_rt.drivers.codec import DEFAULT_DBC, FrameMap
 
 
 def _worst_case_by_hand(n: int, extended: bool) -> int:

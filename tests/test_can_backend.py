@@ -21,9 +21,9 @@ import can
 import numpy as np
 import pytest
 
-from drivers.can_backend import CanBackend, _advice, open_bus
-from drivers.codec import FrameMap, FrameMapError
 from ehs_rt import hal
+from ehs_rt.drivers.can_backend import CanBackend, _advice, open_bus
+from ehs_rt.drivers.codec import FrameMap, FrameMapError
 from ehs_rt.hal import Commands, HardwareError, LifecycleError, LifecycleState
 
 PERIOD_S = 0.005
@@ -655,7 +655,7 @@ def test_unknown_backend_names_the_known_ones():
 
 
 def test_known_backends_are_the_can_backend():
-    from drivers.can_backend import CanBackend
+    from ehs_rt.drivers.can_backend import CanBackend
 
     assert hal.backend_class("virtual") is CanBackend
     assert hal.backend_class("socketcan") is CanBackend

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from drivers.codec import DEFAULT_DBC, REQUIRED, FrameCodec, FrameMap, FrameMapError
+from ehs_rt.drivers.codec import DEFAULT_DBC, REQUIRED, FrameCodec, FrameMap, FrameMapError
 
 FM = FrameMap()
 DB = cantools.database.load_file(str(DEFAULT_DBC), strict=True)

@@ -44,9 +44,13 @@ import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from drivers import frame_kernel as fk
-from drivers.can_backend import SENSOR_SLOTS, CanBackend
-from drivers.codec import (
+from ehs_rt import hal
+from ehs_rt.cli import main
+from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError, check_directory, load_config
+from ehs_rt.config.loader import read_yaml
+from ehs_rt.drivers import frame_kernel as fk
+from ehs_rt.drivers.can_backend import SENSOR_SLOTS, CanBackend
+from ehs_rt.drivers.codec import (
     DEFAULT_DBC,
     HEARTBEATS,
     REQUIRED,
@@ -56,11 +60,7 @@ from drivers.codec import (
     FrameMap,
     FrameMapError,
 )
-from drivers.inprocess import InProcessBus
-from ehs_rt import hal
-from ehs_rt.cli import main
-from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError, check_directory, load_config
-from ehs_rt.config.loader import read_yaml
+from ehs_rt.drivers.inprocess import InProcessBus
 
 try:  # the fault-injection specs of hardware.yaml (sim_node.inject), where present
     from ehs_rt.config import inject as _inject

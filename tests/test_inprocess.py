@@ -7,7 +7,7 @@ import threading
 import can
 import pytest
 
-from drivers.inprocess import InProcessBus
+from ehs_rt.drivers.inprocess import InProcessBus
 
 
 @pytest.fixture

@@ -31,14 +31,14 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can_backend import CanBackend
-from drivers.codec import FrameMap
-from drivers.simnode import SimNode
 from ehs_rt import hal, runtime
 from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError
 from ehs_rt.config.loader import load_runtime, read_yaml
 from ehs_rt.control import kernels as ck
 from ehs_rt.control.controllers import Controller
+from ehs_rt.drivers.can_backend import CanBackend
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.loop import rt
 from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault

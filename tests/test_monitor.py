@@ -11,9 +11,9 @@ import can
 import numpy as np
 import pytest
 
-from drivers.busload import bus_load
-from drivers.codec import FrameMap
 from ehs_rt import monitor, runtime
+from ehs_rt.drivers.busload import bus_load
+from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.sim.kernel import TEL
 
 INJECT = ("drop:position1@1.0", "drop:heartbeat2@1.0", "busoff:bus@2.0")
@@ -177,8 +177,8 @@ def test_a_candump_bus_off_keeps_its_class(config, tmp_path):
                    "replays as a plain error frame")
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
 def test_a_recorded_bus_off_replays_as_bus_off(config, tmp_path, suffix):
-    from drivers.can_backend import CAN_ERR_BUSOFF
-    from drivers.inprocess import InProcessBus
+    from ehs_rt.drivers.can_backend import CAN_ERR_BUSOFF
+    from ehs_rt.drivers.inprocess import InProcessBus
 
     path = tmp_path / f"busoff{suffix}"
     recorder = runtime.Recorder("inprocess", f"mon-busoff{suffix}", str(path))
@@ -240,8 +240,8 @@ def test_replay_keeps_the_recorded_pace(config, recorded):
 
 
 def test_live_on_an_in_process_bus(config, recorded):
-    from drivers.can_backend import INPROCESS
-    from drivers.inprocess import InProcessBus
+    from ehs_rt.drivers.can_backend import INPROCESS
+    from ehs_rt.drivers.inprocess import InProcessBus
 
     _outcome, _path, frames = recorded
     channel = "mon-live"

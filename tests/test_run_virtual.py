@@ -135,7 +135,7 @@ def test_realtime_run_holds_together(config, request):
 
 
 def test_missing_sensor_goes_to_safe_state_and_latches(config, request, monkeypatch):
-    from drivers import simnode
+    from ehs_rt.drivers import simnode
 
     original = simnode.SimNode.handle
     calls = {"n": 0}

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.can_backend import CanBackend
 from ehs_rt import hal, runtime
 from ehs_rt.config import load_config
+from ehs_rt.drivers.can_backend import CanBackend
 from ehs_rt.safety import CAUSE, CAUSES
 from ehs_rt.safety_table import (
     NOT_INJECTED,
@@ -241,7 +241,7 @@ def test_safety_table_command_fails_when_a_scenario_is_not_as_specified(config, 
 
 
 def test_hal_recover_leaves_the_error_state_with_the_safe_command(config):
-    from drivers.codec import FrameMap
+    from ehs_rt.drivers.codec import FrameMap
 
     backend = CanBackend(config.hardware, FrameMap(config.dbc_path), config.period_s,
                          interface="inprocess", channel="ts-recover")

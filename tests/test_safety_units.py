@@ -958,8 +958,8 @@ class SensorsTwoSyncsLate:
     queue somewhere holds it back). Positions are 1 mm per SYNC."""
 
     def __init__(self, frame_map, channel: str, late_from: int):
-        from drivers.can_backend import INPROCESS, make_bus
-        from drivers.codec import SENSOR_FRAMES
+        from ehs_rt.drivers.can_backend import INPROCESS, make_bus
+        from ehs_rt.drivers.codec import SENSOR_FRAMES
 
         self.bus = make_bus(INPROCESS, channel)
         self.codecs = {name: frame_map[name] for name in SENSOR_FRAMES}
@@ -993,8 +993,8 @@ class SensorsTwoSyncsLate:
 
 
 def test_frames_two_syncs_late_are_never_taken_as_current(config, request):
-    from drivers.can_backend import INPROCESS, CanBackend
-    from drivers.codec import FrameMap
+    from ehs_rt.drivers.can_backend import INPROCESS, CanBackend
+    from ehs_rt.drivers.codec import FrameMap
 
     frame_map = FrameMap(config.dbc_path)
     channel = _channel(request)

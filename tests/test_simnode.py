@@ -17,10 +17,10 @@ import can
 import numpy as np
 import pytest
 
-from drivers.codec import FrameMap
-from drivers.simnode import NMT_OPERATIONAL, SimNode
 from ehs_rt.config import Config
 from ehs_rt.config.schema import SimNodeConfig
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.simnode import NMT_OPERATIONAL, SimNode
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state
 from ehs_rt.sim.offline import open_loop

@@ -50,7 +50,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameMap
+from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 
 REPO = Path(__file__).resolve().parents[1]
 VCAN_VM = REPO / "tools" / "vcan-vm"

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.codec import FrameMap
+from ehs_rt.drivers.codec import FrameMap
 
 REPO = Path(__file__).resolve().parents[1]
 LO_NETNS = REPO / "tools" / "lo-netns"

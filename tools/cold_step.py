@@ -24,12 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers import frame_kernel as fk
-from drivers.can_backend import sensor_table
-from drivers.codec import SENSOR_FRAMES, FrameMap
 from ehs_rt import hal
 from ehs_rt.config import load_config
 from ehs_rt.control.controllers import Controller
+from ehs_rt.drivers import frame_kernel as fk
+from ehs_rt.drivers.can_backend import sensor_table
+from ehs_rt.drivers.codec import SENSOR_FRAMES, FrameMap
 
 MODES = ("back to back", "after a 5 ms sleep", "after a 5 ms spin")
 

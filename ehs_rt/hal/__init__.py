@@ -250,11 +250,11 @@ class HardwareInterface(ABC):
 
 # Backends by name, as python-can's interfaces: module and class, imported on demand.
 BACKENDS: dict[str, tuple[str, str]] = {
-    "virtual": ("drivers.can_backend", "CanBackend"),
-    "socketcan": ("drivers.can_backend", "CanBackend"),
+    "virtual": ("ehs_rt.drivers.can_backend", "CanBackend"),
+    "socketcan": ("ehs_rt.drivers.can_backend", "CanBackend"),
     # python-can's UDP multicast bus: crosses processes without kernel CAN support. Only
     # inside a network namespace whose one interface is loopback (DESIGN.md), for HIL tests.
-    "udp_multicast": ("drivers.can_backend", "CanBackend"),
+    "udp_multicast": ("ehs_rt.drivers.can_backend", "CanBackend"),
 }
 
 
