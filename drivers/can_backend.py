@@ -1,7 +1,7 @@
-"""The hardware interface over any python-can bus: ``virtual`` (in-process) or ``socketcan``.
+"""The hardware interface over any python-can bus (socketcan, udp_multicast, in-process, ...).
 
-One cycle (DESIGN.md): send SYNC, collect the sensor frames until they have all arrived or
-the receive window closes, hand the measurements to the loop; then send the valve
+One cycle (docs/architecture.md): send SYNC, collect the sensor frames until they have all
+arrived or the receive window closes, hand the measurements to the loop; then send the valve
 set-points. Every frame is checked: unknown ID, wrong DLC, a value outside its DBC range, a
 repeated counter (a stale sensor) or a counter that jumped (frames lost) are counted and
 rejected, never used. A signal whose frame is missing or rejected is NaN and invalid for
@@ -18,18 +18,18 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from ehs_rt import hal
-from ehs_rt.config.schema import HardwareConfig
+from ehs_rt import hal, signals
+from ehs_rt.config.schema import Config, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 
 # Which Measurements slot each sensor signal fills.
 SENSOR_SLOTS = {
-    "AXIS1_POSITION": (("Position", hal.POSITION1_M), ("Velocity", hal.VELOCITY1_M_S)),
-    "AXIS2_POSITION": (("Position", hal.POSITION2_M), ("Velocity", hal.VELOCITY2_M_S)),
-    "AXIS1_PRESSURE": (("PressureCap", hal.P1_CYL1_PA), ("PressureRod", hal.P2_CYL1_PA)),
-    "AXIS2_PRESSURE": (("PressureCap", hal.P1_CYL2_PA), ("PressureRod", hal.P2_CYL2_PA)),
-    "LOADCELL_FORCE": (("Force", hal.FORCE_N),),
+    "AXIS1_POSITION": (("Position", signals.POSITION1_M), ("Velocity", signals.VELOCITY1_M_S)),
+    "AXIS2_POSITION": (("Position", signals.POSITION2_M), ("Velocity", signals.VELOCITY2_M_S)),
+    "AXIS1_PRESSURE": (("PressureCap", signals.P1_CYL1_PA), ("PressureRod", signals.P2_CYL1_PA)),
+    "AXIS2_PRESSURE": (("PressureCap", signals.P1_CYL2_PA), ("PressureRod", signals.P2_CYL2_PA)),
+    "LOADCELL_FORCE": (("Force", signals.FORCE_N),),
 }
 CAN_ERR_BUSOFF = 0x00000040  # error class bit of a SocketCAN error frame (linux/can/error.h)
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
@@ -115,6 +115,11 @@ class CanBackend(hal.HardwareInterface):
         self.peer = peer
         self.lockstep = lockstep
         self.clock = clock
+        # Time the peer (an in-process simulated plant) spent answering inside read() and
+        # write(), cumulative (wall clock, and this thread's CPU time): the loop keeps it
+        # apart from its own work. Stays 0 without a peer.
+        self.peer_time_s = 0.0
+        self.peer_cpu_s = 0.0
         self.window_s = hardware.receive_window * period_s
         self._safe = np.full(2, hardware.safe_command_v)
         self._faults: list[dict] = []
@@ -172,6 +177,13 @@ class CanBackend(hal.HardwareInterface):
         self.sent_saturated = 0
         self._syncs = 0  # SYNCs sent
         self._warm_up()
+
+    @classmethod
+    def from_config(cls, config: Config, name: str, channel: str, *, lockstep: bool = False,
+                    inject: tuple[str, ...] = ()) -> CanBackend:
+        """Over python-can interface ``name`` (hardware, or a plant in another process)."""
+        return cls(config.hardware, FrameMap(config.dbc_path), config.period_s,
+                   interface=name, channel=channel, lockstep=lockstep)
 
     def _warm_up(self) -> None:
         """Load (or compile) the frame kernels now, not in the first cycle."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ehs_rt import hal
+from ehs_rt import hal, signals
 from ehs_rt.drivers.codec import FrameMapError
 
 MAX_BITS = 53  # float64 holds every integer up to 2**53 exactly, as the Python codec's ints
@@ -128,7 +128,7 @@ def decode(tab, j, frame, out) -> int:
 def _set_status(tab, j, status, code) -> None:
     for i in range(int(tab[j, 0, F_NSIG])):
         slot = int(tab[j, 1 + i, S_SLOT])
-        if slot >= 0 and status[slot] != hal.OK:  # a frame already taken stays taken
+        if slot >= 0 and status[slot] != signals.OK:  # a frame already taken stays taken
             status[slot] = code
 
 
@@ -147,7 +147,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
             mf[_VALUES, slot] = np.nan
             mf[_RX, slot] = np.nan
             mi[_COUNTER, slot] = -1
-            status[slot] = hal.MISSING
+            status[slot] = signals.MISSING
             valid[slot] = False
         for j in range(n_sensors):
             st[j, ST_ARRIVED] = 0
@@ -169,7 +169,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         if not dlc_ok:
             rej[R_DLC] += 1
             rejected = REJECTED
-            _set_status(tab, j, status, hal.WRONG_DLC)
+            _set_status(tab, j, status, signals.WRONG_DLC)
             continue
         if st[j, ST_ARRIVED]:
             rej[R_DUPLICATE] += 1
@@ -188,7 +188,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         elif c == last:
             rej[R_REPEAT] += 1
             rejected = REJECTED
-            _set_status(tab, j, status, hal.STALE)
+            _set_status(tab, j, status, signals.STALE)
             continue
         elif not active:
             st[j, ST_OFFSET] = (c - syncs) & 0xFF
@@ -198,19 +198,19 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
             rej[R_LATE] += 1
             rejected = REJECTED
             st[j, ST_LATE] = 1
-            _set_status(tab, j, status, hal.LATE)
+            _set_status(tab, j, status, signals.LATE)
             continue
         else:
             # Ahead: frames were lost; this one is taken from the next cycle on.
             rej[R_JUMP] += 1
             rejected = REJECTED
             st[j, ST_OFFSET] = (c - syncs) & 0xFF
-            _set_status(tab, j, status, hal.COUNTER_JUMP)
+            _set_status(tab, j, status, signals.COUNTER_JUMP)
             continue
         if _out_of_range(tab, j, v):
             rej[R_RANGE] += 1
             rejected = REJECTED
-            _set_status(tab, j, status, hal.OUT_OF_RANGE)
+            _set_status(tab, j, status, signals.OUT_OF_RANGE)
             for i in range(nsig):
                 slot = int(tab[j, 1 + i, S_SLOT])
                 if slot >= 0:
@@ -224,7 +224,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
                 mf[_RX, slot] = times_s[k]
                 mi[_COUNTER, slot] = c
                 valid[slot] = True
-                status[slot] = hal.OK
+                status[slot] = signals.OK
     taken = 0
     for j in range(n_sensors):
         if st[j, ST_ARRIVED]:
@@ -232,10 +232,10 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         elif st[j, ST_LATE]:  # no frame this cycle, but the last one came after its window
             for i in range(int(tab[j, 0, F_NSIG])):
                 slot = int(tab[j, 1 + i, S_SLOT])
-                if slot >= 0 and status[slot] == hal.MISSING:
-                    status[slot] = hal.LATE
+                if slot >= 0 and status[slot] == signals.MISSING:
+                    status[slot] = signals.LATE
     control_ok = CONTROL_OK
-    for slot in range(hal.N_CONTROL):
+    for slot in range(signals.N_CONTROL):
         if not valid[slot]:
             control_ok = 0
     return taken | control_ok | rejected

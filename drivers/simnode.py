@@ -69,13 +69,12 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from ehs_rt import signals
 from ehs_rt.config.inject import Injection, parse_injection
 from ehs_rt.config.schema import PlantConfig, SimNodeConfig
-from ehs_rt.control import kernels as ck
 from ehs_rt.drivers.codec import HEARTBEATS, FrameCodec, FrameMap, FrameMapError
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state, plant_vector
-from ehs_rt.sim import kernel as sk
 
 LOCKSTEP = "lockstep"
 REALTIME = "realtime"
@@ -84,11 +83,10 @@ REJECT_CAUSES = ("dlc", "range", "counter")
 # Float slack when comparing times built from different products (k * T vs j * heartbeat).
 _TIME_EPS_S = 1e-9
 
-# Sample vector slots: the controller's measurement order (ehs_rt.control.kernels.MEAS_*),
-# which is what ehs_rt.sim.kernel.sample_measurements fills.
-_Y1, _Y2, _P1A, _P2A, _P1B, _P2B, _FORCE = (ck.MEAS_Y1_M, ck.MEAS_Y2_M, ck.MEAS_P1A_PA,
-                                           ck.MEAS_P2A_PA, ck.MEAS_P1B_PA, ck.MEAS_P2B_PA,
-                                           ck.MEAS_FORCE_N)
+# Sample vector slots (ehs_rt.signals), as ehs_rt.plant.model.sample_sensors fills them.
+_Y1, _Y2, _P1A, _P2A, _P1B, _P2B, _FORCE = (
+    signals.POSITION1_M, signals.POSITION2_M, signals.P1_CYL1_PA, signals.P2_CYL1_PA,
+    signals.P1_CYL2_PA, signals.P2_CYL2_PA, signals.FORCE_N)
 # Which signal of which sensor frame carries which sample slot.
 _SENSOR_LAYOUT = (
     ("AXIS1_POSITION", (("Position", _Y1),)),
@@ -215,9 +213,9 @@ class SimNode:
         self._substeps = int(plant.substeps)
         self._max_step_s = self.period_s / self._substeps
         self._work = pm.new_work()
-        self._sample = np.zeros(ck.N_MEAS)
-        self._noise = np.zeros(ck.N_MEAS)
-        sigma = np.zeros(ck.N_MEAS)
+        self._sample = np.zeros(signals.N_CONTROL)
+        self._noise = np.zeros(signals.N_CONTROL)
+        sigma = np.zeros(signals.N_CONTROL)
         sigma[[_Y1, _Y2]] = sim.position_noise_m
         sigma[[_P1A, _P2A, _P1B, _P2B]] = sim.pressure_noise_pa
         sigma[_FORCE] = sim.force_noise_n
@@ -321,7 +319,7 @@ class SimNode:
         # Load (or compile) the numba kernels now rather than on the first SYNC.
         x = self._x.copy()
         pm.rk4_advance(self._p, x, np.zeros(2), 0.0, self.period_s, 1, self._work)
-        sk.sample_measurements(self._p, x, self._sample)
+        pm.sample_sensors(self._p, x, self._sample)
         self._work.fill(0.0)
 
     # --- accessors ------------------------------------------------------------------------
@@ -470,7 +468,7 @@ class SimNode:
 
     def _sample_and_send(self, due_s: float | None) -> None:
         s = self._sample
-        sk.sample_measurements(self._p, self._x, s)
+        pm.sample_sensors(self._p, self._x, s)
         if self._noisy:
             self._rng.standard_normal(out=self._noise)
             self._noise *= self._sigma

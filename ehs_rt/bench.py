@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 
 from ehs_rt.config.schema import Config
+from ehs_rt.record import RunRecord, n_periods
 from ehs_rt.sim import reference
-from ehs_rt.sim.offline import SimResult, n_periods, simulate
+from ehs_rt.sim.offline import simulate
 
 CASE = "sine"
 CONTROLLER = "pid_rise"
@@ -31,7 +32,7 @@ GOAL_REALTIME_FACTOR = 10_000.0  # 50 s in 5 ms
 GOAL_SPEEDUP_VS_SCIPY = 500.0
 
 
-def _timed(run: Callable[[], SimResult], repeats: int) -> tuple[list[float], SimResult]:
+def _timed(run: Callable[[], RunRecord], repeats: int) -> tuple[list[float], RunRecord]:
     times_s = []
     result = None
     for _ in range(repeats):
@@ -116,7 +117,7 @@ def bench_sim(config: Config, repeats: int, scipy_repeats: int, json_path: str |
           f"({periods} periods of {config.period_s * 1e3:g} ms, "
           f"{config.plant.substeps} RK4 step(s) each)")
 
-    def numba_run() -> SimResult:
+    def numba_run() -> RunRecord:
         return simulate(config, CASE, CONTROLLER, sim_s)
 
     numba_run()  # JIT compilation (or the disk-cache load) stays out of the timing

@@ -10,7 +10,8 @@ from pathlib import Path
 from ehs_rt import monitor, plot, robustness, tune
 from ehs_rt.config import ConfigError, check_directory, load_config
 from ehs_rt.control.controllers import CONTROLLERS
-from ehs_rt.hal import BACKENDS, HardwareError
+from ehs_rt.drivers import backend_names
+from ehs_rt.hal import HardwareError
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -290,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the controller over the CAN bus (virtual: with the "
                                    "simulated plant in this process)")
     _add_config_args(p)
-    p.add_argument("--backend", choices=sorted(BACKENDS), default=None,
+    p.add_argument("--backend", choices=backend_names(), default=None,
                    help="hardware backend (default: config/hardware.yaml)")
     p.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: config)")
     p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")

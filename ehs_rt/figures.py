@@ -9,7 +9,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only: no display on a controller or in CI
 import matplotlib.pyplot as plt
 
-from ehs_rt.sim.offline import SimResult
+from ehs_rt.record import RunRecord
 
 STYLE = {
     "pid": {"color": "tab:blue", "label": "C1: PID"},
@@ -26,7 +26,7 @@ def _save(fig: plt.Figure, out_dir: Path, name: str, names: list[str]) -> None:
     names.append(name)
 
 
-def _error_plot(ax: plt.Axes, runs: dict[str, SimResult], which: str,
+def _error_plot(ax: plt.Axes, runs: dict[str, RunRecord], which: str,
                 window: tuple[float, float] | None) -> None:
     for controller, result in runs.items():
         t = result.column("time_s")
@@ -45,7 +45,7 @@ def _error_plot(ax: plt.Axes, runs: dict[str, SimResult], which: str,
     ax.legend(loc="upper right", fontsize=8)
 
 
-def comparison_figures(runs: dict[str, dict[str, SimResult]], out_dir: Path) -> list[str]:
+def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> list[str]:
     """Write per case: the command (Figs. 3/6), tracking errors, synchronization errors
     (Figs. 4/7) and the 45-50 s zoom (Figs. 5/8). Returns the file names written."""
     names: list[str] = []

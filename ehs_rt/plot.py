@@ -103,7 +103,7 @@ def _lost_in_tail(path: Path, valid_bytes: int) -> tuple[int, bool]:
 
 
 def _load_telemetry(path: Path) -> RunData:
-    from ehs_rt.sim.kernel import TEL_COLUMNS
+    from ehs_rt.record import TEL_COLUMNS
     from ehs_rt.telemetry import read_telemetry
 
     try:
@@ -139,7 +139,7 @@ def _load_telemetry(path: Path) -> RunData:
 
 
 def _load_npz(path: Path) -> RunData:
-    from ehs_rt.sim.kernel import TEL_COLUMNS
+    from ehs_rt.record import TEL_COLUMNS
 
     if path.stat().st_size == 0:
         raise RunFileError(f"{path}: empty file (0 bytes)")

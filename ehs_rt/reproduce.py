@@ -9,7 +9,8 @@ from pathlib import Path
 
 from ehs_rt.config.loader import load_gains
 from ehs_rt.config.schema import Config
-from ehs_rt.sim.offline import SimResult, simulate
+from ehs_rt.record import RunRecord
+from ehs_rt.sim.offline import simulate
 
 CONTROLLER_ORDER = ("pid", "pid_prop", "pid_rise")
 PAPER_LABELS = {"pid": "C1", "pid_prop": "C2", "pid_rise": "proposed"}
@@ -31,11 +32,11 @@ PAPER_TABLE_NAME = {"sine": "Table II (case 1, sine)", "square": "Table III (cas
 
 def run_comparison(config: Config, cases: tuple[str, ...] | None = None
                    ) -> tuple[dict[str, dict[str, dict[str, float]]],
-                              dict[str, dict[str, SimResult]]]:
+                              dict[str, dict[str, RunRecord]]]:
     """Every case with the three controllers: ({case: {controller: {window: max |y1-y2|}}},
-    {case: {controller: SimResult}})."""
+    {case: {controller: RunRecord}})."""
     table: dict[str, dict[str, dict[str, float]]] = {}
-    runs: dict[str, dict[str, SimResult]] = {}
+    runs: dict[str, dict[str, RunRecord]] = {}
     for case in cases or tuple(config.cases):
         table[case] = {}
         runs[case] = {}

@@ -22,8 +22,8 @@ import numpy as np
 
 from ehs_rt import runtime
 from ehs_rt.config.schema import Config
+from ehs_rt.record import TEL
 from ehs_rt.safety import describe
-from ehs_rt.sim.kernel import TEL
 
 
 @dataclass(frozen=True)

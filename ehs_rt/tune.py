@@ -14,7 +14,7 @@ rejected. Every simulated sample is scored by two errors over the chosen evaluat
 the same numbers ``ehs-rt simulate --metrics-json`` reports, because each sample runs through
 :func:`ehs_rt.sim.offline.simulate` itself (the fused numba loop; the plant vector is packed
 once per task, the controller vector once per sample) and is scored by
-:meth:`~ehs_rt.sim.offline.SimResult.metrics`.
+:meth:`~ehs_rt.sim.offline.RunRecord.metrics`.
 
 The Pareto front of (sync, track) is printed and saved. The gain set written for ``--gains``
 is chosen by one rule: **the lowest sync error among the sets whose tracking error is at most

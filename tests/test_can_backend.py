@@ -21,7 +21,8 @@ import can
 import numpy as np
 import pytest
 
-from ehs_rt import hal
+from ehs_rt import signals
+from ehs_rt.drivers import backend_class
 from ehs_rt.drivers.can_backend import CanBackend, _advice, open_bus
 from ehs_rt.drivers.codec import FrameMap, FrameMapError
 from ehs_rt.hal import Commands, HardwareError, LifecycleError, LifecycleState
@@ -38,9 +39,10 @@ SENSORS = (POS1, POS2, PRES1, PRES2, FORCE)
 # Physical values the devices report, and the slots they fill.
 VALUES = {POS1: (0.012345,), POS2: (-0.020101,), PRES1: (5.0e6, 3.2e6),
           PRES2: (4.1e6, 2.0e6), FORCE: (1234.56,)}
-SLOTS = {POS1: (hal.POSITION1_M,), POS2: (hal.POSITION2_M,),
-         PRES1: (hal.P1_CYL1_PA, hal.P2_CYL1_PA), PRES2: (hal.P1_CYL2_PA, hal.P2_CYL2_PA),
-         FORCE: (hal.FORCE_N,)}
+SLOTS = {POS1: (signals.POSITION1_M,), POS2: (signals.POSITION2_M,),
+         PRES1: (signals.P1_CYL1_PA, signals.P2_CYL1_PA),
+         PRES2: (signals.P1_CYL2_PA, signals.P2_CYL2_PA),
+         FORCE: (signals.FORCE_N,)}
 
 
 def encode_by_hand(name: str, values: tuple[float, ...], counter: int) -> bytes:
@@ -126,7 +128,7 @@ def rig(config, frame_map, channel):
 
     def make(hardware=None, frames=None, **kw):
         devices = Devices(channel)
-        backend = hal.backend_class("virtual")(
+        backend = backend_class("virtual")(
             hardware or config.hardware, frames or frame_map, PERIOD_S, interface="virtual",
             channel=channel, lockstep=True, peer=devices, **kw)
         made.append((backend, devices))
@@ -287,10 +289,10 @@ def test_read_fills_all_seven_control_signals(rig):
                 assert m.counter[slot] == k
                 # The backend's monotonic clock, the same as sync_time_s.
                 assert before <= m.sync_time_s <= m.rx_time_s[slot] <= time.monotonic()
-        assert m.valid[:hal.N_CONTROL].all()
+        assert m.valid[:signals.N_CONTROL].all()
         # No sensor sends velocity in the default map.
-        assert not m.valid[hal.VELOCITY1_M_S] and math.isnan(m.values[hal.VELOCITY1_M_S])
-        assert not m.valid[hal.VELOCITY2_M_S] and math.isnan(m.values[hal.VELOCITY2_M_S])
+        assert not m.valid[signals.VELOCITY1_M_S] and math.isnan(m.values[signals.VELOCITY1_M_S])
+        assert not m.valid[signals.VELOCITY2_M_S] and math.isnan(m.values[signals.VELOCITY2_M_S])
     assert backend.stats.received == 15
     assert backend.stats.missing == 0
     assert backend.stats.rejected == 0
@@ -304,7 +306,7 @@ def test_sensor_counters_wrap_255_to_0_without_rejection(rig):
     for k in range(5):
         m = backend.read(k, 0.0)
         assert m.control_valid()
-        seen.append(int(m.counter[hal.POSITION1_M]))
+        seen.append(int(m.counter[signals.POSITION1_M]))
     assert seen == [253, 254, 255, 0, 1]
     assert backend.stats.rejected == 0
 
@@ -314,8 +316,8 @@ def test_values_are_not_carried_over_from_an_earlier_cycle(rig):
     assert backend.read(0, 0.0).control_valid()
     devices.script = lambda _sync: [devices.frame(n) for n in SENSORS if n != POS2]
     m = backend.read(1, 0.0)
-    assert math.isnan(m.values[hal.POSITION2_M])
-    assert math.isnan(m.rx_time_s[hal.POSITION2_M])
+    assert math.isnan(m.values[signals.POSITION2_M])
+    assert math.isnan(m.rx_time_s[signals.POSITION2_M])
 
 
 @pytest.mark.parametrize("missing", [[FORCE], [PRES1], [POS1, PRES2], list(SENSORS)])
@@ -324,14 +326,14 @@ def test_a_missing_frame_leaves_its_signals_nan_and_invalid(rig, missing):
     devices.script = lambda _sync: [devices.frame(n) for n in SENSORS if n not in missing]
     m = backend.read(0, 0.0)
     gone = [slot for name in missing for slot in SLOTS[name]]
-    for slot in range(hal.N_CONTROL):
+    for slot in range(signals.N_CONTROL):
         if slot in gone:
             assert not m.valid[slot]
             assert math.isnan(m.values[slot])
         else:
             assert m.valid[slot]
     assert not m.control_valid()
-    assert m.missing() == [hal.SIGNAL_NAMES[s] for s in sorted(gone)]
+    assert m.missing() == [signals.SIGNAL_NAMES[s] for s in sorted(gone)]
     assert backend.stats.missing == len(missing)
     assert backend.stats.rejected == 0
 
@@ -399,13 +401,13 @@ def test_a_bad_frame_is_counted_under_its_cause_and_rejected(rig, case):
     m = backend.read(1, 0.0)  # never raises
     assert backend.stats.rejected_by_cause == {cause: 1}
     assert backend.stats.rejected == 1
-    assert m.valid[hal.POSITION1_M] == position_valid
+    assert m.valid[signals.POSITION1_M] == position_valid
     if not position_valid:
-        assert math.isnan(m.values[hal.POSITION1_M])
+        assert math.isnan(m.values[signals.POSITION1_M])
         assert backend.stats.missing == 1
     else:
-        assert m.values[hal.POSITION1_M] == pytest.approx(expected(POS1)[0])
-    for slot in range(1, hal.N_CONTROL):
+        assert m.values[signals.POSITION1_M] == pytest.approx(expected(POS1)[0])
+    for slot in range(1, signals.N_CONTROL):
         assert m.valid[slot]
     assert backend.faults() == []
 
@@ -414,10 +416,10 @@ def test_after_a_counter_jump_the_next_consecutive_frame_is_accepted(rig):
     backend, devices = active(rig)
     assert backend.read(0, 0.0).control_valid()
     devices.counters[POS1] = 40  # jumps from 1 to 40
-    assert not backend.read(1, 0.0).valid[hal.POSITION1_M]
+    assert not backend.read(1, 0.0).valid[signals.POSITION1_M]
     m = backend.read(2, 0.0)  # 41 follows 40
     assert m.control_valid()
-    assert m.counter[hal.POSITION1_M] == 41
+    assert m.counter[signals.POSITION1_M] == 41
     assert backend.stats.rejected_by_cause == {"counter_jump": 1}
 
 
@@ -430,7 +432,7 @@ def test_a_stale_sensor_is_rejected_every_cycle_it_repeats(rig):
 
     devices.script = stuck
     for k in range(1, 4):
-        assert not backend.read(k, 0.0).valid[hal.POSITION1_M]
+        assert not backend.read(k, 0.0).valid[signals.POSITION1_M]
     assert backend.stats.rejected_by_cause == {"counter_repeat": 3}
 
 
@@ -453,12 +455,12 @@ def test_a_frame_that_arrives_after_the_window_is_not_used_in_the_next_cycle(rig
     backend, devices = active(rig)
     assert backend.read(0, 0.0).control_valid()  # counters 0
     devices.script = lambda _sync: [devices.frame(n) for n in SENSORS if n != POS1]
-    assert not backend.read(1, 0.0).valid[hal.POSITION1_M]  # position 1 late...
+    assert not backend.read(1, 0.0).valid[signals.POSITION1_M]  # position 1 late...
     late = 0.5  # ... it arrives after read() returned, with the value sampled at SYNC 1
     devices.bus.send(devices.frame(POS1, values=(late,)))  # counter 1
     devices.script = devices.all_frames  # SYNC 2: every sensor answers in time (counter 2)
     m = backend.read(2, 0.0)
-    assert m.values[hal.POSITION1_M] != pytest.approx(late)
+    assert m.values[signals.POSITION1_M] != pytest.approx(late)
 
 
 # --- bus errors ------------------------------------------------------------------------------
@@ -572,7 +574,7 @@ def test_receive_times_are_on_the_same_clock_as_the_sync_time(rig):
     m = backend.read(0, 0.0)
     after = backend.clock()
     assert m.control_valid()
-    for slot in range(hal.N_CONTROL):
+    for slot in range(signals.N_CONTROL):
         assert m.sync_time_s <= m.rx_time_s[slot] <= after
 
 
@@ -589,7 +591,7 @@ def test_socketcan_without_kernel_support_says_what_to_do():
 
 def test_a_socketcan_backend_fails_on_configure_with_the_advice(config, frame_map):
     hardware = replace(config.hardware, backend="socketcan", channel="vcan_does_not_exist")
-    backend = hal.backend_class("socketcan")(hardware, frame_map, PERIOD_S)
+    backend = backend_class("socketcan")(hardware, frame_map, PERIOD_S)
     assert backend.interface == "socketcan"
     with pytest.raises(HardwareError, match=r"modprobe|type vcan|--backend virtual"):
         backend.configure()
@@ -650,12 +652,12 @@ def test_an_unknown_python_can_interface_is_a_hardware_error():
 
 def test_unknown_backend_names_the_known_ones():
     with pytest.raises(HardwareError, match="unknown hardware backend 'nope'") as info:
-        hal.backend_class("nope")
+        backend_class("nope")
     assert "known: socketcan, udp_multicast, virtual" in str(info.value)
 
 
 def test_known_backends_are_the_can_backend():
     from ehs_rt.drivers.can_backend import CanBackend
 
-    assert hal.backend_class("virtual") is CanBackend
-    assert hal.backend_class("socketcan") is CanBackend
+    assert issubclass(backend_class("virtual"), CanBackend)
+    assert backend_class("socketcan") is CanBackend

@@ -12,8 +12,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from ehs_rt import signals
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains
-from ehs_rt.control import kernels as ck
+from ehs_rt.control import layout
 from ehs_rt.control.controllers import CONTROLLERS, Controller
 
 DT = 0.005  # s, the paper's step and config/runtime.yaml's 200 Hz
@@ -32,11 +33,11 @@ def make(config, name="pid_rise", *, gains=None, pid=None, fa=None, cylinders=No
 
 
 def meas(y1=0.0, y2=0.0, force=0.0, pressures=(P_BASE, P_BASE, P_BASE, P_BASE)):
-    m = np.zeros(ck.N_MEAS)
-    m[ck.MEAS_Y1_M] = y1
-    m[ck.MEAS_Y2_M] = y2
-    m[ck.MEAS_P1A_PA], m[ck.MEAS_P2A_PA], m[ck.MEAS_P1B_PA], m[ck.MEAS_P2B_PA] = pressures
-    m[ck.MEAS_FORCE_N] = force
+    m = np.zeros(signals.N_CONTROL)
+    m[signals.POSITION1_M] = y1
+    m[signals.POSITION2_M] = y2
+    m[list(signals.PRESSURES)] = pressures
+    m[signals.FORCE_N] = force
     return m
 
 
@@ -88,13 +89,13 @@ def test_rise_integral_of_constant_force_error(config, paper_gains, gain_file, s
     n = 100
     out = run(ctrl, [meas_with_force(source, e_f, area_cap(config))] * n)
 
-    np.testing.assert_allclose(out[:, ck.OUT_EF], e_f, rtol=1e-9)
+    np.testing.assert_allclose(out[:, layout.OUT_EF], e_f, rtol=1e-9)
     rate = fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s * math.copysign(1.0, e_f)
     k = np.arange(1, n + 1)
-    np.testing.assert_allclose(out[:, ck.OUT_UF3_V], -k * DT * rate, rtol=1e-9)
-    assert abs(out[-1, ck.OUT_UF3_V]) < fa.uf3_limit_v  # the formula, not the clamp, was tested
-    np.testing.assert_allclose(out[:, ck.OUT_UF_V],
-                               -fa.k2_v_n * e_f + out[:, ck.OUT_UF3_V], rtol=1e-12)
+    np.testing.assert_allclose(out[:, layout.OUT_UF3_V], -k * DT * rate, rtol=1e-9)
+    assert abs(out[-1, layout.OUT_UF3_V]) < fa.uf3_limit_v  # the formula, not the clamp, was tested
+    np.testing.assert_allclose(out[:, layout.OUT_UF_V],
+                               -fa.k2_v_n * e_f + out[:, layout.OUT_UF3_V], rtol=1e-12)
 
 
 def test_rise_integral_acceleration_source(config):
@@ -106,9 +107,9 @@ def test_rise_integral_acceleration_source(config):
     n = 60
     out = run(ctrl, accel_sequence(n, a))
     e_f = mass * a
-    np.testing.assert_allclose(out[2:, ck.OUT_EF], e_f, rtol=1e-6)
+    np.testing.assert_allclose(out[2:, layout.OUT_EF], e_f, rtol=1e-6)
     rate = fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s
-    np.testing.assert_allclose(out[2:, ck.OUT_UF3_V] - out[1, ck.OUT_UF3_V],
+    np.testing.assert_allclose(out[2:, layout.OUT_UF3_V] - out[1, layout.OUT_UF3_V],
                                -np.arange(1, n - 1) * DT * rate, rtol=1e-6)
 
 
@@ -120,12 +121,12 @@ def test_sign_term_integrates_at_K_volts_per_second(config, kr, robust_gain, e_f
                             "robust_gain_v_s": robust_gain, "uf3_limit_v": 100.0})
     n = 200
     out = run(ctrl, [meas(force=e_f)] * n)
-    uf3 = out[:, ck.OUT_UF3_V]
+    uf3 = out[:, layout.OUT_UF3_V]
     slope = np.diff(uf3) / DT
     # Whatever |e_f| (1e-3 N or 1e3 N): the slope is K, with the sign of -e_f.
     np.testing.assert_allclose(slope, -math.copysign(robust_gain, e_f), rtol=1e-6)
     assert uf3[-1] == pytest.approx(-math.copysign(robust_gain, e_f) * n * DT, rel=1e-6)
-    np.testing.assert_allclose(out[:, ck.OUT_UF_V], uf3, rtol=0, atol=0)  # k2 = 0
+    np.testing.assert_allclose(out[:, layout.OUT_UF_V], uf3, rtol=0, atol=0)  # k2 = 0
 
 
 @pytest.mark.parametrize("e_f", [-4.9, -1.0, 0.0, 2.0, 4.9])
@@ -137,8 +138,8 @@ def test_sign_deadband_zeroes_sign_term_inside(config, e_f):
     n = 50
     out = run(ctrl, [meas(force=e_f)] * n)
     expected = -n * DT * fa.kr * fa.k1_1_s * e_f
-    assert out[-1, ck.OUT_UF3_V] == pytest.approx(expected, rel=1e-9, abs=1e-15)
-    assert out[-1, ck.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f + expected, rel=1e-9,
+    assert out[-1, layout.OUT_UF3_V] == pytest.approx(expected, rel=1e-9, abs=1e-15)
+    assert out[-1, layout.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f + expected, rel=1e-9,
                                                  abs=1e-15)
 
 
@@ -149,7 +150,7 @@ def test_sign_deadband_passes_sign_outside(config, e_f):
     fa = ctrl.gains.force_adjust
     n = 50
     out = run(ctrl, [meas(force=e_f)] * n)
-    assert out[-1, ck.OUT_UF3_V] == pytest.approx(
+    assert out[-1, layout.OUT_UF3_V] == pytest.approx(
         -math.copysign(fa.robust_gain_v_s, e_f) * n * DT, rel=1e-9)
 
 
@@ -159,20 +160,20 @@ def test_uf3_clamp_holds_and_releases_at_once(config, limit, e_f):
     ctrl = make(config, fa={"source": "coupling", "uf3_limit_v": limit})
     fa = ctrl.gains.force_adjust
     out = run(ctrl, [meas(force=e_f)] * 100)
-    uf3 = out[:, ck.OUT_UF3_V]
+    uf3 = out[:, layout.OUT_UF3_V]
     step = DT * (fa.kr * fa.k1_1_s * abs(e_f) + fa.robust_gain_v_s)
     n_reach = math.ceil(limit / step)
     assert n_reach < 100
     assert np.all(np.abs(uf3) <= limit)
     assert np.all(uf3[n_reach - 1:] == -math.copysign(limit, e_f))
-    assert out[-1, ck.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f - math.copysign(limit, e_f))
+    assert out[-1, layout.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f - math.copysign(limit, e_f))
     # No windup behind the clamp: one step of a small opposite e_f moves u_F3 off the limit by
     # exactly that step's worth.
     small = -e_f / 100.0
     back = ctrl.step(meas(force=small), 0.0, DT)
     small_step = DT * (fa.kr * fa.k1_1_s * small + fa.robust_gain_v_s * math.copysign(1, small))
     assert small_step < limit
-    assert back[ck.OUT_UF3_V] == pytest.approx(-math.copysign(limit, e_f) - small_step,
+    assert back[layout.OUT_UF3_V] == pytest.approx(-math.copysign(limit, e_f) - small_step,
                                                rel=1e-12)
 
 
@@ -185,23 +186,23 @@ def test_modes_pid_prop_rise(config):
     fa = config.gains.force_adjust
 
     pid = outs["pid"]
-    assert np.all(pid[:, ck.OUT_UF_V] == 0.0)
-    assert np.all(pid[:, ck.OUT_UF3_V] == 0.0)
+    assert np.all(pid[:, layout.OUT_UF_V] == 0.0)
+    assert np.all(pid[:, layout.OUT_UF3_V] == 0.0)
 
     prop = outs["pid_prop"]
-    np.testing.assert_allclose(prop[:, ck.OUT_UF_V], -fa.k2_v_n * e_f, rtol=1e-12)
-    assert np.all(prop[:, ck.OUT_UF3_V] == 0.0)
+    np.testing.assert_allclose(prop[:, layout.OUT_UF_V], -fa.k2_v_n * e_f, rtol=1e-12)
+    assert np.all(prop[:, layout.OUT_UF3_V] == 0.0)
 
     rise = outs["pid_rise"]
     uf3 = -np.arange(1, n + 1) * DT * (fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s)
-    np.testing.assert_allclose(rise[:, ck.OUT_UF3_V], uf3, rtol=1e-9)
-    np.testing.assert_allclose(rise[:, ck.OUT_UF_V], -fa.k2_v_n * e_f + uf3, rtol=1e-9)
+    np.testing.assert_allclose(rise[:, layout.OUT_UF3_V], uf3, rtol=1e-9)
+    np.testing.assert_allclose(rise[:, layout.OUT_UF_V], -fa.k2_v_n * e_f + uf3, rtol=1e-9)
 
     for name, out in outs.items():  # applied +u_F / -u_F on top of the same PID
-        np.testing.assert_allclose(out[:, ck.OUT_U1_V] - pid[:, ck.OUT_U1_V],
-                                   out[:, ck.OUT_UF_V], atol=1e-12, err_msg=name)
-        np.testing.assert_allclose(out[:, ck.OUT_U2_V] - pid[:, ck.OUT_U2_V],
-                                   -out[:, ck.OUT_UF_V], atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(out[:, layout.OUT_U1_V] - pid[:, layout.OUT_U1_V],
+                                   out[:, layout.OUT_UF_V], atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(out[:, layout.OUT_U2_V] - pid[:, layout.OUT_U2_V],
+                                   -out[:, layout.OUT_UF_V], atol=1e-12, err_msg=name)
 
 
 @pytest.mark.parametrize("source", SOURCES)
@@ -216,11 +217,11 @@ def test_pid_mode_ignores_force_error(config, source, e_f):
         seq = [meas_with_force(source, e_f, area_cap(config), 0.01, 0.02)] * 6
     ctrl = make(config, "pid", pid={"kd_v_s_m": 0.0}, fa={"source": source})
     out = run(ctrl, seq, refs=ref)
-    assert np.all(out[:, ck.OUT_UF_V] == 0.0)
-    assert np.all(out[:, ck.OUT_UF3_V] == 0.0)
+    assert np.all(out[:, layout.OUT_UF_V] == 0.0)
+    assert np.all(out[:, layout.OUT_UF3_V] == 0.0)
     g = ctrl.gains.pid
-    for i, col in enumerate((ck.OUT_U1_V, ck.OUT_U2_V)):
-        e = ref - np.array([m[ck.MEAS_Y1_M + i] for m in seq])
+    for i, col in enumerate((layout.OUT_U1_V, layout.OUT_U2_V)):
+        e = ref - np.array([m[signals.POSITION1_M + i] for m in seq])
         expected = g.kp_v_m * e + np.cumsum(g.ki_v_m_s * e * DT)
         assert np.all(np.abs(expected) < g.output_limit_v)
         np.testing.assert_allclose(out[:, col], expected, rtol=1e-9, atol=1e-15)
@@ -244,15 +245,14 @@ def test_positive_force_error_moves_command_from_cylinder1_to_cylinder2(config, 
     pid = run(make(config, "pid", fa={"source": source, "filter_s": 0.0}), seq, refs=ref)
     out, pid = out[first:], pid[first:]
     limit = config.gains.pid.output_limit_v
-    assert np.all(np.abs(out[:, [ck.OUT_U1_V, ck.OUT_U2_V]]) < limit)  # nothing saturated
-    assert np.all(out[:, ck.OUT_EF] > 0.0)
-    assert np.all(out[:, ck.OUT_UF_V] < 0.0)
-    np.testing.assert_allclose(out[:, ck.OUT_U1_V] - pid[:, ck.OUT_U1_V], out[:, ck.OUT_UF_V],
-                               rtol=1e-9, atol=1e-14)
-    np.testing.assert_allclose(out[:, ck.OUT_U2_V] - pid[:, ck.OUT_U2_V], -out[:, ck.OUT_UF_V],
-                               rtol=1e-9, atol=1e-14)
-    assert np.all(out[:, ck.OUT_U1_V] < pid[:, ck.OUT_U1_V])
-    assert np.all(out[:, ck.OUT_U2_V] > pid[:, ck.OUT_U2_V])
+    assert np.all(np.abs(out[:, [layout.OUT_U1_V, layout.OUT_U2_V]]) < limit)  # nothing saturated
+    assert np.all(out[:, layout.OUT_EF] > 0.0)
+    assert np.all(out[:, layout.OUT_UF_V] < 0.0)
+    u1, u2, uf = layout.OUT_U1_V, layout.OUT_U2_V, layout.OUT_UF_V
+    np.testing.assert_allclose(out[:, u1] - pid[:, u1], out[:, uf], rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(out[:, u2] - pid[:, u2], -out[:, uf], rtol=1e-9, atol=1e-14)
+    assert np.all(out[:, layout.OUT_U1_V] < pid[:, layout.OUT_U1_V])
+    assert np.all(out[:, layout.OUT_U2_V] > pid[:, layout.OUT_U2_V])
 
 
 def test_hydraulic_force_error_uses_cap_and_rod_areas(config):
@@ -265,14 +265,14 @@ def test_hydraulic_force_error_uses_cap_and_rod_areas(config):
     out = ctrl.step(meas(pressures=(p1a, p2a, p1b, p2b)), 0.0, DT)
     expected = (p1a * a1 - p2a * a2) - (p1b * a1 - p2b * a2)  # 1100 N - 650 N
     assert expected == pytest.approx(450.0)  # swapped areas would give 550 N
-    assert out[ck.OUT_EF] == pytest.approx(expected, rel=1e-12)
-    assert out[ck.OUT_UF_V] == pytest.approx(-ctrl.gains.force_adjust.k2_v_n * expected)
+    assert out[layout.OUT_EF] == pytest.approx(expected, rel=1e-12)
+    assert out[layout.OUT_UF_V] == pytest.approx(-ctrl.gains.force_adjust.k2_v_n * expected)
 
 
 def test_coupling_force_error_is_the_load_cell(config):
     ctrl = make(config, "pid_prop", fa={"source": "coupling", "filter_s": 0.0})
     out = ctrl.step(meas(force=-123.5, pressures=(7e6, 0.0, 0.0, 7e6)), 0.0, DT)
-    assert out[ck.OUT_EF] == -123.5  # the pressures play no part
+    assert out[layout.OUT_EF] == -123.5  # the pressures play no part
 
 
 def test_force_error_filter_is_first_order(config):
@@ -282,7 +282,7 @@ def test_force_error_filter_is_first_order(config):
     ctrl.step(meas(force=0.0), 0.0, DT)
     out = run(ctrl, [meas(force=10.0)] * 30)
     k = np.arange(1, 31)
-    np.testing.assert_allclose(out[:, ck.OUT_EF], 10.0 * (1.0 - (tau / (tau + DT)) ** k),
+    np.testing.assert_allclose(out[:, layout.OUT_EF], 10.0 * (1.0 - (tau / (tau + DT)) ** k),
                                rtol=1e-12)
 
 
@@ -293,18 +293,18 @@ def test_nan_force_error_does_not_poison_rise_integral(config, source):
     good = meas_with_force(source, 2.0, area_cap(config))
     bad = good.copy()
     if source == "coupling":
-        bad[ck.MEAS_FORCE_N] = np.nan
+        bad[signals.FORCE_N] = np.nan
     else:
-        bad[ck.MEAS_P2B_PA] = np.nan
+        bad[signals.P2_CYL2_PA] = np.nan
     ctrl = make(config, fa={"source": source, "filter_s": 0.0})
     fa = ctrl.gains.force_adjust
     out = run(ctrl, [good, good, bad, good, good])
     assert np.all(np.isfinite(out))
-    assert out[2, ck.OUT_EF] == 0.0
-    assert out[2, ck.OUT_UF3_V] == out[1, ck.OUT_UF3_V]  # the NaN step adds nothing
+    assert out[2, layout.OUT_EF] == 0.0
+    assert out[2, layout.OUT_UF3_V] == out[1, layout.OUT_UF3_V]  # the NaN step adds nothing
     per_step = DT * (fa.kr * fa.k1_1_s * 2.0 + fa.robust_gain_v_s)
-    assert out[-1, ck.OUT_UF3_V] == pytest.approx(-4 * per_step, rel=1e-9)
-    assert out[-1, ck.OUT_EF] == pytest.approx(2.0, rel=1e-9)  # back after the fault
+    assert out[-1, layout.OUT_UF3_V] == pytest.approx(-4 * per_step, rel=1e-9)
+    assert out[-1, layout.OUT_EF] == pytest.approx(2.0, rel=1e-9)  # back after the fault
 
 
 def test_nan_force_error_with_filter_recovers(config):
@@ -313,7 +313,7 @@ def test_nan_force_error_with_filter_recovers(config):
     out = run(ctrl, seq)
     assert np.all(np.isfinite(ctrl.state))
     # 200 steps = 50 filter time constants after the fault: e_f is the measured 10 N again.
-    assert out[-1, ck.OUT_EF] == pytest.approx(10.0, rel=1e-3)
+    assert out[-1, layout.OUT_EF] == pytest.approx(10.0, rel=1e-3)
 
 
 def test_acceleration_source_no_kick_at_constant_relative_velocity(config):
@@ -321,8 +321,8 @@ def test_acceleration_source_no_kick_at_constant_relative_velocity(config):
     ctrl = make(config, "pid_rise", fa={"source": "acceleration", "filter_s": 0.0})
     seq = [meas(y1=0.3 + 0.1 * k * DT, y2=0.3) for k in range(10)]
     out = run(ctrl, seq)
-    np.testing.assert_allclose(out[:, ck.OUT_EF], 0.0, atol=1e-6)
-    np.testing.assert_allclose(out[:, ck.OUT_UF3_V], 0.0, atol=1e-3)
+    np.testing.assert_allclose(out[:, layout.OUT_EF], 0.0, atol=1e-6)
+    np.testing.assert_allclose(out[:, layout.OUT_UF3_V], 0.0, atol=1e-3)
 
 
 # --- PID ------------------------------------------------------------------------------------
@@ -335,8 +335,8 @@ def pid_only(config, **pid):
 def test_proportional_part_per_cylinder(config):
     ctrl = pid_only(config, kp_v_m=10.0)
     out = run(ctrl, [meas(y1=0.01, y2=-0.02)] * 5, refs=0.03)
-    np.testing.assert_allclose(out[:, ck.OUT_U1_V], 10.0 * (0.03 - 0.01), rtol=1e-12)
-    np.testing.assert_allclose(out[:, ck.OUT_U2_V], 10.0 * (0.03 + 0.02), rtol=1e-12)
+    np.testing.assert_allclose(out[:, layout.OUT_U1_V], 10.0 * (0.03 - 0.01), rtol=1e-12)
+    np.testing.assert_allclose(out[:, layout.OUT_U2_V], 10.0 * (0.03 + 0.02), rtol=1e-12)
 
 
 def test_integral_part_accumulates_ki_e_dt(config):
@@ -345,10 +345,10 @@ def test_integral_part_accumulates_ki_e_dt(config):
     n = 40
     out = run(ctrl, [meas(y1=0.01, y2=0.04)] * n, refs=0.02)
     k = np.arange(1, n + 1)
-    np.testing.assert_allclose(out[:, ck.OUT_U1_V], k * ki * 0.01 * DT, rtol=1e-9)
-    np.testing.assert_allclose(out[:, ck.OUT_U2_V], k * ki * -0.02 * DT, rtol=1e-9)
-    assert ctrl.state[ck.ST_INTEGRAL_V] == pytest.approx(n * ki * 0.01 * DT, rel=1e-9)
-    assert ctrl.state[ck.ST_PID_STRIDE + ck.ST_INTEGRAL_V] == pytest.approx(
+    np.testing.assert_allclose(out[:, layout.OUT_U1_V], k * ki * 0.01 * DT, rtol=1e-9)
+    np.testing.assert_allclose(out[:, layout.OUT_U2_V], k * ki * -0.02 * DT, rtol=1e-9)
+    assert ctrl.state[layout.ST_INTEGRAL_V] == pytest.approx(n * ki * 0.01 * DT, rel=1e-9)
+    assert ctrl.state[layout.ST_PID_STRIDE + layout.ST_INTEGRAL_V] == pytest.approx(
         n * ki * -0.02 * DT, rel=1e-9)
 
 
@@ -361,11 +361,11 @@ def test_derivative_part_is_first_order_lowpass_of_velocity(config, tau):
     out = run(ctrl, [meas(y1=0.2 + v * k * DT, y2=0.2) for k in range(n + 1)], refs=0.2)
     k = np.arange(1, n + 1)
     expected = -kd * v * (1.0 - (tau / (tau + DT)) ** k)
-    assert out[0, ck.OUT_U1_V] == 0.0  # primed: no velocity from the first sample
-    np.testing.assert_allclose(out[1:, ck.OUT_U1_V], expected, rtol=1e-6)
-    np.testing.assert_allclose(out[:, ck.OUT_U2_V], 0.0, atol=0)
+    assert out[0, layout.OUT_U1_V] == 0.0  # primed: no velocity from the first sample
+    np.testing.assert_allclose(out[1:, layout.OUT_U1_V], expected, rtol=1e-6)
+    np.testing.assert_allclose(out[:, layout.OUT_U2_V], 0.0, atol=0)
     if tau > 0:  # a low-pass, not a pass-through: the first step is dt/(tau+dt) of the way
-        assert out[1, ck.OUT_U1_V] == pytest.approx(-kd * v * DT / (tau + DT), rel=1e-6)
+        assert out[1, layout.OUT_U1_V] == pytest.approx(-kd * v * DT / (tau + DT), rel=1e-6)
 
 
 def test_derivative_on_measurement_no_kick_on_reference_step(config):
@@ -374,11 +374,11 @@ def test_derivative_on_measurement_no_kick_on_reference_step(config):
     y = 0.1
     refs = [0.1] * 5 + [0.6] * 5
     out = run(ctrl, [meas(y1=y, y2=y)] * 10, refs=refs)
-    np.testing.assert_allclose(out[:, ck.OUT_U1_V], kp * (np.array(refs) - y), atol=1e-12)
-    np.testing.assert_allclose(out[:, ck.OUT_U2_V], kp * (np.array(refs) - y), atol=1e-12)
+    np.testing.assert_allclose(out[:, layout.OUT_U1_V], kp * (np.array(refs) - y), atol=1e-12)
+    np.testing.assert_allclose(out[:, layout.OUT_U2_V], kp * (np.array(refs) - y), atol=1e-12)
     # ...while the same step in the measurement does act through the D term.
     kick = ctrl.step(meas(y1=y + 0.05, y2=y), 0.6, DT)
-    assert kick[ck.OUT_U1_V] == pytest.approx(
+    assert kick[layout.OUT_U1_V] == pytest.approx(
         kp * (0.6 - y - 0.05) - kd * (0.05 / DT) * DT / (0.01 + DT), rel=1e-9)
 
 
@@ -398,10 +398,10 @@ def test_anti_windup_clamps_integrator_and_releases_promptly(config, sign):
     e = 0.5 * sign
     ctrl = pid_only(config, kp_v_m=kp, ki_v_m_s=ki, output_limit_v=limit)
     n = 400
-    u = np.array([ctrl.step(meas(y1=0.0, y2=0.0), e, dt)[ck.OUT_U1_V] for _ in range(n)])
+    u = np.array([ctrl.step(meas(y1=0.0, y2=0.0), e, dt)[layout.OUT_U1_V] for _ in range(n)])
     assert np.all(u[23:] == sign * limit)
     assert np.all(np.abs(u) <= limit)
-    integral = ctrl.state[ck.ST_INTEGRAL_V]
+    integral = ctrl.state[layout.ST_INTEGRAL_V]
     unclamped = n * ki * e * dt  # what a PI without anti-windup would have integrated: 100 V
     assert integral == sign * (limit - kp * abs(e))  # 6 V: stopped where the limit was reached
     assert abs(unclamped) > 10 * abs(integral)
@@ -414,7 +414,7 @@ def test_anti_windup_clamps_integrator_and_releases_promptly(config, sign):
     assert windup > 500
     left = None
     for k in range(1, windup):
-        u_k = ctrl.step(meas(y1=0.0, y2=0.0), e2, dt)[ck.OUT_U1_V]
+        u_k = ctrl.step(meas(y1=0.0, y2=0.0), e2, dt)[layout.OUT_U1_V]
         if abs(u_k) < limit:
             left = k
             break
@@ -425,7 +425,7 @@ def test_anti_windup_clamps_integrator_and_releases_promptly(config, sign):
 def test_anti_windup_output_reaches_the_limit_under_persistent_error(config):
     # kp e = 5 V, ki e dt = 0.3 V per step: 16 steps give 9.8 V, the 17th would give 10.1 V.
     ctrl = pid_only(config, kp_v_m=10.0, ki_v_m_s=60.0, output_limit_v=10.0)
-    out = np.array([ctrl.step(meas(), 0.5, 0.01)[ck.OUT_U1_V] for _ in range(100)])
+    out = np.array([ctrl.step(meas(), 0.5, 0.01)[layout.OUT_U1_V] for _ in range(100)])
     assert out[-1] == pytest.approx(10.0, abs=1e-9)
 
 
@@ -435,17 +435,17 @@ def test_output_limits_both_signs(config, name, error):
     limit = config.gains.pid.output_limit_v
     ctrl = make(config, name, fa={"source": "coupling"})
     out = run(ctrl, [meas(y1=0.0, y2=0.0, force=0.0)] * 20, refs=error)
-    assert np.all(out[:, ck.OUT_U1_V] == math.copysign(limit, error))
-    assert np.all(out[:, ck.OUT_U2_V] == math.copysign(limit, error))
+    assert np.all(out[:, layout.OUT_U1_V] == math.copysign(limit, error))
+    assert np.all(out[:, layout.OUT_U2_V] == math.copysign(limit, error))
     # A large u_F pushes the two commands to opposite limits.
     ctrl = make(config, name, pid={"kp_v_m": 0.0, "ki_v_m_s": 0.0},
                 fa={"source": "coupling", "k2_v_n": 1.0})
     out = ctrl.step(meas(force=error * 100.0), 0.0, DT)
     if name == "pid":
-        assert out[ck.OUT_U1_V] == out[ck.OUT_U2_V] == 0.0
+        assert out[layout.OUT_U1_V] == out[layout.OUT_U2_V] == 0.0
     else:
-        assert out[ck.OUT_U1_V] == -math.copysign(limit, error)
-        assert out[ck.OUT_U2_V] == math.copysign(limit, error)
+        assert out[layout.OUT_U1_V] == -math.copysign(limit, error)
+        assert out[layout.OUT_U2_V] == math.copysign(limit, error)
 
 
 # --- reset ----------------------------------------------------------------------------------
@@ -483,7 +483,7 @@ def test_reset_then_same_inputs_is_bit_identical_to_fresh(config, name, source):
 
     fresh = run(make(config, name, **rich_gains(source)), seq, refs)
     assert np.array_equal(after, fresh)
-    assert np.any(after[:, ck.OUT_UF_V] != 0.0) == (name != "pid")
+    assert np.any(after[:, layout.OUT_UF_V] != 0.0) == (name != "pid")
 
 
 def test_first_step_after_reset_has_no_derivative_kick(config):
@@ -494,12 +494,12 @@ def test_first_step_after_reset_has_no_derivative_kick(config):
     stale.params[:] = ctrl.params
     stale.state[:] = ctrl.state
     kicked = stale.step(meas(y1=0.0, y2=0.0), 0.1, DT)
-    assert abs(kicked[ck.OUT_U1_V] - kp * 0.1) > 1.0
+    assert abs(kicked[layout.OUT_U1_V] - kp * 0.1) > 1.0
 
     ctrl.reset()
     out = ctrl.step(meas(y1=0.0, y2=0.0), 0.1, DT)
-    assert out[ck.OUT_U1_V] == pytest.approx(kp * 0.1, rel=1e-12)
-    assert out[ck.OUT_U2_V] == pytest.approx(kp * 0.1, rel=1e-12)
+    assert out[layout.OUT_U1_V] == pytest.approx(kp * 0.1, rel=1e-12)
+    assert out[layout.OUT_U2_V] == pytest.approx(kp * 0.1, rel=1e-12)
 
 
 # --- construction -----------------------------------------------------------------------------
@@ -518,23 +518,23 @@ def test_parameter_vector_carries_gains_and_plant(config):
     c = ctrl.params
     g, fa, cyl = ctrl.gains.pid, ctrl.gains.force_adjust, config.plant.cylinders[0]
     for i in range(2):
-        o = ck.PID_STRIDE * i
-        assert c[o + ck.KP_V_M] == g.kp_v_m
-        assert c[o + ck.KI_V_M_S] == g.ki_v_m_s
-        assert c[o + ck.KD_V_S_M] == g.kd_v_s_m
-        assert c[o + ck.DERIV_TAU_S] == g.derivative_filter_s
-        assert c[o + ck.U_MIN_V] == -g.output_limit_v
-        assert c[o + ck.U_MAX_V] == g.output_limit_v
-    assert c[ck.FA_MODE] == ck.MODE_RISE
-    assert c[ck.FA_SOURCE] == ck.SOURCE_ACCELERATION
-    assert c[ck.FA_K2_V_N] == fa.k2_v_n
-    assert c[ck.FA_KR] == fa.kr
-    assert c[ck.FA_K1_1_S] == fa.k1_1_s
-    assert c[ck.FA_K_V_S] == fa.robust_gain_v_s
-    assert c[ck.FA_UF3_LIMIT_V] == fa.uf3_limit_v
-    assert c[ck.FA_EF_TAU_S] == fa.filter_s
-    assert c[ck.FA_SIGN_DEADBAND_N] == 0.7
-    assert c[ck.FA_MASS_KG] == cyl.mass_kg  # both cylinders carry 40 kg: the mean is 40 kg
+        o = layout.PID_STRIDE * i
+        assert c[o + layout.KP_V_M] == g.kp_v_m
+        assert c[o + layout.KI_V_M_S] == g.ki_v_m_s
+        assert c[o + layout.KD_V_S_M] == g.kd_v_s_m
+        assert c[o + layout.DERIV_TAU_S] == g.derivative_filter_s
+        assert c[o + layout.U_MIN_V] == -g.output_limit_v
+        assert c[o + layout.U_MAX_V] == g.output_limit_v
+    assert c[layout.FA_MODE] == layout.MODE_RISE
+    assert c[layout.FA_SOURCE] == layout.SOURCE_ACCELERATION
+    assert c[layout.FA_K2_V_N] == fa.k2_v_n
+    assert c[layout.FA_KR] == fa.kr
+    assert c[layout.FA_K1_1_S] == fa.k1_1_s
+    assert c[layout.FA_K_V_S] == fa.robust_gain_v_s
+    assert c[layout.FA_UF3_LIMIT_V] == fa.uf3_limit_v
+    assert c[layout.FA_EF_TAU_S] == fa.filter_s
+    assert c[layout.FA_SIGN_DEADBAND_N] == 0.7
+    assert c[layout.FA_MASS_KG] == cyl.mass_kg  # both cylinders carry 40 kg: the mean is 40 kg
     cyl2 = config.plant.cylinders[1]
-    assert list(c[ck.FA_AREAS_M2:ck.FA_AREAS_M2 + 4]) == [
+    assert list(c[layout.FA_AREAS_M2:layout.FA_AREAS_M2 + 4]) == [
         cyl.area_cap_m2, cyl.area_rod_m2, cyl2.area_cap_m2, cyl2.area_rod_m2]

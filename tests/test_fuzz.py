@@ -44,7 +44,7 @@ import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from ehs_rt import hal
+from ehs_rt import hal, signals
 from ehs_rt.cli import main
 from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError, check_directory, load_config
 from ehs_rt.config.loader import read_yaml
@@ -685,7 +685,7 @@ def _check_measurements(m: hal.Measurements, sent: list[can.Message]) -> int:
                 sources.append(out)
         assert any(all(out[i] == m.values[slot] for i, slot in slots)
                    and int(out[counter]) == m.counter[slots[0][1]] for out in sources), name
-    for slot in range(hal.N_SIGNALS):
+    for slot in range(signals.N_SIGNALS):
         if m.valid[slot]:
             assert math.isfinite(m.values[slot])
             assert m.sync_time_s <= m.rx_time_s[slot]
@@ -693,15 +693,15 @@ def _check_measurements(m: hal.Measurements, sent: list[can.Message]) -> int:
         else:
             assert math.isnan(m.values[slot]) and math.isnan(m.rx_time_s[slot])
             assert m.counter[slot] == -1
-    assert not any(m.valid[slot] for slot in range(hal.N_SIGNALS) if slot not in mapped)
-    assert m.control_valid() == bool(m.valid[:hal.N_CONTROL].all())
+    assert not any(m.valid[slot] for slot in range(signals.N_SIGNALS) if slot not in mapped)
+    assert m.control_valid() == bool(m.valid[:signals.N_CONTROL].all())
     status = getattr(m, "status", None)  # why a signal is invalid, where the backend says
     if status is not None:
-        for slot in range(hal.N_SIGNALS):
-            if status[slot] == hal.OK or not m.valid[slot]:
-                assert (status[slot] == hal.OK) == bool(m.valid[slot])
+        for slot in range(signals.N_SIGNALS):
+            if status[slot] == signals.OK or not m.valid[slot]:
+                assert (status[slot] == signals.OK) == bool(m.valid[slot])
             else:  # BUG pinned in test_a_bad_frame_after_the_taken_one_leaves_the_status_ok
-                assert status[slot] == hal.WRONG_DLC
+                assert status[slot] == signals.WRONG_DLC
     return taken
 
 
@@ -813,8 +813,9 @@ def test_a_bad_frame_after_the_taken_one_leaves_the_status_ok(config):
         backend.shutdown()
         rx.shutdown()
         tx.shutdown()
-    assert m.valid[hal.POSITION1_M]  # the first, right frame was taken ...
-    assert m.status[hal.POSITION1_M] == hal.OK  # ... so the signal is ok, whatever came after
+    assert m.valid[signals.POSITION1_M]  # the first, right frame was taken ...
+    # ... so the signal is ok, whatever came after
+    assert m.status[signals.POSITION1_M] == signals.OK
 
 
 @pytest.mark.parametrize("frame", [

@@ -31,10 +31,10 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ehs_rt import hal, runtime
+from ehs_rt import hal, runtime, signals
 from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError
 from ehs_rt.config.loader import load_runtime, read_yaml
-from ehs_rt.control import kernels as ck
+from ehs_rt.control import layout
 from ehs_rt.control.controllers import Controller
 from ehs_rt.drivers.can_backend import CanBackend
 from ehs_rt.drivers.codec import FrameMap
@@ -43,7 +43,8 @@ from ehs_rt.loop import rt
 from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
 from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog, summarize_us
-from ehs_rt.sim.kernel import TEL
+from ehs_rt.record import TEL
+from ehs_rt.runtime import kernel as cycle_kernel
 
 PERIODS_S = (0.001, 0.002, 0.0025, 0.005, 0.01)  # 1 kHz .. 100 Hz
 BIG_N = 10**9  # max_consecutive_overruns that never trips
@@ -849,8 +850,7 @@ def test_slow_controller_faults_with_own_work_overruns_and_safe_state(config: Co
     # The controller's step, wherever the loop calls it from: the method, or the fused
     # per-cycle kernel the runtime may call instead.
     monkeypatch.setattr(Controller, "step", slowed(Controller.step))
-    if hasattr(runtime, "loop_control"):
-        monkeypatch.setattr(runtime, "loop_control", slowed(runtime.loop_control))
+    monkeypatch.setattr(cycle_kernel, "control_phase", slowed(cycle_kernel.control_phase))
     errors: list[hal.LifecycleState] = []
     original_error = CanBackend.error
 
@@ -900,7 +900,7 @@ class HandLoop:
         self.controller = Controller("pid_rise", config.gains, config.plant.cylinders)
         self.controller.warm_up()
         self.timing = TimingLog(cycles)
-        self.meas = np.zeros(ck.N_MEAS)
+        self.meas = np.zeros(signals.N_CONTROL)
         self.commands = hal.Commands()
         self.k = 0
         self.valid = 0
@@ -919,10 +919,10 @@ class HandLoop:
             t_read = clock()
             if m.control_valid():
                 self.valid += 1
-                meas[:] = m.values[: hal.N_CONTROL]
+                meas[:] = m.values[: signals.N_CONTROL]
                 out = controller.step(meas, 0.01, period)
-                commands.valve_v[0] = out[ck.OUT_U1_V]
-                commands.valve_v[1] = out[ck.OUT_U2_V]
+                commands.valve_v[0] = out[layout.OUT_U1_V]
+                commands.valve_v[1] = out[layout.OUT_U2_V]
             t_control = clock()
             backend.write(commands)
             t_end = clock()

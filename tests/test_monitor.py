@@ -14,7 +14,7 @@ import pytest
 from ehs_rt import monitor, runtime
 from ehs_rt.drivers.busload import bus_load
 from ehs_rt.drivers.codec import FrameMap
-from ehs_rt.sim.kernel import TEL
+from ehs_rt.record import TEL
 
 INJECT = ("drop:position1@1.0", "drop:heartbeat2@1.0", "busoff:bus@2.0")
 SENSORS_AND_VALVES = ("AXIS1_POSITION", "AXIS2_POSITION", "AXIS1_PRESSURE", "AXIS2_PRESSURE",

@@ -13,6 +13,7 @@ import pytest
 
 from ehs_rt import runtime
 from ehs_rt.notify import Notifier
+from ehs_rt.runtime import kernel as cycle_kernel
 
 
 class FakeSystemd:
@@ -99,14 +100,14 @@ def test_no_ready_while_the_sensors_never_report(config, systemd, monkeypatch):
 def test_watchdog_pings_while_cycles_run_and_stop_with_a_stalled_loop(config, systemd,
                                                                     monkeypatch):
     monkeypatch.setenv("WATCHDOG_USEC", "40000")  # ping every 20 ms
-    original = runtime.loop_control
+    original = cycle_kernel.control_phase
 
     def stall_at_100(*args):
-        if args[9].shape[0] > 1 and args[10] == 100:
+        if args[12].shape[0] > 1 and args[13] == 100:
             time.sleep(0.6)  # the loop hangs: no cycle, so no ping, for 0.6 s
         return original(*args)
 
-    monkeypatch.setattr(runtime, "loop_control", stall_at_100)
+    monkeypatch.setattr(cycle_kernel, "control_phase", stall_at_100)
     runtime.run(config, _opts("watchdog", lockstep=False, duration_s=1.5,
                               on_fault="hold"))
     systemd.drain()

@@ -13,8 +13,9 @@ from ehs_rt.config import Config, load_config
 from ehs_rt.config.schema import PlantConfig
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import plant_vector
+from ehs_rt.record import RunRecord
 from ehs_rt.sim import reference as ref
-from ehs_rt.sim.offline import SimResult, open_loop, simulate
+from ehs_rt.sim.offline import open_loop, simulate
 
 pytest.importorskip("scipy")  # the reference integrates with solve_ivp
 
@@ -163,7 +164,7 @@ def test_derivatives_match_pointwise(position_m: float, velocity_m_s: float, p_c
 
 
 @pytest.fixture(scope="module", params=["sine", "square"])
-def closed_loop_reference(request: pytest.FixtureRequest) -> tuple[str, SimResult]:
+def closed_loop_reference(request: pytest.FixtureRequest) -> tuple[str, RunRecord]:
     case = request.param
     return case, ref.simulate_closed_loop(CONFIG, case, "pid_rise", CLOSED_LOOP_S)
 
@@ -173,7 +174,7 @@ def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_closed_loop_matches_reference_fine_steps(
-        closed_loop_reference: tuple[str, SimResult]) -> None:
+        closed_loop_reference: tuple[str, RunRecord]) -> None:
     case, expected = closed_loop_reference
     actual = simulate(_with_plant(CONFIG, substeps=FINE_SUBSTEPS), case, "pid_rise",
                       CLOSED_LOOP_S)
@@ -191,7 +192,7 @@ def test_closed_loop_matches_reference_fine_steps(
 
 
 def test_closed_loop_matches_reference_one_step(
-        closed_loop_reference: tuple[str, SimResult]) -> None:
+        closed_loop_reference: tuple[str, RunRecord]) -> None:
     case, expected = closed_loop_reference
     actual = simulate(CONFIG, case, "pid_rise", CLOSED_LOOP_S)
     # The shipped config takes one RK4 step per 5 ms period. Its global error over 10 s is

@@ -11,7 +11,7 @@ import pytest
 
 from ehs_rt import cli, plot, runtime
 from ehs_rt.metrics import sync_and_tracking
-from ehs_rt.sim.kernel import TEL_COLUMNS
+from ehs_rt.record import TEL_COLUMNS
 from ehs_rt.telemetry import (
     CHUNK_HEADER_BYTES,
     TelemetryRing,

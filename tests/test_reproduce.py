@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_config, load_gains
-from ehs_rt.control import kernels as ck
+from ehs_rt.control import layout
 from ehs_rt.control.controllers import controller_vector
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.plant.params import initial_state, plant_vector
+from ehs_rt.record import TEL, TEL_COLUMNS
 from ehs_rt.reproduce import claim_holds, reproduce, run_comparison
-from ehs_rt.sim.kernel import TEL, TEL_COLUMNS, run_closed_loop
+from ehs_rt.sim.kernel import run_closed_loop
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -53,11 +54,11 @@ def test_papers_own_gains_do_not_reach_the_claim():
 def _sync_30_50(sign: float, case: str) -> float:
     config = load_config()
     c = controller_vector("pid_rise", config.gains, config.plant.cylinders)
-    for key in (ck.FA_K2_V_N, ck.FA_KR, ck.FA_K_V_S):
+    for key in (layout.FA_K2_V_N, layout.FA_KR, layout.FA_K_V_S):
         c[key] *= sign
     tel = np.zeros((10000, len(TEL_COLUMNS)))
     run_closed_loop(plant_vector(config.plant), initial_state(config.plant), c,
-                    np.zeros(ck.N_CTRL_STATE), trajectory_vector(config.cases[case].trajectory),
+                    np.zeros(layout.N_CTRL_STATE), trajectory_vector(config.cases[case].trajectory),
                     config.period_s, 1, tel)
     sync = np.abs(tel[:, TEL["position1_m"]] - tel[:, TEL["position2_m"]])
     return float(sync[tel[:, TEL["time_s"]] >= 30.0].max())

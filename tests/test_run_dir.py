@@ -13,7 +13,7 @@ import pytest
 
 from ehs_rt import runtime
 from ehs_rt.loop.stats import TIMING_COLUMNS
-from ehs_rt.sim.kernel import TEL_COLUMNS
+from ehs_rt.record import SAFETY_COLUMNS, TEL_COLUMNS
 from ehs_rt.telemetry import read_telemetry
 
 
@@ -24,10 +24,10 @@ def test_every_cycle_is_on_disk_as_in_memory(config, request, tmp_path):
     outcome = runtime.run(config, opts)
     data = read_telemetry(tmp_path / runtime.TELEMETRY_FILE)
     assert not data.truncated and data.missing_rows == 0
-    assert data.columns == TEL_COLUMNS + runtime.SAFETY_COLUMNS + TIMING_COLUMNS
+    assert data.columns == TEL_COLUMNS + SAFETY_COLUMNS + TIMING_COLUMNS
     assert len(data) == outcome.cycles == 600
     np.testing.assert_array_equal(data.rows[:, : len(TEL_COLUMNS)], outcome.result.telemetry)
-    n_tel, n_safety = len(TEL_COLUMNS), len(runtime.SAFETY_COLUMNS)
+    n_tel, n_safety = len(TEL_COLUMNS), len(SAFETY_COLUMNS)
     np.testing.assert_array_equal(data.rows[:, n_tel:n_tel + n_safety], outcome.states)
     np.testing.assert_array_equal(data.rows[:, n_tel + n_safety:],
                                   outcome.timing_log.rows[: outcome.cycles])

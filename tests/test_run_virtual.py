@@ -14,7 +14,7 @@ import pytest
 
 from ehs_rt import runtime
 from ehs_rt.metrics import sync_and_tracking
-from ehs_rt.sim.kernel import TEL
+from ehs_rt.record import TEL
 from ehs_rt.sim.offline import simulate
 
 

@@ -12,9 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_rt import hal, runtime
+from ehs_rt import hal, runtime, signals
 from ehs_rt.config import load_config
 from ehs_rt.drivers.can_backend import CanBackend
+from ehs_rt.record import TEL
+from ehs_rt.runtime import kernel as cycle_kernel
 from ehs_rt.safety import CAUSE, CAUSES
 from ehs_rt.safety_table import (
     NOT_INJECTED,
@@ -22,7 +24,6 @@ from ehs_rt.safety_table import (
     markdown,
     run_scenario,
 )
-from ehs_rt.sim.kernel import TEL
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = [TEL["command1_v"], TEL["command2_v"]]
@@ -139,16 +140,19 @@ def _options(name: str, **kw) -> runtime.RunOptions:
 
 
 def test_nan_controller_output_faults(config, monkeypatch):
-    original = runtime.loop_control
+    original = cycle_kernel.control_phase
 
     def nan_from_cycle_50(*args):
-        sync = original(*args)
-        tel, index = args[9], args[10]
+        result = original(*args)
+        tel, index = args[12], args[13]
         if tel.shape[0] > 1 and index >= 50:  # not the warm-up call
-            args[8][0] = float("nan")  # valve_v
-        return sync
+            args[11][0] = float("nan")  # valve_v
+            # What the kernel's own quick test answers for a NaN command (that answer is
+            # checked in tests/test_architecture.py): look closer.
+            result |= cycle_kernel.CHECK_OUTPUTS
+        return result
 
-    monkeypatch.setattr(runtime, "loop_control", nan_from_cycle_50)
+    monkeypatch.setattr(cycle_kernel, "control_phase", nan_from_cycle_50)
     outcome = runtime.run(config, _options("nan"))
     (fault,) = outcome.faults
     assert fault["cause"] == "controller_output_invalid"
@@ -160,10 +164,10 @@ def test_nan_controller_output_faults(config, monkeypatch):
 
 
 def test_exception_in_the_loop_sends_the_safe_command(config, monkeypatch):
-    original = runtime.loop_control
+    original = cycle_kernel.control_phase
 
     def boom_at_30(*args):
-        if args[9].shape[0] > 1 and args[10] == 30:
+        if args[12].shape[0] > 1 and args[13] == 30:
             raise ZeroDivisionError("injected")
         return original(*args)
 
@@ -174,7 +178,7 @@ def test_exception_in_the_loop_sends_the_safe_command(config, monkeypatch):
         original_error(self)
         sent_in_error.append(self.commands.valve_v.copy())
 
-    monkeypatch.setattr(runtime, "loop_control", boom_at_30)
+    monkeypatch.setattr(cycle_kernel, "control_phase", boom_at_30)
     monkeypatch.setattr(CanBackend, "error", recording_error)
     with pytest.raises(ZeroDivisionError):
         runtime.run(config, _options("boom"))
@@ -185,13 +189,14 @@ def test_exception_in_the_loop_sends_the_safe_command(config, monkeypatch):
 def test_cli_exits_4_on_an_internal_error_after_the_safe_command(tmp_path):
     script = (
         "import sys\n"
-        "from ehs_rt import runtime, cli\n"
-        "original = runtime.loop_control\n"
+        "from ehs_rt import cli\n"
+        "from ehs_rt.runtime import kernel as cycle_kernel\n"
+        "original = cycle_kernel.control_phase\n"
         "def boom(*a):\n"
-        "    if a[9].shape[0] > 1 and a[10] == 20:\n"
+        "    if a[12].shape[0] > 1 and a[13] == 20:\n"
         "        raise RuntimeError('injected')\n"
         "    return original(*a)\n"
-        "runtime.loop_control = boom\n"
+        "cycle_kernel.control_phase = boom\n"
         "sys.exit(cli.main(['run', '--backend', 'virtual', '--lockstep', '--quiet',\n"
         "                   '--duration', '0.5', '--channel', 'ts-cli-boom']))\n")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
@@ -265,7 +270,7 @@ def test_the_value_kernel_uses_the_cause_codes():
              "sync_error")
     kernel_codes = (sk.OUT_OF_RANGE, sk.FROZEN, sk.STROKE, sk.PRESSURE, sk.SYNC)
     assert tuple(CAUSE[n].code for n in names) == kernel_codes
-    assert hal.N_SIGNALS < sk.SYNC_SLOT < sk.FAULT_SHIFT
+    assert signals.N_SIGNALS < sk.SYNC_SLOT < sk.FAULT_SHIFT
 
 
 def test_a_reset_while_nothing_is_latched_is_not_kept_for_a_later_fault(config):

@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 import structlog
 
-from ehs_rt import hal, log, runtime
+from ehs_rt import hal, log, runtime, signals
 from ehs_rt.config import ConfigError, load_config
 from ehs_rt.config import inject as inject_mod
 from ehs_rt.config.inject import InjectionError, parse_injection
@@ -44,7 +44,7 @@ NAN = math.nan
 # Plausible values for every slot: rods at 0 m, 1 MPa in every chamber, no force; the
 # optional velocities are not sent.
 GOOD = (0.0, 0.0, 1e6, 1e6, 1e6, 1e6, 0.0, NAN, NAN)
-IDX = {name: i for i, name in enumerate(hal.SIGNAL_NAMES)}
+IDX = {name: i for i, name in enumerate(signals.SIGNAL_NAMES)}
 
 
 def _channel(request: pytest.FixtureRequest) -> str:
@@ -78,13 +78,15 @@ def meas(status: dict[str, int] | None = None, rejected: dict[str, float] | None
     v = list(GOOD)
     for name, x in values.items():
         v[IDX[name]] = x
-    st = [hal.OK] * hal.N_CONTROL + [hal.MISSING] * (hal.N_SIGNALS - hal.N_CONTROL)
+    st = ([signals.OK] * signals.N_CONTROL
+          + [signals.MISSING] * (signals.N_SIGNALS - signals.N_CONTROL))
     for name, s in (status or {}).items():
         st[IDX[name]] = s
-        if s != hal.OK:
+        if s != signals.OK:
             v[IDX[name]] = NAN
     m = hal.Measurements()
-    m.publish(v, [0.0] * hal.N_SIGNALS, [0] * hal.N_SIGNALS, [s == hal.OK for s in st], st)
+    m.publish(v, [0.0] * signals.N_SIGNALS, [0] * signals.N_SIGNALS,
+              [s == signals.OK for s in st], st)
     for name, x in (rejected or {}).items():
         m.rejected_value[IDX[name]] = x
     return m
@@ -240,7 +242,7 @@ def test_a_value_that_is_not_finite_is_out_of_range(config, name, value):
 
 def test_a_frame_rejected_as_out_of_range_faults_at_once_with_its_value(config):
     mon, _ = monitor(config)
-    code = check(mon, 0, meas(status={"force_n": hal.OUT_OF_RANGE},
+    code = check(mon, 0, meas(status={"force_n": signals.OUT_OF_RANGE},
                               rejected={"force_n": 1e9}))
     assert code == CAUSE["sensor_out_of_range"].code
     assert (mon.fault["signal"], mon.fault["value"]) == ("force_n", 1e9)
@@ -256,8 +258,8 @@ def test_a_command_that_is_not_finite_is_controller_output_invalid(config, comma
 
 
 @pytest.mark.parametrize("status, cause", [
-    (hal.MISSING, "sensor_missing"), (hal.LATE, "sensor_late"),
-    (hal.COUNTER_JUMP, "sensor_frame_invalid"), (hal.WRONG_DLC, "sensor_frame_invalid")])
+    (signals.MISSING, "sensor_missing"), (signals.LATE, "sensor_late"),
+    (signals.COUNTER_JUMP, "sensor_frame_invalid"), (signals.WRONG_DLC, "sensor_frame_invalid")])
 @pytest.mark.parametrize("limit", [0, 3, 5])
 def test_n_invalid_cycles_hold_and_the_next_faults(config, status, cause, limit):
     mon, warn = monitor(config, max_missing_cycles=limit)
@@ -268,15 +270,15 @@ def test_n_invalid_cycles_hold_and_the_next_faults(config, status, cause, limit)
     assert check(mon, limit, bad) == CAUSE[cause].code
     f = mon.fault
     assert (f["cause"], f["signal"], f["cycle"]) == (cause, "position2_m", limit)
-    assert (f["status"], f["consecutive_cycles"]) == (hal.STATUS_NAMES[status], limit + 1)
+    assert (f["status"], f["consecutive_cycles"]) == (signals.STATUS_NAMES[status], limit + 1)
     if limit:  # each held cycle warns (rate limited: the first one shows)
-        kind = "sensor_frame_" + hal.STATUS_NAMES[status]
+        kind = "sensor_frame_" + signals.STATUS_NAMES[status]
         assert [w["consecutive_cycles"] for w in warn.of(kind)] == [1]
 
 
 def test_a_valid_cycle_in_between_resets_the_count(config):
     mon, _ = monitor(config)  # max_missing_cycles 3
-    bad = meas(status={"position1_m": hal.MISSING})
+    bad = meas(status={"position1_m": signals.MISSING})
     k = 0
     for _ in range(5):
         for _ in range(3):
@@ -297,21 +299,21 @@ def test_the_count_is_per_signal(config):
     k = 0
     for name in ("position1_m", "force_n", "position1_m", "p1_cyl1_pa"):
         for _ in range(3):
-            assert check(mon, k, meas(status={name: hal.MISSING})) == HOLD
+            assert check(mon, k, meas(status={name: signals.MISSING})) == HOLD
             k += 1
     assert not mon.latched
 
 
 def test_a_repeated_counter_faults_at_once_with_max_stale_cycles_0(config):
     mon, _ = monitor(config, max_stale_cycles=0)
-    assert check(mon, 4, meas(status={"p1_cyl1_pa": hal.STALE})) == CAUSE["sensor_stale"].code
+    assert check(mon, 4, meas(status={"p1_cyl1_pa": signals.STALE})) == CAUSE["sensor_stale"].code
     assert (mon.fault["cause"], mon.fault["signal"], mon.fault["consecutive_cycles"]) == (
         "sensor_stale", "p1_cyl1_pa", 1)
 
 
 def test_max_stale_cycles_2_holds_two_stale_cycles(config):
     mon, _ = monitor(config, max_stale_cycles=2)
-    stale = meas(status={"force_n": hal.STALE})
+    stale = meas(status={"force_n": signals.STALE})
     assert check(mon, 0, stale) == HOLD
     assert check(mon, 1, stale) == HOLD
     assert check(mon, 2, meas()) == 0  # a good cycle resets the run
@@ -324,7 +326,7 @@ def test_max_stale_cycles_2_holds_two_stale_cycles(config):
 def test_a_stale_sensor_is_reported_as_stale_whatever_the_missing_limit(config):
     mon, _ = monitor(config, max_stale_cycles=5, max_missing_cycles=3)
     bound = {d["cause"]: d["detection_cycles"] for d in describe(mon.config, PERIOD_S)}
-    stale = meas(status={"position1_m": hal.STALE})
+    stale = meas(status={"position1_m": signals.STALE})
     for k in range(20):
         if check(mon, k, stale) > 0:
             break
@@ -466,8 +468,8 @@ def test_implausible_lists_every_reason(config):
     mon, _ = monitor(config)
     assert mon.implausible(meas(), 0.0) == []
     assert mon.implausible(meas(position1_m=0.2, position2_m=-0.2), 0.0) == []  # within 0.3
-    assert mon.implausible(meas(status={"position1_m": hal.MISSING,
-                                        "force_n": hal.STALE}), 0.0) == [
+    assert mon.implausible(meas(status={"position1_m": signals.MISSING,
+                                        "force_n": signals.STALE}), 0.0) == [
         "position1_m missing", "force_n stale"]
     reasons = mon.implausible(meas(position1_m=1.4, position2_m=1.3), 1.35)
     assert len(reasons) == 1 and reasons[0].startswith("position1_m 1.4 m outside the soft")
@@ -1012,8 +1014,8 @@ def test_frames_two_syncs_late_are_never_taken_as_current(config, request):
             m = backend.read(k, k * PERIOD_S)
             if k < 5:
                 assert m.control_valid()
-            elif m.valid[hal.POSITION1_M]:
-                used.append((k, round(float(m.values[hal.POSITION1_M]) / 1e-3)))
+            elif m.valid[signals.POSITION1_M]:
+                used.append((k, round(float(m.values[signals.POSITION1_M]) / 1e-3)))
             codes.append(check(mon, k, m, stats=backend.stats))
     finally:
         backend.shutdown()

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_rt.sim.kernel import TEL_COLUMNS
+from ehs_rt.record import TEL_COLUMNS
 from ehs_rt.telemetry import (
     CHUNK_HEADER_BYTES,
     TelemetryRing,

@@ -9,18 +9,20 @@ from __future__ import annotations
 
 import numpy as np
 
+from ehs_rt import signals
 from ehs_rt.config.schema import CylinderParams, GainSet
 from ehs_rt.control import kernels as ck
+from ehs_rt.control import layout
 
 CONTROLLERS = {
-    "pid": ck.MODE_NONE,  # C1: PID per cylinder
-    "pid_prop": ck.MODE_PROP,  # C2: PID + u_F2
-    "pid_rise": ck.MODE_RISE,  # proposed: PID + u_F2 + u_F3 (eq. 16)
+    "pid": layout.MODE_NONE,  # C1: PID per cylinder
+    "pid_prop": layout.MODE_PROP,  # C2: PID + u_F2
+    "pid_rise": layout.MODE_RISE,  # proposed: PID + u_F2 + u_F3 (eq. 16)
 }
 SOURCES = {
-    "coupling": ck.SOURCE_COUPLING,
-    "hydraulic": ck.SOURCE_HYDRAULIC,
-    "acceleration": ck.SOURCE_ACCELERATION,
+    "coupling": layout.SOURCE_COUPLING,
+    "hydraulic": layout.SOURCE_HYDRAULIC,
+    "acceleration": layout.SOURCE_ACCELERATION,
 }
 
 
@@ -33,30 +35,30 @@ def controller_vector(name: str, gains: GainSet,
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
-    c = np.zeros(ck.N_CTRL_PARAMS)
+    c = np.zeros(layout.N_CTRL_PARAMS)
     pid = gains.pid
     for i in range(2):
-        o = ck.PID_STRIDE * i
-        c[o + ck.KP_V_M] = pid.kp_v_m
-        c[o + ck.KI_V_M_S] = pid.ki_v_m_s
-        c[o + ck.KD_V_S_M] = pid.kd_v_s_m
-        c[o + ck.DERIV_TAU_S] = pid.derivative_filter_s
-        c[o + ck.U_MIN_V] = -pid.output_limit_v
-        c[o + ck.U_MAX_V] = pid.output_limit_v
+        o = layout.PID_STRIDE * i
+        c[o + layout.KP_V_M] = pid.kp_v_m
+        c[o + layout.KI_V_M_S] = pid.ki_v_m_s
+        c[o + layout.KD_V_S_M] = pid.kd_v_s_m
+        c[o + layout.DERIV_TAU_S] = pid.derivative_filter_s
+        c[o + layout.U_MIN_V] = -pid.output_limit_v
+        c[o + layout.U_MAX_V] = pid.output_limit_v
     fa = gains.force_adjust
-    c[ck.FA_MODE] = CONTROLLERS[name]
-    c[ck.FA_K2_V_N] = fa.k2_v_n
-    c[ck.FA_KR] = fa.kr
-    c[ck.FA_K1_1_S] = fa.k1_1_s
-    c[ck.FA_K_V_S] = fa.robust_gain_v_s
-    c[ck.FA_UF3_LIMIT_V] = fa.uf3_limit_v
-    c[ck.FA_SOURCE] = SOURCES[fa.source]
-    c[ck.FA_EF_TAU_S] = fa.filter_s
-    c[ck.FA_MASS_KG] = 0.5 * (cylinders[0].mass_kg + cylinders[1].mass_kg)
+    c[layout.FA_MODE] = CONTROLLERS[name]
+    c[layout.FA_K2_V_N] = fa.k2_v_n
+    c[layout.FA_KR] = fa.kr
+    c[layout.FA_K1_1_S] = fa.k1_1_s
+    c[layout.FA_K_V_S] = fa.robust_gain_v_s
+    c[layout.FA_UF3_LIMIT_V] = fa.uf3_limit_v
+    c[layout.FA_SOURCE] = SOURCES[fa.source]
+    c[layout.FA_EF_TAU_S] = fa.filter_s
+    c[layout.FA_MASS_KG] = 0.5 * (cylinders[0].mass_kg + cylinders[1].mass_kg)
     for i, cyl in enumerate(cylinders):
-        c[ck.FA_AREAS_M2 + 2 * i] = cyl.area_cap_m2
-        c[ck.FA_AREAS_M2 + 2 * i + 1] = cyl.area_rod_m2
-    c[ck.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
+        c[layout.FA_AREAS_M2 + 2 * i] = cyl.area_cap_m2
+        c[layout.FA_AREAS_M2 + 2 * i + 1] = cyl.area_rod_m2
+    c[layout.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
     return c
 
 
@@ -74,8 +76,8 @@ class Controller:
         self.name = name
         self.gains = gains
         self.params = controller_vector(name, gains, cylinders)
-        self.state = np.zeros(ck.N_CTRL_STATE)
-        self.output = np.zeros(ck.N_CTRL_OUT)
+        self.state = np.zeros(layout.N_CTRL_STATE)
+        self.output = np.zeros(layout.N_CTRL_OUT)
 
     def reset(self) -> None:
         """Forget integrators, filters and previous samples (bumpless restart from zero)."""
@@ -88,5 +90,5 @@ class Controller:
 
     def warm_up(self) -> None:
         """Compile (or load from cache) the kernels, then reset: no JIT inside the loop."""
-        self.step(np.zeros(ck.N_MEAS), 0.0, 0.005)
+        self.step(np.zeros(signals.N_CONTROL), 0.0, 0.005)
         self.reset()

@@ -1,8 +1,9 @@
 """The hardware interface the loop talks to: Measurements in, Commands out, a lifecycle.
 
 Like python-can's ``BusABC`` with its interfaces chosen by name, there is one abstract
-:class:`HardwareInterface` here and its implementations live in ``drivers/``, chosen by the
-name in ``config/hardware.yaml`` (or ``--backend``). The cycle is ros2_control's:
+:class:`HardwareInterface` here; its implementations and their registry live in
+:mod:`ehs_rt.drivers`, chosen by the name in ``config/hardware.yaml`` (or ``--backend``). The
+cycle is ros2_control's:
 ``read()`` -> controller update -> ``write()``; the lifecycle is configure -> activate ->
 deactivate -> shutdown, with a defined safe state: whenever the interface is not active, or
 has failed, the valves get :meth:`HardwareInterface.safe_commands`.
@@ -11,38 +12,13 @@ has failed, the valves get :meth:`HardwareInterface.safe_commands`.
 from __future__ import annotations
 
 import enum
-import importlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
 
-# Measurement slots. The first N_CONTROL match the controller's measurement vector
-# (ehs_rt.control.kernels.MEAS_*), so the runtime hands them over with one copy.
-POSITION1_M = 0
-POSITION2_M = 1
-P1_CYL1_PA = 2
-P2_CYL1_PA = 3
-P1_CYL2_PA = 4
-P2_CYL2_PA = 5
-FORCE_N = 6
-N_CONTROL = 7
-VELOCITY1_M_S = 7  # optional: NaN unless a sensor sends it
-VELOCITY2_M_S = 8
-N_SIGNALS = 9
-SIGNAL_NAMES = ("position1_m", "position2_m", "p1_cyl1_pa", "p2_cyl1_pa", "p1_cyl2_pa",
-                "p2_cyl2_pa", "force_n", "velocity1_m_s", "velocity2_m_s")
-
-
-# Per-signal status of one cycle (Measurements.status): why a signal is not valid.
-OK = 0
-MISSING = 1  # no frame in the receive window
-LATE = 2  # no frame in the window, but the last cycle's came after its window closed
-STALE = 3  # the frame repeated its counter: a stuck sensor
-COUNTER_JUMP = 4  # the counter skipped: frames were lost
-WRONG_DLC = 5
-OUT_OF_RANGE = 6  # a value outside its DBC range
-STATUS_NAMES = ("ok", "missing", "late", "stale", "counter_jump", "wrong_dlc", "out_of_range")
+from ehs_rt import signals
+from ehs_rt.config.schema import Config
 
 # Measurements.float_rows and .int_rows
 ROW_VALUES, ROW_RX_TIME_S, ROW_REJECTED_VALUE = 0, 1, 2
@@ -62,8 +38,8 @@ class Measurements:
     def __init__(self) -> None:
         # Rows of two blocks, so that a backend's kernel takes all of them in two arguments
         # (drivers/frame_kernel.py); the named arrays below are views of them.
-        self.float_rows = np.full((N_FLOAT_ROWS, N_SIGNALS), np.nan)
-        self.int_rows = np.zeros((N_INT_ROWS, N_SIGNALS), dtype=np.int64)
+        self.float_rows = np.full((N_FLOAT_ROWS, signals.N_SIGNALS), np.nan)
+        self.int_rows = np.zeros((N_INT_ROWS, signals.N_SIGNALS), dtype=np.int64)
         self.values = self.float_rows[ROW_VALUES]
         self.rx_time_s = self.float_rows[ROW_RX_TIME_S]
         # The value an OUT_OF_RANGE frame carried (meaningful only where status says so).
@@ -71,8 +47,8 @@ class Measurements:
         self.counter = self.int_rows[ROW_COUNTER]
         self.counter[:] = -1
         self.status = self.int_rows[ROW_STATUS]
-        self.status[:] = MISSING
-        self.valid = np.zeros(N_SIGNALS, dtype=bool)
+        self.status[:] = signals.MISSING
+        self.valid = np.zeros(signals.N_SIGNALS, dtype=bool)
         self.cycle = -1
         self.sync_time_s = float("nan")
         # Every signal the controller needs is valid: set by publish() or by the backend.
@@ -86,14 +62,14 @@ class Measurements:
         self.counter[:] = counter
         self.valid[:] = valid
         self.status[:] = status
-        self.control_ok = all(valid[:N_CONTROL])
+        self.control_ok = all(valid[:signals.N_CONTROL])
 
     def control_valid(self) -> bool:
         """All signals the controller needs arrived and were plausible."""
         return self.control_ok
 
     def missing(self) -> list[str]:
-        return [SIGNAL_NAMES[i] for i in range(N_CONTROL) if not self.valid[i]]
+        return [signals.SIGNAL_NAMES[i] for i in range(signals.N_CONTROL) if not self.valid[i]]
 
 
 @dataclass
@@ -153,14 +129,16 @@ class HardwareInterface(ABC):
         self.stats = FrameStats()
         self.measurements = Measurements()
         self.commands = Commands()
-        # Time an in-process simulated device spent answering inside read() and write(),
-        # cumulative (wall clock, and this thread's CPU time): the loop keeps it apart from
-        # its own work. Stays 0 for real hardware.
-        self.peer_time_s = 0.0
-        self.peer_cpu_s = 0.0
         # Per device heartbeat (drivers.codec.HEARTBEATS order): the cycle of the last one
         # received, -1 before the first. Empty when the frame map has no heartbeats.
         self.heartbeat_cycle: list[int] = []
+
+    @classmethod
+    @abstractmethod
+    def from_config(cls, config: Config, name: str, channel: str, *, lockstep: bool = False,
+                    inject: tuple[str, ...] = ()) -> HardwareInterface:
+        """The backend registered as ``name`` on ``channel``, from the config directory
+        (``lockstep`` and ``inject`` only mean something to a simulated plant)."""
 
     # --- lifecycle ------------------------------------------------------------------------
     def configure(self) -> None:
@@ -200,6 +178,18 @@ class HardwareInterface(ABC):
             self.write_safe()
         self.on_shutdown()
         self.state = LifecycleState.FINALIZED
+
+    def __enter__(self) -> HardwareInterface:
+        """configure(): the bus opens and the valves get the safe command."""
+        self.configure()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        """Whatever ended the block, the safe command first, then the bus closes."""
+        try:
+            self.deactivate()
+        finally:
+            self.shutdown()
 
     def _expect(self, state: LifecycleState, transition: str) -> None:
         if self.state is not state:
@@ -246,22 +236,3 @@ class HardwareInterface(ABC):
     def faults(self) -> list[dict]:
         """Faults the backend itself detected (bus-off, error frames, ...), oldest first."""
         return []
-
-
-# Backends by name, as python-can's interfaces: module and class, imported on demand.
-BACKENDS: dict[str, tuple[str, str]] = {
-    "virtual": ("ehs_rt.drivers.can_backend", "CanBackend"),
-    "socketcan": ("ehs_rt.drivers.can_backend", "CanBackend"),
-    # python-can's UDP multicast bus: crosses processes without kernel CAN support. Only
-    # inside a network namespace whose one interface is loopback (DESIGN.md), for HIL tests.
-    "udp_multicast": ("ehs_rt.drivers.can_backend", "CanBackend"),
-}
-
-
-def backend_class(name: str) -> type[HardwareInterface]:
-    try:
-        module, cls = BACKENDS[name]
-    except KeyError:
-        raise HardwareError(f"unknown hardware backend {name!r}; "
-                            f"known: {', '.join(sorted(BACKENDS))}") from None
-    return getattr(importlib.import_module(module), cls)

@@ -28,6 +28,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ehs_rt import signals
+
 # Per-cylinder parameter indices (offset CYL_STRIDE * i).
 MASS_KG = 0
 A1_M2 = 1
@@ -194,3 +196,16 @@ def rk4_advance(p: np.ndarray, x: np.ndarray, u_cmd_v: np.ndarray, t_s: float, d
 def new_work() -> np.ndarray:
     """Scratch for :func:`rk4_advance`, allocated once by the caller."""
     return np.zeros((6, N_STATES))
+
+
+@njit(cache=True, error_model="numpy")
+def sample_sensors(p: np.ndarray, x: np.ndarray, meas: np.ndarray) -> None:
+    """What ideal sensors read from state x, into the slots of :mod:`ehs_rt.signals`
+    (quantization and noise are the CAN layer's job)."""
+    meas[signals.POSITION1_M] = x[0]
+    meas[signals.POSITION2_M] = x[4]
+    meas[signals.P1_CYL1_PA] = x[2]
+    meas[signals.P2_CYL1_PA] = x[3]
+    meas[signals.P1_CYL2_PA] = x[6]
+    meas[signals.P2_CYL2_PA] = x[7]
+    meas[signals.FORCE_N] = coupling_force_n(p, x)

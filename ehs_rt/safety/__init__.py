@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ehs_rt import hal
+from ehs_rt import hal, signals
 from ehs_rt.config.schema import SafetyConfig
 from ehs_rt.safety import kernel as sk
 
@@ -70,13 +70,14 @@ CAUSES = (
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_NAMES = ("", *(c.name for c in CAUSES))  # by code
 
-_POSITIONS = ((hal.POSITION1_M, "position1_m"), (hal.POSITION2_M, "position2_m"))
-_PRESSURES = tuple((i, hal.SIGNAL_NAMES[i]) for i in (hal.P1_CYL1_PA, hal.P2_CYL1_PA,
-                                                      hal.P1_CYL2_PA, hal.P2_CYL2_PA))
+_POSITIONS = ((signals.POSITION1_M, "position1_m"), (signals.POSITION2_M, "position2_m"))
+_PRESSURES = tuple((i, signals.SIGNAL_NAMES[i]) for i in (signals.P1_CYL1_PA, signals.P2_CYL1_PA,
+                                                      signals.P1_CYL2_PA, signals.P2_CYL2_PA))
 # The status that names the cause when a signal stays invalid too long.
-_STATUS_CAUSE = {hal.MISSING: "sensor_missing", hal.LATE: "sensor_late",
-                 hal.STALE: "sensor_stale",
-                 hal.COUNTER_JUMP: "sensor_frame_invalid", hal.WRONG_DLC: "sensor_frame_invalid"}
+_STATUS_CAUSE = {signals.MISSING: "sensor_missing", signals.LATE: "sensor_late",
+                 signals.STALE: "sensor_stale",
+                 signals.COUNTER_JUMP: "sensor_frame_invalid",
+                 signals.WRONG_DLC: "sensor_frame_invalid"}
 
 
 class SafetyMonitor:
@@ -108,20 +109,20 @@ class SafetyMonitor:
                        else c.soft_stroke_min_m / f,
                        c.soft_stroke_max_m * f if c.soft_stroke_max_m > 0
                        else c.soft_stroke_max_m / f)
-        self._warn_following = c.following_error_max_m * f
-        self._limits = sk.pack_limits(c.soft_stroke_min_m, c.soft_stroke_max_m, *warn_stroke,
+        self.following_warn_m = c.following_error_max_m * f
+        self.limits = sk.pack_limits(c.soft_stroke_min_m, c.soft_stroke_max_m, *warn_stroke,
                                       c.pressure_max_pa, c.pressure_max_pa * f,
                                       c.sync_error_max_m, c.sync_error_max_m * f,
                                       c.frozen_position_cycles, c.frozen_min_command_v)
-        self._kstate = sk.new_state()
-        sk.check_values(self._limits, sk.new_state(), np.zeros(hal.N_SIGNALS), 0.0, 0.0)
+        self.value_state = sk.new_state()
+        sk.check_values(self.limits, sk.new_state(), np.zeros(signals.N_SIGNALS), 0.0, 0.0)
         self._warned_at: dict[str, int] = {}
         self._held_back: dict[str, int] = {}
         self.fault: dict | None = None  # the latched fault, None when clear
         self.faults: list[dict] = []  # every fault of the run, in order
         self.warnings = 0
-        self._invalid_run = [0] * hal.N_CONTROL
-        self._stale_run = [0] * hal.N_CONTROL
+        self._invalid_run = [0] * signals.N_CONTROL
+        self._stale_run = [0] * signals.N_CONTROL
         self._any_invalid = False
         self._bus_errors_seen = 0
         self._bucket = 0.0
@@ -153,10 +154,10 @@ class SafetyMonitor:
     def arm(self, cycle: int, stats: hal.FrameStats) -> None:
         """Start watching at activation: counters from zero, heartbeats and bus errors from
         now (a device whose heartbeat has not come yet has its timeout from this cycle)."""
-        self._invalid_run = [0] * hal.N_CONTROL
-        self._stale_run = [0] * hal.N_CONTROL
+        self._invalid_run = [0] * signals.N_CONTROL
+        self._stale_run = [0] * signals.N_CONTROL
         self._any_invalid = False
-        self._kstate[:] = sk.new_state()
+        self.value_state[:] = sk.new_state()
         self._bus_errors_seen = stats.error_frames + stats.send_errors + stats.receive_errors
         self._bus_off_seen = stats.bus_off
         self._bucket = 0.0
@@ -169,8 +170,8 @@ class SafetyMonitor:
         rod within following_error_max_m of the trajectory's start ``start_m``, so that
         activating never asks for a jump; after a reset, move the rig there first)."""
         c = self.config
-        out = [f"{hal.SIGNAL_NAMES[i]} {hal.STATUS_NAMES[m.status[i]]}"
-               for i in range(hal.N_CONTROL) if m.status[i] != hal.OK]
+        out = [f"{signals.SIGNAL_NAMES[i]} {signals.STATUS_NAMES[m.status[i]]}"
+               for i in range(signals.N_CONTROL) if m.status[i] != signals.OK]
         if out:
             return out
         v = m.values.tolist()
@@ -185,9 +186,9 @@ class SafetyMonitor:
                 out.append(f"{name} {v[i]:.6g} m is {abs(v[i] - start_m):.3g} m from the "
                            f"trajectory's start {start_m:.6g} m (following_error_max_m "
                            f"{c.following_error_max_m:g})")
-        for i in range(hal.N_CONTROL):
+        for i in range(signals.N_CONTROL):
             if not math.isfinite(v[i]):
-                out.append(f"{hal.SIGNAL_NAMES[i]} not finite")
+                out.append(f"{signals.SIGNAL_NAMES[i]} not finite")
         return out
 
     # --- every cycle ----------------------------------------------------------------------------
@@ -196,6 +197,17 @@ class SafetyMonitor:
         """The checks on what read() brought: 0 (use the measurements), HOLD (do not use
         them, no fault yet) or a fault code (latched; details in ``self.fault``).
         ``command_v`` is the valve command in force (the last one sent)."""
+        code = self.check_frames(cycle, m, heartbeat_cycle, stats)
+        if code:
+            return code
+        r = sk.check_values(self.limits, self.value_state, m.values, command_v[0],
+                            command_v[1])
+        return self.resolve_values(cycle, r, m.values, command_v) if r else 0
+
+    def check_frames(self, cycle: int, m: hal.Measurements, heartbeat_cycle: list[int],
+                     stats: hal.FrameStats) -> int:
+        """The part of check_inputs before the values: the bus, the heartbeats and each
+        frame's status. 0 (go on to the values), HOLD or a fault code."""
         c = self.config
         # Bus: bus-off at once, other errors through the leaky bucket.
         if stats.bus_off != self._bus_off_seen:
@@ -230,7 +242,7 @@ class SafetyMonitor:
         if m.control_ok:
             if self._any_invalid:
                 self._any_invalid = False
-                for i in range(hal.N_CONTROL):
+                for i in range(signals.N_CONTROL):
                     self._invalid_run[i] = 0
                     self._stale_run[i] = 0
         else:
@@ -238,24 +250,23 @@ class SafetyMonitor:
             if code:
                 return code
             return HOLD
-        r = sk.check_values(self._limits, self._kstate, m.values, command_v[0], command_v[1])
-        return self._values_problem(cycle, r, m.values, command_v) if r else 0
+        return 0
 
     def _check_status(self, cycle: int, m: hal.Measurements, status: np.ndarray) -> int:
         c = self.config
         self._any_invalid = True
-        for i in range(hal.N_CONTROL):
+        for i in range(signals.N_CONTROL):
             s = int(status[i])
-            name = hal.SIGNAL_NAMES[i]
-            if s == hal.OK:
+            name = signals.SIGNAL_NAMES[i]
+            if s == signals.OK:
                 self._invalid_run[i] = 0
                 self._stale_run[i] = 0
                 continue
-            if s == hal.OUT_OF_RANGE:
+            if s == signals.OUT_OF_RANGE:
                 return self.trip(cycle, "sensor_out_of_range", signal=name,
                                  value=float(m.rejected_value[i]))
             self._invalid_run[i] += 1
-            if s == hal.STALE:
+            if s == signals.STALE:
                 self._stale_run[i] += 1
                 if self._stale_run[i] > c.max_stale_cycles:
                     return self.trip(cycle, "sensor_stale", signal=name,
@@ -264,26 +275,26 @@ class SafetyMonitor:
                 self._stale_run[i] = 0
             if self._invalid_run[i] > c.max_missing_cycles:
                 return self.trip(cycle, _STATUS_CAUSE.get(s, "sensor_missing"), signal=name,
-                                 status=hal.STATUS_NAMES[s],
+                                 status=signals.STATUS_NAMES[s],
                                  consecutive_cycles=self._invalid_run[i])
-            self._warn(cycle, "sensor_frame_" + hal.STATUS_NAMES[s], signal=name,
+            self._warn(cycle, "sensor_frame_" + signals.STATUS_NAMES[s], signal=name,
                        consecutive_cycles=self._invalid_run[i])
         return 0
 
-    def _values_problem(self, cycle: int, r: int, values: np.ndarray,
+    def resolve_values(self, cycle: int, r: int, values: np.ndarray,
                         command_v: tuple[float, float]) -> int:
         """The warnings or the fault that check_values' result ``r`` (not 0) stands for."""
         if r < sk.FAULT_SHIFT:  # warnings only
             v = values.tolist()
             if r & sk.WARN_STROKE:
-                self._warn(cycle, "soft_stroke_limit", position1_m=v[hal.POSITION1_M],
-                           position2_m=v[hal.POSITION2_M])
+                self._warn(cycle, "soft_stroke_limit", position1_m=v[signals.POSITION1_M],
+                           position2_m=v[signals.POSITION2_M])
             if r & sk.WARN_PRESSURE:
                 self._warn(cycle, "pressure_limit",
                            pressure_pa=max(v[i] for i, _ in _PRESSURES))
             if r & sk.WARN_SYNC:
                 self._warn(cycle, "sync_error",
-                           sync_error_m=abs(v[hal.POSITION1_M] - v[hal.POSITION2_M]))
+                           sync_error_m=abs(v[signals.POSITION1_M] - v[signals.POSITION2_M]))
             return 0
         c = self.config
         code, slot = divmod(r, sk.FAULT_SHIFT)
@@ -291,7 +302,7 @@ class SafetyMonitor:
         if code == sk.SYNC:
             return self.trip(cycle, "sync_error", sync_error_m=abs(v[0] - v[1]),
                              position1_m=v[0], position2_m=v[1], limit_m=c.sync_error_max_m)
-        name = hal.SIGNAL_NAMES[slot]
+        name = signals.SIGNAL_NAMES[slot]
         x = v[slot]
         if code == sk.OUT_OF_RANGE:
             return self.trip(cycle, "sensor_out_of_range", signal=name, value=x)
@@ -300,10 +311,10 @@ class SafetyMonitor:
                              limit_m=(c.soft_stroke_min_m if x < c.soft_stroke_min_m
                                       else c.soft_stroke_max_m))
         if code == sk.FROZEN:
-            axis = 0 if slot == hal.POSITION1_M else 1
+            axis = 0 if slot == signals.POSITION1_M else 1
             return self.trip(cycle, "position_frozen", signal=name, position_m=x,
                              command_v=command_v[axis],
-                             cycles=int(self._kstate[sk.S_FROZEN_RUN + axis]))
+                             cycles=int(self.value_state[sk.S_FROZEN_RUN + axis]))
         return self.trip(cycle, "pressure_limit", signal=name, pressure_pa=x,
                          limit_pa=c.pressure_max_pa)
 
@@ -311,7 +322,7 @@ class SafetyMonitor:
                       position2_m: float, command1_v: float, command2_v: float) -> int:
         """The checks on the control step: the following error against the reference it
         used, and valve commands that are numbers. 0 or a fault code."""
-        warn = self._warn_following
+        warn = self.following_warn_m
         # The common case in as few operations as possible (x - x is 0.0 only for a finite
         # x; a NaN error fails the comparison): the cycle runs this with cold caches.
         if (abs(reference_m - position1_m) <= warn and abs(reference_m - position2_m) <= warn
@@ -320,7 +331,7 @@ class SafetyMonitor:
         c = self.config
         for name, y in (("position1_m", position1_m), ("position2_m", position2_m)):
             error = abs(reference_m - y)
-            if error > self._warn_following:
+            if error > self.following_warn_m:
                 if error > c.following_error_max_m:
                     return self.trip(cycle, "following_error", signal=name,
                                      reference_m=float(reference_m), position_m=float(y),

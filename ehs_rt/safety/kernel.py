@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ehs_rt import hal
+from ehs_rt import signals
 
 # limits vector
 L_STROKE_MIN, L_STROKE_MAX, L_WARN_STROKE_MIN, L_WARN_STROKE_MAX = 0, 1, 2, 3
@@ -50,13 +50,13 @@ def new_state() -> np.ndarray:
 @njit(cache=True)
 def check_values(lim: np.ndarray, st: np.ndarray, v: np.ndarray, command1_v: float,
                  command2_v: float) -> int:
-    for i in range(hal.N_CONTROL):
+    for i in range(signals.N_CONTROL):
         x = v[i]
         if not np.isfinite(x):
             return OUT_OF_RANGE * FAULT_SHIFT + i
     warn = 0
     for axis in range(2):
-        slot = hal.POSITION1_M if axis == 0 else hal.POSITION2_M
+        slot = signals.POSITION1_M if axis == 0 else signals.POSITION2_M
         y = v[slot]
         if y < lim[L_STROKE_MIN] or y > lim[L_STROKE_MAX]:
             return STROKE * FAULT_SHIFT + slot
@@ -70,13 +70,13 @@ def check_values(lim: np.ndarray, st: np.ndarray, v: np.ndarray, command1_v: flo
         else:
             st[S_FROZEN_RUN + axis] = 0.0
             st[S_FROZEN_VALUE + axis] = y
-    for slot in (hal.P1_CYL1_PA, hal.P2_CYL1_PA, hal.P1_CYL2_PA, hal.P2_CYL2_PA):
+    for slot in (signals.P1_CYL1_PA, signals.P2_CYL1_PA, signals.P1_CYL2_PA, signals.P2_CYL2_PA):
         p = v[slot]
         if p > lim[L_WARN_P]:
             if p > lim[L_P_MAX]:
                 return PRESSURE * FAULT_SHIFT + slot
             warn |= WARN_PRESSURE
-    sync = abs(v[hal.POSITION1_M] - v[hal.POSITION2_M])
+    sync = abs(v[signals.POSITION1_M] - v[signals.POSITION2_M])
     if sync > lim[L_WARN_SYNC]:
         if sync > lim[L_SYNC_MAX]:
             return SYNC * FAULT_SHIFT + SYNC_SLOT

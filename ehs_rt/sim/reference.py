@@ -29,12 +29,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ehs_rt import signals
 from ehs_rt.config.schema import Config, CylinderParams, PlantConfig
 from ehs_rt.control import kernels as ck
+from ehs_rt.control import layout
 from ehs_rt.control.controllers import controller_vector
 from ehs_rt.control.trajectory import reference_m, trajectory_vector
-from ehs_rt.sim.kernel import TEL, TEL_COLUMNS
-from ehs_rt.sim.offline import SimResult, n_periods
+from ehs_rt.record import TEL, TEL_COLUMNS, RunRecord, n_periods
 
 # Named as the telemetry columns, so a state row drops into a telemetry row by name.
 STATE_NAMES = (
@@ -197,7 +198,7 @@ def simulate_open_loop(plant: PlantConfig, command_v: np.ndarray, period_s: floa
 
 def simulate_closed_loop(config: Config, case: str, controller: str,
                          duration_s: float | None = None, tolerance: Tolerance = TIGHT,
-                         progress: Callable[[int, int], None] | None = None) -> SimResult:
+                         progress: Callable[[int, int], None] | None = None) -> RunRecord:
     """The closed loop of :func:`ehs_rt.sim.offline.simulate`, with this reference plant.
 
     The controller is the same numba kernel, stepped once per period on ideal measurements
@@ -210,9 +211,9 @@ def simulate_closed_loop(config: Config, case: str, controller: str,
     n = n_periods(duration_s if duration_s is not None else spec.duration_s, period_s)
     plant = config.plant
     ctrl_params = controller_vector(controller, config.gains, plant.cylinders)
-    ctrl_state = np.zeros(ck.N_CTRL_STATE)
-    ctrl_out = np.zeros(ck.N_CTRL_OUT)
-    meas = np.zeros(ck.N_MEAS)
+    ctrl_state = np.zeros(layout.N_CTRL_STATE)
+    ctrl_out = np.zeros(layout.N_CTRL_OUT)
+    meas = np.zeros(signals.N_CONTROL)
     traj = trajectory_vector(spec.trajectory)
     stepper = PiecewisePlant(plant, tolerance)
     state = initial_state(plant)
@@ -220,16 +221,16 @@ def simulate_closed_loop(config: Config, case: str, controller: str,
     for k in range(n):
         t_s = k * period_s
         force_n = coupling_force_n(plant, state)
-        meas[ck.MEAS_Y1_M] = state[0]
-        meas[ck.MEAS_Y2_M] = state[4]
-        meas[ck.MEAS_P1A_PA] = state[2]
-        meas[ck.MEAS_P2A_PA] = state[3]
-        meas[ck.MEAS_P1B_PA] = state[6]
-        meas[ck.MEAS_P2B_PA] = state[7]
-        meas[ck.MEAS_FORCE_N] = force_n
+        meas[signals.POSITION1_M] = state[0]
+        meas[signals.POSITION2_M] = state[4]
+        meas[signals.P1_CYL1_PA] = state[2]
+        meas[signals.P2_CYL1_PA] = state[3]
+        meas[signals.P1_CYL2_PA] = state[6]
+        meas[signals.P2_CYL2_PA] = state[7]
+        meas[signals.FORCE_N] = force_n
         ref_m = reference_m(traj, t_s)
         ck.controller_step(ctrl_params, ctrl_state, meas, ref_m, period_s, ctrl_out)
-        command_v = ctrl_out[[ck.OUT_U1_V, ck.OUT_U2_V]]
+        command_v = ctrl_out[[layout.OUT_U1_V, layout.OUT_U2_V]]
         row = tel[k]
         row[TEL["time_s"]] = t_s
         row[TEL["reference_m"]] = ref_m
@@ -238,10 +239,10 @@ def simulate_closed_loop(config: Config, case: str, controller: str,
         row[TEL["internal_force_n"]] = force_n
         row[TEL["command1_v"]] = command_v[0]
         row[TEL["command2_v"]] = command_v[1]
-        row[TEL["force_adjust_v"]] = ctrl_out[ck.OUT_UF_V]
-        row[TEL["e_f"]] = ctrl_out[ck.OUT_EF]
+        row[TEL["force_adjust_v"]] = ctrl_out[layout.OUT_UF_V]
+        row[TEL["e_f"]] = ctrl_out[layout.OUT_EF]
         state = stepper.advance(state, command_v, t_s, period_s)
         if progress is not None and ((k + 1) % 1000 == 0 or k + 1 == n):
             progress(k + 1, n)
-    return SimResult(case=case, controller=controller, gains=config.gains.name,
+    return RunRecord(case=case, controller=controller, gains=config.gains.name,
                      period_s=period_s, telemetry=tel)

@@ -1,0 +1,51 @@
+"""The ``virtual`` backend: the CAN backend and the simulated plant in one process.
+
+Controller and plant share the lean in-process bus (drivers/inprocess.py), not python-can's
+virtual one, whose deep copies and locked queues were a fifth of a cycle's work. The cycle
+services the plant right after SYNC and after the valve frames (the backend's ``peer``): no
+thread to wake, so a busy machine delays the plant and the controller together instead of
+making frames miss their window. In realtime mode the plant still integrates the elapsed
+monotonic time; in lockstep it advances one period per SYNC.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from ehs_rt.config.schema import Config
+from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.simnode import LOCKSTEP, REALTIME, SimNode
+
+
+class VirtualBackend(CanBackend):
+    """:class:`CanBackend` on an in-process bus, with the simulated plant it owns (built by
+    :meth:`from_config`; without one, the devices are whatever else is on the channel)."""
+
+    def __init__(self, *args: object, sim_node: SimNode | None = None, **kwargs: object):
+        super().__init__(*args, **kwargs)
+        self.sim_node = sim_node
+
+    @classmethod
+    def from_config(cls, config: Config, name: str, channel: str, *, lockstep: bool = False,
+                    inject: tuple[str, ...] = ()) -> VirtualBackend:
+        hardware = config.hardware
+        frame_map = FrameMap(config.dbc_path)
+        sim_cfg = replace(hardware.sim_node, timing=LOCKSTEP if lockstep else REALTIME,
+                          inject=hardware.sim_node.inject + tuple(inject))
+        sim_node = SimNode(make_bus(INPROCESS, channel), frame_map, config.plant, sim_cfg,
+                           config.period_s)
+        return cls(hardware, frame_map, config.period_s, interface=INPROCESS, channel=channel,
+                   peer=lambda: sim_node.poll(0.0), lockstep=lockstep, sim_node=sim_node)
+
+    def on_shutdown(self) -> None:
+        super().on_shutdown()
+        if self.sim_node is not None:
+            self.sim_node.bus.shutdown()
+
+    def peer_stats(self) -> dict | None:
+        """The simulated plant's counters and the valve input it ended with."""
+        if self.sim_node is None:
+            return None
+        return dict(self.sim_node.stats.as_dict(),
+                    valve_input_v=self.sim_node.valve_input_v.tolist())

@@ -1,0 +1,112 @@
+"""The internal-force adjustment u_F of the paper (eq. 16) and its force signal e_f (numba).
+
+Cylinder 1 gets +u_F, cylinder 2 gets -u_F::
+
+    u_F = u_F2 + u_F3,  u_F2 = -k2 e_f,  u_F3 = -∫ (kr k1 e_f + K sign(e_f)) dt   (eq. 16)
+
+e_f is positive when cylinder 1 leads (pushes the load against cylinder 2), so a positive e_f
+takes command away from cylinder 1 and gives it to cylinder 2. ``MODE_PROP`` is u_F2 alone
+(the paper's C2), ``MODE_RISE`` both terms.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ehs_rt import signals
+from ehs_rt.control.filters import lowpass, sign_with_deadband
+from ehs_rt.control.layout import (
+    FA_AREAS_M2,
+    FA_EF_TAU_S,
+    FA_K1_1_S,
+    FA_K2_V_N,
+    FA_K_V_S,
+    FA_KR,
+    FA_MASS_KG,
+    FA_MODE,
+    FA_SIGN_DEADBAND_N,
+    FA_SOURCE,
+    FA_UF3_LIMIT_V,
+    MODE_NONE,
+    MODE_RISE,
+    SOURCE_ACCELERATION,
+    SOURCE_COUPLING,
+    ST_ACC_FILT_M_S2,
+    ST_DDIFF_FILT_M_S,
+    ST_DDIFF_PREV_M_S,
+    ST_DIFF_PREV_M,
+    ST_EF_FILT,
+    ST_EF_SAMPLES,
+    ST_UF3_V,
+)
+
+
+@njit(cache=True, error_model="numpy")
+def internal_force_error(c: np.ndarray, st: np.ndarray, meas: np.ndarray, dt_s: float) -> float:
+    """e_f = F - F_d with F_d = 0, from the configured source (N).
+
+    A NaN input returns NaN and leaves the estimator's state as it was, so one bad sample
+    cannot poison a filter; the caller decides what a NaN means (the safety layer faults).
+    Until the estimator has the samples it needs (2 for the acceleration source) it returns 0.
+    """
+    source = int(c[FA_SOURCE])
+    tau = c[FA_EF_TAU_S]
+    if source == SOURCE_ACCELERATION:
+        # F = m ÿ of eq. (12)-(14), applied to the difference of the two rods: two filtered
+        # differentiators of y1 - y2 (the velocity filter shares the e_f time constant).
+        diff = meas[signals.POSITION1_M] - meas[signals.POSITION2_M]
+        if diff != diff:
+            return diff
+        n = st[ST_EF_SAMPLES]
+        st[ST_EF_SAMPLES] = min(n + 1.0, 2.0)
+        if n == 0.0:
+            st[ST_DIFF_PREV_M] = diff
+            return 0.0
+        velocity = (diff - st[ST_DIFF_PREV_M]) / dt_s
+        st[ST_DIFF_PREV_M] = diff
+        if n == 1.0:
+            # The first velocity sample seeds both filters: no acceleration is known yet.
+            st[ST_DDIFF_FILT_M_S] = velocity
+            st[ST_DDIFF_PREV_M_S] = velocity
+            return 0.0
+        ddiff = lowpass(st[ST_DDIFF_FILT_M_S], velocity, tau, dt_s)
+        acc = (ddiff - st[ST_DDIFF_PREV_M_S]) / dt_s
+        st[ST_DDIFF_FILT_M_S] = ddiff
+        st[ST_DDIFF_PREV_M_S] = ddiff
+        st[ST_ACC_FILT_M_S2] = lowpass(st[ST_ACC_FILT_M_S2], acc, tau, dt_s)
+        return c[FA_MASS_KG] * st[ST_ACC_FILT_M_S2]
+    if source == SOURCE_COUPLING:
+        raw = meas[signals.FORCE_N]
+    else:
+        a = FA_AREAS_M2
+        f1 = meas[signals.P1_CYL1_PA] * c[a] - meas[signals.P2_CYL1_PA] * c[a + 1]
+        f2 = meas[signals.P1_CYL2_PA] * c[a + 2] - meas[signals.P2_CYL2_PA] * c[a + 3]
+        raw = f1 - f2
+    if raw != raw:
+        return raw
+    if st[ST_EF_SAMPLES] == 0.0:
+        st[ST_EF_FILT] = raw
+        st[ST_EF_SAMPLES] = 1.0
+    st[ST_EF_FILT] = lowpass(st[ST_EF_FILT], raw, tau, dt_s)
+    return st[ST_EF_FILT]
+
+
+@njit(cache=True, error_model="numpy")
+def force_adjustment(c: np.ndarray, st: np.ndarray, meas: np.ndarray, dt_s: float) -> tuple:
+    """(u_F in V, e_f in N) of one period; (0, 0) for the plain PID (MODE_NONE)."""
+    mode = int(c[FA_MODE])
+    if mode == MODE_NONE:
+        return 0.0, 0.0
+    e_f = internal_force_error(c, st, meas, dt_s)
+    if e_f != e_f:  # NaN never reaches an integrator; safety handles the fault
+        e_f = 0.0
+    u_f = -c[FA_K2_V_N] * e_f
+    if mode == MODE_RISE:
+        uf3 = st[ST_UF3_V] - dt_s * (c[FA_KR] * c[FA_K1_1_S] * e_f
+                                     + c[FA_K_V_S] * sign_with_deadband(
+                                         e_f, c[FA_SIGN_DEADBAND_N]))
+        lim = c[FA_UF3_LIMIT_V]
+        st[ST_UF3_V] = min(max(uf3, -lim), lim)
+        u_f += st[ST_UF3_V]
+    return u_f, e_f

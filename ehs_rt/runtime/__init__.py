@@ -1,0 +1,382 @@
+"""``ehs-rt run``: config -> backend -> ControlCycle -> scheduler -> telemetry.
+
+:func:`run` composes the parts inside one ExitStack, so that whatever ends the run (its
+duration, SIGTERM / SIGINT, a fault with ``on_fault: exit``, an exception), the valves get
+the safe command and every file is closed, in that order. The cycle itself, its states and
+their transitions are :mod:`ehs_rt.runtime.cycle`. In lockstep mode the cycles follow each
+other as fast as the simulated plant answers; otherwise each starts at its absolute
+deadline start + k T on the monotonic clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import resource
+import sys
+import threading
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ehs_rt import hal, log
+from ehs_rt import record as rec
+from ehs_rt.config.schema import Config
+from ehs_rt.control.controllers import Controller
+from ehs_rt.control.trajectory import trajectory_vector
+from ehs_rt.drivers import backend_class
+from ehs_rt.drivers.busload import bus_load
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.recorder import Recorder
+from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
+from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
+from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog
+from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.notify import Notifier
+from ehs_rt.progress import Progress
+from ehs_rt.runtime.cycle import (
+    ACTIVE,
+    CONFIGURED,
+    FAULT,
+    STATE_NAMES,
+    STOPPING,
+    ControlCycle,
+    CycleRows,
+    RuntimeState,
+)
+from ehs_rt.safety import CAUSE_NAMES, SafetyMonitor
+from ehs_rt.telemetry import TelemetryRing, TelemetryWriter
+
+__all__ = ["ACTIVE", "CONFIGURED", "FAULT", "STATE_NAMES", "STOPPING", "AtCycle", "Recorder",
+           "RunOptions", "RunResult", "RuntimeState", "run", "write_metrics"]
+
+EXIT_OK = 0
+EXIT_USAGE = 2  # bad config or arguments, hardware that cannot be opened
+EXIT_FAULT = 3  # the run ended in the fault state
+EXIT_INTERNAL = 4  # an unhandled exception (the safe command was sent first)
+UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
+MEMORY_WINDOW_S = 300.0  # an endless run keeps this much telemetry in memory
+TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
+
+
+class AtCycle:
+    """A request for RunOptions.stop or .reset (anything with is_set() and clear()) that comes
+    at cycle ``cycle`` of the run: the loop asks once per cycle, so it is deterministic in
+    lockstep (tests, scripted runs)."""
+
+    def __init__(self, cycle: int):
+        self.cycle = cycle
+        self.calls = 0
+        self.cleared = 0
+
+    def is_set(self) -> bool:
+        self.calls += 1
+        return self.calls == self.cycle + 1
+
+    def clear(self) -> None:
+        self.cleared += 1
+
+
+@dataclass
+class RunOptions:
+    case: str
+    controller: str
+    backend: str | None = None  # default: config/hardware.yaml
+    channel: str | None = None
+    lockstep: bool = False
+    duration_s: float | None = None
+    record_path: str | None = None
+    progress: bool = True
+    announce: bool = True  # the one-line summary of the setup on stderr
+    run_dir: str | None = None  # telemetry.ehst (ehs_rt.telemetry) goes here
+    stop: threading.Event | None = None  # set it (SIGTERM, SIGINT) to end the run cleanly
+    reset: threading.Event | None = None  # set it (SIGUSR1) to reset a latched fault
+    on_fault: str | None = None  # hold | exit (default: safety.yaml)
+    inject: tuple[str, ...] = ()  # faults for the in-process plant, KIND:TARGET@TIME[:ARGS]
+
+
+@dataclass
+class RunResult:
+    result: rec.RunRecord
+    cycles: int
+    stats: hal.FrameStats
+    bus_load_percent: float
+    faults: list[dict] = field(default_factory=list)
+    held_cycles: int = 0  # cycles without valid measurements that did not (yet) fault
+    timing: dict = field(default_factory=dict)
+    timing_log: TimingLog | None = None
+    states: np.ndarray | None = None  # per cycle: SAFETY_COLUMNS
+    final_state: str = "stopping"
+    bus_events: list[dict] = field(default_factory=list)  # what the backend saw on the bus
+    warnings: int = 0
+    sim_node: dict | None = None  # the in-process plant's counters
+
+    def metrics(self, windows_s: tuple[tuple[float, float], ...]) -> dict:
+        rows = self.result.telemetry[: self.cycles]
+        out = sync_and_tracking(rows[:, rec.COL_TIME_S], rows[:, rec.COL_REFERENCE_M],
+                                rows[:, rec.COL_POSITION1_M], rows[:, rec.COL_POSITION2_M],
+                                windows_s)
+        frames = self.stats.as_dict()
+        out.update({
+            "cycles": self.cycles,
+            "held_cycles": self.held_cycles,
+            "frames": {k: frames[k] for k in ("sent", "received", "missing", "rejected")},
+            "frames_detail": frames,
+            "bus_load_percent": round(self.bus_load_percent, 3),
+            "timing": self.timing,
+            "final_state": self.final_state,
+            "faults": self.faults,
+            "warnings": self.warnings,
+            "bus_events": self.bus_events[:100],
+        })
+        return out
+
+
+@dataclass
+class _Plan:
+    """What a run will do, checked before anything opens."""
+
+    safety: object
+    cycles: int
+    capacity: int  # telemetry rows kept in memory
+    until_stopped: bool
+
+
+def _plan(config: Config, options: RunOptions) -> _Plan:
+    if options.case not in config.cases:
+        raise ValueError(f"unknown case {options.case!r}; known: {', '.join(config.cases)}")
+    safety_cfg = config.safety
+    if options.on_fault is not None:
+        safety_cfg = replace(safety_cfg, on_fault=options.on_fault)
+    spec = config.cases[options.case]
+    duration_s = spec.duration_s if options.duration_s is None else options.duration_s
+    if not (duration_s >= 0 and math.isfinite(duration_s)):
+        raise ValueError(f"duration must be a number of seconds >= 0 (0: until stopped), "
+                         f"got {duration_s!r}")
+    until_stopped = duration_s == 0
+    n = UNTIL_STOPPED_CYCLES if until_stopped else rec.n_periods(duration_s, config.period_s)
+    # Rows kept in memory: the whole run, or the last MEMORY_WINDOW_S of an endless one (a
+    # ring; the run directory's telemetry file has every cycle).
+    capacity = rec.n_periods(MEMORY_WINDOW_S, config.period_s) if until_stopped else n
+    return _Plan(safety_cfg, n, capacity, until_stopped)
+
+
+def build_backend(config: Config, options: RunOptions) -> hal.HardwareInterface:
+    """The backend named by --backend or hardware.yaml, on its channel."""
+    name = options.backend or config.hardware.backend
+    return backend_class(name).from_config(
+        config, name, options.channel or config.hardware.channel, lockstep=options.lockstep,
+        inject=tuple(options.inject))
+
+
+def _build_cycle(config: Config, options: RunOptions, plan: _Plan) -> ControlCycle:
+    """Controller, kernels warmed, backend and safety monitor: the cycle, ready to step."""
+    logger = log.get()
+    controller = Controller(options.controller, config.gains, config.plant.cylinders)
+    controller.warm_up()
+    traj = trajectory_vector(config.cases[options.case].trajectory)
+    backend = build_backend(config, options)
+    monitor = SafetyMonitor(plan.safety, config.period_s, backend.heartbeat_names,
+                            warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
+    cycle = ControlCycle(backend, controller, monitor, traj, config.period_s,
+                         CycleRows(plan.capacity), Notifier(), logger, options.lockstep)
+    cycle.warm_up()
+    return cycle
+
+
+def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterface) -> float:
+    """The setup on stderr (and a warning when a real bus could not carry it); the bus load
+    in percent."""
+    hardware = config.hardware
+    load = bus_load(FrameMap(config.dbc_path), config.runtime.rate_hz, hardware.bitrate_bit_s)
+    if load.percent > 100.0:
+        log.get().warning("bus_overload", percent=round(load.percent, 1),
+                          bitrate_bit_s=hardware.bitrate_bit_s,
+                          advice="a real bus cannot carry it; raise bitrate_bit_s in "
+                                 "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate")
+    if options.announce:
+        mode = "lockstep" if options.lockstep else "realtime"
+        print(f"backend {options.backend or hardware.backend} "
+              f"({backend.interface}:{backend.channel}), {mode}, "
+              f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
+              f"{options.controller}, gains {config.gains.name}; bus load "
+              f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
+              f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr, flush=True)
+    return load.percent
+
+
+def _open_run_dir(stack: contextlib.ExitStack, config: Config,
+                  options: RunOptions) -> TelemetryRing | None:
+    """The run directory's telemetry file, closed (and its losses reported) by ``stack``."""
+    if not options.run_dir:
+        return None
+    run_dir = Path(options.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ring = TelemetryRing(rec.TEL_COLUMNS + rec.SAFETY_COLUMNS + TIMING_COLUMNS)
+    writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
+        "case": options.case, "controller": options.controller, "gains": config.gains.name,
+        "period_s": config.period_s, "lockstep": options.lockstep,
+        "states": list(STATE_NAMES), "causes": list(CAUSE_NAMES)})
+
+    def close() -> None:
+        writer.close()
+        if ring.dropped:
+            log.get().warning("telemetry_dropped", rows=ring.dropped,
+                              reason="the writer fell a whole ring behind")
+
+    stack.callback(close)
+    return ring
+
+
+def run(config: Config, options: RunOptions) -> RunResult:
+    """The controller over the backend until the duration ends, a stop is asked for, or a
+    fault ends it (``on_fault: exit``)."""
+    plan = _plan(config, options)
+    loop_cfg = config.runtime.loop
+    with contextlib.ExitStack() as stack:
+        cycle = _build_cycle(config, options, plan)
+        backend = cycle.backend
+        stack.callback(backend.shutdown)  # last: the bus closes after every file
+        load_percent = _announce(config, options, backend)
+        cycle.rows.ring = _open_run_dir(stack, config, options)
+        progress = Progress(options.progress, math.inf if plan.until_stopped
+                            else plan.cycles * config.period_s)
+        scheduler = FixedRateScheduler(config.period_s, spin_s=loop_cfg.spin_s,
+                                       max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
+                                       log=_overrun_warning)
+        for line in apply_rt_settings(RtSettings(
+                fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
+                lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
+            log.get().info("rt_setup", step=line)
+        if options.record_path:
+            stack.callback(Recorder(backend.interface, backend.channel,
+                                    options.record_path).close)
+        stack.callback(backend.deactivate)  # the safe command before any file is closed
+        stack.callback(cycle.notifier.close)
+        stack.callback(lambda: cycle.stop(max(cycle.rows.count - 1, 0)))
+        stack.callback(progress.done)
+        try:
+            # The heap is prepared (collect, freeze) before the bus is configured: the
+            # collection takes tens of ms, which between configure's safe command and the
+            # first cycle would let the amplifiers' communication timeout expire.
+            with FrozenGc(loop_cfg.freeze_gc):
+                _configure(cycle, config, options, plan, load_percent)
+                startup_s = _cycles(cycle, scheduler, plan, options, progress)
+        except BaseException as exc:
+            # Whatever broke, the valves get the safe command before the process goes on.
+            backend.error()
+            if not isinstance(exc, (KeyboardInterrupt, SystemExit, hal.HardwareError)):
+                cycle.monitor.trip(max(cycle.rows.count - 1, 0), "internal_error",
+                                   error=repr(exc))
+                log.get().error("fault", **cycle.monitor.faults[-1], exc_info=True)
+            raise
+    return _result(config, options, cycle, scheduler, startup_s, load_percent)
+
+
+def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _Plan,
+               load_percent: float) -> None:
+    cycle.backend.configure()
+    log.get().info("state", to=STATE_NAMES[CONFIGURED],
+                   backend=options.backend or config.hardware.backend,
+                   channel=cycle.backend.channel,
+                   mode="lockstep" if options.lockstep else "realtime",
+                   rate_hz=config.runtime.rate_hz, case=options.case,
+                   controller=options.controller, gains=config.gains.name,
+                   on_fault=plan.safety.on_fault, bus_load_percent=round(load_percent, 1))
+
+
+def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
+            options: RunOptions, progress: Progress) -> float:
+    """The loop: wait for the deadline, reset if asked, one cycle, until the end. Returns
+    the process's age at the first cycle (s)."""
+    clock, notifier, period = cycle.clock, cycle.notifier, cycle.period_s
+    stop, reset, lockstep = options.stop, options.reset, options.lockstep
+    exit_on_fault = plan.safety.on_fault == "exit"
+    watchdog_on = notifier.watchdog_interval_s > 0
+    last_wake = startup_s = float("nan")
+    scheduler.start()
+    while scheduler.cycle < plan.cycles:
+        k = scheduler.cycle
+        wake = clock() if lockstep else scheduler.wait()
+        if watchdog_on:
+            notifier.watchdog(wake)  # only while cycles run: a stalled loop is killed
+        if k == 0:
+            startup_s = process_age_s()
+        if reset is not None and reset.is_set():
+            reset.clear()
+            cycle.reset(k)
+        latency = float("nan") if lockstep else wake - scheduler.deadline(k)
+        t_end = cycle.step(k, wake, latency, last_wake)
+        last_wake = wake
+        progress.update(k * period, cycle.sync_peak_m[0])
+        if (stop is not None and stop.is_set()) or (cycle.state == FAULT and exit_on_fault):
+            break
+        if lockstep:
+            scheduler.cycle += 1
+            continue
+        try:
+            scheduler.finish(t_end, work_s=cycle.work_s)
+        except OverrunFault as exc:
+            cycle.overrun(k, exc.consecutive, exc.work_s)
+            if exit_on_fault:
+                break
+    progress.update(max(cycle.rows.count - 1, 0) * period, cycle.sync_peak_m[0], force=True)
+    return startup_s
+
+
+def _result(config: Config, options: RunOptions, cycle: ControlCycle,
+            scheduler: FixedRateScheduler, startup_s: float, load_percent: float) -> RunResult:
+    rows, backend, monitor = cycle.rows, cycle.backend, cycle.monitor
+    record = rec.RunRecord(case=options.case, controller=options.controller,
+                           gains=config.gains.name, period_s=config.period_s,
+                           telemetry=rows.in_order(rows.tel))
+    timing = rows.timing.summary(scheduler.overruns, scheduler.overruns_own_work,
+                                 scheduler.missed_cycles)
+    timing["startup_to_first_cycle_s"] = round(startup_s, 3)
+    timing["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    peer_stats = getattr(backend, "peer_stats", None)
+    return RunResult(result=record, cycles=rows.count, stats=backend.stats,
+                     bus_load_percent=load_percent, faults=list(monitor.faults),
+                     held_cycles=cycle.held, timing=timing, timing_log=rows.timing,
+                     states=rows.in_order(rows.states), final_state=STATE_NAMES[cycle.state],
+                     bus_events=list(backend.faults()), warnings=monitor.warnings,
+                     sim_node=peer_stats() if peer_stats is not None else None)
+
+
+def process_age_s() -> float:
+    """Seconds since this process started (from /proc; 10 ms resolution), NaN elsewhere."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        start_ticks = int(fields[19])  # field 22 of stat(5), counted after the ")"
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _overrun_warning(message: str, **values: object) -> None:
+    log.get().warning("overrun", message=message, **values)
+
+
+def _json_safe(value: object) -> object:
+    """NaN and inf become null: standard JSON has no such numbers (jq and others reject
+    them), and a lockstep run has no wake-up latency to report."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def write_metrics(path: str | Path, metrics: dict) -> None:
+    Path(path).write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
