@@ -15,6 +15,9 @@ import can
 from ehs_rt.hal import HardwareError, HardwareInterface
 
 ENTRY_POINT_GROUP = "ehs_rt.backends"
+# The python-can interfaces this project tests (socketcan in the qemu VM, udp_multicast in a
+# loopback-only namespace): named first when a name is unknown.
+TESTED_INTERFACES = ("socketcan", "udp_multicast")
 
 
 def registered_backends() -> dict[str, object]:
@@ -38,5 +41,7 @@ def backend_class(name: str) -> type[HardwareInterface]:
         from ehs_rt.drivers.can_backend import CanBackend
 
         return CanBackend
-    raise HardwareError(f"unknown hardware backend {name!r}; known: "
-                        f"{', '.join(backend_names())}")
+    first = sorted(set(registered) | set(TESTED_INTERFACES))
+    others = [n for n in backend_names() if n not in first]
+    raise HardwareError(f"unknown hardware backend {name!r}; known: {', '.join(first)}; "
+                        f"python-can's other interfaces too: {', '.join(others)}")

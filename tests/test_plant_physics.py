@@ -86,7 +86,7 @@ def test_closed_loop_pressures_within_supply_and_return(case: str, controller: s
 @pytest.mark.parametrize("case", CASES)
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_one_rk4_step_per_period_gives_the_same_sync_errors(case: str, controller: str) -> None:
-    # DESIGN.md: one RK4 step per 5 ms gives the same tables as 50 substeps.
+    # docs/architecture.md: one RK4 step per 5 ms gives the same tables as 50 substeps.
     windows = CONFIG.runtime.windows_s
     one = simulate(CONFIG, case, controller).metrics(windows)["sync_error_max_m"]
     fine = simulate(_with_plant(CONFIG, substeps=50), case, controller).metrics(windows)[

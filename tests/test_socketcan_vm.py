@@ -1,7 +1,7 @@
 """Real SocketCAN: ``ehs-rt run --backend socketcan`` and ``ehs-rt sim-node --interface
 socketcan`` as two processes on vcan0, with candump (can-utils) recording the bus.
 
-The kernel here has no CAN support (DESIGN.md), so the tests marked ``socketcan`` run inside
+The kernel here has no CAN support (docs/architecture.md), so the tests marked ``socketcan`` run inside
 the VM of ``tools/vcan-vm`` (Debian's kernel in qemu, vcan0 up, this checkout and Python
 shared read-only); anywhere without vcan0 they skip. One host-side test boots the VM and
 runs them there:
@@ -25,7 +25,7 @@ Scenarios, each with a fresh sim node (its plant starts from the initial state):
   timing, then SIGKILLed: valve frames stop and each amplifier goes fail-safe.
 
 Python under TCG is many times slower than on the host: the runs are short, the time limits
-only stop a broken run, and no time is asserted (DESIGN.md); ``pytest -rP`` prints the figures.
+only stop a broken run, and no time is asserted (docs/architecture.md); ``pytest -rP`` prints the figures.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ after ``valve_timeout_s`` each amplifier engages its fail-safe. A SIGTERMed cont
 the safe command and exits 0.
 
 udp_multicast runs only inside a network namespace whose one interface is loopback
-(DESIGN.md): ``tools/lo-netns`` makes one per scenario, held open by a ``cat`` process, and
+(docs/architecture.md): ``tools/lo-netns`` makes one per scenario, held open by a ``cat`` process, and
 every process of the scenario enters it with ``nsenter --net`` (so their exit statuses are
 the processes' own). Each scenario also has its own multicast group and UDP port (the port
 through python-can's ``CAN_CONFIG`` environment: ``ehs-rt`` has no option for it).
@@ -16,7 +16,7 @@ test knows how many fail-safe engagements the controller's own pauses in valve f
 (its start-up, a stall), so the engagement the kill must add is asserted, not assumed: the
 amplifier starts in fail-safe and may engage once more before the kill.
 
-Timing is never asserted (DESIGN.md): the figures are printed (``pytest -rP`` shows them),
+Timing is never asserted (docs/architecture.md): the figures are printed (``pytest -rP`` shows them),
 the bounds on waits only stop a broken run. The amplifier's timeout logic itself, on a fake
 clock, is in tests/test_simnode.py (test_valve_timeout_in_lockstep,
 test_realtime_valve_timeout_switches_at_the_deadline).
