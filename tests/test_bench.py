@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from ehs_rt.bench import bench_sim
-from ehs_rt.cli import main
+from ehs_rt.apps.bench_sim import bench_sim
+from ehs_rt.apps.cli import main
 from ehs_rt.config import Config
 
 pytest.importorskip("scipy")

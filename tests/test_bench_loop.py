@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ehs_rt.bench_loop import GOALS, baseline_loop, bench_loop
+from ehs_rt.apps.bench_loop import GOALS, baseline_loop, bench_loop
 
 
 def test_baseline_loop_records_one_latency_per_cycle():

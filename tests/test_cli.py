@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_rt.cli import main
+from ehs_rt.apps.cli import main
 from ehs_rt.config import DEFAULT_CONFIG_DIR, check_directory
 
 TELEMETRY_ARRAYS = (
@@ -22,8 +22,8 @@ TELEMETRY_ARRAYS = (
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    """``python -m ehs_rt.cli ARGS`` as a separate process, for the real exit code."""
-    return subprocess.run([sys.executable, "-m", "ehs_rt.cli", *args], capture_output=True,
+    """``python -m ehs_rt.apps.cli ARGS`` as a separate process, for the real exit code."""
+    return subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", *args], capture_output=True,
                           text=True, timeout=120, check=False)
 
 

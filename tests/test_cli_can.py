@@ -10,12 +10,12 @@ import sys
 
 import pytest
 
-from ehs_rt.cli import main
+from ehs_rt.apps.cli import main
 from ehs_rt.config import DEFAULT_CONFIG_DIR
 
 
 def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ehs_rt.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", *args], capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from ehs_rt.cli import build_parser
+from ehs_rt.apps.cli import build_parser
 from ehs_rt.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -419,14 +419,14 @@ def test_install_sh_end_to_end(tmp_path):
 
     # Again, with units and networkd files: the venv is reused, the package replaced (a file
     # lost from it comes back), a file of the user's is kept.
-    installed_cli = Path(where.stdout.strip()).with_name("cli.py")
+    installed_cli = Path(where.stdout.strip()).with_name("apps") / "cli.py"
     installed_cli.unlink()
     mine = config / "runtime.yaml"
     mine.write_text(mine.read_text() + "# edited by the user\n")
     result = _run([*base, "--units-dir", units, "--networkd=all", "--network-dir", network],
                   timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert installed_cli.read_bytes() == (ROOT / "ehs_rt/cli.py").read_bytes()
+    assert installed_cli.read_bytes() == (ROOT / "ehs_rt/apps/cli.py").read_bytes()
     assert "kept your runtime.yaml" in result.stdout
     assert mine.read_text().endswith("# edited by the user\n")
     assert "daemon-reload: done" not in result.stdout  # systemd never loads from units/

@@ -45,7 +45,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from ehs_rt import hal
-from ehs_rt.cli import main
+from ehs_rt.apps.cli import main
 from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError, check_directory, load_config
 from ehs_rt.config.loader import read_yaml
 from ehs_rt.drivers import frame_kernel as fk

@@ -11,7 +11,8 @@ import can
 import numpy as np
 import pytest
 
-from ehs_rt import monitor, runtime
+from ehs_rt import runtime
+from ehs_rt.apps import monitor
 from ehs_rt.drivers.busload import bus_load
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.sim.kernel import TEL
@@ -298,8 +299,8 @@ def test_ehs_rt_monitor_in_its_own_process(recorded):
     import sys
 
     _outcome, path, _frames = recorded
-    proc = subprocess.run([sys.executable, "-m", "ehs_rt.cli", "monitor", "--replay", str(path),
-                           "--once", "--sync-clock"], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", "monitor", "--replay",
+                           str(path), "--once", "--sync-clock"], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "SYNC 600" in proc.stdout and "\x1b" not in proc.stdout

@@ -9,7 +9,8 @@ import matplotlib
 import numpy as np
 import pytest
 
-from ehs_rt import cli, plot, runtime
+from ehs_rt import runtime
+from ehs_rt.apps import cli, plot
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.sim.kernel import TEL_COLUMNS
 from ehs_rt.telemetry import (

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ehs_rt.apps.reproduce import claim_holds, reproduce, run_comparison
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_config, load_gains
 from ehs_rt.control import kernels as ck
 from ehs_rt.control.controllers import controller_vector
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.plant.params import initial_state, plant_vector
-from ehs_rt.reproduce import claim_holds, reproduce, run_comparison
 from ehs_rt.sim.kernel import TEL, TEL_COLUMNS, run_closed_loop
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"

@@ -10,9 +10,9 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from ehs_rt import cli, robustness
-from ehs_rt.reproduce import run_comparison
-from ehs_rt.tune import portable, run_chunks
+from ehs_rt.apps import cli, robustness
+from ehs_rt.apps.reproduce import run_comparison
+from ehs_rt.apps.tune import portable, run_chunks
 
 DRAWS = 8
 

@@ -37,7 +37,7 @@ def test_every_cycle_is_on_disk_as_in_memory(config, request, tmp_path):
 
 def _start(tmp_path, duration_s: float) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "ehs_rt.cli", "run", "--backend", "virtual", "--quiet",
+        [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
          "--duration", str(duration_s), "--channel", f"rd-{tmp_path.name}",
          "--run-dir", str(tmp_path), "--metrics-json", str(tmp_path / "m.json")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -157,7 +157,7 @@ def test_missing_sensor_goes_to_safe_state_and_latches(config, request, monkeypa
 def test_cli_run_writes_metrics_and_exit_code(tmp_path):
     metrics = tmp_path / "m.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "ehs_rt.cli", "run", "--backend", "virtual", "--lockstep",
+        [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--lockstep",
          "--duration", "2", "--case", "square", "--quiet", "--metrics-json", str(metrics)],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr

@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from ehs_rt import hal, runtime
-from ehs_rt.config import load_config
-from ehs_rt.drivers.can_backend import CanBackend
-from ehs_rt.safety import CAUSE, CAUSES
-from ehs_rt.safety_table import (
+from ehs_rt.apps.safety_table import (
     NOT_INJECTED,
     SCENARIOS,
     markdown,
     run_scenario,
 )
+from ehs_rt.config import load_config
+from ehs_rt.drivers.can_backend import CanBackend
+from ehs_rt.safety import CAUSE, CAUSES
 from ehs_rt.sim.kernel import TEL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -185,7 +185,8 @@ def test_exception_in_the_loop_sends_the_safe_command(config, monkeypatch):
 def test_cli_exits_4_on_an_internal_error_after_the_safe_command(tmp_path):
     script = (
         "import sys\n"
-        "from ehs_rt import runtime, cli\n"
+        "from ehs_rt import runtime\n"
+        "from ehs_rt.apps import cli\n"
         "original = runtime.loop_control\n"
         "def boom(*a):\n"
         "    if a[9].shape[0] > 1 and a[10] == 20:\n"
@@ -229,7 +230,7 @@ def test_docs_safety_md_is_what_the_code_gives(config, results):
 
 def test_safety_table_command_fails_when_a_scenario_is_not_as_specified(config, tmp_path,
                                                                          monkeypatch):
-    from ehs_rt import safety_table
+    from ehs_rt.apps import safety_table
 
     # A limit so loose that the sync-error scenario finds nothing: the command must say so.
     loose = replace(config, safety=replace(config.safety, sync_error_max_m=1.0))

@@ -636,7 +636,7 @@ def test_an_empty_or_non_string_spec_is_rejected(spec):
 
 def run_cli(*args: str, cwd: Path | None = None,
             timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "ehs_rt.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", *args], capture_output=True,
                           text=True, timeout=timeout_s, check=False, cwd=cwd)
 
 
@@ -808,7 +808,7 @@ class LiveRun:
         self.stderr_path = tmp_path / "stderr.txt"
         self._stderr = self.stderr_path.open("w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "ehs_rt.cli", "run", "--backend", "virtual", "--quiet",
+            [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
              "--channel", f"{_channel(request)}-{attempt}", "--metrics-json",
              str(self.metrics_path), *args],
             stdout=subprocess.PIPE, stderr=self._stderr, text=True, cwd=tmp_path)

@@ -54,7 +54,7 @@ from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 
 REPO = Path(__file__).resolve().parents[1]
 VCAN_VM = REPO / "tools" / "vcan-vm"
-CLI = [sys.executable, "-m", "ehs_rt.cli"]  # the ehs-rt console script's entry point
+CLI = [sys.executable, "-m", "ehs_rt.apps.cli"]  # the ehs-rt console script's entry point
 CHANNEL = "vcan0"
 LOCKSTEP_S = 2.0  # simulated seconds of the lockstep run: 400 cycles at 200 Hz
 REALTIME_RATE_HZ = 100.0  # the SIGKILL scenario's control rate (the minimum)

@@ -16,7 +16,7 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from ehs_rt import cli, tune
+from ehs_rt.apps import cli, tune
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains, stability_problems
 
 SAMPLES = 80
@@ -24,7 +24,7 @@ SEED = 3
 
 
 def ehs_rt(argv: list[str]) -> int:
-    """ehs_rt.cli.main(argv), with `tune` added to its parser if cli.py does not have it."""
+    """ehs_rt.apps.cli.main(argv), with `tune` added to its parser if cli.py does not have it."""
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     if "tune" not in sub.choices:
@@ -79,7 +79,7 @@ def test_chosen_gains_reproduce_their_errors_through_simulate(run, tmp_path):
 
 def test_chosen_gains_reproduce_through_the_installed_command(run, tmp_path):
     metrics = tmp_path / "m.json"
-    subprocess.run([sys.executable, "-m", "ehs_rt.cli", "simulate", "--case", "sine",
+    subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", "simulate", "--case", "sine",
                     "--controller", "pid_rise", "--gains", str(run["yaml"]), "--metrics-json",
                     str(metrics)], check=True, capture_output=True)
     assert json.loads(metrics.read_text()) == _reported(run["doc"]["chosen"])

@@ -41,7 +41,7 @@ from ehs_rt.drivers.codec import FrameMap
 
 REPO = Path(__file__).resolve().parents[1]
 LO_NETNS = REPO / "tools" / "lo-netns"
-CLI = [sys.executable, "-m", "ehs_rt.cli"]  # the ehs-rt console script's entry point
+CLI = [sys.executable, "-m", "ehs_rt.apps.cli"]  # the ehs-rt console script's entry point
 CYCLING_S = 2.5  # the controller cycles this long (after its start line) before the signal
 AFTER_STOP_S = 0.5  # the sim node runs on this long after the controller is gone
 # Bounds that only stop a broken run, not timing checks (a cold numba cache compiles first).

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ehs_rt import runtime
-from ehs_rt.bench import machine_info
+from ehs_rt.apps.bench_sim import machine_info
 from ehs_rt.config.schema import Config
 from ehs_rt.loop.scheduler import FixedRateScheduler
 from ehs_rt.loop.stats import summarize_us
@@ -59,7 +59,7 @@ def _startup(config_dir: str | None, cache_dir: str, rate_hz: float) -> dict[str
     """One fresh `ehs-rt run` process: its start-up to the first cycle and peak RSS."""
     with tempfile.TemporaryDirectory() as tmp:
         metrics = Path(tmp) / "m.json"
-        cmd = [sys.executable, "-m", "ehs_rt.cli", "run", "--backend", "virtual",
+        cmd = [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual",
                "--lockstep", "--duration", "0.1", "--quiet", "--rate", f"{rate_hz:g}",
                "--channel", f"startup-{os.getpid()}", "--metrics-json", str(metrics)]
         if config_dir:

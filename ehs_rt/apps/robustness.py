@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ehs_rt.apps.reproduce import CONTROLLER_ORDER, claim_holds, run_comparison
+from ehs_rt.apps.tune import DASK_HINT, Progress, execute, portable, split
 from ehs_rt.config.schema import Config, PlantConfig
-from ehs_rt.reproduce import CONTROLLER_ORDER, claim_holds, run_comparison
-from ehs_rt.tune import DASK_HINT, Progress, execute, portable, split
 
 # (name in the report, cylinder index or None for the coupling, field)
 PERTURBED = (

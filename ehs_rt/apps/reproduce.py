@@ -160,7 +160,7 @@ def reproduce(config: Config, out_dir: Path, figures: bool = True,
     names: list[str] = []
     if figures:
         try:
-            from ehs_rt import figures as fig
+            from ehs_rt.apps import figures as fig
         except ImportError as exc:  # matplotlib is the 'figures' extra
             print(f"figures skipped: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
         else:

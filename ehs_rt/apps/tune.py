@@ -692,7 +692,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """The ``tune`` subcommand on the ``ehs-rt`` parser."""
-    from ehs_rt.cli import _add_config_args
+    from ehs_rt.apps.cli import _add_config_args
 
     p = subparsers.add_parser(
         "tune", help="sweep gain sets offline; the sync / tracking Pareto front and a gain "

@@ -381,7 +381,7 @@ TIMING_HISTOGRAMS = (("wake_latency_s", "wake-up latency", "tab:blue"),
 
 def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> str:
     """The summary page's text: setup, cycles, per-window errors, timing, faults."""
-    from ehs_rt.cli import _format_window_table
+    from ehs_rt.apps.cli import _format_window_table
     from ehs_rt.loop.stats import summarize_us
     from ehs_rt.metrics import sync_and_tracking
 
@@ -425,7 +425,7 @@ def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
     """Every figure of the run, by name (FIGURES; no timing figure for an .npz)."""
     import matplotlib.pyplot as plt
 
-    from ehs_rt import figures  # noqa: F401  (the Agg backend, set where figures live)
+    from ehs_rt.apps import figures  # noqa: F401  (the Agg backend, set where figures live)
 
     faults = fault_marks(run)
     spans = state_spans(run)
@@ -467,7 +467,7 @@ def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
 
 def save_figures(figures: dict[str, Figure], out_dir: str | Path) -> list[Path]:
     """Write each figure as out_dir/run-NAME.png (closing it); the paths written."""
-    from ehs_rt.figures import _save
+    from ehs_rt.apps.figures import _save
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ import can
 import numpy as np
 
 from ehs_rt import runtime
-from ehs_rt.bench import machine_info
+from ehs_rt.apps.bench_sim import machine_info
 from ehs_rt.config.schema import Config
 from ehs_rt.loop.stats import CONTROL, READ, WRITE, summarize_us
 

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from ehs_rt import monitor, plot, robustness, tune
+from ehs_rt.apps import monitor, plot, robustness, tune
 from ehs_rt.config import ConfigError, check_directory, load_config
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.hal import BACKENDS, HardwareError
@@ -194,20 +194,20 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim_node(args: argparse.Namespace) -> int:
-    from ehs_rt import simnode_main
+    from ehs_rt.apps import sim_node
 
     config = load_config(args.config)
-    return simnode_main.serve(config, interface=args.interface, channel=args.channel,
+    return sim_node.serve(config, interface=args.interface, channel=args.channel,
                               timing=args.timing, duration_s=args.duration,
                               stats_json=args.stats_json, inject=tuple(args.inject))
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from ehs_rt.reproduce import reproduce
+    from ehs_rt.apps.reproduce import reproduce
 
     config = load_config(args.config, args.gains)
     if args.robustness:
-        from ehs_rt import robustness
+        from ehs_rt.apps import robustness
 
         return robustness.run_from_args(config, args)
     reproduce(config, Path(args.out), figures=not args.no_figures)
@@ -215,21 +215,21 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_safety_table(args: argparse.Namespace) -> int:
-    from ehs_rt.safety_table import safety_table
+    from ehs_rt.apps.safety_table import safety_table
 
     return safety_table(load_config(args.config, args.gains),
                         Path(args.out) if args.out else None)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from ehs_rt import bench
+    from ehs_rt.apps import bench_sim as bench
 
     if not (args.sim or args.bus or args.loop):
         print("nothing to benchmark: give --sim, --bus and/or --loop", file=sys.stderr)
         return 2
     config = _with_loop_flags(load_config(args.config, args.gains), args)
     if args.loop:
-        from ehs_rt.bench_loop import bench_loop
+        from ehs_rt.apps.bench_loop import bench_loop
 
         status = bench_loop(config, rate_hz=_with_rate(config, args.rate).runtime.rate_hz,
                             duration_s=args.duration, json_path=args.json if not args.sim
@@ -237,7 +237,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if status or not (args.sim or args.bus):
             return status
     if args.bus:
-        from ehs_rt.bench_bus import bench_bus
+        from ehs_rt.apps.bench_bus import bench_bus
 
         status = bench_bus(config, cycles=args.cycles, json_path=args.bus_json)
         if status or not args.sim:
