@@ -16,7 +16,7 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from ehs_rt.apps import cli, tune
+from ehs_rt.apps import cli, executor, tune
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains, stability_problems
 
 SAMPLES = 80
@@ -191,9 +191,9 @@ def test_any_executor_runs_the_same_chunks(config):
                for i in range(6)]
     chunks = tune.chunked(samples, config, "square", "pid_rise", 5.0, workers=2)
     assert len(chunks) > 1
-    serial = tune.run_chunks(tune.evaluate_chunk, chunks)
+    serial = executor.run_chunks(tune.evaluate_chunk, chunks)
     with ThreadPoolExecutor(max_workers=2) as pool:
-        threaded = tune.run_chunks(tune.evaluate_chunk, chunks, executor=pool)
+        threaded = executor.run_chunks(tune.evaluate_chunk, chunks, executor=pool)
     assert threaded == serial
     assert [index for index, _m, _f in serial] == list(range(6))
 
@@ -210,7 +210,7 @@ def test_serial_baseline_is_measured_in_the_same_run(config):
 def test_dask_executor_missing_says_how_to_install(monkeypatch, capsys, tmp_path):
     monkeypatch.setitem(sys.modules, "distributed", None)
     with pytest.raises(ValueError, match=r"pip install 'ehs-rt\[dask\]'"):
-        tune.open_executor("dask://127.0.0.1:8786")
+        executor.open_executor("dask://127.0.0.1:8786")
     status = ehs_rt(["tune", "--samples", "2", "--executor", "dask://127.0.0.1:8786",
                      "--out", str(tmp_path), "--quiet"])
     assert status == 2
@@ -219,7 +219,7 @@ def test_dask_executor_missing_says_how_to_install(monkeypatch, capsys, tmp_path
 
 def test_executor_spec_must_be_dask():
     with pytest.raises(ValueError, match="dask://HOST:PORT"):
-        tune.open_executor("tcp://127.0.0.1:8786")
+        executor.open_executor("tcp://127.0.0.1:8786")
 
 
 def test_dask_executor_gives_the_serial_results(config):

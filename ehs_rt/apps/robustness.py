@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ehs_rt.apps.executor import DASK_HINT, Progress, execute, portable, split
 from ehs_rt.apps.reproduce import CONTROLLER_ORDER, claim_holds, run_comparison
-from ehs_rt.apps.tune import DASK_HINT, Progress, execute, portable, split
 from ehs_rt.config.schema import Config, PlantConfig
 
 # (name in the report, cylinder index or None for the coupling, field)
