@@ -195,7 +195,7 @@ def test_a_recorded_bus_off_replays_as_bus_off(config, tmp_path, suffix):
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ehs-rt")
-    monitor.add_parser(parser.add_subparsers(dest="command", required=True))
+    monitor.register(parser.add_subparsers(dest="command", required=True))
     return parser
 
 

@@ -50,7 +50,7 @@ def figures(config, faulted):
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ehs-rt")
-    plot.add_parser(parser.add_subparsers(dest="command", required=True))
+    plot.register(parser.add_subparsers(dest="command", required=True))
     return parser
 
 

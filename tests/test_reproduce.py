@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_rt.apps.reproduce import claim_holds, reproduce, run_comparison
+from ehs_rt.apps.comparison import claim_holds, run_comparison
+from ehs_rt.apps.reproduce import reproduce
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_config, load_gains
 from ehs_rt.control import kernels as ck
 from ehs_rt.control.controllers import controller_vector

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from ehs_rt.apps import cli, robustness
+from ehs_rt.apps.comparison import run_comparison
 from ehs_rt.apps.executor import portable, run_chunks
-from ehs_rt.apps.reproduce import run_comparison
 
 DRAWS = 8
 

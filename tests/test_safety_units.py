@@ -1,4 +1,4 @@
-"""The safety layer piece by piece, beside the scenario table of ehs_rt/safety_table.py.
+"""The safety layer piece by piece, beside the scenario table of ehs_rt/apps/safety_table.py.
 
 1. SafetyMonitor fed by hand-made Measurements and FrameStats (no bus): limits, warnings and
    their rate limit, hold-then-fault, stale counters, the leaky bucket, heartbeats, the latch,

@@ -28,7 +28,7 @@ def ehs_rt(argv: list[str]) -> int:
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     if "tune" not in sub.choices:
-        tune.add_parser(sub)
+        tune.register(sub)
     with mock.patch.object(cli, "build_parser", return_value=parser):
         return cli.main(argv)
 

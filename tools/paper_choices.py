@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ehs_rt.apps.reproduce import claim_holds, run_comparison  # noqa: E402
+from ehs_rt.apps.comparison import claim_holds, run_comparison  # noqa: E402
 from ehs_rt.config import Config, load_config, stability_problems  # noqa: E402
 
 STIFFNESS_N_M = (0.0, 1e3, 1e4, 1e5, 1e6)

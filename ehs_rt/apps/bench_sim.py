@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 
 from ehs_rt.config.schema import Config
@@ -65,8 +66,8 @@ def _cpu_model() -> str:
 
 
 def machine_info() -> dict[str, Any]:
-    import numba
-    import scipy
+    """What the figures of a benchmark were measured on: versions, CPUs, platform."""
+    import scipy  # the baseline's optional dependency: benchmarks run only where it is
 
     usable = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     return {

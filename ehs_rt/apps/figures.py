@@ -19,7 +19,8 @@ STYLE = {
 ZOOM_S = (45.0, 50.0)
 
 
-def _save(fig: plt.Figure, out_dir: Path, name: str, names: list[str]) -> None:
+def save_figure(fig: plt.Figure, out_dir: Path, name: str, names: list[str]) -> None:
+    """Write ``fig`` as out_dir/name (laid out tight, closed after) and add name to names."""
     fig.tight_layout()
     fig.savefig(out_dir / name, dpi=110)
     plt.close(fig)
@@ -57,23 +58,23 @@ def comparison_figures(runs: dict[str, dict[str, SimResult]], out_dir: Path) -> 
         ax.set_ylabel("desired position / m")
         ax.set_title(f"{case}: position command")
         ax.grid(True, alpha=0.3)
-        _save(fig, out_dir, f"{case}_command.png", names)
+        save_figure(fig, out_dir, f"{case}_command.png", names)
 
         fig, ax = plt.subplots(figsize=(7, 3.5))
         _error_plot(ax, by_controller, "tracking", None)
         ax.set_ylabel("r - y / mm (solid: cyl. 1, dashed: cyl. 2)")
         ax.set_title(f"{case}: tracking errors")
-        _save(fig, out_dir, f"{case}_tracking_errors.png", names)
+        save_figure(fig, out_dir, f"{case}_tracking_errors.png", names)
 
         fig, ax = plt.subplots(figsize=(7, 3.5))
         _error_plot(ax, by_controller, "sync", None)
         ax.set_ylabel("y1 - y2 / mm")
         ax.set_title(f"{case}: synchronization errors")
-        _save(fig, out_dir, f"{case}_sync_errors.png", names)
+        save_figure(fig, out_dir, f"{case}_sync_errors.png", names)
 
         fig, ax = plt.subplots(figsize=(7, 3.5))
         _error_plot(ax, by_controller, "sync", ZOOM_S)
         ax.set_ylabel("y1 - y2 / mm")
         ax.set_title(f"{case}: synchronization errors, {ZOOM_S[0]:g}-{ZOOM_S[1]:g} s")
-        _save(fig, out_dir, f"{case}_sync_errors_zoom.png", names)
+        save_figure(fig, out_dir, f"{case}_sync_errors_zoom.png", names)
     return names

@@ -36,13 +36,23 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TextIO
 
-if TYPE_CHECKING:
-    import can
+import can
+from can.io.canutils import CanutilsLogReader
 
-    from ehs_rt.config import Config
-    from ehs_rt.drivers.codec import FrameCodec, FrameMap
+from ehs_rt.config import Config, ConfigError, load_config
+from ehs_rt.drivers.busload import bus_load, frame_bits_worst_case
+from ehs_rt.drivers.can_backend import _advice, make_bus
+from ehs_rt.drivers.codec import (
+    HEARTBEATS,
+    SENSOR_FRAMES,
+    VALVE_FRAMES,
+    FrameCodec,
+    FrameMap,
+    FrameMapError,
+)
+from ehs_rt.hal import HardwareError
 
 HEARTBEAT_LOST_PERIODS = 2.5  # a heartbeat is lost after this many of its DBC periods
 DEFAULT_WINDOW_S = 1.0
@@ -98,9 +108,6 @@ class MonitorState:
     def __init__(self, frame_map: FrameMap, bitrate_bit_s: float, *,
                  window_s: float = DEFAULT_WINDOW_S, sync_period_s: float | None = None,
                  rate_hz: float | None = None, source: str = ""):
-        from ehs_rt.drivers.busload import bus_load
-        from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES
-
         self.frame_map = frame_map
         self.bitrate_bit_s = float(bitrate_bit_s)
         self.window_s = float(window_s)
@@ -143,8 +150,6 @@ class MonitorState:
     # --- feeding ----------------------------------------------------------------------------
     def update(self, msg: can.Message) -> None:
         """One frame off the bus (or a recording)."""
-        from ehs_rt.drivers.busload import frame_bits_worst_case
-
         stats = self._by_id.get(msg.arbitration_id)
         if msg.is_error_frame:
             t = self._clock(msg)
@@ -436,9 +441,6 @@ def read_log(path: str | Path) -> Iterator[can.Message]:
     that a candump error frame keeps its error class: python-can reads only those with the
     bus-error bit as error frames, without the class, and takes any other (a bus-off,
     ``20000040#...``) for an extended data frame."""
-    import can
-    from can.io.canutils import CanutilsLogReader
-
     path = Path(path)
     if path.suffix.lower() != ".log":
         yield from can.LogReader(str(path))
@@ -509,11 +511,6 @@ def listen(bus: can.BusABC, state: MonitorState, screen: Screen,
 def open_listen_only(interface: str, channel: str) -> can.BusABC:
     """A python-can Bus of the monitor's own on ``channel``, receiving everything (the
     monitor never sends on it); a HardwareError with advice when it cannot be opened."""
-    import can
-
-    from ehs_rt.drivers.can_backend import _advice, make_bus
-    from ehs_rt.hal import HardwareError
-
     try:
         return make_bus(interface, channel)
     except OSError as exc:
@@ -526,8 +523,6 @@ def open_listen_only(interface: str, channel: str) -> can.BusABC:
 
 def new_state(args: argparse.Namespace, config: Config, source: str) -> MonitorState:
     """The state for the command line's DBC and clock and the config's bitrate and rate."""
-    from ehs_rt.drivers.codec import FrameMap
-
     return MonitorState(FrameMap(args.dbc or config.dbc_path), config.hardware.bitrate_bit_s,
                         window_s=args.window,
                         sync_period_s=config.period_s if args.sync_clock else None,
@@ -535,10 +530,6 @@ def new_state(args: argparse.Namespace, config: Config, source: str) -> MonitorS
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from ehs_rt.config import ConfigError, load_config
-    from ehs_rt.drivers.codec import FrameMapError
-    from ehs_rt.hal import HardwareError
-
     for flag, value in (("--refresh", args.refresh), ("--window", args.window)):
         if not value > 0:
             print(f"ehs-rt monitor: {flag} must be > 0, got {value:g}", file=sys.stderr)
@@ -573,8 +564,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register ``monitor`` on the ``ehs-rt`` subcommands."""
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``monitor`` on the ``ehs-rt`` subcommands."""
     p = subparsers.add_parser(
         "monitor", help="live view of the CAN bus, listen-only: positions, sync error, force, "
                         "commands, pressures, frame rates, missing frames, faults, bus load",
@@ -604,5 +595,3 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="count time in SYNCs x the configured period (lockstep recordings, "
                         "whose timestamps are wall-clock)")
     p.set_defaults(func=cmd_monitor)
-    return p
-

@@ -29,6 +29,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ehs_rt import telemetry as tm
+from ehs_rt.apps.options import format_window_table
+from ehs_rt.config import ConfigError, load_config
+from ehs_rt.loop.stats import summarize_us
+from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.runtime import STATE_NAMES, TELEMETRY_FILE
+from ehs_rt.safety import CAUSE_NAMES
+from ehs_rt.sim.kernel import TEL_COLUMNS
+from ehs_rt.telemetry import read_telemetry
+
 if TYPE_CHECKING:  # matplotlib is the 'figures' extra: imported where figures are built
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -89,8 +99,6 @@ def _lost_in_tail(path: Path, valid_bytes: int) -> tuple[int, bool]:
     """Rows in the part of a telemetry file after its readable prefix, and whether that count
     is exact: the row counts of the chunk headers still intact there (a chunk cut short
     keeps its header); what follows a damaged header cannot be counted."""
-    from ehs_rt import telemetry as tm
-
     raw = path.read_bytes()
     pos, lost = valid_bytes, 0
     while pos + tm.CHUNK_HEADER_BYTES <= len(raw):
@@ -103,9 +111,6 @@ def _lost_in_tail(path: Path, valid_bytes: int) -> tuple[int, bool]:
 
 
 def _load_telemetry(path: Path) -> RunData:
-    from ehs_rt.sim.kernel import TEL_COLUMNS
-    from ehs_rt.telemetry import read_telemetry
-
     try:
         data = read_telemetry(path)
     except ValueError as exc:
@@ -139,8 +144,6 @@ def _load_telemetry(path: Path) -> RunData:
 
 
 def _load_npz(path: Path) -> RunData:
-    from ehs_rt.sim.kernel import TEL_COLUMNS
-
     if path.stat().st_size == 0:
         raise RunFileError(f"{path}: empty file (0 bytes)")
     try:
@@ -163,8 +166,6 @@ def _load_npz(path: Path) -> RunData:
 
 def load_run(run: str | Path) -> RunData:
     """RUN as a run directory, a telemetry file or an .npz; RunFileError says what is wrong."""
-    from ehs_rt.runtime import TELEMETRY_FILE
-
     path = Path(run)
     if path.is_dir():
         if not (path / TELEMETRY_FILE).exists():
@@ -186,8 +187,6 @@ class FaultMark:
 
 
 def _cause_name(run: RunData, code: int) -> str:
-    from ehs_rt.safety import CAUSE_NAMES
-
     names = run.meta.get("causes") or CAUSE_NAMES
     return names[code] if 0 <= code < len(names) else f"code {code}"
 
@@ -208,8 +207,6 @@ def state_spans(run: RunData) -> list[tuple[float, float, str]]:
     """(start, end, state name) of every stretch of rows in one state."""
     if not run.has("state") or len(run) == 0:
         return []
-    from ehs_rt.runtime import STATE_NAMES
-
     names = run.meta.get("states") or STATE_NAMES
     state = np.nan_to_num(run["state"], nan=-1).astype(int)
     t = run.time_s
@@ -242,7 +239,7 @@ def overrun_rows(run: RunData) -> np.ndarray:
 def _decorate(ax: Axes, run: RunData, faults: list[FaultMark],
               spans: list[tuple[float, float, str]], legend: bool = True) -> None:
     """The common part of every time plot: state shading, fault lines, grid, labels."""
-    from matplotlib.transforms import blended_transform_factory
+    from matplotlib.transforms import blended_transform_factory  # the optional 'figures' extra
 
     # In the legend only when the run changed state (a run active throughout says so in
     # its summary).
@@ -381,10 +378,6 @@ TIMING_HISTOGRAMS = (("wake_latency_s", "wake-up latency", "tab:blue"),
 
 def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> str:
     """The summary page's text: setup, cycles, per-window errors, timing, faults."""
-    from ehs_rt.apps.cli import _format_window_table
-    from ehs_rt.loop.stats import summarize_us
-    from ehs_rt.metrics import sync_and_tracking
-
     meta = run.meta
     t = run.time_s
     mode = " (lockstep)" if meta.get("lockstep") else ""
@@ -394,8 +387,6 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
              f"T = {run.period_s * 1e3:g} ms"]
     lines += run.notes
     if run.has("state"):
-        from ehs_rt.runtime import STATE_NAMES
-
         names = meta.get("states") or STATE_NAMES
         codes, counts = np.unique(np.nan_to_num(run["state"], nan=-1).astype(int),
                                   return_counts=True)
@@ -404,7 +395,7 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
             for c, n in zip(codes, counts, strict=True)))
     metrics = sync_and_tracking(t, run["reference_m"], run["position1_m"], run["position2_m"],
                                 windows_s)
-    lines += ["", _format_window_table(metrics)]
+    lines += ["", format_window_table(metrics)]
     if run.has("work_s"):
         lines += ["", f"{'timing / us':>16} {'p50':>9} {'p99':>9} {'max':>9}"]
         for column, label, _ in TIMING_HISTOGRAMS:
@@ -423,6 +414,7 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
 def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
                   ) -> dict[str, Figure]:
     """Every figure of the run, by name (FIGURES; no timing figure for an .npz)."""
+    # matplotlib is the optional 'figures' extra: imported when figures are built.
     import matplotlib.pyplot as plt
 
     from ehs_rt.apps import figures  # noqa: F401  (the Agg backend, set where figures live)
@@ -467,21 +459,19 @@ def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
 
 def save_figures(figures: dict[str, Figure], out_dir: str | Path) -> list[Path]:
     """Write each figure as out_dir/run-NAME.png (closing it); the paths written."""
-    from ehs_rt.apps.figures import _save
+    from ehs_rt.apps.figures import save_figure  # matplotlib: the optional 'figures' extra
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names: list[str] = []
     for name, fig in figures.items():
-        _save(fig, out, f"{FILE_PREFIX}{name}.png", names)
+        save_figure(fig, out, f"{FILE_PREFIX}{name}.png", names)
     return [out / n for n in names]
 
 
 # --- the command ------------------------------------------------------------------------------
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from ehs_rt.config import ConfigError, load_config
-
     try:
         run = load_run(args.run)
     except RunFileError as exc:
@@ -492,7 +482,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print("\n".join(exc.problems), file=sys.stderr)
         return 2
-    try:
+    try:  # the optional 'figures' extra: say how to install it, before any work
         import matplotlib  # noqa: F401
     except ImportError as exc:
         print(f"ehs-rt plot: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
@@ -505,8 +495,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register ``plot`` on the ``ehs-rt`` subcommands."""
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``plot`` on the ``ehs-rt`` subcommands."""
     p = subparsers.add_parser(
         "plot", help="PNG figures of one run: positions, errors, force, commands, pressures, "
                      "timing, faults, and a one-page summary",
@@ -519,5 +509,3 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory for the evaluation windows (default: built-in)")
     p.set_defaults(func=cmd_plot)
-    return p
-

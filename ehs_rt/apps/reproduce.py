@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from dataclasses import replace
 from pathlib import Path
 
+from ehs_rt.apps import robustness
+from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
+from ehs_rt.apps.options import add_config_args, config_from_args
 from ehs_rt.config.loader import load_gains
 from ehs_rt.config.schema import Config
-from ehs_rt.sim.offline import SimResult, simulate
 
-CONTROLLER_ORDER = ("pid", "pid_prop", "pid_rise")
 PAPER_LABELS = {"pid": "C1", "pid_prop": "C2", "pid_rise": "proposed"}
 # Tables II (sine) and III (square) of the paper: max |y1 - y2| in m per window.
 PAPER_TABLES = {
@@ -27,24 +29,6 @@ PAPER_TABLES = {
     },
 }
 PAPER_TABLE_NAME = {"sine": "Table II (case 1, sine)", "square": "Table III (case 2, square)"}
-
-
-def run_comparison(config: Config, cases: tuple[str, ...] | None = None
-                   ) -> tuple[dict[str, dict[str, dict[str, float]]],
-                              dict[str, dict[str, SimResult]]]:
-    """Every case with the three controllers: ({case: {controller: {window: max |y1-y2|}}},
-    {case: {controller: SimResult}})."""
-    table: dict[str, dict[str, dict[str, float]]] = {}
-    runs: dict[str, dict[str, SimResult]] = {}
-    for case in cases or tuple(config.cases):
-        table[case] = {}
-        runs[case] = {}
-        for controller in CONTROLLER_ORDER:
-            result = simulate(config, case, controller)
-            runs[case][controller] = result
-            table[case][controller] = result.metrics(config.runtime.windows_s)[
-                "sync_error_max_m"]
-    return table, runs
 
 
 def _table_md(case: str, ours: dict[str, dict[str, float]],
@@ -80,17 +64,6 @@ def _table_md(case: str, ours: dict[str, dict[str, float]],
             row += f" {100 * (1 - paper['pid_rise'][w] / paper['pid'][w]):+.1f} % |"
         lines.append(row)
     return lines
-
-
-def claim_holds(table: dict[str, dict[str, dict[str, float]]],
-                windows: tuple[str, ...] = ("10-30", "30-50"), margin: float = 0.2) -> bool:
-    """The paper's headline: pid_rise below pid and pid_prop, and >= margin below pid."""
-    for case in table.values():
-        for w in windows:
-            rise = case["pid_rise"][w]
-            if not (rise < case["pid_prop"][w] and rise <= (1 - margin) * case["pid"][w]):
-                return False
-    return True
 
 
 def write_report(path: Path, config: Config, table: dict, paper_gains_table: dict | None,
@@ -159,9 +132,9 @@ def reproduce(config: Config, out_dir: Path, figures: bool = True,
             json.dumps(paper_table, indent=2) + "\n")
     names: list[str] = []
     if figures:
-        try:
+        try:  # matplotlib (imported by figures) is the optional 'figures' extra
             from ehs_rt.apps import figures as fig
-        except ImportError as exc:  # matplotlib is the 'figures' extra
+        except ImportError as exc:
             print(f"figures skipped: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
         else:
             names = fig.comparison_figures(runs, out_dir)
@@ -187,3 +160,22 @@ def _print_summary(table: dict) -> None:
             gain = 100 * (1 - ours["pid_rise"][w] / ours["pid"][w])
             print(f"{w:>8} " + " ".join(f"{v:>10.3e}" for v in values) + f" {gain:>+11.1f}%")
     print()
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    if args.robustness:
+        return robustness.run_from_args(config, args)
+    reproduce(config, Path(args.out), figures=not args.no_figures)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``reproduce`` (and its ``--robustness`` study) on the ``ehs-rt`` subcommands."""
+    p = subparsers.add_parser("reproduce",
+                              help="Tables II-III and Figs. 3-8: both cases, three controllers")
+    add_config_args(p)
+    p.add_argument("--out", metavar="DIR", default="out/reproduce")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    robustness.add_arguments(p)
+    p.set_defaults(func=cmd_reproduce)

@@ -4,13 +4,13 @@ Each draw multiplies the per-cylinder parameters that Table I gives twice (B, β
 each cylinder) and the coupling stiffness k_c by independent factors, uniform in
 [1 - spread, 1 + spread] (default ±30 %), drawn from ``--seed``; the controllers keep the
 nominal gains and know nothing of the perturbation. On each perturbed plant the comparison of
-``ehs-rt reproduce`` runs as it is (:func:`ehs_rt.reproduce.run_comparison`: pid, pid_prop,
+``ehs-rt reproduce`` runs as it is (:func:`ehs_rt.apps.comparison.run_comparison`: pid, pid_prop,
 pid_rise, every case), and the improvement of each controller over pid is
 100 (1 - e / e_pid) per case and window, e = max |y1 - y2|.
 
 The report gives, per case, controller and window, the median and the 5th / 95th percentiles
 of that improvement over the draws, the share of draws where the controller beats pid, and the
-share where the paper's headline claim (:func:`ehs_rt.reproduce.claim_holds`) holds.
+share where the paper's headline claim (:func:`ehs_rt.apps.comparison.claim_holds`) holds.
 The draws are made in this process before anything runs, and each draw's result depends on
 its factors only, so the JSON is the same for the same seed however the draws are spread
 over processes or machines (``--workers``, ``--executor`` as in ``ehs-rt tune``).
@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ehs_rt.apps.executor import DASK_HINT, Progress, execute, portable, split
-from ehs_rt.apps.reproduce import CONTROLLER_ORDER, claim_holds, run_comparison
+from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
+from ehs_rt.apps.executor import Progress, execute, portable, split
+from ehs_rt.apps.options import add_executor_args
 from ehs_rt.config.schema import Config, PlantConfig
 
 # (name in the report, cylinder index or None for the coupling, field)
@@ -242,7 +243,8 @@ def report_md(doc: dict, figures: list[str]) -> str:
 
 
 def figure(path: Path, doc: dict) -> None:
-    import matplotlib
+    """The improvement over pid per case and window, as box plots over the draws."""
+    import matplotlib  # the optional 'figures' extra: only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -307,10 +309,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws")
     g.add_argument("--spread", type=float, default=30.0, metavar="PCT",
                    help="factors uniform in [1 - PCT/100, 1 + PCT/100] (default 30)")
-    g.add_argument("--workers", type=int, default=None, metavar="W",
-                   help="processes (default: every usable CPU; 1: this process only)")
-    g.add_argument("--executor", default=None, metavar="dask://HOST:PORT",
-                   help=f"run the draws on a dask.distributed scheduler ({DASK_HINT})")
+    add_executor_args(g, "draws")
 
 
 def run_from_args(config: Config, args: argparse.Namespace) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 import threading
@@ -9,16 +10,20 @@ import time
 from dataclasses import replace
 
 from ehs_rt import log
+from ehs_rt.apps.options import add_inject_arg
+from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config
+from ehs_rt.drivers.can_backend import open_bus
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.simnode import SimNode
+from ehs_rt.runtime import write_metrics
 
 
 def serve(config: Config, interface: str, channel: str | None, timing: str | None,
           duration_s: float | None, stats_json: str | None = None,
           inject: tuple[str, ...] = ()) -> int:
-    from ehs_rt.drivers.can_backend import open_bus
-    from ehs_rt.drivers.codec import FrameMap
-    from ehs_rt.drivers.simnode import SimNode
-
+    """Answer SYNC and valve frames on ``interface:channel`` as the simulated plant until
+    ``duration_s`` has passed or SIGTERM / SIGINT; 0 when it stopped."""
     hardware = config.hardware
     channel = channel or hardware.channel
     sim_cfg = replace(hardware.sim_node, timing=timing or hardware.sim_node.timing,
@@ -61,7 +66,28 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     print(f"sim node stopped after {time.monotonic() - start:.1f} s: {node.stats}",
           file=sys.stderr)
     if stats_json:
-        from ehs_rt.runtime import write_metrics
-
         write_metrics(stats_json, node.stats.as_dict())  # strict JSON: NaN as null
     return 0
+
+
+def cmd_sim_node(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    return serve(config, interface=args.interface, channel=args.channel, timing=args.timing,
+                 duration_s=args.duration, stats_json=args.stats_json, inject=tuple(args.inject))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``sim-node`` on the ``ehs-rt`` subcommands."""
+    p = subparsers.add_parser("sim-node", help="the simulated plant as CAN devices, in this "
+                                               "process (HIL: the controller runs elsewhere)")
+    p.add_argument("--config", metavar="DIR", default=None)
+    p.add_argument("--interface", default="socketcan", help="python-can interface")
+    p.add_argument("--channel", default=None, help="CAN channel (default: config)")
+    p.add_argument("--timing", choices=["lockstep", "realtime"], default=None,
+                   help="default: config/hardware.yaml sim_node.timing")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT / SIGTERM)")
+    p.add_argument("--stats-json", metavar="FILE", default=None,
+                   help="write the node's frame and fail-safe counters as JSON on exit")
+    add_inject_arg(p, "this node")
+    p.set_defaults(func=cmd_sim_node)

@@ -44,7 +44,6 @@ from typing import Any, TextIO
 import numpy as np
 
 from ehs_rt.apps.executor import (
-    DASK_HINT,
     Progress,
     cpu_seconds,
     execute,
@@ -52,6 +51,7 @@ from ehs_rt.apps.executor import (
     split,
     usable_cpus,
 )
+from ehs_rt.apps.options import add_config_args, add_executor_args, config_from_args
 from ehs_rt.config.loader import load_gains, stability_problems
 from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains
 from ehs_rt.metrics import window_label
@@ -415,7 +415,7 @@ def _num(value: float | None) -> str:
 
 def pareto_figure(path: Path, result: TuneResult) -> None:
     """All kept samples (log-log, left) and the neighbourhood of the front (linear, right)."""
-    import matplotlib
+    import matplotlib  # the optional 'figures' extra: only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -511,9 +511,7 @@ def print_summary(result: TuneResult, out: TextIO | None = None, most: int = 20)
 # --- the command ---------------------------------------------------------------------------
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from ehs_rt.config.loader import load_config
-
-    config = load_config(args.config, args.gains)
+    config = config_from_args(args)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     gains_file = out_dir / f"tuned_{args.case}_{args.controller}.yaml"
@@ -549,23 +547,18 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """The ``tune`` subcommand on the ``ehs-rt`` parser."""
-    from ehs_rt.apps.cli import _add_config_args
-
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``tune`` on the ``ehs-rt`` subcommands."""
     p = subparsers.add_parser(
         "tune", help="sweep gain sets offline; the sync / tracking Pareto front and a gain "
                      "set for --gains")
-    _add_config_args(p)
+    add_config_args(p)
     p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
     p.add_argument("--controller", choices=sorted(DEFAULT_PARAMS), default="pid_rise")
     p.add_argument("--samples", type=int, default=1000, metavar="N", help="gain sets to draw")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws")
     p.add_argument("--out", metavar="DIR", default="out/tune")
-    p.add_argument("--workers", type=int, default=None, metavar="W",
-                   help="processes (default: every usable CPU; 1: this process only)")
-    p.add_argument("--executor", default=None, metavar="dask://HOST:PORT",
-                   help=f"run the chunks on a dask.distributed scheduler ({DASK_HINT})")
+    add_executor_args(p, "chunks")
     p.add_argument("--params", default=None, metavar="LIST",
                    help="gains to vary, comma-separated (default for pid_rise: "
                         f"{','.join(DEFAULT_PARAMS['pid_rise'])}; pid: kp, ki; pid_prop: "
@@ -587,4 +580,3 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--no-figures", action="store_true", help="skip the Pareto PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_tune)
-    return p

@@ -1,0 +1,33 @@
+"""``ehs-rt check-config [DIR]``: a config directory checked; prints ok or the problems."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ehs_rt.config import check_directory, load_config
+from ehs_rt.drivers.codec import FrameMap, FrameMapError
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    problems = check_directory(args.dir)
+    if not problems:
+        try:
+            FrameMap(load_config(args.dir).dbc_path)
+        except FrameMapError as exc:
+            problems.append(str(exc))
+    if problems:
+        for line in problems:
+            print(line, file=sys.stderr)
+        print(f"{len(problems)} problem(s)", file=sys.stderr)
+        return 1
+    print("ok")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``check-config`` on the ``ehs-rt`` subcommands."""
+    p = subparsers.add_parser("check-config",
+                              help="check a config directory; prints ok or the problems")
+    p.add_argument("dir", nargs="?", default=None, help="config directory (default: built-in)")
+    p.set_defaults(func=cmd_check_config)

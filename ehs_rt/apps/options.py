@@ -1,0 +1,112 @@
+"""What several ``ehs-rt`` commands share: command-line options, config loading, formatting.
+
+Each app declares its own subcommand (its ``register``); the options two or more of them
+take are declared here once, so that they read the same everywhere, and so that no app
+reaches into another (or into the ``ehs-rt`` front door, :mod:`ehs_rt.apps.cli`) for them.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from ehs_rt.apps.executor import DASK_HINT
+from ehs_rt.config import Config, load_config
+from ehs_rt.config.inject import InjectionError, parse_injection
+from ehs_rt.config.loader import MAX_RATE_HZ, MIN_RATE_HZ
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    """``--config DIR`` and ``--gains FILE``; read them with :func:`config_from_args`."""
+    p.add_argument("--config", metavar="DIR", default=None,
+                   help="config directory (default: the package's config/)")
+    p.add_argument("--gains", metavar="FILE", default=None,
+                   help="gain-set YAML (default: DIR/gains/default.yaml)")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The config of ``--config`` and ``--gains`` (:func:`add_config_args`); ConfigError
+    lists the problems."""
+    return load_config(args.config, args.gains)
+
+
+def format_window_table(metrics: dict[str, dict[str, float]]) -> str:
+    """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres."""
+    sync = metrics["sync_error_max_m"]
+    track = metrics["tracking_error_max_m"]
+    lines = [f"{'window':>10}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
+    for label in sync:
+        lines.append(f"{label + ' s':>10}  {sync[label]:>16.3e}  {track[label]:>14.3e}")
+    return "\n".join(lines)
+
+
+def with_rate(config: Config, rate_hz: float | None) -> Config:
+    """The config with another control rate (same range as runtime.yaml allows)."""
+    if rate_hz is None:
+        return config
+    if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+        raise ValueError(f"--rate must be from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz, "
+                         f"got {rate_hz:g}")
+    return replace(config, runtime=replace(config.runtime, rate_hz=rate_hz))
+
+
+def add_loop_args(p: argparse.ArgumentParser) -> None:
+    """The real-time setup of the loop, overriding runtime.yaml (run, bench --loop)."""
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="SCHED_FIFO priority 1..99 (0: default scheduler; default: runtime.yaml)")
+    p.add_argument("--cpus", default=None, metavar="LIST",
+                   help="CPU affinity, e.g. 1 or 0,1 (default: runtime.yaml)")
+    p.add_argument("--mlock", action="store_true", help="mlockall(MCL_CURRENT | MCL_FUTURE)")
+    p.add_argument("--spin", type=float, default=None, metavar="S",
+                   help="spin on the clock this long before each deadline")
+
+
+def with_loop_flags(config: Config, args: argparse.Namespace) -> Config:
+    """runtime.yaml's loop settings, with what the command line overrides (add_loop_args)."""
+    changes = {}
+    if args.fifo is not None:
+        if not 0 <= args.fifo <= 99:
+            raise ValueError(f"--fifo takes a SCHED_FIFO priority from 0 to 99, got {args.fifo}")
+        changes["fifo_priority"] = args.fifo
+    if args.cpus is not None:
+        try:
+            cpus = tuple(int(c) for c in args.cpus.split(",") if c.strip())
+        except ValueError:
+            raise ValueError(f"--cpus takes CPU numbers like 1 or 0,1, got {args.cpus!r}") from None
+        changes["cpu_affinity"] = cpus
+    if args.mlock:
+        changes["lock_memory"] = True
+    if args.spin is not None:
+        if args.spin < 0:
+            raise ValueError(f"--spin takes seconds >= 0, got {args.spin:g}")
+        changes["spin_s"] = args.spin
+    if not changes:
+        return config
+    loop = replace(config.runtime.loop, **changes)
+    return replace(config, runtime=replace(config.runtime, loop=loop))
+
+
+def injection(text: str) -> str:
+    """An argparse type: ``text`` if it parses as a fault injection (config/inject.py)."""
+    try:
+        parse_injection(text)
+    except InjectionError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def add_inject_arg(p: argparse.ArgumentParser, where: str) -> None:
+    """``--inject KIND:TARGET@TIME[:ARGS]``, any number of times (run, sim-node)."""
+    p.add_argument("--inject", action="append", type=injection, default=[],
+                   metavar="KIND:TARGET@TIME[:ARGS]",
+                   help=f"inject a fault into {where}, e.g. drop:position1@2.0; several "
+                        "allowed (docs/safety.md lists the kinds)")
+
+
+def add_executor_args(p: argparse.ArgumentParser | argparse._ArgumentGroup, what: str) -> None:
+    """``--workers W`` and ``--executor dask://HOST:PORT`` of a sweep (ehs_rt.apps.executor
+    .execute takes them); ``what`` names the sweep's pieces of work in the help."""
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="processes (default: every usable CPU; 1: this process only)")
+    p.add_argument("--executor", default=None, metavar="dask://HOST:PORT",
+                   help=f"run the {what} on a dask.distributed scheduler ({DASK_HINT})")
