@@ -9,7 +9,8 @@ import matplotlib
 import numpy as np
 import pytest
 
-from ehs_rt import cli, plot, runtime
+from ehs_rt import runtime
+from ehs_rt.apps import cli, plot
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.record import TEL_COLUMNS
 from ehs_rt.telemetry import (
@@ -49,7 +50,7 @@ def figures(config, faulted):
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ehs-rt")
-    plot.add_parser(parser.add_subparsers(dest="command", required=True))
+    plot.register(parser.add_subparsers(dest="command", required=True))
     return parser
 
 

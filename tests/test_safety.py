@@ -13,17 +13,17 @@ import numpy as np
 import pytest
 
 from ehs_rt import hal, runtime, signals
-from ehs_rt.config import load_config
-from ehs_rt.drivers.can_backend import CanBackend
-from ehs_rt.record import TEL
-from ehs_rt.runtime import kernel as cycle_kernel
-from ehs_rt.safety import CAUSE, CAUSES
-from ehs_rt.safety_table import (
+from ehs_rt.apps.safety_table import (
     NOT_INJECTED,
     SCENARIOS,
     markdown,
     run_scenario,
 )
+from ehs_rt.config import load_config
+from ehs_rt.drivers.can_backend import CanBackend
+from ehs_rt.record import TEL
+from ehs_rt.runtime import kernel as cycle_kernel
+from ehs_rt.safety import CAUSE, CAUSES
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = [TEL["command1_v"], TEL["command2_v"]]
@@ -189,7 +189,7 @@ def test_exception_in_the_loop_sends_the_safe_command(config, monkeypatch):
 def test_cli_exits_4_on_an_internal_error_after_the_safe_command(tmp_path):
     script = (
         "import sys\n"
-        "from ehs_rt import cli\n"
+        "from ehs_rt.apps import cli\n"
         "from ehs_rt.runtime import kernel as cycle_kernel\n"
         "original = cycle_kernel.control_phase\n"
         "def boom(*a):\n"
@@ -234,7 +234,7 @@ def test_docs_safety_md_is_what_the_code_gives(config, results):
 
 def test_safety_table_command_fails_when_a_scenario_is_not_as_specified(config, tmp_path,
                                                                          monkeypatch):
-    from ehs_rt import safety_table
+    from ehs_rt.apps import safety_table
 
     # A limit so loose that the sync-error scenario finds nothing: the command must say so.
     loose = replace(config, safety=replace(config.safety, sync_error_max_m=1.0))

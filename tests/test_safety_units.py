@@ -1,4 +1,4 @@
-"""The safety layer piece by piece, beside the scenario table of ehs_rt/safety_table.py.
+"""The safety layer piece by piece, beside the scenario table of ehs_rt/apps/safety_table.py.
 
 1. SafetyMonitor fed by hand-made Measurements and FrameStats (no bus): limits, warnings and
    their rate limit, hold-then-fault, stale counters, the leaky bucket, heartbeats, the latch,
@@ -638,7 +638,7 @@ def test_an_empty_or_non_string_spec_is_rejected(spec):
 
 def run_cli(*args: str, cwd: Path | None = None,
             timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "ehs_rt.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", *args], capture_output=True,
                           text=True, timeout=timeout_s, check=False, cwd=cwd)
 
 
@@ -810,7 +810,7 @@ class LiveRun:
         self.stderr_path = tmp_path / "stderr.txt"
         self._stderr = self.stderr_path.open("w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "ehs_rt.cli", "run", "--backend", "virtual", "--quiet",
+            [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
              "--channel", f"{_channel(request)}-{attempt}", "--metrics-json",
              str(self.metrics_path), *args],
             stdout=subprocess.PIPE, stderr=self._stderr, text=True, cwd=tmp_path)

@@ -1,0 +1,67 @@
+"""The ``ehs-rt`` command: one parser built from the apps' registrations, and exit codes.
+
+Each app module declares its subcommand(s) in ``register(subparsers)`` and sets the function
+that runs them; this module only assembles them, dispatches, and turns the errors a command
+cannot start on into exit status 2 (the run's own statuses, 0 / 1 / 3 / 4, come back from the
+command). No app imports this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ehs_rt import log
+from ehs_rt.apps import (
+    bench,
+    check_config,
+    monitor,
+    plot,
+    reproduce,
+    run,
+    safety_table,
+    sim_node,
+    simulate,
+    tune,
+)
+from ehs_rt.config import ConfigError
+from ehs_rt.hal import HardwareError
+
+# In the order ``ehs-rt --help`` lists their subcommands.
+APPS = (plot, monitor, check_config, simulate, run, sim_node, reproduce, tune, safety_table,
+        bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``ehs-rt`` parser with every app's subcommands."""
+    parser = argparse.ArgumentParser(
+        prog="ehs-rt",
+        description="Synchronous control of a dual electro-hydraulic servo system "
+                    "(PID + RISE internal-force adjustment).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for app in APPS:
+        app.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ehs-rt ARGS``: the exit status of the command, or 2 when it cannot start."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    log.configure()
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        for line in exc.problems:
+            print(line, file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"ehs-rt: {exc}", file=sys.stderr)
+        return 2
+    except HardwareError as exc:
+        print(f"ehs-rt: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
