@@ -173,7 +173,7 @@ def test_a_candump_bus_off_keeps_its_class(config, tmp_path):
     assert state.unknown == {}
 
 
-@pytest.mark.xfail(strict=True, reason="ehs_rt/runtime.py:124 Recorder (can.Logger): python-can's "
+@pytest.mark.xfail(strict=True, reason="drivers/recorder.py Recorder (can.Logger): python-can's "
                    ".log and .asc writers drop an error frame's class, so a recorded bus-off "
                    "replays as a plain error frame")
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
