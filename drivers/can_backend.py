@@ -22,6 +22,7 @@ from ehs_rt import hal, signals
 from ehs_rt.config.schema import Config, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameMap
+from ehs_rt.drivers.inprocess import InProcessBus
 
 # Which Measurements slot each sensor signal fills.
 SENSOR_SLOTS = {
@@ -67,8 +68,6 @@ INPROCESS = "inprocess"  # drivers/inprocess.py: the simulation's lean in-proces
 def make_bus(interface: str, channel: str) -> can.BusABC:
     """A bus that receives everything on ``channel`` (a recorder, a simulated plant)."""
     if interface == INPROCESS:
-        from ehs_rt.drivers.inprocess import InProcessBus
-
         return InProcessBus(channel=channel, receive_own_messages=False)
     return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
 

@@ -23,6 +23,7 @@ from typing import Any
 
 import yaml
 
+from ehs_rt.config.inject import InjectionError, parse_injection
 from ehs_rt.config.schema import (
     CaseConfig,
     Config,
@@ -422,8 +423,6 @@ def load_runtime(file: Path) -> RuntimeConfig:
 
 
 def _injections(raw: Any, path: str, problems: _Problems) -> tuple[str, ...]:
-    from ehs_rt.config.inject import InjectionError, parse_injection
-
     if raw is None:
         return ()
     if not isinstance(raw, list):

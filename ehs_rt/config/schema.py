@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 
@@ -275,8 +276,6 @@ class Config:
 
     @property
     def dbc_path(self) -> str:
-        from pathlib import Path
-
         return str(Path(self.directory) / self.hardware.dbc_file)
 
     @property

@@ -157,6 +157,7 @@ class PiecewisePlant:
     """The plant advanced one control period at a time by ``solve_ivp``."""
 
     def __init__(self, plant: PlantConfig, tolerance: Tolerance = TIGHT):
+        # scipy is the test extra's, not a core dependency: imported by whoever runs this.
         from scipy.integrate import solve_ivp
 
         self._solve_ivp = solve_ivp
