@@ -18,20 +18,18 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from ehs_rt import hal, signals
+from ehs_rt import hal
 from ehs_rt.config.schema import Config, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
-from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameMap
+from ehs_rt.drivers.codec import (
+    CAN_ERR_BUSOFF,
+    HEARTBEATS,
+    SENSOR_FRAMES,
+    SENSOR_SLOTS,
+    VALVE_FRAMES,
+    FrameMap,
+)
 
-# Which Measurements slot each sensor signal fills.
-SENSOR_SLOTS = {
-    "AXIS1_POSITION": (("Position", signals.POSITION1_M), ("Velocity", signals.VELOCITY1_M_S)),
-    "AXIS2_POSITION": (("Position", signals.POSITION2_M), ("Velocity", signals.VELOCITY2_M_S)),
-    "AXIS1_PRESSURE": (("PressureCap", signals.P1_CYL1_PA), ("PressureRod", signals.P2_CYL1_PA)),
-    "AXIS2_PRESSURE": (("PressureCap", signals.P1_CYL2_PA), ("PressureRod", signals.P2_CYL2_PA)),
-    "LOADCELL_FORCE": (("Force", signals.FORCE_N),),
-}
-CAN_ERR_BUSOFF = 0x00000040  # error class bit of a SocketCAN error frame (linux/can/error.h)
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
 
 

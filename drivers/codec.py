@@ -20,6 +20,8 @@ from pathlib import Path
 
 import cantools
 
+from ehs_rt import signals
+
 
 class FrameMapError(ValueError):
     """The DBC cannot serve as ehs-rt's frame map (missing message or signal, bad layout)."""
@@ -216,8 +218,20 @@ REQUIRED = {
 HEARTBEATS = ("AXIS1_HEARTBEAT", "AXIS2_HEARTBEAT", "LOADCELL_HEARTBEAT")
 SENSOR_FRAMES = ("AXIS1_POSITION", "AXIS2_POSITION", "AXIS1_PRESSURE", "AXIS2_PRESSURE",
                  "LOADCELL_FORCE")
+# Which Measurements slot (ehs_rt.signals) each signal of each sensor frame carries, in
+# SENSOR_FRAMES order. Velocity is optional: a frame map without it leaves its slot NaN.
+SENSOR_SLOTS = {
+    "AXIS1_POSITION": (("Position", signals.POSITION1_M), ("Velocity", signals.VELOCITY1_M_S)),
+    "AXIS2_POSITION": (("Position", signals.POSITION2_M), ("Velocity", signals.VELOCITY2_M_S)),
+    "AXIS1_PRESSURE": (("PressureCap", signals.P1_CYL1_PA), ("PressureRod", signals.P2_CYL1_PA)),
+    "AXIS2_PRESSURE": (("PressureCap", signals.P1_CYL2_PA), ("PressureRod", signals.P2_CYL2_PA)),
+    "LOADCELL_FORCE": (("Force", signals.FORCE_N),),
+}
 VALVE_FRAMES = ("AXIS1_VALVE", "AXIS2_VALVE")
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "config" / "ehs.dbc"
+# SocketCAN error classes (linux/can/error.h): the class bits an error frame's ID carries.
+CAN_ERR_PROT = 0x00000008  # protocol violation (an error frame on the bus)
+CAN_ERR_BUSOFF = 0x00000040  # the controller went bus-off
 
 
 MAX_FRAME_BYTES = 64  # CAN FD's largest frame; classical CAN carries 8
@@ -275,12 +289,12 @@ class FrameMap:
                 continue
             self.by_name[codec.name] = codec
             self.by_id[codec.frame_id] = codec
-        for name, signals in REQUIRED.items():
+        for name, required in REQUIRED.items():
             codec = self.by_name.get(name)
             if codec is None:
                 problems.append(f"message {name} is missing")
                 continue
-            for sig in signals:
+            for sig in required:
                 if sig not in codec.index:
                     problems.append(f"message {name} has no signal {sig} "
                                     f"(has: {', '.join(codec.index) or 'none'})")
