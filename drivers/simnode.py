@@ -70,34 +70,37 @@ import can
 import numpy as np
 
 from ehs_rt import signals
-from ehs_rt.config.inject import Injection, parse_injection
+from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import PlantConfig, SimNodeConfig
-from ehs_rt.drivers.codec import HEARTBEATS, FrameCodec, FrameMap, FrameMapError
+from ehs_rt.drivers.codec import (
+    HEARTBEATS,
+    SENSOR_FRAMES,
+    SENSOR_SLOTS,
+    VALVE_FRAMES,
+    FrameCodec,
+    FrameMap,
+    FrameMapError,
+)
+from ehs_rt.drivers.faults import FaultInjector, new_message
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state, plant_vector
 
 LOCKSTEP = "lockstep"
 REALTIME = "realtime"
 NMT_OPERATIONAL = 5
-REJECT_CAUSES = ("dlc", "range", "counter")
+# Why an amplifier rejects a valve frame (not the controller's reasons to reject a sensor
+# frame: those are frame_kernel.REJECT_CAUSES).
+VALVE_REJECT_CAUSES = ("dlc", "range", "counter")
 # Float slack when comparing times built from different products (k * T vs j * heartbeat).
 _TIME_EPS_S = 1e-9
 
-# Sample vector slots (ehs_rt.signals), as ehs_rt.plant.model.sample_sensors fills them.
-_Y1, _Y2, _P1A, _P2A, _P1B, _P2B, _FORCE = (
-    signals.POSITION1_M, signals.POSITION2_M, signals.P1_CYL1_PA, signals.P2_CYL1_PA,
-    signals.P1_CYL2_PA, signals.P2_CYL2_PA, signals.FORCE_N)
-# Which signal of which sensor frame carries which sample slot.
-_SENSOR_LAYOUT = (
-    ("AXIS1_POSITION", (("Position", _Y1),)),
-    ("AXIS2_POSITION", (("Position", _Y2),)),
-    ("AXIS1_PRESSURE", (("PressureCap", _P1A), ("PressureRod", _P2A))),
-    ("AXIS2_PRESSURE", (("PressureCap", _P1B), ("PressureRod", _P2B))),
-    ("LOADCELL_FORCE", (("Force", _FORCE),)),
-)
-_VALVES = ("AXIS1_VALVE", "AXIS2_VALVE")
-_CAN_ERR_BUSOFF = 0x040  # SocketCAN error classes (linux/can/error.h)
-_CAN_ERR_PROT = 0x008
+# Which signal of which sensor frame carries which sample slot: the frame map's table
+# (codec.SENSOR_SLOTS) cut to the N_CONTROL slots ehs_rt.plant.model.sample_sensors fills.
+# The sample vector has no velocity slots: a Velocity signal in a user's frame map encodes
+# as 0, like any signal the node does not know.
+_SENSOR_LAYOUT = tuple(
+    (name, tuple((sig, slot) for sig, slot in SENSOR_SLOTS[name] if slot < signals.N_CONTROL))
+    for name in SENSOR_FRAMES)
 _SYNC_AXIS = -1  # receive-table marker: the frame is SYNC, not a valve axis
 # SYNCs whose frames may wait for their latency at once; beyond that the oldest waiting
 # batch is dropped (a stalled clock or a latency of many periods must not grow memory).
@@ -117,7 +120,7 @@ class SimNodeStats:
     valve_accepted: list[int] = field(default_factory=lambda: [0, 0])
     rejected: int = 0
     rejected_by_cause: dict[str, int] = field(
-        default_factory=lambda: dict.fromkeys(REJECT_CAUSES, 0))
+        default_factory=lambda: dict.fromkeys(VALVE_REJECT_CAUSES, 0))
     ignored: int = 0  # frames of other IDs, remote frames
     error_frames: int = 0
     sensor_saturations: int = 0  # sensor frames with a value clipped to its DBC range
@@ -156,13 +159,7 @@ class _Batch:
 
     def __init__(self, codecs: tuple[FrameCodec, ...]):
         self.due_s = 0.0
-        self.messages = tuple(_new_message(c) for c in codecs)
-
-
-def _new_message(codec: FrameCodec) -> can.Message:
-    # The bytearray is the codec's output buffer: encode() overwrites it in place.
-    return can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
-                       data=bytearray(codec.dlc), dlc=codec.dlc, is_rx=False)
+        self.messages = tuple(new_message(c) for c in codecs)
 
 
 class SimNode:
@@ -216,9 +213,9 @@ class SimNode:
         self._sample = np.zeros(signals.N_CONTROL)
         self._noise = np.zeros(signals.N_CONTROL)
         sigma = np.zeros(signals.N_CONTROL)
-        sigma[[_Y1, _Y2]] = sim.position_noise_m
-        sigma[[_P1A, _P2A, _P1B, _P2B]] = sim.pressure_noise_pa
-        sigma[_FORCE] = sim.force_noise_n
+        sigma[[signals.POSITION1_M, signals.POSITION2_M]] = sim.position_noise_m
+        sigma[list(signals.PRESSURES)] = sim.pressure_noise_pa
+        sigma[signals.FORCE_N] = sim.force_noise_n
         self._sigma = sigma
         self._noisy = bool(np.any(sigma > 0))
         self._rng = np.random.default_rng(sim.seed)
@@ -232,7 +229,7 @@ class SimNode:
         self._rx_time_s = [math.nan, math.nan]  # lockstep: simulated time; realtime: clock
         self._timeout_periods = max(1, math.ceil(sim.valve_timeout_s / self.period_s
                                                  - _TIME_EPS_S))
-        self._valve_codecs = tuple(frame_map[name] for name in _VALVES)
+        self._valve_codecs = tuple(frame_map[name] for name in VALVE_FRAMES)
         self._valve_cmd_idx = tuple(c.signal("Command") for c in self._valve_codecs)
         self._valve_cnt_idx = tuple(c.signal("Counter") for c in self._valve_codecs)
         self._valve_values = tuple([0.0] * len(c.signals) for c in self._valve_codecs)
@@ -274,7 +271,7 @@ class SimNode:
                 state_idx = codec.signal("State")
             except FrameMapError as exc:
                 raise FrameMapError(f"{frame_map.path}: {exc}") from None
-            msg = _new_message(codec)
+            msg = new_message(codec)
             values = [0.0] * len(codec.signals)
             values[state_idx] = NMT_OPERATIONAL
             codec.encode(values, msg.data)
@@ -289,23 +286,12 @@ class SimNode:
         self._hb_next = 0  # index k of the next heartbeat, due at k * heartbeat_period_s
 
         # --- fault injection (ehs_rt.config.inject) -------------------------------------------
-        self._injections = tuple(parse_injection(spec) for spec in sim.inject)
-        self._frame_index = {codec.name: j for j, codec in enumerate(self._sensor_codecs)}
-        self._heartbeat_index = {msg.arbitration_id: name for name, msg in zip(
-            [n for n in HEARTBEATS if frame_map.heartbeat(n) is not None], self._heartbeats,
-            strict=True)}
-        for inj in self._injections:
-            if inj.kind == "corrupt" and inj.mode == "range":
-                codec = self._sensor_codecs[self._frame_index[inj.frame]]
-                if not any(self._out_of_range_raw(sig) is not None for sig in codec.signals):
-                    raise ValueError(f"{inj.spec}: every raw value of {codec.name} is inside "
-                                     "its DBC range, so no out-of-range frame can be made")
-        self._frozen: dict[tuple[int, int], object] = {}  # (injection, frame) -> values/bytes
-        self._delayed: deque[tuple[float, can.Message]] = deque()  # (due, frame); lockstep: 0
-        self._error_frames_sent: dict[int, int] = {}
-        # Injection times count from the first SYNC (the controller's first cycle), in both
-        # modes: node time at the first SYNC (lockstep: 0; realtime: since construction).
-        self._first_sync_s = 0.0 if self.lockstep else math.inf
+        # None without injections: each hook on the hot path is then one `is None` test.
+        injections = tuple(parse_injection(spec) for spec in sim.inject)
+        self._faults = (FaultInjector(injections, frame_map, self._sensor_frames,
+                                      self._sensor_counters, self.stats, self._send,
+                                      self._rng, clock, self.lockstep)
+                        if injections else None)
 
         # --- time --------------------------------------------------------------------------
         self._sync_count = 0
@@ -376,8 +362,9 @@ class SimNode:
 
     def _on_sync(self) -> None:
         self.stats.syncs += 1
-        if self._delayed and self.lockstep:
-            self._send_delayed(None)  # lockstep: a delayed frame comes with the next SYNC
+        faults = self._faults
+        if faults is not None and self.lockstep:
+            faults.send_due(None)  # lockstep: a delayed frame comes with the next SYNC
         if self.lockstep:
             k = self._sync_count
             if k > 0:
@@ -397,8 +384,8 @@ class SimNode:
         else:
             now_s = self._clock()
             self._advance_realtime(now_s)
-            if self._sync_count == 0:
-                self._first_sync_s = self._time_s
+            if self._sync_count == 0 and faults is not None:
+                faults.start(self._time_s)
             self._sync_count += 1
             latency_s = self.sim.latency_s
             self._sample_and_send(now_s + latency_s if latency_s > 0 else None)
@@ -473,12 +460,9 @@ class SimNode:
             self._rng.standard_normal(out=self._noise)
             self._noise *= self._sigma
             s += self._noise
-        if self._injections:
-            t_s = self._time_s - self._first_sync_s
-            active = [(j, inj) for j, inj in enumerate(self._injections) if inj.active(t_s)]
-            if active:
-                self._inject_and_send(s, active, t_s)
-                return
+        faults = self._faults
+        if faults is not None and faults.on_sync(s, self._time_s):
+            return  # an injection is active: the injector sent this SYNC's frames
         if due_s is None:
             batch = self._immediate
         elif self._free:
@@ -520,8 +504,9 @@ class SimNode:
         """Send the heartbeats due at node time t_s; return the time of the next one."""
         due_s = self._hb_next * self._hb_period_s
         if t_s + _TIME_EPS_S >= due_s:
+            faults = self._faults
             for msg in self._heartbeats:
-                if self._injections and self._heartbeat_blocked(msg, t_s):
+                if faults is not None and faults.heartbeat_blocked(msg.arbitration_id, t_s):
                     continue
                 if self._send(msg):
                     self.stats.heartbeats_sent += 1
@@ -546,129 +531,16 @@ class SimNode:
                 batch = pending.popleft()
                 self._send_batch(batch)
                 self._free.append(batch)
-            if self._delayed:
-                self._send_delayed(now_s)
+            faults = self._faults
+            if faults is not None:
+                faults.send_due(now_s)
             next_hb_s = self._t0_s + self._service_heartbeats(now_s - self._t0_s)
             wake_s = next_hb_s - now_s
             if pending:
                 wake_s = min(wake_s, pending[0].due_s - now_s)
-            if self._delayed:
-                wake_s = min(wake_s, self._delayed[0][0] - now_s)
+            if faults is not None:
+                wake_s = min(wake_s, faults.next_due_s - now_s)
             return wake_s
-
-    # --- fault injection ----------------------------------------------------------------------
-    def _count(self, inj: Injection) -> None:
-        self.stats.injected[inj.spec] = self.stats.injected.get(inj.spec, 0) + 1
-
-    def _heartbeat_blocked(self, msg: can.Message, t_s: float) -> bool:
-        name = self._heartbeat_index.get(msg.arbitration_id)
-        t_s -= self._first_sync_s
-        for inj in self._injections:
-            if inj.active(t_s) and (inj.kind == "silence"
-                                    or (inj.kind == "drop" and inj.frame == name)):
-                self._count(inj)
-                return True
-        return False
-
-    @staticmethod
-    def _out_of_range_raw(sig) -> int | None:
-        """A raw value of ``sig`` outside its DBC range, None if its bits allow none."""
-        top = (1 << (sig.length_bits - 1)) - 1 if sig.signed else (1 << sig.length_bits) - 1
-        return top if top > sig.raw_max else None
-
-    def _inject_and_send(self, s: np.ndarray, active: list[tuple[int, Injection]],
-                         t_s: float) -> None:
-        """The sensor frames of one SYNC with the active injections applied (the slow path:
-        only while a fault is being injected); t_s is the time since the first SYNC."""
-        now_s = self._clock() if not self.lockstep else 0.0
-        if any(inj.kind == "silence" for _, inj in active):
-            for j in range(len(self._sensor_frames)):
-                self._sensor_counters[j] = (self._sensor_counters[j] + 1) & 0xFF
-            for _, inj in active:
-                if inj.kind == "silence":
-                    self._count(inj)
-            return
-        self._bus_injections(active, t_s)
-        counters = self._sensor_counters
-        for j, (codec, values, slots, counter_idx) in enumerate(self._sensor_frames):
-            mine = [(i, inj) for i, inj in active if inj.frame == codec.name]
-            for signal_idx, slot in slots:
-                values[signal_idx] = float(s[slot])
-            for i, inj in mine:
-                if inj.kind == "freeze":
-                    key = (i, j)
-                    if key not in self._frozen:
-                        self._frozen[key] = (list(values), counters[j])
-                    frozen_values, _ = self._frozen[key]
-                    for signal_idx, _slot in slots:
-                        values[signal_idx] = frozen_values[signal_idx]
-                elif inj.kind == "bias":
-                    for signal_idx, _slot in slots:
-                        values[signal_idx] += inj.value
-                elif inj.kind == "noise":
-                    for signal_idx, _slot in slots:
-                        values[signal_idx] += inj.value * float(self._rng.standard_normal())
-            stuck = [(i, inj) for i, inj in mine if inj.kind == "freeze" and inj.mode == "stop"]
-            values[counter_idx] = self._frozen[(stuck[0][0], j)][1] if stuck else counters[j]
-            counters[j] = (counters[j] + 1) & 0xFF
-            msg = _new_message(codec)
-            if codec.encode(values, msg.data):
-                self.stats.sensor_saturations += 1
-            send = True
-            delay_s = 0.0
-            for _, inj in mine:
-                if inj.kind == "drop":
-                    send = False
-                elif inj.kind == "corrupt" and inj.mode == "dlc":
-                    msg = can.Message(arbitration_id=msg.arbitration_id,
-                                      is_extended_id=msg.is_extended_id,
-                                      data=msg.data[:-1], dlc=codec.dlc - 1, is_rx=False)
-                elif inj.kind == "corrupt":
-                    self._corrupt_range(codec, msg)
-                elif inj.kind == "delay":
-                    delay_s = max(delay_s, inj.value)
-            for _, inj in mine:
-                self._count(inj)
-            if not send:
-                continue
-            if delay_s > 0.0:
-                # Lockstep: after the receive window, i.e. at the next SYNC.
-                self._delayed.append((now_s + delay_s if not self.lockstep else 0.0, msg))
-            else:
-                self._send(msg)
-
-    def _corrupt_range(self, codec: FrameCodec, msg: can.Message) -> None:
-        order = "big" if codec.big_endian else "little"
-        v = int.from_bytes(msg.data, order)
-        for sig in codec.signals:
-            raw = self._out_of_range_raw(sig)
-            if raw is not None and sig.name != "Counter":
-                v = (v & ~(sig.mask << sig.shift)) | ((raw & sig.mask) << sig.shift)
-                break
-        msg.data[:] = v.to_bytes(codec.dlc, order)
-
-    def _bus_injections(self, active: list[tuple[int, Injection]], t_s: float) -> None:
-        """Error frames as the controller's CAN controller would report them."""
-        for i, inj in active:
-            if inj.kind == "busoff":
-                if not self._error_frames_sent.get(i):
-                    self._error_frames_sent[i] = 1
-                    self._send(can.Message(arbitration_id=_CAN_ERR_BUSOFF, is_error_frame=True,
-                                           is_extended_id=False, dlc=8, data=bytes(8)))
-                    self._count(inj)
-            elif inj.kind == "error_frames":
-                due = math.floor((t_s - inj.time_s) * inj.value + 1 + _TIME_EPS_S)
-                while self._error_frames_sent.get(i, 0) < due:
-                    self._error_frames_sent[i] = self._error_frames_sent.get(i, 0) + 1
-                    self._send(can.Message(arbitration_id=_CAN_ERR_PROT, is_error_frame=True,
-                                           is_extended_id=False, dlc=8, data=bytes(8)))
-                    self._count(inj)
-
-    def _send_delayed(self, now_s: float | None) -> None:
-        """Delayed frames that are due (lockstep: all of them, at the next SYNC)."""
-        delayed = self._delayed
-        while delayed and (now_s is None or delayed[0][0] <= now_s + _TIME_EPS_S):
-            self._send(delayed.popleft()[1])
 
     # --- loops ------------------------------------------------------------------------------
     def poll(self, timeout_s: float) -> int:
