@@ -55,6 +55,10 @@ Nothing is allocated per cycle beyond python-can's own work (the virtual bus dee
 every frame it delivers): the RK4 scratch, value lists, sample and noise vectors and the
 outgoing ``can.Message`` objects with their bytearrays are created once and reused.
 The node does not own its bus: the caller shuts it down.
+
+The faults of ``sim.inject`` (``--inject KIND:TARGET@TIME[:ARGS]``) are applied by a
+:class:`ehs_rt.drivers.faults.FaultInjector` the node owns and calls at its hook points
+(SYNC, heartbeat, due delayed frames); without injections the node has none.
 """
 
 from __future__ import annotations
