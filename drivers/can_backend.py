@@ -55,7 +55,7 @@ def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> ca
                            receive_own_messages=False)
         return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
     except OSError as exc:
-        raise hal.HardwareError(_advice(interface, channel, exc)) from exc
+        raise hal.HardwareError(open_advice(interface, channel, exc)) from exc
     except (can.CanError, ImportError, ValueError) as exc:
         raise hal.HardwareError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 
@@ -70,7 +70,7 @@ def make_bus(interface: str, channel: str) -> can.BusABC:
     return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
 
 
-def _advice(interface: str, channel: str, exc: OSError) -> str:
+def open_advice(interface: str, channel: str, exc: OSError) -> str:
     what = f"cannot open {interface} channel {channel!r}: {exc.strerror or exc}"
     if exc.errno == errno.EAFNOSUPPORT:
         return (f"{what}. This kernel has no SocketCAN support (AF_CAN). Load it with "

@@ -43,8 +43,8 @@ FILE_MAGIC = b"EHSTEL01"
 FORMAT_VERSION = 1
 _FILE_HEADER = struct.Struct("<8sII")  # magic, json_len, crc32(json)
 CHUNK_MAGIC = b"TCHK"
-_CHUNK_HEADER = struct.Struct("<4sIQIIII")  # magic, n_rows, first_row, n_cols, crc, 0, hcrc
-CHUNK_HEADER_BYTES = _CHUNK_HEADER.size  # 32
+CHUNK_HEADER = struct.Struct("<4sIQIIII")  # magic, n_rows, first_row, n_cols, crc, 0, hcrc
+CHUNK_HEADER_BYTES = CHUNK_HEADER.size  # 32
 _DTYPE = np.dtype("<f8")  # fixed byte order: the file reads the same on any host
 
 DEFAULT_CAPACITY_ROWS = 8192  # > 8 s at 1 kHz: the writer (4 passes a second) never laps
@@ -215,7 +215,7 @@ class TelemetryWriter:
             if n == 0:
                 return 0
             payload = memoryview(self._scratch[:n]).cast("B")
-            header = _CHUNK_HEADER.pack(CHUNK_MAGIC, n, first_row, self.ring.n_cols,
+            header = CHUNK_HEADER.pack(CHUNK_MAGIC, n, first_row, self.ring.n_cols,
                                         zlib.crc32(payload), 0, 0)
             header = header[:-4] + struct.pack("<I", zlib.crc32(header[:-4]))
             try:
@@ -317,7 +317,7 @@ def read_telemetry(path: str | os.PathLike[str]) -> TelemetryData:
     spans: list[tuple[int, int, int]] = []  # (payload offset, n_rows, first_row)
     next_row = 0
     while pos + CHUNK_HEADER_BYTES <= size:
-        magic, n, first_row, cols, crc, _reserved, hcrc = _CHUNK_HEADER.unpack_from(data, pos)
+        magic, n, first_row, cols, crc, _reserved, hcrc = CHUNK_HEADER.unpack_from(data, pos)
         if (magic != CHUNK_MAGIC or zlib.crc32(view[pos:pos + CHUNK_HEADER_BYTES - 4]) != hcrc
                 or cols != n_cols or n == 0 or first_row < next_row):
             break

@@ -23,7 +23,7 @@ import pytest
 
 from ehs_rt import signals
 from ehs_rt.drivers import backend_class
-from ehs_rt.drivers.can_backend import CanBackend, _advice, open_bus
+from ehs_rt.drivers.can_backend import CanBackend, open_advice, open_bus
 from ehs_rt.drivers.codec import FrameMap, FrameMapError
 from ehs_rt.hal import Commands, HardwareError, LifecycleError, LifecycleState
 
@@ -610,7 +610,7 @@ def test_a_socketcan_backend_fails_on_configure_with_the_advice(config, frame_ma
     (errno.EACCES, ("Not permitted", "CAP_NET_RAW")),
 ])
 def test_advice_for_each_errno(code, hints):
-    message = _advice("socketcan", "can7", OSError(code, "some strerror"))
+    message = open_advice("socketcan", "can7", OSError(code, "some strerror"))
     assert message.startswith("cannot open socketcan channel 'can7': some strerror")
     for hint in hints:
         assert hint in message
@@ -641,7 +641,7 @@ def test_socketcan_filters_pass_29_bit_sensor_ids(monkeypatch, channel):
 
 
 def test_advice_for_other_errors_is_the_plain_error():
-    assert _advice("socketcan", "can0", OSError(errno.EIO, "I/O error")) == \
+    assert open_advice("socketcan", "can0", OSError(errno.EIO, "I/O error")) == \
         "cannot open socketcan channel 'can0': I/O error"
 
 

@@ -49,12 +49,13 @@ from ehs_rt.apps.cli import main
 from ehs_rt.config import DEFAULT_CONFIG_DIR, Config, ConfigError, check_directory, load_config
 from ehs_rt.config.loader import read_yaml
 from ehs_rt.drivers import frame_kernel as fk
-from ehs_rt.drivers.can_backend import SENSOR_SLOTS, CanBackend
+from ehs_rt.drivers.can_backend import CanBackend
 from ehs_rt.drivers.codec import (
     DEFAULT_DBC,
     HEARTBEATS,
     REQUIRED,
     SENSOR_FRAMES,
+    SENSOR_SLOTS,
     VALVE_FRAMES,
     FrameCodec,
     FrameMap,

@@ -178,7 +178,7 @@ def test_a_candump_bus_off_keeps_its_class(config, tmp_path):
                    "replays as a plain error frame")
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
 def test_a_recorded_bus_off_replays_as_bus_off(config, tmp_path, suffix):
-    from ehs_rt.drivers.can_backend import CAN_ERR_BUSOFF
+    from ehs_rt.drivers.codec import CAN_ERR_BUSOFF
     from ehs_rt.drivers.inprocess import InProcessBus
 
     path = tmp_path / f"busoff{suffix}"

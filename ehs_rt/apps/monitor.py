@@ -43,7 +43,7 @@ from can.io.canutils import CanutilsLogReader
 
 from ehs_rt.config import Config, ConfigError, load_config
 from ehs_rt.drivers.busload import bus_load, frame_bits_worst_case
-from ehs_rt.drivers.can_backend import _advice, make_bus
+from ehs_rt.drivers.can_backend import make_bus, open_advice
 from ehs_rt.drivers.codec import (
     HEARTBEATS,
     SENSOR_FRAMES,
@@ -514,7 +514,7 @@ def open_listen_only(interface: str, channel: str) -> can.BusABC:
     try:
         return make_bus(interface, channel)
     except OSError as exc:
-        raise HardwareError(_advice(interface, channel, exc)) from exc
+        raise HardwareError(open_advice(interface, channel, exc)) from exc
     except (can.CanError, ImportError, ValueError, TypeError) as exc:
         raise HardwareError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 

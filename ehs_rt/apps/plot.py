@@ -102,7 +102,7 @@ def _lost_in_tail(path: Path, valid_bytes: int) -> tuple[int, bool]:
     raw = path.read_bytes()
     pos, lost = valid_bytes, 0
     while pos + tm.CHUNK_HEADER_BYTES <= len(raw):
-        magic, n, _first, cols, _crc, _reserved, hcrc = tm._CHUNK_HEADER.unpack_from(raw, pos)
+        magic, n, _first, cols, _crc, _reserved, hcrc = tm.CHUNK_HEADER.unpack_from(raw, pos)
         if magic != tm.CHUNK_MAGIC or zlib.crc32(raw[pos:pos + tm.CHUNK_HEADER_BYTES - 4]) != hcrc:
             break
         lost += n
