@@ -60,21 +60,15 @@ def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> 
         ax.grid(True, alpha=0.3)
         save_figure(fig, out_dir, f"{case}_command.png", names)
 
-        fig, ax = plt.subplots(figsize=(7, 3.5))
-        _error_plot(ax, by_controller, "tracking", None)
-        ax.set_ylabel("r - y / mm (solid: cyl. 1, dashed: cyl. 2)")
-        ax.set_title(f"{case}: tracking errors")
-        save_figure(fig, out_dir, f"{case}_tracking_errors.png", names)
-
-        fig, ax = plt.subplots(figsize=(7, 3.5))
-        _error_plot(ax, by_controller, "sync", None)
-        ax.set_ylabel("y1 - y2 / mm")
-        ax.set_title(f"{case}: synchronization errors")
-        save_figure(fig, out_dir, f"{case}_sync_errors.png", names)
-
-        fig, ax = plt.subplots(figsize=(7, 3.5))
-        _error_plot(ax, by_controller, "sync", ZOOM_S)
-        ax.set_ylabel("y1 - y2 / mm")
-        ax.set_title(f"{case}: synchronization errors, {ZOOM_S[0]:g}-{ZOOM_S[1]:g} s")
-        save_figure(fig, out_dir, f"{case}_sync_errors_zoom.png", names)
+        for which, zoom, ylabel, title, name in (
+                ("tracking", None, "r - y / mm (solid: cyl. 1, dashed: cyl. 2)",
+                 "tracking errors", "tracking_errors"),
+                ("sync", None, "y1 - y2 / mm", "synchronization errors", "sync_errors"),
+                ("sync", ZOOM_S, "y1 - y2 / mm",
+                 f"synchronization errors, {ZOOM_S[0]:g}-{ZOOM_S[1]:g} s", "sync_errors_zoom")):
+            fig, ax = plt.subplots(figsize=(7, 3.5))
+            _error_plot(ax, by_controller, which, zoom)
+            ax.set_ylabel(ylabel)
+            ax.set_title(f"{case}: {title}")
+            save_figure(fig, out_dir, f"{case}_{name}.png", names)
     return names

@@ -257,11 +257,18 @@ def _check_initial(initial: dict[str, Any], cylinders: list[dict[str, Any]],
                          f"[{cyl['stroke_min_m']}, {cyl['stroke_max_m']}] m, got {position}")
 
 
-def load_plant(file: Path) -> PlantConfig:
+def _top_mapping(file: Path) -> tuple[_Problems, dict]:
+    """A config file's problems collector and its top level, which must be a mapping (a
+    ConfigError at once if it is not)."""
     problems = _Problems(file)
     data = _mapping(read_yaml(file), "", problems)
     if data is None:
         raise ConfigError(problems.items)
+    return problems, data
+
+
+def load_plant(file: Path) -> PlantConfig:
+    problems, data = _top_mapping(file)
     _check_keys(data, _PLANT_KEYS, "", problems)
     shared = data.get("shared", {})
     if _mapping(shared, "shared", problems) is None:
@@ -323,10 +330,7 @@ def stability_problems(fa: ForceAdjustGains) -> list[tuple[str, str]]:
 
 
 def load_gains(file: Path) -> GainSet:
-    problems = _Problems(file)
-    data = _mapping(read_yaml(file), "", problems)
-    if data is None:
-        raise ConfigError(problems.items)
+    problems, data = _top_mapping(file)
     _check_keys(data, ("force_adjust", "pid"), "", problems)
     pid = build_flat(PidGains, data.get("pid"), "pid", problems)
     fa = build_flat(ForceAdjustGains, data.get("force_adjust"), "force_adjust", problems)
@@ -350,10 +354,7 @@ def _check_trajectory(tr: TrajectoryConfig, path: str, problems: _Problems) -> N
 
 
 def load_cases(file: Path) -> dict[str, CaseConfig]:
-    problems = _Problems(file)
-    data = _mapping(read_yaml(file), "", problems)
-    if data is None:
-        raise ConfigError(problems.items)
+    problems, data = _top_mapping(file)
     if not data:
         problems.add("", "expected at least one case")
     cases = {}
@@ -378,10 +379,7 @@ def load_cases(file: Path) -> dict[str, CaseConfig]:
 
 
 def load_runtime(file: Path) -> RuntimeConfig:
-    problems = _Problems(file)
-    data = _mapping(read_yaml(file), "", problems)
-    if data is None:
-        raise ConfigError(problems.items)
+    problems, data = _top_mapping(file)
     _check_keys(data, ("rate_hz", "windows_s", "loop"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
@@ -444,10 +442,7 @@ def _is_file(path: Path) -> bool:
 
 
 def load_hardware(file: Path) -> HardwareConfig:
-    problems = _Problems(file)
-    data = _mapping(read_yaml(file), "", problems)
-    if data is None:
-        raise ConfigError(problems.items)
+    problems, data = _top_mapping(file)
     data = dict(data)
     sim = data.pop("sim_node", None)
     sim_node = None

@@ -37,15 +37,10 @@ def run_closed_loop(p: np.ndarray, x: np.ndarray, c: np.ndarray, st: np.ndarray,
         row = tel[k]
         row[rec.COL_TIME_S] = t
         row[rec.COL_REFERENCE_M] = r
-        row[rec.COL_POSITION1_M] = x[0]
-        row[rec.COL_POSITION2_M] = x[4]
+        for slot in range(signals.N_CONTROL):  # what the ideal sensors read
+            row[rec.SIGNAL_COLUMNS[slot]] = meas[slot]
         row[rec.COL_VELOCITY1_M_S] = x[1]
         row[rec.COL_VELOCITY2_M_S] = x[5]
-        row[rec.COL_P1_CYL1_PA] = x[2]
-        row[rec.COL_P2_CYL1_PA] = x[3]
-        row[rec.COL_P1_CYL2_PA] = x[6]
-        row[rec.COL_P2_CYL2_PA] = x[7]
-        row[rec.COL_INTERNAL_FORCE_N] = meas[signals.FORCE_N]
         row[rec.COL_COMMAND1_V] = u[0]
         row[rec.COL_COMMAND2_V] = u[1]
         row[rec.COL_FORCE_ADJUST_V] = out[layout.OUT_UF_V]
