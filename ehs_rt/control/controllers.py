@@ -1,8 +1,10 @@
 """Controller objects: the paper's C1 (pid), C2 (pid_prop) and the proposed pid_rise.
 
-Each object owns preallocated parameter, state and output vectors and steps the numba kernel
-of :mod:`ehs_rt.control.kernels`. The real-time loop calls :meth:`Controller.step` once per
-period; the offline simulation passes :attr:`params` and :attr:`state` into its fused loop.
+Each object owns preallocated parameter, state and output vectors for the numba kernel of
+:mod:`ehs_rt.control.kernels`. Neither loop calls :meth:`Controller.step`: the real-time
+cycle passes :attr:`params`, :attr:`state` and :attr:`output` to its control phase
+(:mod:`ehs_rt.runtime.kernel`, which also checks and records), the offline simulation to its
+fused loop. ``step()`` runs the same kernel on its own, for tests and tools.
 """
 
 from __future__ import annotations

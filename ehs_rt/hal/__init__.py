@@ -56,7 +56,9 @@ class Measurements:
 
     def publish(self, values: list[float], rx_time_s: list[float], counter: list[int],
                 valid: list[bool], status: list[int]) -> None:
-        """A backend hands over one cycle's measurements (plain lists, one numpy call each)."""
+        """A backend written in Python hands over one cycle's measurements (plain lists, one
+        numpy call each). The CAN backend does not call it: its frame kernel writes
+        float_rows, int_rows and valid directly and sets control_ok."""
         self.values[:] = values
         self.rx_time_s[:] = rx_time_s
         self.counter[:] = counter
