@@ -13,14 +13,13 @@ from __future__ import annotations
 import math
 import os
 import resource
-import sys
-import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import replace
-from typing import Any, TextIO
+from typing import Any
 
 from ehs_rt.config.schema import Config
+from ehs_rt.progress import Progress
 from ehs_rt.sim.offline import simulate
 
 DASK_HINT = "pip install 'ehs-rt[dask]'"
@@ -47,40 +46,6 @@ def split(items: Sequence, workers: int, chunks_per_worker: int = CHUNKS_PER_WOR
         return []
     size = max(1, math.ceil(len(items) / (max(1, workers) * chunks_per_worker)))
     return [list(items[i:i + size]) for i in range(0, len(items), size)]
-
-
-class Progress:
-    """A progress bar on stderr, advanced as chunks finish: redrawn in place on a terminal,
-    a line per tenth of the work elsewhere (logs, pipes)."""
-
-    def __init__(self, total: int, label: str, unit: str = "samples",
-                 stream: TextIO | None = None, enabled: bool = True):
-        self.total = max(1, total)
-        self.label = label
-        self.unit = unit
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = enabled
-        self.done = 0
-        self.start = time.perf_counter()
-        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last_tenth = -1
-
-    def advance(self, n: int) -> None:
-        self.done += n
-        if not self.enabled:
-            return
-        tenth = 10 * self.done // self.total
-        if not self._tty and tenth == self._last_tenth and self.done < self.total:
-            return
-        self._last_tenth = tenth
-        elapsed = time.perf_counter() - self.start
-        rate = self.done / elapsed if elapsed > 0 else 0.0
-        filled = 30 * self.done // self.total
-        line = (f"{self.label}: [{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total} "
-                f"{self.unit}, {elapsed:.1f} s, {rate:.0f} {self.unit}/s")
-        end = "" if self._tty and self.done < self.total else "\n"
-        self.stream.write(("\r" if self._tty else "") + line + end)
-        self.stream.flush()
 
 
 def warm_worker(config: Config, case: str) -> None:

@@ -27,9 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
-from ehs_rt.apps.executor import Progress, execute, portable, split
+from ehs_rt.apps.executor import execute, portable, split
 from ehs_rt.apps.options import add_executor_args
 from ehs_rt.config.schema import Config, PlantConfig
+from ehs_rt.progress import Progress
 
 # (name in the report, cylinder index or None for the coupling, field)
 PERTURBED = (

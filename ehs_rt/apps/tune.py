@@ -44,7 +44,6 @@ from typing import Any, TextIO
 import numpy as np
 
 from ehs_rt.apps.executor import (
-    Progress,
     cpu_seconds,
     execute,
     portable,
@@ -56,6 +55,7 @@ from ehs_rt.config.loader import load_gains, stability_problems
 from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains
 from ehs_rt.metrics import window_label
 from ehs_rt.plant.params import plant_vector
+from ehs_rt.progress import Progress
 from ehs_rt.sim.offline import simulate
 
 # Every gain tune can sample: name -> section of the gain set (the YAML's top-level key).

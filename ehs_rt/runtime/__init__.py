@@ -242,8 +242,10 @@ def run(config: Config, options: RunOptions) -> RunResult:
         stack.callback(backend.shutdown)  # last: the bus closes after every file
         load_percent = _announce(config, options, backend)
         cycle.rows.ring = _open_run_dir(stack, config, options)
-        progress = Progress(options.progress, math.inf if plan.until_stopped
-                            else plan.cycles * config.period_s)
+        progress = Progress(math.inf if plan.until_stopped
+                            else plan.cycles * config.period_s, "run", "s",
+                            enabled=options.progress, interval_s=0.25,
+                            note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")
         scheduler = FixedRateScheduler(config.period_s, spin_s=loop_cfg.spin_s,
                                        max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
                                        log=_overrun_warning)
@@ -257,7 +259,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
         stack.callback(backend.deactivate)  # the safe command before any file is closed
         stack.callback(cycle.notifier.close)
         stack.callback(lambda: cycle.stop(max(cycle.rows.count - 1, 0)))
-        stack.callback(progress.done)
+        stack.callback(progress.close)
         try:
             # The heap is prepared (collect, freeze) before the bus is configured: the
             # collection takes tens of ms, which between configure's safe command and the
@@ -311,7 +313,7 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
         latency = float("nan") if lockstep else wake - scheduler.deadline(k)
         t_end = cycle.step(k, wake, latency, last_wake)
         last_wake = wake
-        progress.update(k * period, cycle.sync_peak_m[0])
+        progress.update(k * period)
         if (stop is not None and stop.is_set()) or (cycle.state == FAULT and exit_on_fault):
             break
         if lockstep:
@@ -323,7 +325,7 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
             cycle.overrun(k, exc.consecutive, exc.work_s)
             if exit_on_fault:
                 break
-    progress.update(max(cycle.rows.count - 1, 0) * period, cycle.sync_peak_m[0], force=True)
+    progress.update(cycle.rows.count * period, force=True)
     return startup_s
 
 
