@@ -112,6 +112,8 @@ class CanBackend(hal.HardwareInterface):
         self.peer = peer
         self.lockstep = lockstep
         self.clock = clock
+        # socketcan: timeout None means do not wait; a full queue must not stall the loop.
+        self._send_timeout = None if self.interface == "socketcan" else 0.0
         # Time the peer (an in-process simulated plant) spent answering inside read() and
         # write(), cumulative (wall clock, and this thread's CPU time): the loop keeps it
         # apart from its own work. Stays 0 without a peer.
@@ -223,12 +225,15 @@ class CanBackend(hal.HardwareInterface):
             self._call_peer()
         pending = self._all_sensors  # sensors without a frame taken
         candidates = 0  # pending sensors with a frame in the batch
-        sensor_of = self._sensor_of
+        # Locals: the loop runs with cold caches every cycle, each lookup a cost.
+        sensor_of, sensor_ext, put, recv = (self._sensor_of, self._sensor_ext, self._put,
+                                            self.bus.recv)
+        no_wait = self.peer is not None
         deadline = m.sync_time_s + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
+        received = 0
         while pending:
-            timeout = 0.0 if self.peer is not None else max(0.0, deadline - self.clock())
             try:
-                msg = self.bus.recv(timeout)
+                msg = recv(0.0 if no_wait else max(0.0, deadline - self.clock()))
             except (can.CanError, OSError) as exc:
                 self.stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
@@ -236,17 +241,18 @@ class CanBackend(hal.HardwareInterface):
             if msg is None:
                 break
             j = sensor_of.get(msg.arbitration_id)
-            if j is None or msg.is_error_frame or msg.is_extended_id != self._sensor_ext[j]:
+            if j is None or msg.is_error_frame or msg.is_extended_id != sensor_ext[j]:
                 self._accept(msg)
                 continue
-            self.stats.received += 1
-            self._put(j, msg, 0)
+            received += 1
+            put(j, msg, 0)
             candidates |= 1 << j
             # Decoded once every sensor still pending has a frame in the batch: if one was
             # rejected (stale, late, ...) the loop waits on for it, as long as the window.
             if candidates & pending == pending:
                 pending &= ~self._process()
                 candidates = 0
+        self.stats.received += received
         if self._batch_n or self._first_call:
             pending &= ~self._process()
         if pending:
@@ -359,8 +365,7 @@ class CanBackend(hal.HardwareInterface):
         if self.bus is None:
             return
         try:
-            # socketcan: timeout None means do not wait; a full queue must not stall the loop.
-            self.bus.send(msg, timeout=None if self.interface == "socketcan" else 0.0)
+            self.bus.send(msg, timeout=self._send_timeout)
             self.stats.sent += 1
         except (can.CanError, OSError) as exc:
             self.stats.send_errors += 1

@@ -239,8 +239,7 @@ class ControlCycle:
                                    monitor.following_warn_m, self.sync_peak_m)
             if r:
                 code = self._resolve(k, r, m, row)
-            if code == 0:
-                self.command_v[:] = self.commands.valve_v
+            if code == 0:  # the kernel, or _resolve, made it the command in force
                 self.k_prev = k
                 return SEND_CONTROL
         if code == HOLD:
@@ -266,6 +265,7 @@ class ControlCycle:
         code = monitor.check_outputs(k, reference, y1, y2, u1, u2)
         if code == 0:
             self.sync_peak_m[0] = max(self.sync_peak_m[0], abs(y1 - y2))
+            self.command_v[:] = self.commands.valve_v
         return code
 
     @staticmethod

@@ -36,7 +36,8 @@ def control_phase(limits: np.ndarray, checks: np.ndarray, values: np.ndarray,
     faulted, the controller for the reference at ``t_ref_s`` (the trajectory's own time),
     the valve commands into ``valve_v`` and telemetry row ``index`` (time column ``t_s``).
     Returns check_values' result, with CHECK_OUTPUTS set when the outputs need a closer look;
-    when they need none, ``sync_peak_m[0]`` is raised to this cycle's |y1 - y2|.
+    when they need none, the new command is the one in force (``command_in_v``) and
+    ``sync_peak_m[0]`` is raised to this cycle's |y1 - y2|.
     """
     r = check_values(limits, checks, values, command_in_v[0], command_in_v[1])
     if r >= FAULT_SHIFT:
@@ -64,5 +65,7 @@ def control_phase(limits: np.ndarray, checks: np.ndarray, values: np.ndarray,
         sync = abs(y1 - y2)
         if sync > sync_peak_m[0]:
             sync_peak_m[0] = sync
+        command_in_v[0] = u1  # the command in force from now on: it goes out
+        command_in_v[1] = u2
         return r
     return r | CHECK_OUTPUTS
