@@ -24,7 +24,7 @@ import numpy as np
 
 from ehs_rt import hal, log
 from ehs_rt import record as rec
-from ehs_rt.config.schema import Config
+from ehs_rt.config.schema import Config, SafetyConfig
 from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.drivers import backend_class
@@ -139,7 +139,7 @@ class RunResult:
 class _Plan:
     """What a run will do, checked before anything opens."""
 
-    safety: object
+    safety: SafetyConfig
     cycles: int
     capacity: int  # telemetry rows kept in memory
     until_stopped: bool
@@ -236,31 +236,31 @@ def run(config: Config, options: RunOptions) -> RunResult:
     fault ends it (``on_fault: exit``)."""
     plan = _plan(config, options)
     loop_cfg = config.runtime.loop
-    with contextlib.ExitStack() as stack:
+    scheduler = FixedRateScheduler(config.period_s, spin_s=loop_cfg.spin_s,
+                                   max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
+                                   log=_overrun_warning)
+    with contextlib.ExitStack() as stack:  # the teardown, last step first:
         cycle = _build_cycle(config, options, plan)
         backend = cycle.backend
-        stack.callback(backend.shutdown)  # last: the bus closes after every file
-        load_percent = _announce(config, options, backend)
-        cycle.rows.ring = _open_run_dir(stack, config, options)
-        progress = Progress(math.inf if plan.until_stopped
-                            else plan.cycles * config.period_s, "run", "s",
-                            enabled=options.progress, interval_s=0.25,
-                            note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")
-        scheduler = FixedRateScheduler(config.period_s, spin_s=loop_cfg.spin_s,
-                                       max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
-                                       log=_overrun_warning)
-        for line in apply_rt_settings(RtSettings(
-                fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
-                lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
-            log.get().info("rt_setup", step=line)
-        if options.record_path:
-            stack.callback(Recorder(backend.interface, backend.channel,
-                                    options.record_path).close)
+        stack.callback(backend.shutdown)  # the bus closes after every file
+        files = stack.enter_context(contextlib.ExitStack())  # recording, telemetry
         stack.callback(backend.deactivate)  # the safe command before any file is closed
         stack.callback(cycle.notifier.close)
         stack.callback(lambda: cycle.stop(max(cycle.rows.count - 1, 0)))
-        stack.callback(progress.close)
+        progress = stack.enter_context(contextlib.closing(Progress(
+            math.inf if plan.until_stopped else plan.cycles * config.period_s, "run", "s",
+            enabled=options.progress, interval_s=0.25,
+            note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")))
         try:
+            load_percent = _announce(config, options, backend)
+            cycle.rows.ring = _open_run_dir(files, config, options)
+            for line in apply_rt_settings(RtSettings(
+                    fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
+                    lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
+                log.get().info("rt_setup", step=line)
+            if options.record_path:
+                files.callback(Recorder(backend.interface, backend.channel,
+                                        options.record_path).close)
             # The heap is prepared (collect, freeze) before the bus is configured: the
             # collection takes tens of ms, which between configure's safe command and the
             # first cycle would let the amplifiers' communication timeout expire.
