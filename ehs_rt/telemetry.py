@@ -118,7 +118,9 @@ class TelemetryRing:
             out[:first] = self._buf[s:s + first]
             out[first:n] = self._buf[:n - first]
             # Slot of row j is reused by row j + cap; rows started so far are < _started.
-            safe_start = max(start, self._started - cap)
+            # A producer more than a ring ahead by now has overwritten all n: none is kept,
+            # and rows from ``end`` on are the next drain's to count, not this one's.
+            safe_start = min(end, max(start, self._started - cap))
             if safe_start > start:
                 skip = safe_start - start
                 out[:n - skip] = out[skip:n].copy()

@@ -54,6 +54,33 @@ def test_round_trip_with_writer_thread(tmp_path: Path) -> None:
     np.testing.assert_array_equal(bits(got["time_s"]), bits(rows[:, 0]))
 
 
+def test_a_drain_lapped_during_its_copy_counts_each_row_once() -> None:
+    # The race the concurrent test below meets now and then, made to happen: while the
+    # consumer copies, the producer pushes more than a whole ring. Nothing of the copy is
+    # kept, and every row is counted once, as written or as dropped.
+    ring = TelemetryRing(("a",), capacity_rows=4)
+    for k in range(4):
+        ring.push(np.array([float(k)]))
+
+    class Lapping(np.ndarray):
+        armed = True
+
+        def __getitem__(self, key):
+            if Lapping.armed:
+                Lapping.armed = False
+                for k in range(4, 14):  # two and a half rings ahead
+                    ring.push(np.array([float(k)]))
+            return np.ndarray.__getitem__(self, key)
+
+    ring._buf = ring._buf.view(Lapping)
+    out = np.zeros((4, 1))
+    _, n = ring.drain_into(out)
+    assert n == 0
+    first, n2 = ring.drain_into(out)
+    assert (first, n2) == (10, 4) and out[:, 0].tolist() == [10.0, 11.0, 12.0, 13.0]
+    assert n + n2 + ring.dropped == ring.pushed == 14
+
+
 def test_small_ring_under_concurrent_writer_never_writes_a_torn_row(tmp_path: Path) -> None:
     # A ring far too small for the pace, drained in a tight loop by another thread with
     # thread switches forced often: rows get dropped, but every row in the file is one that
