@@ -23,6 +23,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -462,10 +463,19 @@ def test_install_sh_end_to_end(tmp_path):
 # --- setup-can.sh ---------------------------------------------------------------------------
 
 def _setup_can(*args: str, user: int | None = None) -> subprocess.CompletedProcess:
-    cmd = ["sh", str(SETUP_CAN), *args]
-    if user is not None:
-        cmd = ["setpriv", f"--reuid={user}", f"--regid={user}", "--clear-groups", *cmd]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    if user is None:
+        return subprocess.run(["sh", str(SETUP_CAN), *args], capture_output=True, text=True,
+                              timeout=60)
+    # Another user may not be able to read the checkout (a clone under a mode-0700
+    # directory): it runs a copy of the script from a directory of its own that it can read.
+    with tempfile.TemporaryDirectory(dir="/tmp") as tmp:
+        os.chmod(tmp, 0o755)
+        script = Path(tmp) / SETUP_CAN.name
+        shutil.copy(SETUP_CAN, script)
+        script.chmod(0o755)
+        return subprocess.run(["setpriv", f"--reuid={user}", f"--regid={user}",
+                               "--clear-groups", "sh", str(script), *args],
+                              capture_output=True, text=True, timeout=60)
 
 
 def _isolated(script: str) -> subprocess.CompletedProcess:
