@@ -124,8 +124,7 @@ def test_command_line_options(config, tmp_path, capsys):
 def test_reproduce_robustness_through_the_cli(tmp_path):
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    if "--robustness" not in sub.choices["reproduce"]._option_string_actions:
-        pytest.skip("ehs_rt/cli.py does not have reproduce --robustness yet")
+    assert "--robustness" in sub.choices["reproduce"]._option_string_actions
     assert cli.main(["reproduce", "--robustness", "--draws", "2", "--seed", "4",
                      "--no-figures", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "robustness.json").read_text())
