@@ -17,6 +17,9 @@ import hashlib
 import os
 from pathlib import Path
 
+import numba
+import numba.core.config
+
 PACKAGE_DIR = Path(__file__).resolve().parent
 # Every numba kernel lives in these packages and files and calls only into them (the hal's
 # constants are compiled into the kernels that read them).
@@ -29,8 +32,6 @@ KERNEL_FILES = (PACKAGE_DIR / "hal" / "__init__.py",
 
 def source_digest() -> str:
     """A short hash of the kernel packages' sources and of the numba version."""
-    import numba
-
     h = hashlib.sha256(numba.__version__.encode())
     files = [p for pkg in KERNEL_PACKAGES for p in (PACKAGE_DIR / pkg).rglob("*.py")]
     for path in sorted(files) + [p for p in KERNEL_FILES if p.exists()]:
@@ -49,8 +50,6 @@ def cache_dir() -> Path:
 
 def configure() -> Path:
     """Point numba's cache at :func:`cache_dir`; must run before any kernel is decorated."""
-    import numba.core.config
-
     path = cache_dir()
     numba.core.config.CACHE_DIR = str(path)
     return path
