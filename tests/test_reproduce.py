@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ehs_rt.apps.comparison import claim_holds, run_comparison
-from ehs_rt.apps.reproduce import reproduce
+from ehs_rt.apps.reproduce import config_label, reproduce
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_config, load_gains
 from ehs_rt.control import layout
 from ehs_rt.control.controllers import controller_vector
@@ -19,7 +19,8 @@ from ehs_rt.plant.params import initial_state, plant_vector
 from ehs_rt.record import TEL, TEL_COLUMNS
 from ehs_rt.sim.kernel import run_closed_loop
 
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
 
 
 @pytest.fixture(scope="module")
@@ -100,3 +101,9 @@ def test_documented_results_are_what_the_code_gives(default_table):
         for controller, windows in rows.items():
             for window, value in windows.items():
                 assert default_table[case][controller][window] == pytest.approx(value, rel=1e-6)
+
+
+def test_the_report_names_no_absolute_path_of_this_machine(tmp_path):
+    assert config_label(DEFAULT_CONFIG_DIR) == "config/"
+    assert config_label(tmp_path) == str(tmp_path.resolve())  # elsewhere: as it is
+    assert str(ROOT) not in (DOCS / "reproduce" / "report.md").read_text()

@@ -11,7 +11,7 @@ from pathlib import Path
 from ehs_rt.apps import robustness
 from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
 from ehs_rt.apps.options import add_config_args, config_from_args
-from ehs_rt.config.loader import load_gains
+from ehs_rt.config.loader import DEFAULT_CONFIG_DIR, load_gains
 from ehs_rt.config.schema import Config
 
 PAPER_LABELS = {"pid": "C1", "pid_prop": "C2", "pid_rise": "proposed"}
@@ -66,13 +66,25 @@ def _table_md(case: str, ours: dict[str, dict[str, float]],
     return lines
 
 
+def config_label(directory: str | Path) -> str:
+    """How a report names its config directory: never a machine's absolute path when the
+    directory is the package's own or lies under the current one."""
+    d = Path(directory).resolve()
+    if d == Path(DEFAULT_CONFIG_DIR).resolve():
+        return "config/"
+    try:
+        return d.relative_to(Path.cwd().resolve()).as_posix() + "/"
+    except ValueError:
+        return str(d)
+
+
 def write_report(path: Path, config: Config, table: dict, paper_gains_table: dict | None,
                  figures: list[str]) -> None:
     lines = [
         "# Reproduction of the paper's Tables II and III",
         "",
         "Produced by `ehs-rt reproduce` with the config in "
-        f"`{config.directory}` and gain set `{config.gains.name}`. "
+        f"`{config_label(config.directory)}` and gain set `{config.gains.name}`. "
         "Values are the maximum synchronization error max |y1 - y2| in each window, in metres;",
         "'proposed vs C1' is how much lower pid_rise's error is than pid's (positive = better).",
         "Why the absolute figures differ from the paper's (load coupling, e_f source, tuned "
