@@ -29,7 +29,6 @@ from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.drivers import backend_class
 from ehs_rt.drivers.busload import bus_load
-from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.recorder import Recorder
 from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
@@ -182,7 +181,7 @@ def _build_cycle(config: Config, options: RunOptions, plan: _Plan) -> ControlCyc
     monitor = SafetyMonitor(plan.safety, config.period_s, backend.heartbeat_names,
                             warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
     cycle = ControlCycle(backend, controller, monitor, traj, config.period_s,
-                         CycleRows(plan.capacity), Notifier(), logger, options.lockstep)
+                         CycleRows(plan.capacity), Notifier(), logger)
     cycle.warm_up()
     return cycle
 
@@ -191,7 +190,7 @@ def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterfac
     """The setup on stderr (and a warning when a real bus could not carry it); the bus load
     in percent."""
     hardware = config.hardware
-    load = bus_load(FrameMap(config.dbc_path), config.runtime.rate_hz, hardware.bitrate_bit_s)
+    load = bus_load(backend.frame_map, config.runtime.rate_hz, hardware.bitrate_bit_s)
     if load.percent > 100.0:
         log.get().warning("bus_overload", percent=round(load.percent, 1),
                           bitrate_bit_s=hardware.bitrate_bit_s,

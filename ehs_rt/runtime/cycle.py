@@ -77,8 +77,7 @@ class ControlCycle:
 
     def __init__(self, backend: hal.HardwareInterface, controller: Controller,
                  monitor: SafetyMonitor, trajectory: np.ndarray, period_s: float,
-                 rows: CycleRows, notifier: Notifier, logger: structlog.BoundLogger,
-                 lockstep: bool):
+                 rows: CycleRows, notifier: Notifier, logger: structlog.BoundLogger):
         self.backend = backend
         self.controller = controller
         self.monitor = monitor
@@ -87,7 +86,6 @@ class ControlCycle:
         self.rows = rows
         self.notifier = notifier
         self.log = logger
-        self.lockstep = lockstep
         self.state = CONFIGURED
         self.configured_at = 0  # cycle the runtime entered CONFIGURED
         self.k_active = 0  # cycle of the last activation: the trajectory starts there
@@ -106,7 +104,6 @@ class ControlCycle:
     def warm_up(self) -> None:
         """Load (or compile) the cycle's kernels now, on scratch arrays, not in cycle 0."""
         c = self.controller
-        reference_m(self.trajectory, 0.0)
         self.control_phase(self.monitor.limits, self.monitor.value_state.copy(),
                            np.zeros(signals.N_SIGNALS), np.zeros(2), c.params, c.state.copy(),
                            self.trajectory, 0.0, 0.0, self.period_s, c.output.copy(),
