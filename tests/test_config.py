@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from hypothesis import given
@@ -28,8 +29,10 @@ from ehs_rt.config import (
     load_gains,
     stability_problems,
 )
-from ehs_rt.config.loader import read_yaml
+from ehs_rt.config.loader import error_rate_gain_n_v_s, force_rate_gain_n_v_s, read_yaml
 from ehs_rt.config.schema import CylinderParams, ForceAdjustGains, check_value
+from ehs_rt.plant.model import derivatives
+from ehs_rt.plant.params import initial_state, plant_vector
 
 PLANT = "plant.yaml"
 GAINS = "gains/default.yaml"
@@ -156,8 +159,8 @@ def test_default_gains_have_the_papers_pid() -> None:
     assert (gains.pid.kp_v_m, gains.pid.ki_v_m_s, gains.pid.kd_v_s_m) == (10.0, 120.0, 0.0)
     fa = gains.force_adjust
     assert fa.enforce_stability_conditions is True
-    assert fa.robust_gain_v_s == 0.05
-    assert stability_problems(fa) == []
+    assert fa.source == "blended"
+    assert stability_problems(fa, load_config().plant) == []
 
 
 def test_paper_gains_have_section_v_values_and_break_theorem_1() -> None:
@@ -168,11 +171,12 @@ def test_paper_gains_have_section_v_values_and_break_theorem_1() -> None:
     assert fa.kr == pytest.approx(3e-5, rel=1e-12)
     assert fa.k1_1_s == pytest.approx(1e-3, rel=1e-12)
     assert fa.robust_gain_v_s == 0.05
-    # loading works only because the check is switched off: k1 kr = 3e-8 < 1/4
+    # loading works only because the check is switched off: with the hydraulic e_f,
+    # g3 = 7408 N/(V s) and k1 g3 kr = 2.2e-4 < 1/4
     assert fa.enforce_stability_conditions is False
-    broken = stability_problems(fa)
+    broken = stability_problems(fa, load_config().plant)
     assert [key for key, _ in broken] == ["kr"]
-    assert "k1 * kr > 1/4" in broken[0][1]
+    assert "k1 g3 kr > 1/4" in broken[0][1] and "g3 = 7408 N/(V s)" in broken[0][1]
     config = load_config(DEFAULT_CONFIG_DIR, DEFAULT_CONFIG_DIR / PAPER)
     assert config.gains.name == "paper"
 
@@ -451,11 +455,11 @@ def test_empty_cases_file_needs_at_least_one_case(cfg: Path) -> None:
      "expected a number, got {'value': 1}"),
     # number, bool or unknown word for a choice
     (GAINS, "force_adjust.source", 3, ["force_adjust.source"],
-     "expected one of coupling, hydraulic, acceleration, got 3"),
+     "expected one of blended, coupling, hydraulic, acceleration, got 3"),
     (GAINS, "force_adjust.source", True, ["force_adjust.source"],
-     "expected one of coupling, hydraulic, acceleration, got True"),
+     "expected one of blended, coupling, hydraulic, acceleration, got True"),
     (GAINS, "force_adjust.source", "load_cell", ["force_adjust.source"],
-     "expected one of coupling, hydraulic, acceleration, got 'load_cell'"),
+     "expected one of blended, coupling, hydraulic, acceleration, got 'load_cell'"),
     (CASES, "sine.trajectory.kind", 1, ["sine.trajectory.kind"],
      "expected one of constant, sine, square, ramp, got 1"),
     (CASES, "square.trajectory.kind", "triangle", ["square.trajectory.kind"],
@@ -868,19 +872,25 @@ def test_cross_field_problem_reported_with_a_field_problem(
 # --- RISE stability conditions (Theorem 1) ------------------------------------------------
 
 
+# g3 of the blended e_f on the default plant: (g3_1 + g3_2) / 2 = 3704 N/(V s), so Λ is positive
+# definite for k1 kr > 1 / (4 g3) = 6.749e-5 V/(N s).
+G3_BLENDED = 3704.05
+
+
 @pytest.mark.parametrize(("changes", "key", "expected"), [
     ({"kr": 0.0}, "force_adjust.kr", "expected kr > 0 (Theorem 1), got 0.0"),
     ({"k1_1_s": 0.0}, "force_adjust.k1_1_s", "expected k1 > 0 (Theorem 1), got 0.0"),
     ({"robust_gain_v_s": 0.0}, "force_adjust.robust_gain_v_s",
      "expected K > 0 (Theorem 1), got 0.0"),
-    ({"k2_v_n": 0.0}, "force_adjust.k2_v_n", "expected k2 > 0 (eq. 16), got 0.0"),
-    ({"kr": 0.02, "k1_1_s": 10.0}, "force_adjust.kr",
-     "expected k1 * kr > 1/4 so that Λ of eq. (24) is positive definite, got k1 * kr = 0.2"),
-    # the boundary: det Λ = k1 kr - 1/4 = 0 is only semi-definite
-    ({"kr": 0.25, "k1_1_s": 1.0}, "force_adjust.kr", "expected k1 * kr > 1/4"),
-    # the paper's own gains
-    ({"kr": 3e-5, "k1_1_s": 1e-3, "k2_v_n": 3e-5}, "force_adjust.kr",
-     "got k1 * kr = 3e-08"),
+    ({"kr": 1e-6, "k1_1_s": 10.0}, "force_adjust.kr",
+     "expected k1 g3 kr > 1/4 so that Λ = [[k1, -1/2], [-1/2, g3 kr]] of eq. (24) is positive "
+     "definite (g3 = 3704 N/(V s)"),
+    # just below the boundary det Λ = k1 g3 kr - 1/4 = 0 (semi-definite there)
+    ({"kr": 0.99999 / (4 * G3_BLENDED), "k1_1_s": 1.0}, "force_adjust.kr", "got k1 g3 kr = 0.25"),
+    # the paper's own gains, on the blended e_f
+    ({"kr": 3e-5, "k1_1_s": 1e-3}, "force_adjust.kr", "got k1 g3 kr = 0.000111"),
+    # the load cell alone is not a signal Theorem 1 is about
+    ({"source": "coupling"}, "force_adjust.source", "two integrations further from u"),
 ])
 def test_stability_conditions_enforced(cfg: Path, changes: dict[str, float], key: str,
                                        expected: str) -> None:
@@ -899,36 +909,64 @@ def test_stability_conditions_enforced(cfg: Path, changes: dict[str, float], key
 def test_all_stability_conditions_broken_are_reported(cfg: Path) -> None:
     def change(data: dict) -> None:
         fa = data["force_adjust"]
-        fa.update(kr=0.0, k1_1_s=0.0, robust_gain_v_s=0.0, k2_v_n=0.0)
+        fa.update(kr=0.0, k1_1_s=0.0, robust_gain_v_s=0.0, k2_v_n=0.0, source="coupling")
     file = mutate(cfg, GAINS, change)
     problems = problems_of(cfg)
+    # k2 is pid_prop's gain: Theorem 1 says nothing about it
     assert sorted(keys_of(problems, file)) == sorted(
         ["force_adjust.kr", "force_adjust.k1_1_s", "force_adjust.robust_gain_v_s",
-         "force_adjust.k2_v_n"])
+         "force_adjust.source"])
 
 
 def test_stability_just_above_the_boundary_is_accepted(cfg: Path) -> None:
-    mutate(cfg, GAINS, setter("force_adjust.kr", 0.2501))
+    kr = 1.0001 / (4 * G3_BLENDED)
+    mutate(cfg, GAINS, setter("force_adjust.kr", kr))
     mutate(cfg, GAINS, setter("force_adjust.k1_1_s", 1.0))
-    assert load_config(cfg).gains.force_adjust.kr == 0.2501
+    assert load_config(cfg).gains.force_adjust.kr == kr
 
 
 def test_paper_gains_rejected_when_the_check_is_switched_on(cfg: Path) -> None:
     file = mutate(cfg, PAPER, setter("force_adjust.enforce_stability_conditions", True))
     problems = problems_of(cfg, file)
-    find(problems, file, "force_adjust.kr", "expected k1 * kr > 1/4", "3e-08")
+    find(problems, file, "force_adjust.kr", "expected k1 g3 kr > 1/4", "0.000222")
     assert check_directory(cfg) == problems
 
 
 def test_stability_problems_function_matches_theorem_1() -> None:
-    base = load_config().gains.force_adjust
-    assert stability_problems(base) == []
-    # Λ = [[k1, -1/2], [-1/2, kr]] is positive definite iff k1 > 0 and k1 kr > 1/4
-    for k1, kr, ok in [(10.0, 0.3, True), (1.0, 0.25, False), (1.0, 0.26, True),
-                       (0.5, 0.4, False), (1e-3, 3e-5, False), (100.0, 0.0025, False)]:
+    config = load_config()
+    base = config.gains.force_adjust
+    assert stability_problems(base, config.plant) == []
+    g3 = error_rate_gain_n_v_s(base, config.plant)
+    assert g3 == pytest.approx(G3_BLENDED, rel=1e-6)
+    # Λ = [[k1, -1/2], [-1/2, g3 kr]] is positive definite iff k1 > 0 and 4 k1 g3 kr > 1
+    for k1, kr, ok in [(10.0, 0.01, True), (1.0, 1 / (4 * g3), False),
+                       (1.0, 1.01 / (4 * g3), True), (1e-3, 3e-5, False)]:
         fa = dataclasses.replace(base, k1_1_s=k1, kr=kr)
-        assert (stability_problems(fa) == []) is ok, (k1, kr)
+        assert (stability_problems(fa, config.plant) == []) is ok, (k1, kr)
+        eig = np.linalg.eigvalsh(np.array([[k1, -0.5], [-0.5, g3 * kr]]))
+        assert bool(eig.min() > 0) is ok
+    # the hydraulic e_f = F_1 - F_2 moves twice as fast as the blended (F_1 - F_2) / 2
+    hydraulic = dataclasses.replace(base, source="hydraulic")
+    assert error_rate_gain_n_v_s(hydraulic, config.plant) == pytest.approx(2 * g3)
     assert isinstance(base, ForceAdjustGains)
+
+
+def test_g3_is_the_models_force_rate_per_volt() -> None:
+    """g3 of eq. (13), as the loader computes it, against the plant model's own derivatives."""
+    config = load_config()
+    p = plant_vector(config.plant)
+    x = initial_state(config.plant)
+    for i, cyl in enumerate(config.plant.cylinders):
+        x[4 * i + 2] = x[4 * i + 3] = 0.5 * (cyl.supply_pressure_pa + cyl.return_pressure_pa)
+    rates = []
+    for u in (0.0, 1e-3):
+        dx = np.zeros(8)
+        derivatives(p, x, np.array([u, -u]), 0.0, dx)
+        rates.append([dx[4 * i + 2] * c.area_cap_m2 - dx[4 * i + 3] * c.area_rod_m2
+                      for i, c in enumerate(config.plant.cylinders)])
+    per_volt = (np.array(rates[1]) - np.array(rates[0])) / 1e-3
+    expected = [force_rate_gain_n_v_s(c, config.plant.initial) for c in config.plant.cylinders]
+    np.testing.assert_allclose([per_volt[0], -per_volt[1]], expected, rtol=1e-9)
 
 
 # --- check_directory covers every gain set -----------------------------------------------

@@ -94,8 +94,9 @@ def test_rise_integral_of_constant_force_error(config, paper_gains, gain_file, s
     k = np.arange(1, n + 1)
     np.testing.assert_allclose(out[:, layout.OUT_UF3_V], -k * DT * rate, rtol=1e-9)
     assert abs(out[-1, layout.OUT_UF3_V]) < fa.uf3_limit_v  # the formula, not the clamp, was tested
+    # pid_rise's u_F2 is -kr e_f: k2 = kr (eq. 17), whatever k2_v_n (pid_prop's) says.
     np.testing.assert_allclose(out[:, layout.OUT_UF_V],
-                               -fa.k2_v_n * e_f + out[:, layout.OUT_UF3_V], rtol=1e-12)
+                               -fa.kr * e_f + out[:, layout.OUT_UF3_V], rtol=1e-9, atol=1e-15)
 
 
 def test_rise_integral_acceleration_source(config):
@@ -126,7 +127,7 @@ def test_sign_term_integrates_at_K_volts_per_second(config, kr, robust_gain, e_f
     # Whatever |e_f| (1e-3 N or 1e3 N): the slope is K, with the sign of -e_f.
     np.testing.assert_allclose(slope, -math.copysign(robust_gain, e_f), rtol=1e-6)
     assert uf3[-1] == pytest.approx(-math.copysign(robust_gain, e_f) * n * DT, rel=1e-6)
-    np.testing.assert_allclose(out[:, layout.OUT_UF_V], uf3, rtol=0, atol=0)  # k2 = 0
+    np.testing.assert_allclose(out[:, layout.OUT_UF_V], uf3 - kr * e_f, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("e_f", [-4.9, -1.0, 0.0, 2.0, 4.9])
@@ -139,7 +140,7 @@ def test_sign_deadband_zeroes_sign_term_inside(config, e_f):
     out = run(ctrl, [meas(force=e_f)] * n)
     expected = -n * DT * fa.kr * fa.k1_1_s * e_f
     assert out[-1, layout.OUT_UF3_V] == pytest.approx(expected, rel=1e-9, abs=1e-15)
-    assert out[-1, layout.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f + expected, rel=1e-9,
+    assert out[-1, layout.OUT_UF_V] == pytest.approx(-fa.kr * e_f + expected, rel=1e-9,
                                                  abs=1e-15)
 
 
@@ -439,7 +440,7 @@ def test_output_limits_both_signs(config, name, error):
     assert np.all(out[:, layout.OUT_U2_V] == math.copysign(limit, error))
     # A large u_F pushes the two commands to opposite limits.
     ctrl = make(config, name, pid={"kp_v_m": 0.0, "ki_v_m_s": 0.0},
-                fa={"source": "coupling", "k2_v_n": 1.0})
+                fa={"source": "coupling", "k2_v_n": 1.0, "kr": 1.0})
     out = ctrl.step(meas(force=error * 100.0), 0.0, DT)
     if name == "pid":
         assert out[layout.OUT_U1_V] == out[layout.OUT_U2_V] == 0.0

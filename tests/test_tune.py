@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 
 from ehs_rt.apps import cli, executor, tune
-from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains, stability_problems
+from ehs_rt.config import DEFAULT_CONFIG_DIR, load_config, load_gains, stability_problems
 
 SAMPLES = 80
 SEED = 3
+SPAN = 1000.0  # wide enough that some samples break Λ > 0 and are rejected
 
 
 def ehs_rt(argv: list[str]) -> int:
@@ -40,8 +41,8 @@ def run(tmp_path_factory) -> dict:
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         status = ehs_rt(["tune", "--case", "sine", "--controller", "pid_rise", "--samples",
-                         str(SAMPLES), "--seed", str(SEED), "--workers", "2", "--out",
-                         str(out)])
+                         str(SAMPLES), "--seed", str(SEED), "--workers", "2", "--span", str(SPAN),
+                         "--out", str(out)])
     assert status == 0, stderr.getvalue()
     doc = json.loads((out / "tune_sine_pid_rise.json").read_text())
     return {"out": out, "doc": doc, "stdout": stdout.getvalue(), "stderr": stderr.getvalue(),
@@ -108,23 +109,24 @@ def test_short_run_reproduces_with_its_duration(tmp_path):
 def test_kept_samples_meet_the_stability_conditions_and_rejected_do_not(run):
     doc = run["doc"]
     base = load_gains(DEFAULT_CONFIG_DIR / "gains" / "default.yaml")
+    plant = load_config().plant
     kept = [r for r in doc["rows"] if r["stable"]]
     rejected = [r for r in doc["rows"] if not r["stable"]]
     assert kept and rejected
     assert doc["kept"] == len(kept) and doc["rejected"] == len(rejected)
     for row in doc["rows"]:
         fa = tune.with_values(base, row["gains"], "x").force_adjust
-        positive_definite = bool(np.linalg.eigvalsh(tune.lambda_matrix(fa)).min() > 0)
-        assert row["stable"] == (stability_problems(fa) == []) == positive_definite
+        positive_definite = bool(np.linalg.eigvalsh(tune.lambda_matrix(fa, plant)).min() > 0)
+        assert row["stable"] == (stability_problems(fa, plant) == []) == positive_definite
         assert (row["sync_m"] is not None) == row["stable"]  # only kept ones are simulated
         assert bool(row["problems"]) != row["stable"]
-    assert all("k1 * kr > 1/4" in " ".join(r["problems"]) for r in rejected)
+    assert all("k1 g3 kr > 1/4" in " ".join(r["problems"]) for r in rejected)
 
 
 def test_written_yaml_passes_check_config(run, tmp_path, capsys):
     loaded = load_gains(run["yaml"])
     assert loaded.force_adjust.enforce_stability_conditions
-    assert stability_problems(loaded.force_adjust) == []
+    assert stability_problems(loaded.force_adjust, load_config().plant) == []
     for key, value in run["doc"]["chosen"]["gains"].items():
         assert tune.gain_value(loaded, key) == value
     directory = tmp_path / "config"
@@ -181,7 +183,7 @@ def test_progress_bar_on_stderr(run):
 
 def test_parallel_results_equal_serial(config, run):
     serial = tune.tune(config, "sine", "pid_rise", samples=SAMPLES, seed=SEED, workers=1,
-                       progress=False)
+                       span=SPAN, progress=False)
     assert serial.rows == run["doc"]["rows"]
     assert serial.chosen == run["doc"]["chosen"]
 

@@ -71,7 +71,7 @@ def best_over_grid(config: Config) -> tuple[float, dict, dict]:
     best = (-float("inf"), {}, {})
     for kr, k2, big_k in itertools.product(*GRID.values()):
         trial = with_force_adjust(config, kr=kr, k1_1_s=10.0, k2_v_n=k2, robust_gain_v_s=big_k)
-        assert not stability_problems(trial.gains.force_adjust)
+        assert not stability_problems(trial.gains.force_adjust, trial.plant)
         table, _ = run_comparison(trial)
         score = worst_improvement(table)
         if score > best[0]:
@@ -175,7 +175,7 @@ def main() -> int:
         for factor in (0.1, 1 / 3, 1.0, 3.0, 10.0):
             value = getattr(fa, key) * factor
             cfg = with_force_adjust(base, **{key: value})
-            if stability_problems(cfg.gains.force_adjust):
+            if stability_problems(cfg.gains.force_adjust, cfg.plant):
                 lines.append(f"| {key} | {value:.3g} | breaks Theorem 1 | - |")
                 continue
             table, _ = run_comparison(cfg)

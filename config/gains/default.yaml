@@ -1,21 +1,27 @@
-# Default gains: the paper's PID (C1) with an internal-force adjustment tuned for this plant
-# model (docs/paper-notes.md, "Gains"). Used by all three controllers: pid uses `pid` only,
-# pid_prop adds u_F2 = -k2 e_f, pid_rise adds u_F2 + u_F3 (eq. 16).
+# Default gains: the paper's PID (C1) for all three controllers, plus the internal-force
+# terms on the blended e_f (docs/paper-notes.md, sections 2-3). pid uses `pid` only;
+# pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr
+# (eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure
+# and budget for both laws (sine case, 1000 samples, x1/3..x3, seed 0,
+# from gains/tuning-base.yaml, docs/tuning.md section 5):
+# pid_prop: sample 346 of 1000, sync 0.1494 mm (base 0.2675 mm), track 37.23 mm
+# pid_rise: sample 358 of 1000, sync 0.0953 mm (base 0.1108 mm), track 37.31 mm
 
 pid:
-  kp_v_m: 10.0                   # paper: k_p = 10
-  ki_v_m_s: 120.0                # paper: k_i = 120
-  kd_v_s_m: 0.0                  # paper: k_d = 0
+  kp_v_m: 10.0
+  ki_v_m_s: 120.0
+  kd_v_s_m: 0.0
   derivative_filter_s: 0.01
   output_limit_v: 10.0
 
 force_adjust:
-  source: hydraulic              # e_f = F_1 - F_2, F_i = P1 A1 - P2 A2 (paper eq. 12-13)
-  k2_v_n: 3.0e-6                 # u_F2 = -k2 e_f
-  kr: 0.3                        # with k1: kr k1 = 3 V / (N s) on the integral of e_f
-  k1_1_s: 10.0                   # Lambda = [[10, -1/2], [-1/2, 0.3]] is positive definite
-  robust_gain_v_s: 0.05          # K, the paper's value
+  source: blended
+  k2_v_n: 0.029987353779639982
+  kr: 0.025629271182117525
+  k1_1_s: 27.823920529024967
+  robust_gain_v_s: 0.09538204107168247
   uf3_limit_v: 5.0
   filter_s: 0.0
   sign_deadband_n: 0.0
   enforce_stability_conditions: true
+  crossover_s: 0.3

@@ -51,8 +51,8 @@ from ehs_rt.apps.executor import (
     usable_cpus,
 )
 from ehs_rt.apps.options import add_config_args, add_executor_args, config_from_args
-from ehs_rt.config.loader import load_gains, stability_problems
-from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains
+from ehs_rt.config.loader import error_rate_gain_n_v_s, load_gains, stability_problems
+from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains, PlantConfig
 from ehs_rt.metrics import window_label
 from ehs_rt.plant.params import plant_vector
 from ehs_rt.progress import Progress
@@ -68,11 +68,13 @@ PARAMS = {
     "k1_1_s": "force_adjust",
     "robust_gain_v_s": "force_adjust",
 }
-# What each controller uses (kd is 0 in the default set, so there is nothing to scale).
+# What each controller's own law adds to the PID, tuned by default; the PID is the paper's C1
+# for all three, so that a comparison measures the internal-force terms alone (--params
+# varies kp, ki too).
 DEFAULT_PARAMS = {
     "pid": ("kp_v_m", "ki_v_m_s"),
-    "pid_prop": ("kp_v_m", "ki_v_m_s", "k2_v_n"),
-    "pid_rise": ("kp_v_m", "ki_v_m_s", "k2_v_n", "kr", "k1_1_s", "robust_gain_v_s"),
+    "pid_prop": ("k2_v_n",),
+    "pid_rise": ("kr", "k1_1_s", "robust_gain_v_s"),
 }
 DEFAULT_WINDOWS = ("10-30", "30-50")
 
@@ -109,9 +111,9 @@ def with_values(base: GainSet, values: dict[str, float], name: str) -> GainSet:
                    force_adjust=replace(base.force_adjust, **changes["force_adjust"]))
 
 
-def lambda_matrix(fa: ForceAdjustGains) -> np.ndarray:
-    """Λ of eq. (24)."""
-    return np.array([[fa.k1_1_s, -0.5], [-0.5, fa.kr]])
+def lambda_matrix(fa: ForceAdjustGains, plant: PlantConfig) -> np.ndarray:
+    """Λ of eq. (24) in the loop's units: [[k1, -1/2], [-1/2, g3 kr]]."""
+    return np.array([[fa.k1_1_s, -0.5], [-0.5, error_rate_gain_n_v_s(fa, plant) * fa.kr]])
 
 
 # --- evaluating ----------------------------------------------------------------------------
@@ -240,8 +242,10 @@ class TuneResult:
     timing: dict
 
 
-def _row(index: int, factors: dict[str, float], gains: GainSet, params: Sequence[str]) -> dict:
-    problems = stability_problems(gains.force_adjust)
+def _row(index: int, factors: dict[str, float], gains: GainSet, params: Sequence[str],
+         controller: str, plant: PlantConfig) -> dict:
+    # Theorem 1 is a condition on pid_rise's loop; pid and pid_prop have none to meet.
+    problems = stability_problems(gains.force_adjust, plant) if controller == "pid_rise" else []
     return {
         "sample": index,
         "factors": factors,
@@ -306,9 +310,9 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
         f = {p: float(factors[i, j]) for j, p in enumerate(params)}
         gain_sets[i] = with_values(base_gains, {p: gain_value(base_gains, p) * f[p]
                                                 for p in params}, name=f"tune-{i}")
-        rows[i] = _row(i, f, gain_sets[i], params)
+        rows[i] = _row(i, f, gain_sets[i], params, controller, config.plant)
     todo = [Sample(i, gain_sets[i]) for i, r in rows.items() if r["stable"]]
-    base = _row(-1, dict.fromkeys(params, 1.0), base_gains, params)
+    base = _row(-1, dict.fromkeys(params, 1.0), base_gains, params, controller, config.plant)
     # The base set in this process first: warms numba here, so forked workers start warm.
     _score_rows({-1: base}, evaluate_chunk(chunked([Sample(-1, base_gains)], config, case,
                                                    controller, duration_s, 1)[0]), windows)

@@ -15,6 +15,7 @@ Every problem found is collected, and all of them are reported together, each as
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 import types
@@ -312,21 +313,61 @@ def load_plant(file: Path) -> PlantConfig:
 
 # --- gains --------------------------------------------------------------------------------
 
-def stability_problems(fa: ForceAdjustGains) -> list[tuple[str, str]]:
-    """Theorem 1's conditions on the RISE gains: (key, what is wrong) for each one broken."""
+def force_rate_gain_n_v_s(cyl: CylinderParams, initial: InitialState) -> float:
+    """g3 of eq. (12)-(13), N/(V s): how fast one volt of valve command changes this
+    cylinder's hydraulic force P1 A1 - P2 A2, at its nominal point: the initial position, both
+    chambers at (P_s + P_r) / 2 (the load-free pressure; eq. 13 is written for nominal values).
+    """
+    v1 = cyl.volume_cap_m3 + cyl.area_cap_m2 * initial.position_m
+    v2 = cyl.volume_rod_m3 - cyl.area_rod_m2 * initial.position_m
+    r1 = r2 = math.sqrt(0.5 * (cyl.supply_pressure_pa - cyl.return_pressure_pa))
+    return ((cyl.area_cap_m2 * r1 / v1 + cyl.area_rod_m2 * r2 / v2)
+            * cyl.valve_gain * cyl.bulk_modulus_pa)
+
+
+def error_rate_gain_n_v_s(fa: ForceAdjustGains, plant: PlantConfig) -> float:
+    """How fast one volt of u_F (+u_F on cylinder 1, -u_F on cylinder 2) moves e_f, N/(V s):
+    the g3 that Theorem 1's r = de_f/dt + k1 e_f sees. e_f = F_1 - F_2 (hydraulic, and
+    m (ÿ1 - ÿ2) through eq. 1) moves by g3_1 + g3_2; the blended e_f follows (F_1 - F_2) / 2
+    above its crossover, so by half that."""
+    total = sum(force_rate_gain_n_v_s(c, plant.initial) for c in plant.cylinders)
+    return total if fa.source in ("hydraulic", "acceleration") else 0.5 * total
+
+
+def stability_problems(fa: ForceAdjustGains, plant: PlantConfig) -> list[tuple[str, str]]:
+    """Theorem 1's conditions on pid_rise's gains, for the loop that runs (u_F2 = -kr e_f,
+    eq. 17), in its units: (key, what is wrong) for each one broken.
+
+    With g3 the rate at which u_F moves e_f (:func:`error_rate_gain_n_v_s`), eq. (15)-(18)
+    read dr/dt = dΔ/dt - g3 kr r - g3 K sign(e_f), so Λ of eq. (24) is
+    [[k1, -1/2], [-1/2, g3 kr]] and is positive definite when 4 k1 g3 kr > 1.
+    """
     found = []
+    if fa.source == "coupling":
+        found.append(("source", "Theorem 1 needs an e_f that the valve command moves directly "
+                                "(eq. 13: de_f/dt = g3 u + ...); the load cell's force is two "
+                                "integrations further from u: use blended or hydraulic, or "
+                                "enforce_stability_conditions: false"))
     if not fa.kr > 0:
         found.append(("kr", f"expected kr > 0 (Theorem 1), got {fa.kr}"))
     if not fa.k1_1_s > 0:
         found.append(("k1_1_s", f"expected k1 > 0 (Theorem 1), got {fa.k1_1_s}"))
     if not fa.robust_gain_v_s > 0:
         found.append(("robust_gain_v_s", f"expected K > 0 (Theorem 1), got {fa.robust_gain_v_s}"))
-    if not fa.k2_v_n > 0:
-        found.append(("k2_v_n", f"expected k2 > 0 (eq. 16), got {fa.k2_v_n}"))
-    if fa.kr > 0 and fa.k1_1_s > 0 and not fa.k1_1_s * fa.kr > 0.25:
-        found.append(("kr", "expected k1 * kr > 1/4 so that Λ of eq. (24) is positive "
-                            f"definite, got k1 * kr = {fa.k1_1_s * fa.kr:.3g}"))
+    g3 = error_rate_gain_n_v_s(fa, plant)
+    if fa.kr > 0 and fa.k1_1_s > 0 and not 4.0 * fa.k1_1_s * g3 * fa.kr > 1.0:
+        found.append(("kr", f"expected k1 g3 kr > 1/4 so that Λ = [[k1, -1/2], [-1/2, g3 kr]] "
+                            "of eq. (24) is positive definite (g3 = "
+                            f"{g3:.4g} N/(V s): how fast u_F moves e_f, eq. 13), got "
+                            f"k1 g3 kr = {fa.k1_1_s * g3 * fa.kr:.3g}"))
     return found
+
+
+def _stability_messages(gains: GainSet, file: Path, plant: PlantConfig) -> list[str]:
+    if not gains.force_adjust.enforce_stability_conditions:
+        return []
+    return [f"{file}: force_adjust.{key}: {message}"
+            for key, message in stability_problems(gains.force_adjust, plant)]
 
 
 def load_gains(file: Path) -> GainSet:
@@ -334,9 +375,6 @@ def load_gains(file: Path) -> GainSet:
     _check_keys(data, ("force_adjust", "pid"), "", problems)
     pid = build_flat(PidGains, data.get("pid"), "pid", problems)
     fa = build_flat(ForceAdjustGains, data.get("force_adjust"), "force_adjust", problems)
-    if fa is not None and fa.enforce_stability_conditions:
-        for key, message in stability_problems(fa):
-            problems.add(f"force_adjust.{key}", message)
     if problems.items:
         raise ConfigError(problems.items)
     return GainSet(name=file.stem, pid=pid, force_adjust=fa)
@@ -474,10 +512,13 @@ def load_safety(file: Path) -> SafetyConfig:
     return safety
 
 
-def _cross_file_problems(base: Path, parts: dict[str, Any]) -> list[str]:
-    """Problems that involve two files: the soft stroke must lie inside the end stops."""
+def _cross_file_problems(base: Path, parts: dict[str, Any], gains_file: Path) -> list[str]:
+    """Problems that involve two files: the soft stroke must lie inside the end stops; the
+    gains must meet Theorem 1 for this plant (unless the gain set says not to check)."""
     problems = []
     safety, plant = parts.get("safety"), parts.get("plant")
+    if plant is not None and parts.get("gains") is not None:
+        problems.extend(_stability_messages(parts["gains"], gains_file, plant))
     if safety is not None and plant is not None:
         low = max(c.stroke_min_m for c in plant.cylinders)
         high = min(c.stroke_max_m for c in plant.cylinders)
@@ -514,7 +555,7 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
             parts[key] = loader(file)
         except ConfigError as exc:
             problems.extend(exc.problems)
-    problems.extend(_cross_file_problems(base, parts))
+    problems.extend(_cross_file_problems(base, parts, gains_file))
     if problems:
         raise ConfigError(problems)
     return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],
@@ -531,11 +572,18 @@ def check_directory(directory: str | Path | None = None) -> list[str]:
     except ConfigError as exc:
         problems.extend(exc.problems)
     gains_dir = base / "gains"
+    try:
+        plant = load_plant(base / "plant.yaml")
+    except ConfigError:
+        plant = None  # already reported by load_config
     for file in sorted(gains_dir.glob("*.yaml")) if gains_dir.is_dir() else []:
         if file.name == "default.yaml":
             continue
         try:
-            load_gains(file)
+            gains = load_gains(file)
         except ConfigError as exc:
             problems.extend(exc.problems)
+            continue
+        if plant is not None:
+            problems.extend(_stability_messages(gains, file, plant))
     return problems

@@ -136,18 +136,24 @@ class PidGains:
 
 @dataclass(frozen=True)
 class ForceAdjustGains:
-    """Internal-force adjustment, eq. (16): u_F = -k2 e_f - ∫(kr k1 e_f + K sign(e_f)) dt."""
+    """Internal-force adjustment, eq. (16): u_F = -k2 e_f - ∫(kr k1 e_f + K sign(e_f)) dt.
 
-    source: str = rule("choice:coupling|hydraulic|acceleration", "what e_f is measured from")
-    k2_v_n: float = rule("nonnegative", "u_F2 = -k2 e_f, V per N")
-    kr: float = rule("nonnegative", "k_r of eq. (16), V per N (with k1: V per N s)")
-    k1_1_s: float = rule("nonnegative", "k_1 of eq. (14), 1/s")
+    pid_rise runs the paper's law with k2 = kr (eq. 17); k2_v_n is pid_prop's (C2's) own gain.
+    """
+
+    source: str = rule("choice:blended|coupling|hydraulic|acceleration",
+                       "what e_f is measured from")
+    k2_v_n: float = rule("nonnegative", "pid_prop (C2) only: u_F = -k2 e_f, V per N")
+    kr: float = rule("nonnegative", "k_r of eq. (16)-(17), V per N: pid_rise's u_F2 = -kr e_f")
+    k1_1_s: float = rule("nonnegative", "k_1 of eq. (14), 1/s: the integral is kr k1 ∫e_f")
     robust_gain_v_s: float = rule("nonnegative", "K of eq. (16), V/s")
     uf3_limit_v: float = rule("positive", "clamp of the RISE integral u_F3, ±V")
     filter_s: float = rule("nonnegative", "first-order filter on e_f (and on ÿ), 0 = none")
     sign_deadband_n: float = rule("nonnegative", "|e_f| below this counts as sign 0")
     enforce_stability_conditions: bool = rule(
         "bool", "reject gains that break Theorem 1 (kr, k1, K > 0, Λ positive definite)", True)
+    crossover_s: float = rule("positive", "blended source: the load cell below 1/crossover "
+                                          "rad/s, the pressures above", 0.3)
 
 
 @dataclass(frozen=True)

@@ -18,13 +18,14 @@ from ehs_rt.control import layout
 
 CONTROLLERS = {
     "pid": layout.MODE_NONE,  # C1: PID per cylinder
-    "pid_prop": layout.MODE_PROP,  # C2: PID + u_F2
-    "pid_rise": layout.MODE_RISE,  # proposed: PID + u_F2 + u_F3 (eq. 16)
+    "pid_prop": layout.MODE_PROP,  # C2: PID + u_F2 with its own k2
+    "pid_rise": layout.MODE_RISE,  # proposed: PID + u_F2 + u_F3 (eq. 16), k2 = kr (eq. 17)
 }
 SOURCES = {
     "coupling": layout.SOURCE_COUPLING,
     "hydraulic": layout.SOURCE_HYDRAULIC,
     "acceleration": layout.SOURCE_ACCELERATION,
+    "blended": layout.SOURCE_BLENDED,
 }
 
 
@@ -32,7 +33,9 @@ def controller_vector(name: str, gains: GainSet,
                       cylinders: tuple[CylinderParams, CylinderParams]) -> np.ndarray:
     """The float64[N_CTRL_PARAMS] vector of controller ``name`` with ``gains``.
 
-    The hydraulic e_f uses each cylinder's own piston areas; the acceleration e_f,
+    pid_prop (C2) runs u_F = -k2 e_f with its own k2 (``k2_v_n``); pid_rise runs eq. (16)
+    with k2 = kr, eq. (17), the loop Theorem 1 is proved for. Both see the same e_f. The
+    hydraulic and blended e_f use each cylinder's own piston areas; the acceleration e_f,
     F = m (ÿ1 - ÿ2), uses the mean of the two load masses (equal in Table I).
     """
     if name not in CONTROLLERS:
@@ -49,7 +52,7 @@ def controller_vector(name: str, gains: GainSet,
         c[o + layout.U_MAX_V] = pid.output_limit_v
     fa = gains.force_adjust
     c[layout.FA_MODE] = CONTROLLERS[name]
-    c[layout.FA_K2_V_N] = fa.k2_v_n
+    c[layout.FA_K2_V_N] = fa.kr if name == "pid_rise" else fa.k2_v_n
     c[layout.FA_KR] = fa.kr
     c[layout.FA_K1_1_S] = fa.k1_1_s
     c[layout.FA_K_V_S] = fa.robust_gain_v_s
@@ -61,6 +64,7 @@ def controller_vector(name: str, gains: GainSet,
         c[layout.FA_AREAS_M2 + 2 * i] = cyl.area_cap_m2
         c[layout.FA_AREAS_M2 + 2 * i + 1] = cyl.area_rod_m2
     c[layout.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
+    c[layout.FA_CROSSOVER_S] = fa.crossover_s
     return c
 
 

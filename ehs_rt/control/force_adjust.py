@@ -6,7 +6,10 @@ Cylinder 1 gets +u_F, cylinder 2 gets -u_F::
 
 e_f is positive when cylinder 1 leads (pushes the load against cylinder 2), so a positive e_f
 takes command away from cylinder 1 and gives it to cylinder 2. ``MODE_PROP`` is u_F2 alone
-(the paper's C2), ``MODE_RISE`` both terms.
+(the paper's C2, with its own k2), ``MODE_RISE`` both terms. The kernel takes k2 as a
+parameter; ``pid_rise`` sets it to kr (eq. 17, the loop Theorem 1 is proved for:
+du_F/dt = -kr r - K sign(e_f) with r = de_f/dt + k1 e_f), see
+:func:`ehs_rt.control.controllers.controller_vector`.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from ehs_rt import signals
 from ehs_rt.control.filters import lowpass, sign_with_deadband
 from ehs_rt.control.layout import (
     FA_AREAS_M2,
+    FA_CROSSOVER_S,
     FA_EF_TAU_S,
     FA_K1_1_S,
     FA_K2_V_N,
@@ -31,8 +35,11 @@ from ehs_rt.control.layout import (
     MODE_NONE,
     MODE_RISE,
     SOURCE_ACCELERATION,
+    SOURCE_BLENDED,
     SOURCE_COUPLING,
     ST_ACC_FILT_M_S2,
+    ST_BLEND_LP2_N,
+    ST_BLEND_LP_N,
     ST_DDIFF_FILT_M_S,
     ST_DDIFF_PREV_M_S,
     ST_DIFF_PREV_M,
@@ -43,8 +50,37 @@ from ehs_rt.control.layout import (
 
 
 @njit(cache=True, error_model="numpy")
+def blended_force(c: np.ndarray, st: np.ndarray, half_difference_n: float, load_cell_n: float,
+                  dt_s: float) -> float:
+    """The internal force seen through a complementary filter: the load cell below the
+    crossover, the hydraulic half-difference (F_1 - F_2) / 2 above it (N)::
+
+        e_f = h - LP2(h - F_cell),   h = (F_1 - F_2) / 2,   LP2 = 1 / (1 + s tau/2)^2
+
+    In steady state e_f is the load cell's F_c, which is zero exactly when the rods are in
+    step, whatever the two cylinders carry; the hydraulic half-difference is not (it also holds
+    half the load mismatch). Above the crossover e_f follows h, whose derivative the valve
+    commands enter directly (g3 u, eq. 13) and whose feedback damps the coupled mode; the load
+    cell lags that mode by its resonance, and feeding it back at loop bandwidth destabilises
+    the loop. NaN in, NaN out, state untouched.
+    """
+    gap = half_difference_n - load_cell_n
+    if gap != gap:
+        return gap
+    if st[ST_EF_SAMPLES] == 0.0:
+        st[ST_BLEND_LP_N] = gap
+        st[ST_BLEND_LP2_N] = gap
+    stage_s = 0.5 * c[FA_CROSSOVER_S]
+    st[ST_BLEND_LP_N] = lowpass(st[ST_BLEND_LP_N], gap, stage_s, dt_s)
+    st[ST_BLEND_LP2_N] = lowpass(st[ST_BLEND_LP2_N], st[ST_BLEND_LP_N], stage_s, dt_s)
+    return half_difference_n - st[ST_BLEND_LP2_N]
+
+
+@njit(cache=True, error_model="numpy")
 def internal_force_error(c: np.ndarray, st: np.ndarray, meas: np.ndarray, dt_s: float) -> float:
-    """e_f = F - F_d with F_d = 0, from the configured source (N).
+    """e_f = F - F_d with F_d = 0, from the configured source (N): the load cell
+    (``coupling``), F_1 - F_2 from the pressures (``hydraulic``), m (ÿ1 - ÿ2)
+    (``acceleration``), or :func:`blended_force` (``blended``).
 
     A NaN input returns NaN and leaves the estimator's state as it was, so one bad sample
     cannot poison a filter; the caller decides what a NaN means (the safety layer faults).
@@ -83,6 +119,8 @@ def internal_force_error(c: np.ndarray, st: np.ndarray, meas: np.ndarray, dt_s: 
         f1 = meas[signals.P1_CYL1_PA] * c[a] - meas[signals.P2_CYL1_PA] * c[a + 1]
         f2 = meas[signals.P1_CYL2_PA] * c[a + 2] - meas[signals.P2_CYL2_PA] * c[a + 3]
         raw = f1 - f2
+        if source == SOURCE_BLENDED:
+            raw = blended_force(c, st, 0.5 * raw, meas[signals.FORCE_N], dt_s)
     if raw != raw:
         return raw
     if st[ST_EF_SAMPLES] == 0.0:

@@ -21,12 +21,13 @@ FA_KR = FA_MODE + 2
 FA_K1_1_S = FA_MODE + 3
 FA_K_V_S = FA_MODE + 4  # robust gain K: slope of the sign integral, V/s
 FA_UF3_LIMIT_V = FA_MODE + 5
-FA_SOURCE = FA_MODE + 6  # SOURCE_COUPLING | SOURCE_HYDRAULIC | SOURCE_ACCELERATION
+FA_SOURCE = FA_MODE + 6  # SOURCE_COUPLING | SOURCE_HYDRAULIC | SOURCE_ACCELERATION | SOURCE_BLENDED
 FA_EF_TAU_S = FA_MODE + 7  # first-order filter on e_f; 0 = none
 FA_MASS_KG = FA_MODE + 8  # m in F = m ÿ (acceleration source): mean of the two masses
 FA_SIGN_DEADBAND_N = FA_MODE + 9  # |e_f| below this counts as sign 0
 FA_AREAS_M2 = FA_MODE + 10  # hydraulic source: A1, A2 of cylinder 1, then A1, A2 of cylinder 2
-N_CTRL_PARAMS = FA_MODE + 14
+FA_CROSSOVER_S = FA_MODE + 14  # blended source: the load cell below 1/crossover, pressures above
+N_CTRL_PARAMS = FA_MODE + 15
 
 MODE_NONE = 0
 MODE_PROP = 1
@@ -35,6 +36,7 @@ MODE_RISE = 2
 SOURCE_COUPLING = 0
 SOURCE_HYDRAULIC = 1
 SOURCE_ACCELERATION = 2
+SOURCE_BLENDED = 3
 
 # --- controller state (float64[N_CTRL_STATE]) ----------------------------------------------
 ST_INTEGRAL_V = 0  # per cylinder, offset ST_PID_STRIDE * i: ki ∫e dt, in volts
@@ -49,7 +51,9 @@ ST_DDIFF_PREV_M_S = ST_UF3_V + 4
 ST_ACC_FILT_M_S2 = ST_UF3_V + 5
 ST_PRIMED = ST_UF3_V + 6  # 0 until the first step has stored previous samples
 ST_EF_SAMPLES = ST_UF3_V + 7  # valid samples seen by the e_f estimator, counted up to 2
-N_CTRL_STATE = ST_UF3_V + 8
+ST_BLEND_LP_N = ST_UF3_V + 8  # blended source: (hydraulic half-difference - load cell), low-passed
+ST_BLEND_LP2_N = ST_UF3_V + 9  # ... and low-passed again (the second stage)
+N_CTRL_STATE = ST_UF3_V + 10
 
 # --- output vector (float64[N_CTRL_OUT]) ---------------------------------------------------
 OUT_U1_V = 0

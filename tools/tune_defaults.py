@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""The default force-adjust gains, chosen for pid_prop (C2) and pid_rise by one procedure.
+
+    python tools/tune_defaults.py [--samples 1000] [--check]
+
+Both controllers start from config/gains/tuning-base.yaml (the paper's PID, the blended e_f,
+k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same `ehs-rt tune` run: the sine
+case, --samples Latin-hypercube draws of factors in [1/3, 3] on the gains of their own law
+(pid_prop: k2; pid_rise: kr, k1, K), seed 0, and the same choice rule (lowest sync error whose
+tracking error is at most the base set's + 10 %). The two choices are written together as
+config/gains/default.yaml; --check only compares them with the file and fails on a difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ehs_rt.apps import tune  # noqa: E402
+from ehs_rt.config import load_config, load_gains  # noqa: E402
+
+BASE = ROOT / "config" / "gains" / "tuning-base.yaml"
+TARGET = ROOT / "config" / "gains" / "default.yaml"
+SPAN = 3.0
+SEED = 0
+CASE = "sine"
+
+
+def tuned_defaults(samples: int, progress: bool = True):
+    """The gain set (pid_prop's k2 and pid_rise's kr, k1, K, each tuned) and the header."""
+    config = load_config(ROOT / "config", BASE)
+    chosen = {}
+    lines = []
+    for controller in ("pid_prop", "pid_rise"):
+        result = tune.tune(config, CASE, controller, samples=samples, seed=SEED, span=SPAN,
+                           progress=progress)
+        chosen.update(result.chosen["gains"])
+        lines.append(f"{controller}: sample {result.chosen['sample']} of {samples}, "
+                     f"sync {result.chosen['sync_m'] * 1e3:.4f} mm (base "
+                     f"{result.base['sync_m'] * 1e3:.4f} mm), track "
+                     f"{result.chosen['track_m'] * 1e3:.2f} mm")
+    gains = tune.with_values(config.gains, chosen, name="default")
+    header = [
+        "Default gains: the paper's PID (C1) for all three controllers, plus the internal-force",
+        "terms on the blended e_f (docs/paper-notes.md, sections 2-3). pid uses `pid` only;",
+        "pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr",
+        "(eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure",
+        f"and budget for both laws ({CASE} case, {samples} samples, x1/{SPAN:g}..x{SPAN:g}, "
+        f"seed {SEED},",
+        "from gains/tuning-base.yaml, docs/tuning.md section 5):",
+        *lines,
+    ]
+    return replace(gains, force_adjust=replace(gains.force_adjust,
+                                               enforce_stability_conditions=True)), header
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--check", action="store_true",
+                    help="compare with config/gains/default.yaml instead of writing it")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    gains, header = tuned_defaults(args.samples, progress=not args.quiet)
+    if args.check:
+        current = load_gains(TARGET)
+        same = (current.pid, current.force_adjust) == (gains.pid, gains.force_adjust)
+        print("default.yaml is what the procedure chooses" if same else
+              "default.yaml differs from what the procedure chooses:\n"
+              + tune.gains_yaml(gains, header))
+        return 0 if same else 1
+    tune.write_gains(TARGET, gains, header)
+    print("\n".join(header))
+    print(f"wrote {TARGET}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
