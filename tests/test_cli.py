@@ -85,7 +85,8 @@ def test_check_config_reports_bad_gain_sets_besides_default(
     paper.write_text(paper.read_text().replace("source: hydraulic", "source: strain_gauge"))
     assert main(["check-config", str(target)]) != 0
     err = capsys.readouterr().err
-    assert f"{paper}: force_adjust.source: expected one of blended, coupling, hydraulic, acceleration" in err
+    assert (f"{paper}: force_adjust.source: expected one of blended, coupling, hydraulic, "
+            "acceleration") in err
 
 
 def test_check_config_missing_dir(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
