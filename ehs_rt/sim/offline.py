@@ -15,16 +15,19 @@ from ehs_rt.sim.kernel import run_closed_loop
 
 
 def simulate(config: Config, case: str, controller: str, duration_s: float | None = None,
-             plant_vec: np.ndarray | None = None) -> RunRecord:
+             plant_vec: np.ndarray | None = None,
+             controller_vec: np.ndarray | None = None) -> RunRecord:
     """Run ``case`` with ``controller`` offline; ``plant_vec`` overrides the configured plant
-    (a perturbed copy, for instance)."""
+    (a perturbed copy, for instance), ``controller_vec`` the controller's parameter vector
+    (a law with a term switched off, for an ablation)."""
     if case not in config.cases:
         raise ValueError(f"unknown case {case!r}; known: {', '.join(config.cases)}")
     spec = config.cases[case]
     period = config.period_s
     n = n_periods(duration_s if duration_s is not None else spec.duration_s, period)
     p = plant_vector(config.plant) if plant_vec is None else plant_vec
-    c = controller_vector(controller, config.gains, config.plant.cylinders)
+    c = (controller_vector(controller, config.gains, config.plant.cylinders)
+         if controller_vec is None else np.array(controller_vec, dtype=float))
     tel = np.zeros((n, N_TEL))
     run_closed_loop(p, initial_state(config.plant), c, np.zeros(layout.N_CTRL_STATE),
                     trajectory_vector(spec.trajectory), period, config.plant.substeps, tel)
