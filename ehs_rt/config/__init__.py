@@ -1,10 +1,13 @@
 """Configuration: YAML files in a config directory, checked into typed, immutable objects."""
 
 from ehs_rt.config.loader import (
+    CONFIG_FILES,
     DEFAULT_CONFIG_DIR,
+    Override,
     check_directory,
     load_config,
     load_gains,
+    parse_override,
     stability_problems,
 )
 from ehs_rt.config.schema import (
@@ -20,7 +23,8 @@ from ehs_rt.config.schema import (
 )
 
 __all__ = [
-    "DEFAULT_CONFIG_DIR", "CaseConfig", "Config", "ConfigError", "CylinderParams",
-    "ForceAdjustGains", "GainSet", "PidGains", "PlantConfig", "TrajectoryConfig",
-    "check_directory", "load_config", "load_gains", "stability_problems",
+    "CONFIG_FILES", "DEFAULT_CONFIG_DIR", "CaseConfig", "Config", "ConfigError",
+    "CylinderParams", "ForceAdjustGains", "GainSet", "Override", "PidGains", "PlantConfig",
+    "TrajectoryConfig", "check_directory", "load_config", "load_gains", "parse_override",
+    "stability_problems",
 ]

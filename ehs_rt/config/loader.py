@@ -10,14 +10,23 @@ Layout of a config directory::
 
 Every problem found is collected, and all of them are reported together, each as
 ``FILE: key.path: expected ..., got ...``.
+
+``load_config(..., overrides=["runtime.rate_hz=1000", ...])`` (the commands' ``--set``) sets
+values as if they were written in the files: each ``FILE.key.path=VALUE`` (FILE: plant, gains,
+cases, runtime, hardware, safety; VALUE in YAML) is put into FILE's parsed document before
+FILE is checked, so the checks and messages are the file's own; a problem at an overridden
+key names the ``--set`` beside the file: ``plant.yaml (--set cylinder1.foo=1): cylinder1.foo:
+unknown key (known: ...)``.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import re
 import types
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -94,15 +103,103 @@ _Loader.add_implicit_resolver(
     list("-+0123456789"))
 
 
-class _Problems:
-    """Collects problems of one file."""
+# The files an override may name, as FILE of FILE.key.path=VALUE; "gains" is the gain set in
+# use (gains/default.yaml or --gains FILE), whatever its file is called.
+CONFIG_FILES = ("plant", "gains", "cases", "runtime", "hardware", "safety")
 
-    def __init__(self, file: Path):
+
+@dataclasses.dataclass(frozen=True)
+class Override:
+    """One ``--set FILE.key.path=VALUE``, parsed (:func:`parse_override`)."""
+
+    file: str  # one of CONFIG_FILES
+    path: tuple[str, ...]  # the keys from FILE's top level down, at least one
+    value: Any  # VALUE as YAML, as it would be read in the file
+    text: str  # "key.path=VALUE" as given: how a message names it beside the file
+
+    @property
+    def key_path(self) -> str:
+        return ".".join(self.path)
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """What PyYAML found wrong, without its marks: they point into the one-line VALUE."""
+    if isinstance(exc, yaml.MarkedYAMLError) and exc.problem:
+        return f"{exc.context}: {exc.problem}" if exc.context else exc.problem
+    return " ".join(str(exc).split())
+
+
+def parse_override(text: str) -> Override:
+    """``FILE.key.path=VALUE`` as an Override; VALUE is YAML read as in the files (``100``,
+    ``1e-3``, ``true``, ``[1, 2]``; no tags that build Python objects). ConfigError if
+    malformed or FILE is not one of the config files."""
+    where = f"--set {text}"
+    key_side, sep, value_text = text.partition("=")
+    if not sep:
+        raise ConfigError([f"{where}: expected FILE.key.path=VALUE, got no '='"])
+    parts = [part.strip() for part in key_side.split(".")]
+    file, path = parts[0], tuple(parts[1:])
+    if not file:
+        raise ConfigError([f"{where}: expected FILE.key.path=VALUE, got no FILE "
+                           f"(known: {', '.join(CONFIG_FILES)})"])
+    if file not in CONFIG_FILES:
+        raise ConfigError([f"{where}: unknown file {file!r} (known: {', '.join(CONFIG_FILES)})"])
+    if not path:
+        raise ConfigError([f"{where}: expected FILE.key.path=VALUE, got no key path after "
+                           f"{file!r}"])
+    if not all(path):
+        raise ConfigError([f"{where}: expected FILE.key.path=VALUE, got an empty key in "
+                           f"{key_side.strip()!r}"])
+    try:
+        value = yaml.load(value_text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        raise ConfigError([f"{where}: VALUE is not valid YAML: {_yaml_problem(exc)}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{where}: VALUE is not valid YAML: nested too deeply"]) from None
+    return Override(file=file, path=path, value=value, text=f"{'.'.join(path)}={value_text}")
+
+
+def _in_effect(overrides: Sequence[Override]) -> list[Override]:
+    """The overrides not undone by a later one at the same key or above it (which replaced
+    what they set): only these are named in messages."""
+    kept = []
+    for i, o in enumerate(overrides):
+        if not any(later.path == o.path[:len(later.path)] for later in overrides[i + 1:]):
+            kept.append(o)
+    return kept
+
+
+def _touches(key_path: str, problem_path: str) -> bool:
+    """Whether a problem at ``problem_path`` is about the value set at ``key_path``: the same
+    key, a key or item below it, or a mapping above it."""
+    if not problem_path:
+        return False
+    return (problem_path == key_path or problem_path.startswith((key_path + ".", key_path + "["))
+            or key_path.startswith(problem_path + "."))
+
+
+class _Problems:
+    """Collects problems of one file; with overrides, each problem names the ones it is about
+    beside the file (or, when it is about none of them in particular, every one, since the
+    problem is then one of the file as changed by them)."""
+
+    def __init__(self, file: Path, overrides: Sequence[Override] = ()):
         self.file = file
+        self.overrides = _in_effect(overrides)
         self.items: list[str] = []
 
+    def label(self, paths: Iterable[str], fallback_to_all: bool = True) -> str:
+        """The file, with the overrides that touch any of ``paths`` in parentheses."""
+        paths = list(paths)
+        named = [o for o in self.overrides if any(_touches(o.key_path, p) for p in paths)]
+        if not named and fallback_to_all:
+            named = self.overrides
+        if not named:
+            return str(self.file)
+        return f"{self.file} ({', '.join('--set ' + o.text for o in named)})"
+
     def add(self, path: str, message: str) -> None:
-        self.items.append(f"{self.file}: {path or '<top>'}: {message}")
+        self.items.append(f"{self.label([path])}: {path or '<top>'}: {message}")
 
 
 def _describe(value: Any) -> str:
@@ -124,6 +221,50 @@ def read_yaml(file: Path) -> Any:
         raise ConfigError([f"{file}: not valid YAML: {exc}"]) from None
     except RecursionError:
         raise ConfigError([f"{file}: not valid YAML: nested too deeply"]) from None
+
+
+def _existing_key(mapping: dict, key: str) -> Any:
+    """The key of ``mapping`` that ``key`` (text of an override's path) names: itself, or a
+    key written in the file that reads as it (a case called 1 is the int 1 in YAML)."""
+    if key in mapping:
+        return key
+    return next((k for k in mapping if str(k) == key), key)
+
+
+def _set(node: dict, override: Override, depth: int, problems: _Problems) -> dict:
+    """A copy of ``node`` with ``override.path[depth:]`` set to the override's value. Each
+    mapping on the path is copied, never changed: YAML anchors let two keys share one
+    mapping (``cylinder2: *c1``), and setting a key under one must not set it under both."""
+    key = _existing_key(node, override.path[depth])
+    changed = dict(node)
+    if depth == len(override.path) - 1:
+        # A copy per load: the checks of a file may keep or alter what they are given.
+        changed[key] = copy.deepcopy(override.value)
+        return changed
+    child = node.get(key)
+    if child is None:  # absent, or written with nothing after the colon: a new mapping
+        child = {}
+    if not isinstance(child, dict):
+        where = ".".join(override.path[:depth + 1])
+        problems.add(where, f"expected a mapping of keys to set "
+                            f"{'.'.join(override.path[depth + 1:])} in, got {_describe(child)}")
+        return node
+    changed[key] = _set(child, override, depth + 1, problems)
+    return changed
+
+
+def _read_with_overrides(file: Path, overrides: Sequence[Override]) -> tuple[_Problems, Any]:
+    """A file's problems collector and its parsed document with the overrides set in order
+    (so a later one of the same key wins); ConfigError if one cannot be set. A document that
+    is not a mapping is left as it is, for the file's own check to report."""
+    problems = _Problems(file, overrides)
+    data = read_yaml(file)
+    if overrides and isinstance(data, dict):
+        for override in overrides:
+            data = _set(data, override, 0, problems)
+        if problems.items:
+            raise ConfigError(problems.items)
+    return problems, data
 
 
 def _mapping(data: Any, path: str, problems: _Problems) -> dict | None:
@@ -257,18 +398,18 @@ def _check_initial(initial: dict[str, Any], cylinders: list[dict[str, Any]],
                          f"[{cyl['stroke_min_m']}, {cyl['stroke_max_m']}] m, got {position}")
 
 
-def _top_mapping(file: Path) -> tuple[_Problems, dict]:
-    """A config file's problems collector and its top level, which must be a mapping (a
-    ConfigError at once if it is not)."""
-    problems = _Problems(file)
-    data = _mapping(read_yaml(file), "", problems)
+def _top_mapping(file: Path, overrides: Sequence[Override] = ()) -> tuple[_Problems, dict]:
+    """A config file's problems collector and its top level with the overrides set, which
+    must be a mapping (a ConfigError at once if it is not)."""
+    problems, data = _read_with_overrides(file, overrides)
+    data = _mapping(data, "", problems)
     if data is None:
         raise ConfigError(problems.items)
     return problems, data
 
 
-def load_plant(file: Path) -> PlantConfig:
-    problems, data = _top_mapping(file)
+def load_plant(file: Path, overrides: Sequence[Override] = ()) -> PlantConfig:
+    problems, data = _top_mapping(file, overrides)
     _check_keys(data, _PLANT_KEYS, "", problems)
     shared = data.get("shared", {})
     if _mapping(shared, "shared", problems) is None:
@@ -329,8 +470,8 @@ def stability_problems(fa: ForceAdjustGains) -> list[tuple[str, str]]:
     return found
 
 
-def load_gains(file: Path) -> GainSet:
-    problems, data = _top_mapping(file)
+def load_gains(file: Path, overrides: Sequence[Override] = ()) -> GainSet:
+    problems, data = _top_mapping(file, overrides)
     _check_keys(data, ("force_adjust", "pid"), "", problems)
     pid = build_flat(PidGains, data.get("pid"), "pid", problems)
     fa = build_flat(ForceAdjustGains, data.get("force_adjust"), "force_adjust", problems)
@@ -353,8 +494,8 @@ def _check_trajectory(tr: TrajectoryConfig, path: str, problems: _Problems) -> N
         problems.add(f"{path}.slope_m_s", f"expected > 0 for a ramp, got {tr.slope_m_s}")
 
 
-def load_cases(file: Path) -> dict[str, CaseConfig]:
-    problems, data = _top_mapping(file)
+def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, CaseConfig]:
+    problems, data = _top_mapping(file, overrides)
     if not data:
         problems.add("", "expected at least one case")
     cases = {}
@@ -378,8 +519,8 @@ def load_cases(file: Path) -> dict[str, CaseConfig]:
     return cases
 
 
-def load_runtime(file: Path) -> RuntimeConfig:
-    problems, data = _top_mapping(file)
+def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfig:
+    problems, data = _top_mapping(file, overrides)
     _check_keys(data, ("rate_hz", "windows_s", "loop"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
@@ -441,8 +582,8 @@ def _is_file(path: Path) -> bool:
         return False
 
 
-def load_hardware(file: Path) -> HardwareConfig:
-    problems, data = _top_mapping(file)
+def load_hardware(file: Path, overrides: Sequence[Override] = ()) -> HardwareConfig:
+    problems, data = _top_mapping(file, overrides)
     data = dict(data)
     sim = data.pop("sim_node", None)
     sim_node = None
@@ -462,9 +603,9 @@ def load_hardware(file: Path) -> HardwareConfig:
     return hardware
 
 
-def load_safety(file: Path) -> SafetyConfig:
-    problems = _Problems(file)
-    safety = build_flat(SafetyConfig, read_yaml(file), "", problems)
+def load_safety(file: Path, overrides: Sequence[Override] = ()) -> SafetyConfig:
+    problems, data = _read_with_overrides(file, overrides)
+    safety = build_flat(SafetyConfig, data, "", problems)
     if safety is not None and not safety.soft_stroke_min_m < safety.soft_stroke_max_m:
         problems.add("soft_stroke_min_m", f"expected less than soft_stroke_max_m "
                                           f"({safety.soft_stroke_max_m:g}), got "
@@ -474,27 +615,56 @@ def load_safety(file: Path) -> SafetyConfig:
     return safety
 
 
-def _cross_file_problems(base: Path, parts: dict[str, Any]) -> list[str]:
+def _cross_file_problems(base: Path, parts: dict[str, Any],
+                         overrides: dict[str, list[Override]]) -> list[str]:
     """Problems that involve two files: the soft stroke must lie inside the end stops."""
-    problems = []
+    problems = _Problems(base / "safety.yaml", overrides["safety"])
+    plant_overrides = _Problems(Path("plant.yaml"), overrides["plant"])
     safety, plant = parts.get("safety"), parts.get("plant")
     if safety is not None and plant is not None:
         low = max(c.stroke_min_m for c in plant.cylinders)
         high = min(c.stroke_max_m for c in plant.cylinders)
-        file = base / "safety.yaml"
-        if safety.soft_stroke_min_m < low:
-            problems.append(f"{file}: soft_stroke_min_m: expected >= the end stop stroke_min_m "
-                            f"of plant.yaml ({low:g}), got {safety.soft_stroke_min_m:g}")
-        if safety.soft_stroke_max_m > high:
-            problems.append(f"{file}: soft_stroke_max_m: expected <= the end stop stroke_max_m "
-                            f"of plant.yaml ({high:g}), got {safety.soft_stroke_max_m:g}")
-    return problems
+        for key, limit, word, broken in (
+                ("stroke_min_m", low, ">=", safety.soft_stroke_min_m < low),
+                ("stroke_max_m", high, "<=", safety.soft_stroke_max_m > high)):
+            if not broken:
+                continue
+            # plant.yaml names the overrides of its end stops, if any (not the others).
+            plant_label = plant_overrides.label(
+                [f"{c}.{key}" for c in ("shared", "cylinder1", "cylinder2")],
+                fallback_to_all=False)
+            problems.add(f"soft_{key}", f"expected {word} the end stop {key} of {plant_label} "
+                                        f"({limit:g}), got {getattr(safety, 'soft_' + key):g}")
+    return problems.items
 
 
 # --- the whole directory ------------------------------------------------------------------
 
-def load_config(directory: str | Path | None = None, gains: str | Path | None = None) -> Config:
-    """Load and check a config directory; ``gains`` names a gain-set file (default: default)."""
+def parse_overrides(overrides: Sequence[str]) -> dict[str, list[Override]]:
+    """Each ``FILE.key.path=VALUE`` parsed, grouped by FILE (every one of CONFIG_FILES, in the
+    order given); ConfigError with every malformed one."""
+    if isinstance(overrides, str):  # a str is a Sequence[str] too: one letter per override
+        raise TypeError("overrides is a sequence of FILE.key.path=VALUE, not one str")
+    grouped: dict[str, list[Override]] = {name: [] for name in CONFIG_FILES}
+    problems: list[str] = []
+    for text in overrides:
+        try:
+            override = parse_override(text)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+        else:
+            grouped[override.file].append(override)
+    if problems:
+        raise ConfigError(problems)
+    return grouped
+
+
+def load_config(directory: str | Path | None = None, gains: str | Path | None = None, *,
+                overrides: Sequence[str] = ()) -> Config:
+    """Load and check a config directory; ``gains`` names a gain-set file (default: default);
+    ``overrides`` are ``FILE.key.path=VALUE`` (``--set``), set in the files' documents in order
+    before they are checked."""
+    grouped = parse_overrides(overrides)
     base = Path(directory) if directory is not None else DEFAULT_CONFIG_DIR
     if not base.is_dir():
         raise ConfigError([f"{base}: not a config directory"])
@@ -511,23 +681,27 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
     }
     for key, (loader, file) in loaders.items():
         try:
-            parts[key] = loader(file)
+            parts[key] = loader(file, grouped[key])
         except ConfigError as exc:
             problems.extend(exc.problems)
-    problems.extend(_cross_file_problems(base, parts))
+    problems.extend(_cross_file_problems(base, parts, grouped))
     if problems:
         raise ConfigError(problems)
     return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],
                   cases=types.MappingProxyType(parts["cases"]), runtime=parts["runtime"],
-                  hardware=parts["hardware"], safety=parts["safety"])
+                  hardware=parts["hardware"], safety=parts["safety"],
+                  overrides=tuple(overrides))
 
 
-def check_directory(directory: str | Path | None = None) -> list[str]:
-    """All problems of a config directory, every gain set in gains/ included; [] if none."""
+def check_directory(directory: str | Path | None = None, *,
+                    overrides: Sequence[str] = ()) -> list[str]:
+    """All problems of a config directory, every gain set in gains/ included; [] if none.
+    ``overrides`` (``--set``) apply to the config as :func:`load_config` loads it, so
+    ``gains.*`` ones to gains/default.yaml only, not to the other gain sets checked."""
     base = Path(directory) if directory is not None else DEFAULT_CONFIG_DIR
     problems: list[str] = []
     try:
-        load_config(base)
+        load_config(base, overrides=overrides)
     except ConfigError as exc:
         problems.extend(exc.problems)
     gains_dir = base / "gains"

@@ -273,6 +273,9 @@ class Config:
     runtime: RuntimeConfig
     hardware: HardwareConfig | None = None
     safety: SafetyConfig | None = None
+    # The FILE.key.path=VALUE (--set) it was loaded with, as given: for what a command passes
+    # on to another process or writes in a report, so that neither drops them.
+    overrides: tuple[str, ...] = ()
 
     @property
     def dbc_path(self) -> str:
