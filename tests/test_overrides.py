@@ -8,7 +8,11 @@ the ``--set`` the problem is about.
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
 import shutil
+import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,6 +20,8 @@ from typing import Any
 import pytest
 import yaml
 
+from ehs_rt.apps import bench_loop, cli, reproduce, safety_table, sim_node
+from ehs_rt.apps.comparison import CONTROLLER_ORDER, run_comparison
 from ehs_rt.config import (
     CONFIG_FILES,
     DEFAULT_CONFIG_DIR,
@@ -337,3 +343,166 @@ def test_check_directory_sets_gains_in_the_default_set_only(cfg: Path) -> None:
     got = check_directory(cfg, overrides=["gains.pid.kp_v_m=-1"])
     assert got == [f"{cfg / 'gains' / 'default.yaml'} (--set pid.kp_v_m=-1): pid.kp_v_m: "
                    "expected a number >= 0, got -1"]
+
+
+# --- the commands -----------------------------------------------------------------------------
+
+# Each subcommand that loads config, with what else it needs to parse.
+COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune": [],
+            "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
+            "plot": ["run-dir"]}
+
+
+def test_every_command_that_loads_config_takes_set() -> None:
+    sub = next(a for a in cli.build_parser()._actions
+               if isinstance(a, argparse._SubParsersAction))
+    assert set(COMMANDS) == set(sub.choices)  # a new command is added here too
+    for command, extra in COMMANDS.items():
+        args = cli.build_parser().parse_args([command, *extra, "--set", "runtime.rate_hz=300",
+                                              "--set", "plant.substeps=2"])
+        assert args.overrides == ["runtime.rate_hz=300", "plant.substeps=2"], command
+        assert cli.build_parser().parse_args([command, *extra]).overrides == [], command
+
+
+def test_simulate_runs_the_overridden_config(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    metrics = tmp_path / "m.json"
+    assert cli.main(["simulate", "--controller", "pid", "--set", "runtime.rate_hz=100",
+                     "--set", "cases.sine.duration_s=2", "--metrics-json", str(metrics)]) == 0
+    assert "200 periods of 10 ms" in capsys.readouterr().out  # 2 s at 100 Hz
+    assert cli.main(["simulate", "--controller", "pid", "--set", "cases.sine.duration_s=2"]) == 0
+    assert "400 periods of 5 ms" in capsys.readouterr().out
+
+
+def test_a_bad_set_is_a_config_error_of_the_command(capsys: pytest.CaptureFixture[str]) -> None:
+    runtime = DEFAULT_CONFIG_DIR / "runtime.yaml"
+    assert cli.main(["simulate", "--duration", "1", "--set", "runtime.rate_hz=-1"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"{runtime} (--set rate_hz=-1): rate_hz: expected a number > 0, got -1\n"
+    assert cli.main(["run", "--backend", "virtual", "--lockstep", "--quiet", "--set",
+                     "foo.x=1"]) == 2
+    assert capsys.readouterr().err == ("--set foo.x=1: unknown file 'foo' (known: plant, gains, "
+                                       "cases, runtime, hardware, safety)\n")
+
+
+def test_run_runs_the_overridden_config(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    metrics = tmp_path / "m.json"
+    assert cli.main(["run", "--backend", "virtual", "--lockstep", "--quiet", "--duration",
+                     "0.2", "--channel", f"set-overrides-{os.getpid()}", "--set",
+                     "runtime.rate_hz=100", "--metrics-json", str(metrics)]) == 0
+    out = capsys.readouterr().out.splitlines()  # the log's lines, then the summary
+    assert any(line.startswith("20 cycles;") for line in out)  # 0.2 s at 100 Hz, not 200
+
+
+def test_check_config_checks_the_overridden_config(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["check-config", "--set", "runtime.rate_hz=1000"]) == 0
+    assert capsys.readouterr().out == "ok\n"
+    assert cli.main(["check-config", "--set", "runtime.rate_hz=5000", "--set",
+                     "plant.cylinder1.foo=1"]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith(f"{DEFAULT_CONFIG_DIR / 'plant.yaml'} (--set cylinder1.foo=1): "
+                             "cylinder1.foo: unknown key (known: area_cap_m2, ")
+    assert err[1:] == [f"{DEFAULT_CONFIG_DIR / 'runtime.yaml'} (--set rate_hz=5000): rate_hz: "
+                       "expected a rate from 100 to 1000 Hz, got 5000", "2 problem(s)"]
+    # The DBC that check-config loads is the one the overrides name.
+    assert cli.main(["check-config", "--set", "hardware.dbc_file=runtime.yaml"]) == 1
+    assert "runtime.yaml" in capsys.readouterr().err
+
+
+def test_sim_node_simulates_the_overridden_plant(monkeypatch: pytest.MonkeyPatch) -> None:
+    served: list[Config] = []
+    monkeypatch.setattr(sim_node, "serve", lambda config, **_: served.append(config) or 0)
+    assert cli.main(["sim-node", "--set", "plant.cylinder1.mass_kg=50"]) == 0
+    assert [c.mass_kg for c in served[0].plant.cylinders] == [50.0, 40.0]
+
+
+@pytest.mark.parametrize("command", [["monitor", "--once"], ["plot", "no-such-run"]])
+def test_monitor_and_plot_load_the_overrides(command: list[str], tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    if command[0] == "plot":  # plot reads its run first: give it one
+        run = tmp_path / "run.npz"
+        assert cli.main(["simulate", "--duration", "0.5", "--out", str(run)]) == 0
+        command = ["plot", str(run), "--out", str(tmp_path)]
+        capsys.readouterr()
+    assert cli.main([*command, "--set", "runtime.windows_s=5"]) == 2
+    assert capsys.readouterr().err == (
+        f"{DEFAULT_CONFIG_DIR / 'runtime.yaml'} (--set windows_s=5): windows_s: expected a list "
+        "of [start_s, end_s], got 5\n")
+
+
+def test_bench_loop_start_up_process_gets_the_overrides(monkeypatch: pytest.MonkeyPatch) -> None:
+    commands: list[list[str]] = []
+
+    def fake_run(cmd: list[str], **_: Any) -> subprocess.CompletedProcess:
+        commands.append(cmd)
+        metrics = Path(cmd[cmd.index("--metrics-json") + 1])
+        metrics.write_text(json.dumps({"timing": {"startup_to_first_cycle_s": 1.0,
+                                                  "peak_rss_mb": 2.0}}))
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(bench_loop.subprocess, "run", fake_run)
+    bench_loop._startup(None, "cache", 200.0, ("plant.substeps=2", "runtime.windows_s=[[0, 1]]"))
+    assert commands[0][-4:] == ["--set", "plant.substeps=2", "--set",
+                                "runtime.windows_s=[[0, 1]]"]
+
+
+def test_tune_replay_carries_the_overrides_not_in_the_gains_file(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    overrides = ["--set", "plant.coupling.stiffness_n_m=2e5", "--set", "gains.pid.kp_v_m=11"]
+    assert cli.main(["tune", "--samples", "4", "--duration", "12", "--windows", "0-10,10-30",
+                     "--workers", "1", "--out", str(tmp_path), "--quiet", "--no-figures",
+                     *overrides]) == 0
+    replay = next(line for line in capsys.readouterr().out.splitlines()
+                  if line.startswith("replay: "))
+    assert " --set plant.coupling.stiffness_n_m=2e5 " in replay
+    assert "gains.pid" not in replay  # in the file's values: set again it would undo the tuning
+    doc = json.loads((tmp_path / "tune_sine_pid_rise.json").read_text())
+    assert doc["overrides"] == ["plant.coupling.stiffness_n_m=2e5", "gains.pid.kp_v_m=11"]
+    gains = tmp_path / "tuned_sine_pid_rise.yaml"
+    assert "# Tuned with --set plant.coupling.stiffness_n_m=2e5 --set gains.pid.kp_v_m=11" in (
+        gains.read_text())
+
+    def replayed(*extra: str) -> dict:
+        metrics = tmp_path / "replay.json"
+        assert cli.main(["simulate", "--gains", str(gains), "--duration", "12",
+                         "--metrics-json", str(metrics), *extra]) == 0
+        return json.loads(metrics.read_text())
+
+    chosen = {k: doc["chosen"][k] for k in ("sync_error_max_m", "tracking_error_max_m")}
+    got = replayed("--set", "plant.coupling.stiffness_n_m=2e5")
+    assert {k: {w: got[k][w] for w in ("0-10", "10-30")} for k in chosen} == chosen
+    assert replayed()["sync_error_max_m"]["0-10"] != chosen["sync_error_max_m"]["0-10"]
+
+
+def test_reports_name_the_overrides(tmp_path: Path) -> None:
+    config = load_config(overrides=["runtime.rate_hz=300", "plant.coupling.damping_n_s_m=5"])
+    table = {case: {c: {w: 1e-3 for w in ("0-10", "10-30", "30-50")}
+                    for c in CONTROLLER_ORDER} for case in ("sine", "square")}
+    reproduce.write_report(tmp_path / "report.md", config, table, None, [])
+    assert ("Produced by `ehs-rt reproduce --set runtime.rate_hz=300 --set "
+            "plant.coupling.damping_n_s_m=5` with the config in `config/`") in (
+        (tmp_path / "report.md").read_text())
+    reproduce.write_report(tmp_path / "plain.md", load_config(), table, None, [])
+    assert "Produced by `ehs-rt reproduce` with" in (tmp_path / "plain.md").read_text()
+    gains = load_config(overrides=["gains.pid.kp_v_m=11"])
+    reproduce.write_report(tmp_path / "gains.md", gains, table, table, [])
+    assert "the `--set gains.*` above are not applied to them" in (
+        (tmp_path / "gains.md").read_text())
+    text = safety_table.markdown(load_config(overrides=["safety.max_missing_cycles=5",
+                                                        "runtime.windows_s=[[0, 1], [1, 2]]"]),
+                                 [])
+    assert ("max_missing_cycles 5, " in text and "200 Hz) and `--set safety.max_missing_cycles=5 "
+            "--set 'runtime.windows_s=[[0, 1], [1, 2]]'`." in text)
+    assert "200 Hz)." in safety_table.markdown(load_config(), [])
+
+
+def test_robustness_runs_and_names_the_overrides(tmp_path: Path) -> None:
+    assert cli.main(["reproduce", "--robustness", "--draws", "1", "--workers", "1",
+                     "--no-figures", "--out", str(tmp_path), "--set",
+                     "plant.coupling.damping_n_s_m=50"]) == 0
+    doc = json.loads((tmp_path / "robustness.json").read_text())
+    assert doc["overrides"] == ["plant.coupling.damping_n_s_m=50"]
+    assert doc["nominal"] != run_comparison(load_config())[0]  # the damped plant was run
+    assert ("--spread 30 --set plant.coupling.damping_n_s_m=50` with gain set `default`"
+            in (tmp_path / "robustness.md").read_text())

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ import numpy as np
 
 from ehs_rt import runtime
 from ehs_rt.apps.bench_sim import machine_info
+from ehs_rt.apps.options import set_args
 from ehs_rt.config.schema import Config
 from ehs_rt.loop.scheduler import FixedRateScheduler
 from ehs_rt.loop.stats import summarize_us
@@ -55,8 +57,10 @@ def baseline_loop(period_s: float, duration_s: float) -> np.ndarray:
     return latency[:count]
 
 
-def _startup(config_dir: str | None, cache_dir: str, rate_hz: float) -> dict[str, float]:
-    """One fresh `ehs-rt run` process: its start-up to the first cycle and peak RSS."""
+def _startup(config_dir: str | None, cache_dir: str, rate_hz: float,
+             overrides: Sequence[str] = ()) -> dict[str, float]:
+    """One fresh `ehs-rt run` process: its start-up to the first cycle and peak RSS; with
+    the config's overrides, so that it loads what the rest of the benchmark ran."""
     with tempfile.TemporaryDirectory() as tmp:
         metrics = Path(tmp) / "m.json"
         cmd = [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual",
@@ -64,6 +68,7 @@ def _startup(config_dir: str | None, cache_dir: str, rate_hz: float) -> dict[str
                "--channel", f"startup-{os.getpid()}", "--metrics-json", str(metrics)]
         if config_dir:
             cmd += ["--config", config_dir]
+        cmd += set_args(overrides)
         env = {**os.environ, "EHS_RT_NUMBA_CACHE": cache_dir}
         t0 = time.monotonic()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -130,8 +135,9 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, block_s: float
         print("  start-up: a fresh process with an empty numba cache, then a warm one ...",
               flush=True)
         with tempfile.TemporaryDirectory() as cache:
-            figures["startup"] = {"cold": _startup(config.directory, cache, rate_hz),
-                                  "warm": _startup(config.directory, cache, rate_hz)}
+            figures["startup"] = {
+                "cold": _startup(config.directory, cache, rate_hz, config.overrides),
+                "warm": _startup(config.directory, cache, rate_hz, config.overrides)}
     figures["goals"] = _goals(figures)
     figures["machine"] = machine_info()
     _print(figures)

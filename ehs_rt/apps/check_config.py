@@ -1,19 +1,21 @@
-"""``ehs-rt check-config [DIR]``: a config directory checked; prints ok or the problems."""
+"""``ehs-rt check-config [DIR] [--set FILE.key.path=VALUE]``: a config directory checked (with
+the overrides, as every command that loads it would); prints ok or the problems."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
+from ehs_rt.apps.options import add_set_arg
 from ehs_rt.config import check_directory, load_config
 from ehs_rt.drivers.codec import FrameMap, FrameMapError
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
-    problems = check_directory(args.dir)
+    problems = check_directory(args.dir, overrides=args.overrides)
     if not problems:
         try:
-            FrameMap(load_config(args.dir).dbc_path)
+            FrameMap(load_config(args.dir, overrides=args.overrides).dbc_path)
         except FrameMapError as exc:
             problems.append(str(exc))
     if problems:
@@ -30,4 +32,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("check-config",
                               help="check a config directory; prints ok or the problems")
     p.add_argument("dir", nargs="?", default=None, help="config directory (default: built-in)")
+    # The other gain sets of DIR/gains/ are checked as written: gains.* sets default.yaml.
+    add_set_arg(p)
     p.set_defaults(func=cmd_check_config)

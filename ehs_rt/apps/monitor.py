@@ -41,6 +41,7 @@ from typing import TextIO
 import can
 from can.io.canutils import CanutilsLogReader
 
+from ehs_rt.apps.options import add_set_arg
 from ehs_rt.config import Config, ConfigError, load_config
 from ehs_rt.drivers.busload import bus_load, frame_bits_worst_case
 from ehs_rt.drivers.can_backend import make_bus, open_advice
@@ -537,7 +538,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        config = load_config(args.config)
+        config = load_config(args.config, overrides=args.overrides)
         screen = Screen(sys.stdout, args.refresh, once=args.once)
         if args.replay:
             path = Path(args.replay)
@@ -577,6 +578,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="CAN channel, e.g. can0 (default: config/hardware.yaml)")
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory: bitrate, rate, DBC (default: built-in)")
+    add_set_arg(p)
     p.add_argument("--dbc", metavar="FILE", default=None,
                    help="frame map (default: the config's dbc_file)")
     p.add_argument("--refresh", type=float, default=DEFAULT_REFRESH_HZ, metavar="HZ",

@@ -8,26 +8,52 @@ reaches into another (or into the ``ehs-rt`` front door, :mod:`ehs_rt.apps.cli`)
 from __future__ import annotations
 
 import argparse
+import shlex
+from collections.abc import Iterable
 from dataclasses import replace
 
 from ehs_rt.apps.executor import DASK_HINT
-from ehs_rt.config import Config, load_config
+from ehs_rt.config import CONFIG_FILES, Config, load_config
 from ehs_rt.config.inject import InjectionError, parse_injection
 from ehs_rt.config.loader import MAX_RATE_HZ, MIN_RATE_HZ
 
 
+def add_set_arg(p: argparse.ArgumentParser) -> None:
+    """``--set FILE.key.path=VALUE``, any number of times, into ``args.overrides`` (for
+    load_config's ``overrides``); :func:`add_config_args` includes it."""
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="FILE.key.path=VALUE",
+                   help=f"set a config value as if written in FILE.yaml ({', '.join(CONFIG_FILES)}"
+                        "; gains: the gain set in use), VALUE in YAML, e.g. "
+                        "runtime.rate_hz=1000; several allowed, the last of a key wins")
+
+
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    """``--config DIR`` and ``--gains FILE``; read them with :func:`config_from_args`."""
+    """``--config DIR``, ``--gains FILE`` and ``--set FILE.key.path=VALUE``; read them with
+    :func:`config_from_args`."""
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory (default: the package's config/)")
     p.add_argument("--gains", metavar="FILE", default=None,
                    help="gain-set YAML (default: DIR/gains/default.yaml)")
+    add_set_arg(p)
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
-    """The config of ``--config`` and ``--gains`` (:func:`add_config_args`); ConfigError
-    lists the problems."""
-    return load_config(args.config, args.gains)
+    """The config of ``--config``, ``--gains`` and ``--set`` (:func:`add_config_args`);
+    ConfigError lists the problems."""
+    return load_config(args.config, args.gains, overrides=args.overrides)
+
+
+def set_args(overrides: Iterable[str]) -> list[str]:
+    """``--set`` options that give another ``ehs-rt`` process the same overrides."""
+    return [arg for override in overrides for arg in ("--set", override)]
+
+
+def set_args_text(overrides: Iterable[str]) -> str:
+    """The same as a command-line fragment, quoted for a shell, with a leading space; "" if
+    none (so that a report of a run without overrides reads as it did before --set)."""
+    args = set_args(overrides)
+    return " " + shlex.join(args) if args else ""
 
 
 def format_window_table(metrics: dict[str, dict[str, float]]) -> str:

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ehs_rt import telemetry as tm
-from ehs_rt.apps.options import format_window_table
+from ehs_rt.apps.options import add_set_arg, format_window_table
 from ehs_rt.config import ConfigError, load_config
 from ehs_rt.loop.stats import summarize_us
 from ehs_rt.metrics import sync_and_tracking
@@ -478,7 +478,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(f"ehs-rt plot: {exc}", file=sys.stderr)
         return 2
     try:
-        windows = load_config(args.config).runtime.windows_s
+        windows = load_config(args.config, overrides=args.overrides).runtime.windows_s
     except ConfigError as exc:
         print("\n".join(exc.problems), file=sys.stderr)
         return 2
@@ -508,4 +508,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="where the PNGs go (default: beside the telemetry file)")
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory for the evaluation windows (default: built-in)")
+    add_set_arg(p)
     p.set_defaults(func=cmd_plot)

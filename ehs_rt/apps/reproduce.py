@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ehs_rt.apps import robustness
 from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
-from ehs_rt.apps.options import add_config_args, config_from_args
+from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR, load_gains
 from ehs_rt.config.schema import Config
 
@@ -83,7 +83,7 @@ def write_report(path: Path, config: Config, table: dict, paper_gains_table: dic
     lines = [
         "# Reproduction of the paper's Tables II and III",
         "",
-        "Produced by `ehs-rt reproduce` with the config in "
+        f"Produced by `ehs-rt reproduce{set_args_text(config.overrides)}` with the config in "
         f"`{config_label(config.directory)}` and gain set `{config.gains.name}`. "
         "Values are the maximum synchronization error max |y1 - y2| in each window, in metres;",
         "'proposed vs C1' is how much lower pid_rise's error is than pid's (positive = better).",
@@ -113,7 +113,10 @@ def write_report(path: Path, config: Config, table: dict, paper_gains_table: dic
             "## With the paper's own gains (`config/gains/paper.yaml`)",
             "",
             "Same plant and cases; k2 = kr as eq. (17) implies. The claim "
-            f"**{verdict}** with these gains.",
+            f"**{verdict}** with these gains"
+            # gains.* sets the gain set in use (above), not this file.
+            + (" (as written: the `--set gains.*` above are not applied to them)."
+               if any(o.startswith("gains.") for o in config.overrides) else "."),
             "",
         ]
         for case, ours in paper_gains_table.items():

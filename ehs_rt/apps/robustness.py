@@ -28,7 +28,7 @@ import numpy as np
 
 from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
 from ehs_rt.apps.executor import execute, portable, split
-from ehs_rt.apps.options import add_executor_args
+from ehs_rt.apps.options import add_executor_args, set_args_text
 from ehs_rt.config.schema import Config, PlantConfig
 from ehs_rt.progress import Progress
 
@@ -168,6 +168,7 @@ def robustness(config: Config, out_dir: Path | None = None, *, draws: int = 200,
         "draws": draws,
         "spread": spread,
         "gains": config.gains.name,
+        "overrides": list(config.overrides),  # --set FILE.key.path=VALUE, as given
         "parameters": doc_names(),
         "nominal": nominal,
         "nominal_claim_holds": claim_holds(nominal),
@@ -201,7 +202,8 @@ def report_md(doc: dict, figures: list[str]) -> str:
         "# Robustness of the comparison to plant parameters",
         "",
         f"Produced by `ehs-rt reproduce --robustness --draws {doc['draws']} --seed "
-        f"{doc['seed']} --spread {100 * doc['spread']:g}` with gain set `{doc['gains']}`: "
+        f"{doc['seed']} --spread {100 * doc['spread']:g}{set_args_text(doc['overrides'])}` "
+        f"with gain set `{doc['gains']}`: "
         f"{doc['draws']} plants whose {', '.join(doc['parameters'])} are each scaled by a "
         f"factor uniform in [{1 - doc['spread']:g}, {1 + doc['spread']:g}]; the gains stay "
         "nominal.",

@@ -23,7 +23,7 @@ import numpy as np
 import structlog
 
 from ehs_rt import runtime
-from ehs_rt.apps.options import add_config_args, config_from_args
+from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
 from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import Config
 from ehs_rt.record import TEL
@@ -177,7 +177,8 @@ def markdown(config: Config, results: list[ScenarioResult]) -> str:
         "`tests/test_safety.py` checks that this file is what the code gives. Every row "
         "injects its fault through the simulated plant on the CAN bus (`--inject`, lockstep, "
         "case sine, controller pid_rise, fault at t = 1 s), with config/safety.yaml "
-        f"({_config_line(config)}).",
+        f"({_config_line(config)})"
+        + (f" and `{set_args_text(config.overrides).strip()}`." if config.overrides else "."),
         "",
         "**Detected in** counts cycles from the first cycle the fault affects to the cycle "
         "the fault is latched (1 = the same cycle); **bound** is what the config "

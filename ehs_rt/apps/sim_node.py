@@ -10,7 +10,7 @@ import time
 from dataclasses import replace
 
 from ehs_rt import log
-from ehs_rt.apps.options import add_inject_arg
+from ehs_rt.apps.options import add_inject_arg, add_set_arg
 from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config
 from ehs_rt.drivers.can_backend import open_bus
@@ -71,7 +71,7 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
 
 
 def cmd_sim_node(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
+    config = load_config(args.config, overrides=args.overrides)
     return serve(config, interface=args.interface, channel=args.channel, timing=args.timing,
                  duration_s=args.duration, stats_json=args.stats_json, inject=tuple(args.inject))
 
@@ -81,6 +81,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("sim-node", help="the simulated plant as CAN devices, in this "
                                                "process (HIL: the controller runs elsewhere)")
     p.add_argument("--config", metavar="DIR", default=None)
+    # The plant is simulated here: a controller run with --set plant.* needs the same --set.
+    add_set_arg(p)
     p.add_argument("--interface", default="socketcan", help="python-can interface")
     p.add_argument("--channel", default=None, help="CAN channel (default: config)")
     p.add_argument("--timing", choices=["lockstep", "realtime"], default=None,

@@ -50,7 +50,12 @@ from ehs_rt.apps.executor import (
     split,
     usable_cpus,
 )
-from ehs_rt.apps.options import add_config_args, add_executor_args, config_from_args
+from ehs_rt.apps.options import (
+    add_config_args,
+    add_executor_args,
+    config_from_args,
+    set_args_text,
+)
 from ehs_rt.config.loader import load_gains, stability_problems
 from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains
 from ehs_rt.metrics import window_label
@@ -207,7 +212,9 @@ def _yaml_value(value: Any) -> str:
 
 def gains_yaml(gains: GainSet, comment: Sequence[str] = ()) -> str:
     """A gain-set file in the layout of config/gains/default.yaml."""
-    lines = [f"# {line}" if line else "#" for line in comment]
+    # Each line of text its own comment line: a --set VALUE quoted in one may hold a newline.
+    lines = [f"# {line}" if line else "#"
+             for text in comment for line in (text.splitlines() or [""])]
     for section, cls in (("pid", PidGains), ("force_adjust", ForceAdjustGains)):
         lines += ["", f"{section}:"]
         values = getattr(gains, section)
@@ -351,7 +358,8 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
     meta = {"case": case, "controller": controller, "samples": samples, "seed": seed,
             "method": method, "span": span, "params": list(params), "windows": list(windows),
             "tracking_tolerance_pct": tolerance_pct, "duration_s": duration_s,
-            "config": str(config.directory), "base_gains": base_gains.name,
+            "config": str(config.directory), "overrides": list(config.overrides),
+            "base_gains": base_gains.name,
             "kept": sum(r["stable"] for r in rows.values()),
             "rejected": sum(not r["stable"] for r in rows.values()),
             "diverged": sum(r["finite"] is False for r in rows.values())}
@@ -366,15 +374,20 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
 
 def _yaml_comment(meta: dict, base: dict, chosen: dict, rule: str) -> list[str]:
     label = "the base set" if chosen["sample"] < 0 else f"sample {chosen['sample']}"
-    return [f"Chosen by ehs-rt tune (case {meta['case']}, controller {meta['controller']}, "
-            f"{meta['samples']} samples, {meta['method']}, seed {meta['seed']}, "
-            f"x1/{meta['span']:g}..x{meta['span']:g} on {', '.join(meta['params'])} around "
-            f"gain set '{meta['base_gains']}'): {label}.",
-            f"Rule: {rule}.",
-            f"Over the windows {', '.join(meta['windows'])} s: max |y1-y2| = "
-            f"{chosen['sync_m']:.6g} m (base {base['sync_m']:.6g}), max |r-y| = "
-            f"{chosen['track_m']:.6g} m (base {base['track_m']:.6g}).",
-            "Tuned on one case: check the others (ehs-rt reproduce --gains THIS_FILE)."]
+    lines = [f"Chosen by ehs-rt tune (case {meta['case']}, controller {meta['controller']}, "
+             f"{meta['samples']} samples, {meta['method']}, seed {meta['seed']}, "
+             f"x1/{meta['span']:g}..x{meta['span']:g} on {', '.join(meta['params'])} around "
+             f"gain set '{meta['base_gains']}'): {label}.",
+             f"Rule: {rule}.",
+             f"Over the windows {', '.join(meta['windows'])} s: max |y1-y2| = "
+             f"{chosen['sync_m']:.6g} m (base {base['sync_m']:.6g}), max |r-y| = "
+             f"{chosen['track_m']:.6g} m (base {base['track_m']:.6g}).",
+             "Tuned on one case: check the others (ehs-rt reproduce --gains THIS_FILE)."]
+    if meta["overrides"]:
+        # The plant, cases, ... tuned on were not the files': say so where the gains go.
+        lines.append(f"Tuned with{set_args_text(meta['overrides'])}: the gains.* ones are in "
+                     "these values; give the others with this file.")
+    return lines
 
 
 # --- output --------------------------------------------------------------------------------
@@ -541,6 +554,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
               f"--gains {gains_file}")
     if args.config:
         replay += f" --config {args.config}"
+    # The gains.* overrides are in the values of the file written; the others are not.
+    replay += set_args_text(o for o in config.overrides if not o.startswith("gains."))
     if args.duration is not None:
         replay += f" --duration {args.duration:g}"
     print(f"replay: {replay} --metrics-json FILE")
