@@ -50,20 +50,14 @@ from ehs_rt.apps.executor import (
     split,
     usable_cpus,
 )
-<<<<<<< HEAD
-from ehs_rt.apps.options import add_config_args, add_executor_args, config_from_args
-from ehs_rt.config.loader import error_rate_gain_n_v_s, load_gains, stability_problems
-from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains, PlantConfig
-=======
 from ehs_rt.apps.options import (
     add_config_args,
     add_executor_args,
     config_from_args,
     set_args_text,
 )
-from ehs_rt.config.loader import load_gains, stability_problems
-from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains
->>>>>>> set-overrides
+from ehs_rt.config.loader import error_rate_gain_n_v_s, load_gains, stability_problems
+from ehs_rt.config.schema import Config, ForceAdjustGains, GainSet, PidGains, PlantConfig
 from ehs_rt.metrics import window_label
 from ehs_rt.plant.params import plant_vector
 from ehs_rt.progress import Progress
