@@ -4,8 +4,8 @@
 # (eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure
 # and budget for both laws (sine case, 1000 samples, x1/3..x3, seed 0,
 # from gains/tuning-base.yaml, docs/tuning.md section 5):
-# pid_prop: sample 346 of 1000, sync 0.1494 mm (base 0.2675 mm), track 37.23 mm
-# pid_rise: sample 358 of 1000, sync 0.0953 mm (base 0.1108 mm), track 37.31 mm
+# pid_prop: sample 346 of 1000, sync 0.1085 mm (base 0.2405 mm), track 37.20 mm
+# pid_rise: sample 59 of 1000, sync 0.0366 mm (base 0.0551 mm), track 37.31 mm
 
 pid:
   kp_v_m: 10.0
@@ -17,11 +17,11 @@ pid:
 force_adjust:
   source: blended
   k2_v_n: 0.029987353779639982
-  kr: 0.025629271182117525
-  k1_1_s: 27.823920529024967
-  robust_gain_v_s: 0.09538204107168247
+  kr: 0.029162885869478114
+  k1_1_s: 57.08145933865776
+  robust_gain_v_s: 0.14012153030332042
   uf3_limit_v: 5.0
   filter_s: 0.0
   sign_deadband_n: 0.0
   enforce_stability_conditions: true
-  crossover_s: 0.3
+  crossover_s: 0.1

@@ -1,5 +1,5 @@
 # The starting point of `python tools/tune_defaults.py` (which writes gains/default.yaml): the
-# paper's PID, the blended e_f with a 0.3 s crossover, and one magnitude for both laws' gains
+# paper's PID, the blended e_f with a 0.1 s crossover, and one magnitude for both laws' gains
 # (k2 = kr = 0.01 V/N), k1 = 20 1/s, K = 0.05 V/s (the paper's). Chosen by hand from the
 # physics (docs/paper-notes.md section 2): the crossover is long enough that the load cell's
 # lag behind the coupled mode stays outside the loop's bandwidth.
@@ -13,7 +13,7 @@ pid:
 
 force_adjust:
   source: blended                # load cell below 1/crossover_s, (F_1 - F_2) / 2 above
-  crossover_s: 0.3
+  crossover_s: 0.1
   k2_v_n: 0.01                   # pid_prop (C2): u_F = -k2 e_f
   kr: 0.01                       # pid_rise: u_F2 = -kr e_f (k2 = kr, eq. 17), V/N
   k1_1_s: 20.0                   # integral kr k1 = 0.2 V/(N s)

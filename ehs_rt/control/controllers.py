@@ -65,6 +65,8 @@ def controller_vector(name: str, gains: GainSet,
         c[layout.FA_AREAS_M2 + 2 * i + 1] = cyl.area_rod_m2
     c[layout.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
     c[layout.FA_CROSSOVER_S] = fa.crossover_s
+    for i, cyl in enumerate(cylinders):
+        c[layout.FA_MASSES_KG + i] = cyl.mass_kg
     return c
 
 

@@ -22,6 +22,7 @@ from ehs_rt.control.filters import lowpass, sign_with_deadband
 from ehs_rt.control.layout import (
     FA_AREAS_M2,
     FA_CROSSOVER_S,
+    FA_MASSES_KG,
     FA_EF_TAU_S,
     FA_K1_1_S,
     FA_K2_V_N,
@@ -40,6 +41,10 @@ from ehs_rt.control.layout import (
     ST_ACC_FILT_M_S2,
     ST_BLEND_LP2_N,
     ST_BLEND_LP_N,
+    ST_OBS_CELL_N,
+    ST_OBS_HALF_N,
+    ST_OBS_SAMPLES,
+    ST_OBS_Y1_M,
     ST_DDIFF_FILT_M_S,
     ST_DDIFF_PREV_M_S,
     ST_DIFF_PREV_M,
@@ -50,23 +55,54 @@ from ehs_rt.control.layout import (
 
 
 @njit(cache=True, error_model="numpy")
+def _external_mismatch(c: np.ndarray, st: np.ndarray, half_n: float, cell_n: float,
+                       y1_m: float, y2_m: float, dt_s: float) -> float:
+    """(F_1 - F_2) / 2 - F_c - (m1 ÿ1 - m2 ÿ2) / 2 one period back (N): by eq. (1) half the
+    difference of what the cylinders carry besides the coupling (external loads, friction,
+    viscous damping), in which the coupled mode's resonance cancels. The accelerations are
+    central second differences, so the terms are taken at k-1, all at the same instant.
+    Until two samples are stored: (F_1 - F_2) / 2 - F_c."""
+    o = ST_OBS_Y1_M
+    n = st[ST_OBS_SAMPLES]
+    gap = half_n - cell_n
+    if n >= 2.0:
+        a1 = (y1_m - 2.0 * st[o] + st[o + 1]) / (dt_s * dt_s)
+        a2 = (y2_m - 2.0 * st[o + 2] + st[o + 3]) / (dt_s * dt_s)
+        gap = (st[ST_OBS_HALF_N] - st[ST_OBS_CELL_N]
+               - 0.5 * (c[FA_MASSES_KG] * a1 - c[FA_MASSES_KG + 1] * a2))
+    st[ST_OBS_SAMPLES] = min(n + 1.0, 2.0)
+    st[o + 1] = st[o] if n > 0.0 else y1_m
+    st[o] = y1_m
+    st[o + 3] = st[o + 2] if n > 0.0 else y2_m
+    st[o + 2] = y2_m
+    st[ST_OBS_HALF_N] = half_n
+    st[ST_OBS_CELL_N] = cell_n
+    return gap
+
+
+@njit(cache=True, error_model="numpy")
 def blended_force(c: np.ndarray, st: np.ndarray, half_difference_n: float, load_cell_n: float,
-                  dt_s: float) -> float:
-    """The internal force seen through a complementary filter: the load cell below the
-    crossover, the hydraulic half-difference (F_1 - F_2) / 2 above it (N)::
+                  y1_m: float, y2_m: float, dt_s: float) -> float:
+    """The internal force, seen by the load cell at low frequencies and by the pressures at
+    high ones (N)::
 
-        e_f = h - LP2(h - F_cell),   h = (F_1 - F_2) / 2,   LP2 = 1 / (1 + s tau/2)^2
+        e_f = h - LP2(h - F_cell - (m1 ÿ1 - m2 ÿ2) / 2),   h = (F_1 - F_2) / 2,
+        LP2 = 1 / (1 + s tau/2)^2,  tau = crossover_s
 
-    In steady state e_f is the load cell's F_c, which is zero exactly when the rods are in
-    step, whatever the two cylinders carry; the hydraulic half-difference is not (it also holds
-    half the load mismatch). Above the crossover e_f follows h, whose derivative the valve
-    commands enter directly (g3 u, eq. 13) and whose feedback damps the coupled mode; the load
-    cell lags that mode by its resonance, and feeding it back at loop bandwidth destabilises
-    the loop. NaN in, NaN out, state untouched.
+    By eq. (1), h = F_c + (m1 ÿ1 - m2 ÿ2) / 2 + d with d half the difference of everything
+    else the cylinders carry (external loads, friction, viscous damping). LP2's input is d:
+    a disturbance estimate, from which the coupled mode's resonance has cancelled, so tau can
+    be short. In steady state e_f is the load cell's F_c, zero exactly when the rods are in
+    step whatever the cylinders carry (h alone also holds d: driving it to zero leaves
+    F_c = -d). Within LP2's band e_f = F_c + (m1 ÿ1 - m2 ÿ2) / 2, the inertial force read as
+    the pressures see it: the valve commands enter its derivative directly (g3 u, eq. 13) and
+    its feedback damps the coupled mode, where the load cell alone lags the mode by its
+    resonance. Above the band e_f is h. NaN in, NaN out, the state untouched.
     """
-    gap = half_difference_n - load_cell_n
-    if gap != gap:
-        return gap
+    total = half_difference_n + load_cell_n + y1_m + y2_m
+    if total != total:
+        return total
+    gap = _external_mismatch(c, st, half_difference_n, load_cell_n, y1_m, y2_m, dt_s)
     if st[ST_EF_SAMPLES] == 0.0:
         st[ST_BLEND_LP_N] = gap
         st[ST_BLEND_LP2_N] = gap
@@ -120,7 +156,8 @@ def internal_force_error(c: np.ndarray, st: np.ndarray, meas: np.ndarray, dt_s: 
         f2 = meas[signals.P1_CYL2_PA] * c[a + 2] - meas[signals.P2_CYL2_PA] * c[a + 3]
         raw = f1 - f2
         if source == SOURCE_BLENDED:
-            raw = blended_force(c, st, 0.5 * raw, meas[signals.FORCE_N], dt_s)
+            raw = blended_force(c, st, 0.5 * raw, meas[signals.FORCE_N],
+                                meas[signals.POSITION1_M], meas[signals.POSITION2_M], dt_s)
     if raw != raw:
         return raw
     if st[ST_EF_SAMPLES] == 0.0:

@@ -27,7 +27,8 @@ FA_MASS_KG = FA_MODE + 8  # m in F = m ÿ (acceleration source): mean of the two
 FA_SIGN_DEADBAND_N = FA_MODE + 9  # |e_f| below this counts as sign 0
 FA_AREAS_M2 = FA_MODE + 10  # hydraulic source: A1, A2 of cylinder 1, then A1, A2 of cylinder 2
 FA_CROSSOVER_S = FA_MODE + 14  # blended source: the load cell below 1/crossover, pressures above
-N_CTRL_PARAMS = FA_MODE + 15
+FA_MASSES_KG = FA_MODE + 15  # blended source: m of cylinder 1, then of cylinder 2
+N_CTRL_PARAMS = FA_MODE + 17
 
 MODE_NONE = 0
 MODE_PROP = 1
@@ -53,7 +54,13 @@ ST_PRIMED = ST_UF3_V + 6  # 0 until the first step has stored previous samples
 ST_EF_SAMPLES = ST_UF3_V + 7  # valid samples seen by the e_f estimator, counted up to 2
 ST_BLEND_LP_N = ST_UF3_V + 8  # blended source: (hydraulic half-difference - load cell), low-passed
 ST_BLEND_LP2_N = ST_UF3_V + 9  # ... and low-passed again (the second stage)
-N_CTRL_STATE = ST_UF3_V + 10
+# Blended source: y1 and y2 one and two steps back (for the rods' accelerations), the hydraulic
+# half-difference and the load cell one step back, and the samples seen (counted up to 2).
+ST_OBS_Y1_M = ST_UF3_V + 10  # y1[k-1], y1[k-2], y2[k-1], y2[k-2]
+ST_OBS_HALF_N = ST_UF3_V + 14
+ST_OBS_CELL_N = ST_UF3_V + 15
+ST_OBS_SAMPLES = ST_UF3_V + 16
+N_CTRL_STATE = ST_UF3_V + 17
 
 # --- output vector (float64[N_CTRL_OUT]) ---------------------------------------------------
 OUT_U1_V = 0

@@ -1,0 +1,130 @@
+"""The blended internal-force signal against the model's true coupling force F_c.
+
+The closed loop runs with pid_prop at k2 = 0: e_f is computed and recorded every period but
+never acts, so what it reads is the signal alone. The plant's sensors are ideal, and the
+internal_force_n column is the model's own F_c = k_c (y1 - y2) + c_c (v1 - v2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ehs_rt import signals
+from ehs_rt.config import load_config
+from ehs_rt.control import layout
+from ehs_rt.control.controllers import Controller
+from ehs_rt.record import (
+    COL_E_F,
+    COL_INTERNAL_FORCE_N,
+    COL_P1_CYL1_PA,
+    COL_P1_CYL2_PA,
+    COL_P2_CYL1_PA,
+    COL_P2_CYL2_PA,
+    COL_POSITION1_M,
+    COL_POSITION2_M,
+    COL_TIME_S,
+    COL_VELOCITY1_M_S,
+    COL_VELOCITY2_M_S,
+)
+from ehs_rt.sim.offline import simulate
+
+LOADS = [
+    # constant, either cylinder, either sign
+    ("plant.cylinder1.disturbance_constant_n=100",),
+    ("plant.cylinder2.disturbance_constant_n=-300",),
+    # a sinusoidal load, 0.2 Hz, on cylinder 2
+    ("plant.cylinder2.disturbance_amplitude_n=150", "plant.cylinder2.disturbance_frequency_hz=0.2"),
+    # velocity- and position-dependent
+    ("plant.cylinder1.disturbance_velocity_n_s_m=200",),
+    ("plant.cylinder2.disturbance_position_n_m=300",),
+]
+
+
+def listening(case: str, sets: tuple[str, ...], source: str = "blended"):
+    """Telemetry of pid_prop with k2 = 0 on the default plant with ``sets``."""
+    config = load_config(overrides=sets)
+    fa = dataclasses.replace(config.gains.force_adjust, source=source, k2_v_n=0.0)
+    config = dataclasses.replace(config, gains=dataclasses.replace(config.gains,
+                                                                   force_adjust=fa))
+    return config, simulate(config, case, "pid_prop").telemetry
+
+
+def half_hydraulic_difference(config, tel: np.ndarray) -> np.ndarray:
+    c1, c2 = config.plant.cylinders
+    f1 = tel[:, COL_P1_CYL1_PA] * c1.area_cap_m2 - tel[:, COL_P2_CYL1_PA] * c1.area_rod_m2
+    f2 = tel[:, COL_P1_CYL2_PA] * c2.area_cap_m2 - tel[:, COL_P2_CYL2_PA] * c2.area_rod_m2
+    return 0.5 * (f1 - f2)
+
+
+@pytest.mark.parametrize("sets", LOADS)
+def test_blended_signal_is_the_coupling_force_under_unequal_loads(sets):
+    config, tel = listening("sine", sets)
+    late = tel[:, COL_TIME_S] >= 10.0
+    true_n = tel[late, COL_INTERNAL_FORCE_N]
+    e_f = tel[late, COL_E_F]
+    error = np.abs(e_f - true_n).max()
+    # The hydraulic half-difference carries half the mismatch of what the cylinders carry.
+    hydraulic = np.abs(half_hydraulic_difference(config, tel)[late] - true_n).max()
+    assert hydraulic > 25.0
+    # The blended signal follows F_c within newtons (its residual is the high-pass of the
+    # mismatch above the crossover, largest for the 0.2 Hz load), at least 5x closer than the
+    # pressures alone.
+    assert error < hydraulic / 5.0, (error, hydraulic)
+
+
+def test_blended_signal_settles_on_the_coupling_force_at_rest():
+    """Constant reference, constant unequal load: e_f equals F_c to 0.01 % of the load."""
+    config, tel = listening("sine", ("plant.cylinder1.disturbance_constant_n=200",
+                                     "cases.sine.trajectory.amplitude_m=0"))
+    late = tel[:, COL_TIME_S] >= 40.0
+    np.testing.assert_allclose(tel[late, COL_E_F], tel[late, COL_INTERNAL_FORCE_N], atol=0.02)
+    # ... while the pressures alone are 100 N off: half the 200 N mismatch
+    offset = half_hydraulic_difference(config, tel)[late] - tel[late, COL_INTERNAL_FORCE_N]
+    np.testing.assert_allclose(offset, 100.0, atol=0.5)
+
+
+def test_the_mismatch_estimate_is_free_of_the_coupled_resonance():
+    """What the low-pass of the blended signal is fed, (F_1 - F_2)/2 - F_c - (m1 ÿ1 - m2 ÿ2)/2
+    with ÿ from second differences of the positions, is by eq. (1) half the difference of
+    what the cylinders carry besides the coupling. On the square wave, whose steps ring the
+    coupled mode (F_c swings by hundreds of newtons), that is the damping and friction
+    mismatch: it follows the velocities, and none of the ringing is left in it."""
+    config, tel = listening("square", ())
+    c1, c2 = config.plant.cylinders
+    dt = config.period_s
+    y1, y2 = tel[:, COL_POSITION1_M], tel[:, COL_POSITION2_M]
+    a1 = (y1[2:] - 2 * y1[1:-1] + y1[:-2]) / dt**2
+    a2 = (y2[2:] - 2 * y2[1:-1] + y2[:-2]) / dt**2
+    mid = slice(1, -1)
+    gap = (half_hydraulic_difference(config, tel)[mid] - tel[mid, COL_INTERNAL_FORCE_N]
+           - 0.5 * (c1.mass_kg * a1 - c2.mass_kg * a2))
+    v1, v2 = tel[mid, COL_VELOCITY1_M_S], tel[mid, COL_VELOCITY2_M_S]
+    carried = 0.5 * (c1.viscous_damping_n_s_m * v1 - c2.viscous_damping_n_s_m * v2
+                     + c1.coulomb_friction_n * np.tanh(v1 / c1.friction_velocity_m_s)
+                     - c2.coulomb_friction_n * np.tanh(v2 / c2.friction_velocity_m_s))
+    ringing = np.ptp(tel[:, COL_INTERNAL_FORCE_N])
+    assert ringing > 100.0
+    # the second differences sample the acceleration between the instants: a residual of a
+    # few percent of the ringing, against 100 % in F_c itself
+    assert np.abs(gap - carried).max() < 0.05 * ringing, (np.abs(gap - carried).max(), ringing)
+
+
+def test_nan_in_nan_out_and_the_state_untouched():
+    config = load_config()
+    ctrl = Controller("pid_prop", config.gains, config.plant.cylinders)
+    meas = np.zeros(signals.N_CONTROL)
+    meas[list(signals.PRESSURES)] = 3.5e6
+    for _ in range(5):
+        ctrl.step(meas, 0.0, config.period_s)
+    before = ctrl.state.copy()
+    for slot in (signals.FORCE_N, signals.POSITION1_M, signals.P1_CYL2_PA):
+        bad = meas.copy()
+        bad[slot] = np.nan
+        ctrl.step(bad, 0.0, config.period_s)
+        assert ctrl.output[layout.OUT_EF] == 0.0  # NaN never reaches u_F (safety faults)
+        np.testing.assert_array_equal(
+            ctrl.state[layout.ST_BLEND_LP_N:layout.N_CTRL_STATE],
+            before[layout.ST_BLEND_LP_N:layout.N_CTRL_STATE])
