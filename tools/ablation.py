@@ -6,14 +6,16 @@
 pid_rise's law is u_F = -kr e_f - ∫(kr k1 e_f + K sign(e_f)) dt (eq. 16 with k2 = kr). Each
 variant switches terms off in the controller's parameter vector, everything else unchanged:
 default; K = 0; k2 = 0 (no u_F2); integral only (k2 = 0, K = 0); sign only (k2 = 0, no
-kr k1 integral). Each runs on the nominal plant and on plants with an unequal external load,
-written as `--set` overrides; the figure is max |y1 - y2| over 10-50 s, and its ratio to pid's.
+kr k1 integral). A second table runs the whole law on the other e_f sources. Each runs on the
+nominal plant and on plants with an unequal external load, written as `--set` overrides; the
+figure is max |y1 - y2| over 10-50 s, and its ratio to pid's.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,22 +52,40 @@ def sync_10_50(record, windows) -> float:
     return max(v for k, v in sync.items() if k != "0-10")
 
 
-def table(config_dir: Path | None, gains: Path | None) -> list[str]:
-    lines = ["| scenario | pid / mm | " + " | ".join(VARIANTS) + " |",
-             "|---|---:|" + "---:|" * len(VARIANTS)]
+SOURCES = {"blended": "blended (default)", "hydraulic": "hydraulic (F_1 - F_2)",
+           "coupling": "load cell alone"}
+
+
+def table(config_dir: Path | None, gains: Path | None, columns: dict[str, str],
+          vector) -> list[str]:
+    """One row per scenario, one column per variant: max |y1 - y2| of pid_rise, with its
+    ratio to pid's; ``vector(config, column)`` gives the controller vector of a column."""
+    lines = ["| scenario | pid / mm | " + " | ".join(columns.values()) + " |",
+             "|---|---:|" + "---:|" * len(columns)]
     for name, (case, sets) in SCENARIOS.items():
         config = load_config(config_dir, gains, overrides=sets)
         windows = config.runtime.windows_s
         pid = sync_10_50(simulate(config, case, "pid"), windows)
         cells = []
-        for changes in VARIANTS.values():
-            c = controller_vector("pid_rise", config.gains, config.plant.cylinders)
-            for index, value in changes.items():
-                c[index] = value
+        for column in columns:
+            c = vector(config, column)
             err = sync_10_50(simulate(config, case, "pid_rise", controller_vec=c), windows)
             cells.append(f"{err * 1e3:.4f} ({err / pid:.2f})")
         lines.append(f"| {name} | {pid * 1e3:.4f} | " + " | ".join(cells) + " |")
     return lines
+
+
+def term_vector(config, column: str):
+    c = controller_vector("pid_rise", config.gains, config.plant.cylinders)
+    for index, value in VARIANTS[column].items():
+        c[index] = value
+    return c
+
+
+def source_vector(config, column: str):
+    fa = replace(config.gains.force_adjust, source=column)
+    return controller_vector("pid_rise", replace(config.gains, force_adjust=fa),
+                             config.plant.cylinders)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,8 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gains", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=None, help="write the table into this file")
     args = ap.parse_args(argv)
-    rows = table(args.config, args.gains)
-    text = "\n".join(rows)
+    terms = table(args.config, args.gains, {v: v for v in VARIANTS}, term_vector)
+    sources = table(args.config, args.gains, SOURCES, source_vector)
+    text = ("## The terms (blended e_f)\n\n" + "\n".join(terms)
+            + "\n\n## The signal (all terms, the same gains)\n\n" + "\n".join(sources))
     print(text)
     if args.out is not None:
         args.out.write_text(HEADER + text + "\n" + FOOTER)
@@ -88,7 +110,9 @@ HEADER = """# Ablation: what each term of pid_rise does
 `python tools/ablation.py --out docs/ablation.md` (default gains). Cells: max |y1 - y2| over
 the 10-30 s and 30-50 s windows in mm, and in brackets its ratio to pid's. pid_rise is
 u_F = -kr e_f - ∫(kr k1 e_f + K sign(e_f)) dt on the blended e_f; each column switches terms
-off in the controller's parameter vector, nothing else.
+off in the controller's parameter vector, nothing else. The second table keeps every term
+and gain and changes what e_f is measured from. A cell above 10 (ratio) is a loop that does
+not settle: the load cell alone, fed back at these gains, excites the coupled mode.
 
 """
 FOOTER = """
