@@ -46,6 +46,37 @@ def _error_plot(ax: plt.Axes, runs: dict[str, RunRecord], which: str,
     ax.legend(loc="upper right", fontsize=8)
 
 
+def _tracking_figure(case: str, runs: dict[str, RunRecord], out_dir: Path,
+                     names: list[str]) -> None:
+    """The tracking errors, and below them each controller's mean tracking error minus C1's:
+    the three curves above coincide to a fraction of a millimetre, so the lower panel is
+    where the difference shows (C1 is its zero line)."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True,
+                                      gridspec_kw={"height_ratios": [3, 2]})
+    _error_plot(top, runs, "tracking", None)
+    top.set_xlabel("")
+    top.set_ylabel("r - y / mm\n(solid: cyl. 1, dashed: cyl. 2)")
+    top.set_title(f"{case}: tracking errors")
+
+    def mean_error(result: RunRecord):
+        return result.column("reference_m") - 0.5 * (result.column("position1_m")
+                                                     + result.column("position2_m"))
+
+    base = mean_error(runs["pid"]) if "pid" in runs else None
+    for controller, result in runs.items():
+        if base is not None:
+            # C2's line wide and pale under the proposed one: both show where they coincide
+            wide = controller == "pid_prop"
+            bottom.plot(result.column("time_s"), (mean_error(result) - base) * 1e3,
+                        lw=3.0 if wide else 1.0, alpha=0.5 if wide else 1.0,
+                        **STYLE[controller])
+    bottom.set_xlabel("time / s")
+    bottom.set_ylabel("mean r - y minus C1's / mm")
+    bottom.grid(True, alpha=0.3)
+    bottom.legend(loc="upper right", fontsize=8)
+    save_figure(fig, out_dir, f"{case}_tracking_errors.png", names)
+
+
 def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> list[str]:
     """Write per case: the command (Figs. 3/6), tracking errors, synchronization errors
     (Figs. 4/7) and the 45-50 s zoom (Figs. 5/8). Returns the file names written."""
@@ -60,9 +91,8 @@ def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> 
         ax.grid(True, alpha=0.3)
         save_figure(fig, out_dir, f"{case}_command.png", names)
 
+        _tracking_figure(case, by_controller, out_dir, names)
         for which, zoom, ylabel, title, name in (
-                ("tracking", None, "r - y / mm (solid: cyl. 1, dashed: cyl. 2)",
-                 "tracking errors", "tracking_errors"),
                 ("sync", None, "y1 - y2 / mm", "synchronization errors", "sync_errors"),
                 ("sync", ZOOM_S, "y1 - y2 / mm",
                  f"synchronization errors, {ZOOM_S[0]:g}-{ZOOM_S[1]:g} s", "sync_errors_zoom")):

@@ -8,7 +8,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from ehs_rt.apps import robustness
+from ehs_rt.apps import ablation, robustness
 from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
 from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR, load_gains
@@ -29,6 +29,9 @@ PAPER_TABLES = {
     },
 }
 PAPER_TABLE_NAME = {"sine": "Table II (case 1, sine)", "square": "Table III (case 2, square)"}
+# The paper-like reading: a coupling near the oil column's stiffness (β A² (1/V1 + 1/V2) =
+# 1.6e4 / 1.2e4 N/m for Table I's cylinders), where C1's errors come within x2-3 of the paper's.
+PAPER_LIKE_STIFFNESS_N_M = 1.0e4
 
 
 def _table_md(case: str, ours: dict[str, dict[str, float]],
@@ -78,8 +81,15 @@ def config_label(directory: str | Path) -> str:
         return str(d)
 
 
+def paper_like(config: Config) -> Config:
+    """``config`` with the coupling of the paper-like reading."""
+    coupling = replace(config.plant.coupling, stiffness_n_m=PAPER_LIKE_STIFFNESS_N_M)
+    return replace(config, plant=replace(config.plant, coupling=coupling))
+
+
 def write_report(path: Path, config: Config, table: dict, paper_gains_table: dict | None,
-                 figures: list[str]) -> None:
+                 figures: list[str], paper_like_table: dict | None = None,
+                 ablation_lines: list[str] | None = None) -> None:
     lines = [
         "# Reproduction of the paper's Tables II and III",
         "",
@@ -124,6 +134,24 @@ def write_report(path: Path, config: Config, table: dict, paper_gains_table: dic
             lines.append("")
             lines.extend(_table_md(case, ours, PAPER_TABLES.get(case)))
             lines.append("")
+    if paper_like_table is not None:
+        verdict = "holds" if claim_holds(paper_like_table) else "does NOT hold"
+        lines += [
+            f"## The paper-like reading: coupling {PAPER_LIKE_STIFFNESS_N_M:g} N/m",
+            "",
+            "The same gains on a load whose stiffness is near the oil column's (1.2e4-1.6e4 N/m "
+            "for Table I's cylinders), where the absolute errors come closer to the paper's "
+            f"(`--set plant.coupling.stiffness_n_m={PAPER_LIKE_STIFFNESS_N_M:g}`). The claim "
+            f"**{verdict}** there.",
+            "",
+        ]
+        for case, ours in paper_like_table.items():
+            lines.append(f"### {PAPER_TABLE_NAME.get(case, case)}")
+            lines.append("")
+            lines.extend(_table_md(case, ours, PAPER_TABLES.get(case)))
+            lines.append("")
+    if ablation_lines:
+        lines += ablation_lines
     if figures:
         lines += ["## Figures", ""]
         lines += [f"![{name}]({name})" for name in figures]
@@ -145,6 +173,9 @@ def reproduce(config: Config, out_dir: Path, figures: bool = True,
         paper_table, _ = run_comparison(paper_config)
         (out_dir / "results-paper-gains.json").write_text(
             json.dumps(paper_table, indent=2) + "\n")
+    paper_like_table, _ = run_comparison(paper_like(config))
+    (out_dir / "results-paper-like.json").write_text(json.dumps(paper_like_table, indent=2)
+                                                      + "\n")
     names: list[str] = []
     if figures:
         try:  # matplotlib (imported by figures) is the optional 'figures' extra
@@ -153,7 +184,8 @@ def reproduce(config: Config, out_dir: Path, figures: bool = True,
             print(f"figures skipped: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
         else:
             names = fig.comparison_figures(runs, out_dir)
-    write_report(out_dir / "report.md", config, table, paper_table, names)
+    write_report(out_dir / "report.md", config, table, paper_table, names, paper_like_table,
+                 ablation.markdown(config))
     _print_summary(table)
     print(f"wrote {out_dir / 'results.json'}, {out_dir / 'report.md'}"
           + (f" and {len(names)} figures" if names else ""))
