@@ -5,10 +5,11 @@
 
 Both controllers start from config/gains/tuning-base.yaml (the paper's PID, the blended e_f,
 k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same `ehs-rt tune` run: the sine
-case, --samples Latin-hypercube draws of factors in [1/3, 3] on the gains of their own law
-(pid_prop: k2; pid_rise: kr, k1, K), seed 0, and the same choice rule (lowest sync error whose
-tracking error is at most the base set's + 10 %). The two choices are written together as
-config/gains/default.yaml; --check only compares them with the file and fails on a difference.
+case, --samples Latin-hypercube draws of factors in [1/10, 10] (tune's default span) on the
+gains of their own law (pid_prop: k2; pid_rise: kr, k1, K), seed 0, and the same choice rule
+(lowest sync error whose tracking error is at most the base set's + 10 %). The two choices
+are written together as config/gains/default.yaml; --check only compares them with the file
+and fails on a difference.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from ehs_rt.config import load_config, load_gains  # noqa: E402
 
 BASE = ROOT / "config" / "gains" / "tuning-base.yaml"
 TARGET = ROOT / "config" / "gains" / "default.yaml"
-SPAN = 3.0
+SPAN = 10.0
 SEED = 0
 CASE = "sine"
 
@@ -52,7 +53,7 @@ def tuned_defaults(samples: int, progress: bool = True):
         "(eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure",
         f"and budget for both laws ({CASE} case, {samples} samples, x1/{SPAN:g}..x{SPAN:g}, "
         f"seed {SEED},",
-        "from gains/tuning-base.yaml, docs/tuning.md section 5):",
+        "from gains/tuning-base.yaml; docs/tuning.md, \"The default gains\"):",
         *lines,
     ]
     return replace(gains, force_adjust=replace(gains.force_adjust,

@@ -2,10 +2,10 @@
 # terms on the blended e_f (docs/paper-notes.md, sections 2-3). pid uses `pid` only;
 # pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr
 # (eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure
-# and budget for both laws (sine case, 1000 samples, x1/3..x3, seed 0,
-# from gains/tuning-base.yaml, docs/tuning.md section 5):
-# pid_prop: sample 346 of 1000, sync 0.1085 mm (base 0.2405 mm), track 37.20 mm
-# pid_rise: sample 59 of 1000, sync 0.0366 mm (base 0.0551 mm), track 37.31 mm
+# and budget for both laws (sine case, 1000 samples, x1/10..x10, seed 0,
+# from gains/tuning-base.yaml; docs/tuning.md, "The default gains"):
+# pid_prop: sample 346 of 1000, sync 0.0512 mm (base 0.2405 mm), track 37.28 mm
+# pid_rise: sample 549 of 1000, sync 0.0366 mm (base 0.0551 mm), track 37.31 mm
 
 pid:
   kp_v_m: 10.0
@@ -16,10 +16,10 @@ pid:
 
 force_adjust:
   source: blended
-  k2_v_n: 0.029987353779639982
-  kr: 0.029162885869478114
-  k1_1_s: 57.08145933865776
-  robust_gain_v_s: 0.14012153030332042
+  k2_v_n: 0.09991166955848256
+  kr: 0.043754893506219736
+  k1_1_s: 10.219981497426492
+  robust_gain_v_s: 0.4149164827911445
   uf3_limit_v: 5.0
   filter_s: 0.0
   sign_deadband_n: 0.0
