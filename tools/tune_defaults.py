@@ -4,12 +4,13 @@
     python tools/tune_defaults.py [--samples 1000] [--check]
 
 Both controllers start from config/gains/tuning-base.yaml (the paper's PID, the blended e_f,
-k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same `ehs-rt tune` run: the sine
-case, --samples Latin-hypercube draws of factors in [1/10, 10] (tune's default span) on the
-gains of their own law (pid_prop: k2; pid_rise: kr, k1, K), seed 0, and the same choice rule
-(lowest sync error whose tracking error is at most the base set's + 10 %). The two choices
-are written together as config/gains/default.yaml; --check only compares them with the file
-and fails on a difference.
+k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same `ehs-rt tune` runs on both
+of the paper's cases: --samples Latin-hypercube draws of factors in [1/10, 10] (tune's default
+span) on the gains of their own law (pid_prop: k2; pid_rise: kr, k1, K), seed 0, and the same
+choice rule (`tune.choose_across_cases`: the lowest worst-case ratio of the sync error to the
+base set's over the two cases, among the samples whose tracking error is at most the base
+set's + 10 % in both). The two choices are written together as config/gains/default.yaml;
+--check only compares them with the file and fails on a difference.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ BASE = ROOT / "config" / "gains" / "tuning-base.yaml"
 TARGET = ROOT / "config" / "gains" / "default.yaml"
 SPAN = 10.0
 SEED = 0
-CASE = "sine"
+CASES = ("sine", "square")  # the paper's two cases
+TOLERANCE_PCT = 10.0
 
 
 def tuned_defaults(samples: int, progress: bool = True):
@@ -38,21 +40,25 @@ def tuned_defaults(samples: int, progress: bool = True):
     chosen = {}
     lines = []
     for controller in ("pid_prop", "pid_rise"):
-        result = tune.tune(config, CASE, controller, samples=samples, seed=SEED, span=SPAN,
-                           progress=progress)
-        chosen.update(result.chosen["gains"])
-        lines.append(f"{controller}: sample {result.chosen['sample']} of {samples}, "
-                     f"sync {result.chosen['sync_m'] * 1e3:.4f} mm (base "
-                     f"{result.base['sync_m'] * 1e3:.4f} mm), track "
-                     f"{result.chosen['track_m'] * 1e3:.2f} mm")
+        results = {case: tune.tune(config, case, controller, samples=samples, seed=SEED,
+                                   span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress)
+                   for case in CASES}
+        index, ratios, _rule = tune.choose_across_cases(results, TOLERANCE_PCT)
+        first = results[CASES[0]]
+        row = first.base if index < 0 else first.rows[index]
+        chosen.update(row["gains"])
+        label = "the base set" if index < 0 else f"sample {index} of {samples}"
+        lines.append(f"{controller}: {label}, max |y1-y2| "
+                     + ", ".join(f"x{ratio:.3f} of the base set's ({case})"
+                                 for case, ratio in ratios.items()))
     gains = tune.with_values(config.gains, chosen, name="default")
     header = [
         "Default gains: the paper's PID (C1) for all three controllers, plus the internal-force",
         "terms on the blended e_f (docs/paper-notes.md, sections 2-3). pid uses `pid` only;",
         "pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr",
         "(eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure",
-        f"and budget for both laws ({CASE} case, {samples} samples, x1/{SPAN:g}..x{SPAN:g}, "
-        f"seed {SEED},",
+        f"and budget for both laws ({' and '.join(CASES)}, {samples} samples, "
+        f"x1/{SPAN:g}..x{SPAN:g}, seed {SEED},",
         "from gains/tuning-base.yaml; docs/tuning.md, \"The default gains\"):",
         *lines,
     ]

@@ -2,10 +2,10 @@
 # terms on the blended e_f (docs/paper-notes.md, sections 2-3). pid uses `pid` only;
 # pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr
 # (eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure
-# and budget for both laws (sine case, 1000 samples, x1/10..x10, seed 0,
+# and budget for both laws (sine and square, 1000 samples, x1/10..x10, seed 0,
 # from gains/tuning-base.yaml; docs/tuning.md, "The default gains"):
-# pid_prop: sample 346 of 1000, sync 0.0512 mm (base 0.2405 mm), track 37.28 mm
-# pid_rise: sample 549 of 1000, sync 0.0366 mm (base 0.0551 mm), track 37.31 mm
+# pid_prop: sample 346 of 1000, max |y1-y2| x0.213 of the base set's (sine), x0.363 of the base set's (square)
+# pid_rise: sample 549 of 1000, max |y1-y2| x0.665 of the base set's (sine), x0.435 of the base set's (square)
 
 pid:
   kp_v_m: 10.0

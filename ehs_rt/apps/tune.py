@@ -376,6 +376,34 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
                       rule=rule, gains_file=gains_file, meta=meta, timing=timing)
 
 
+def choose_across_cases(results: dict[str, TuneResult], tolerance_pct: float
+                        ) -> tuple[int, dict[str, float], str]:
+    """One gain set for several cases, tuned with the same samples (same seed, span and
+    params): each sample is scored by its worst ratio to the base set over the cases, for sync
+    and for tracking; the choice is the lowest sync ratio among the samples whose tracking
+    ratio is at most 1 + tolerance in every case (the base set, 1 and 1, takes part).
+    Returns (sample index, -1 for the base set; its sync ratio per case; the rule's words)."""
+    cases = list(results)
+    first = results[cases[0]]
+    scored: list[tuple[float, float, int]] = [(1.0, 1.0, -1)]
+    for i, row in enumerate(first.rows):
+        rows = [results[c].rows[i] for c in cases]
+        if not all(r["stable"] and r["finite"] for r in rows):
+            continue
+        pairs = list(zip(cases, rows, strict=True))
+        sync = max(r["sync_m"] / results[c].base["sync_m"] for c, r in pairs)
+        track = max(r["track_m"] / results[c].base["track_m"] for c, r in pairs)
+        scored.append((sync, track, row["sample"]))
+    limit = 1.0 + tolerance_pct / 100.0
+    sync, track, index = min((s for s in scored if s[1] <= limit), key=lambda s: (s[0], s[1]))
+    per_case = {c: (results[c].base if index < 0 else results[c].rows[index])["sync_m"]
+                / results[c].base["sync_m"] for c in cases}
+    rule = (f"lowest worst-case ratio of max |y1-y2| to the base set's over {', '.join(cases)}, "
+            f"among the gain sets whose max |r-y| is at most the base set's + {tolerance_pct:g} "
+            "% in every case")
+    return index, per_case, rule
+
+
 def _yaml_comment(meta: dict, base: dict, chosen: dict, rule: str) -> list[str]:
     label = "the base set" if chosen["sample"] < 0 else f"sample {chosen['sample']}"
     lines = [f"Chosen by ehs-rt tune (case {meta['case']}, controller {meta['controller']}, "
