@@ -254,3 +254,29 @@ def test_samples_are_log_uniform_latin_hypercube():
         assert sorted(strata[:, j]) == list(range(50))
     assert np.array_equal(f, tune.log_factors(50, 3, seed=7))
     assert not np.array_equal(f, tune.log_factors(50, 3, seed=8))
+
+
+def _fake_result(base: tuple[float, float], rows: list[tuple[float, float]]) -> tune.TuneResult:
+    def row(i: int, sync: float, track: float) -> dict:
+        return {"sample": i, "stable": True, "finite": True, "sync_m": sync, "track_m": track,
+                "gains": {"kr": float(i)}}
+    return tune.TuneResult(rows=[row(i, *r) for i, r in enumerate(rows)],
+                           base=row(-1, *base), front=[], chosen={}, rule="", gains_file=None,
+                           meta={}, timing={})
+
+
+def test_choose_across_cases_takes_the_best_worst_case_within_the_tracking_limit():
+    results = {
+        # sample 0 is best on the sine but worse than the base on the square; sample 1 is good
+        # on both; sample 2 is best on both but tracks 20 % worse on the square
+        "sine": _fake_result((1.0, 10.0), [(0.2, 10.0), (0.5, 10.0), (0.1, 10.0)]),
+        "square": _fake_result((2.0, 10.0), [(2.2, 10.0), (0.8, 10.5), (0.2, 12.0)]),
+    }
+    index, ratios, rule = tune.choose_across_cases(results, 10.0)
+    assert index == 1
+    assert ratios == {"sine": 0.5, "square": 0.4}
+    assert "every case" in rule
+    # nothing better than the base set: the base set
+    worse = {"sine": _fake_result((1.0, 10.0), [(1.5, 10.0)]),
+             "square": _fake_result((2.0, 10.0), [(1.0, 20.0)])}
+    assert tune.choose_across_cases(worse, 10.0)[0] == -1
