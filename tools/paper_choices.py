@@ -27,10 +27,10 @@ from ehs_rt.apps.comparison import claim_holds, run_comparison  # noqa: E402
 from ehs_rt.config import Config, load_config, stability_problems  # noqa: E402
 
 STIFFNESS_N_M = (0.0, 1e3, 1e4, 1e5, 1e6)
-SOURCES = ("coupling", "hydraulic", "acceleration")
-GRID = {  # k1 fixed at 10 1/s; kr from just above the Λ bound k1 kr > 1/4 upward
-    "kr": (0.026, 0.03, 0.1, 0.3, 1.0),
-    "k2_v_n": (1e-6, 1e-5),
+SOURCES = ("blended", "coupling", "hydraulic", "acceleration")
+GRID = {  # pid_rise's gains (k2 = kr, eq. 17), all far inside Λ > 0 (4 k1 g3 kr > 1)
+    "kr": (0.003, 0.01, 0.03, 0.1),
+    "k1_1_s": (10.0, 50.0),
     "robust_gain_v_s": (0.05, 0.5),
 }
 
@@ -69,13 +69,17 @@ def worst_improvement(table: dict) -> float:
 
 def best_over_grid(config: Config) -> tuple[float, dict, dict]:
     best = (-float("inf"), {}, {})
-    for kr, k2, big_k in itertools.product(*GRID.values()):
-        trial = with_force_adjust(config, kr=kr, k1_1_s=10.0, k2_v_n=k2, robust_gain_v_s=big_k)
-        assert not stability_problems(trial.gains.force_adjust, trial.plant)
+    for kr, k1, big_k in itertools.product(*GRID.values()):
+        # The load cell alone is not a signal Theorem 1 is about: run it unchecked.
+        trial = with_force_adjust(config, kr=kr, k1_1_s=k1, robust_gain_v_s=big_k,
+                                  enforce_stability_conditions=config.gains.force_adjust.source
+                                  != "coupling")
+        if trial.gains.force_adjust.enforce_stability_conditions:
+            assert not stability_problems(trial.gains.force_adjust, trial.plant)
         table, _ = run_comparison(trial)
         score = worst_improvement(table)
         if score > best[0]:
-            best = (score, {"kr": kr, "k1": 10.0, "k2": k2, "K": big_k}, table)
+            best = (score, {"kr": kr, "k1": k1, "K": big_k}, table)
     return best
 
 
@@ -100,9 +104,9 @@ def main() -> int:
     print("1/5 coupling stiffness x e_f source (grid of gains per cell)", flush=True)
     lines += ["## 1. Coupling stiffness and e_f source", "",
               "Each cell: best worst-case improvement over a grid of gains that all meet "
-              f"Theorem 1 (k1 = 10 1/s, kr in {GRID['kr']}, k2 in {GRID['k2_v_n']} V/N, "
-              f"K in {GRID['robust_gain_v_s']} V/s); pid's sine / square 30-50 s sync error "
-              "alongside.", "",
+              f"Theorem 1 (kr in {GRID['kr']} V/N, k1 in {GRID['k1_1_s']} 1/s, "
+              f"K in {GRID['robust_gain_v_s']} V/s; the load cell alone unchecked, since the "
+              "theorem is not about it); pid's sine / square 30-50 s sync error alongside.", "",
               "| k_c / (N/m) | pid sine / mm | pid square / mm | "
               + " | ".join(f"{s}" for s in SOURCES) + " |",
               "|---:|---:|---:|" + "---:|" * len(SOURCES)]
@@ -171,7 +175,7 @@ def main() -> int:
               "Each default gain of `config/gains/default.yaml` scaled alone; worst-case "
               "improvement of pid_rise over pid and whether the headline claim still holds.",
               "", "| gain | value | improvement | claim holds |", "|---|---:|---:|:---:|"]
-    for key in ("k2_v_n", "kr", "robust_gain_v_s"):
+    for key in ("kr", "k1_1_s", "robust_gain_v_s"):
         for factor in (0.1, 1 / 3, 1.0, 3.0, 10.0):
             value = getattr(fa, key) * factor
             cfg = with_force_adjust(base, **{key: value})
