@@ -167,7 +167,7 @@ def test_uf3_clamp_holds_and_releases_at_once(config, limit, e_f):
     assert n_reach < 100
     assert np.all(np.abs(uf3) <= limit)
     assert np.all(uf3[n_reach - 1:] == -math.copysign(limit, e_f))
-    assert out[-1, layout.OUT_UF_V] == pytest.approx(-fa.k2_v_n * e_f - math.copysign(limit, e_f))
+    assert out[-1, layout.OUT_UF_V] == pytest.approx(-fa.kr * e_f - math.copysign(limit, e_f))
     # No windup behind the clamp: one step of a small opposite e_f moves u_F3 off the limit by
     # exactly that step's worth.
     small = -e_f / 100.0
@@ -197,7 +197,7 @@ def test_modes_pid_prop_rise(config):
     rise = outs["pid_rise"]
     uf3 = -np.arange(1, n + 1) * DT * (fa.kr * fa.k1_1_s * e_f + fa.robust_gain_v_s)
     np.testing.assert_allclose(rise[:, layout.OUT_UF3_V], uf3, rtol=1e-9)
-    np.testing.assert_allclose(rise[:, layout.OUT_UF_V], -fa.k2_v_n * e_f + uf3, rtol=1e-9)
+    np.testing.assert_allclose(rise[:, layout.OUT_UF_V], -fa.kr * e_f + uf3, rtol=1e-9)  # k2 = kr
 
     for name, out in outs.items():  # applied +u_F / -u_F on top of the same PID
         np.testing.assert_allclose(out[:, layout.OUT_U1_V] - pid[:, layout.OUT_U1_V],
@@ -528,7 +528,8 @@ def test_parameter_vector_carries_gains_and_plant(config):
         assert c[o + layout.U_MAX_V] == g.output_limit_v
     assert c[layout.FA_MODE] == layout.MODE_RISE
     assert c[layout.FA_SOURCE] == layout.SOURCE_ACCELERATION
-    assert c[layout.FA_K2_V_N] == fa.k2_v_n
+    assert c[layout.FA_K2_V_N] == fa.kr  # pid_rise: k2 = kr (eq. 17)
+    assert make(config, "pid_prop").params[layout.FA_K2_V_N] == fa.k2_v_n  # C2's own
     assert c[layout.FA_KR] == fa.kr
     assert c[layout.FA_K1_1_S] == fa.k1_1_s
     assert c[layout.FA_K_V_S] == fa.robust_gain_v_s
@@ -539,3 +540,5 @@ def test_parameter_vector_carries_gains_and_plant(config):
     cyl2 = config.plant.cylinders[1]
     assert list(c[layout.FA_AREAS_M2:layout.FA_AREAS_M2 + 4]) == [
         cyl.area_cap_m2, cyl.area_rod_m2, cyl2.area_cap_m2, cyl2.area_rod_m2]
+    assert c[layout.FA_CROSSOVER_S] == fa.crossover_s
+    assert list(c[layout.FA_MASSES_KG:layout.FA_MASSES_KG + 2]) == [cyl.mass_kg, cyl2.mass_kg]
