@@ -52,8 +52,10 @@ def test_lockstep_over_the_bus_reproduces_the_offline_simulation(config, lockste
     theirs = offline.metrics(config.runtime.windows_s)["sync_error_max_m"]
     assert set(ours) == set(theirs) == {"0-10", "10-30", "30-50"}
     for window, value in theirs.items():
-        # The only difference is the frames' quantization (1 um, 0.01 bar, 0.01 N, 1 mV).
-        assert ours[window] == pytest.approx(value, rel=0.02), window
+        # The only difference is the frames' quantization (1 um, 0.01 bar, 0.01 N, 1 mV). With
+        # errors of 40 um a few position steps are more than 2 %: the blended e_f differences
+        # the positions twice, so a 1 um step reads as 0.8 N for one period.
+        assert ours[window] == pytest.approx(value, rel=0.02, abs=5e-6), window
 
 
 def test_lockstep_positions_differ_from_offline_by_quantization_only(lockstep_runs):
