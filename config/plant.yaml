@@ -42,4 +42,9 @@ initial:
   pressure_cap_pa: 3.5e6
   pressure_rod_pa: 3.5e6
 
-substeps: 1                      # RK4 steps per control period (1 gives the same tables as 50)
+# RK4 steps per control period: auto (the fewest that keep the plant's fastest mode at the
+# control rate inside RK4's stability region with a factor 4 margin, logged when above 1;
+# 1 for this plant at 100 to 1000 Hz, and 1 gives the same tables as 50), or an integer,
+# refused if it is too few for the plant at the rate: a coupling of 1e7 N/m needs 5 at 200 Hz
+# (ehs_rt/plant/stability.py, docs/paper-notes.md section 8).
+substeps: auto

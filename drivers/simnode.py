@@ -44,8 +44,9 @@ Timing modes (``SimNodeConfig.timing``):
 ``realtime``
     The plant integrates the elapsed time of ``clock`` (monotonic) up to every event (SYNC,
     valve frame, and each :meth:`SimNode.poll`), in RK4 steps no longer than
-    ``period_s / plant.substeps``. Sensor frames go out ``latency_s`` after the SYNC they
-    sampled on, from a due-time queue serviced by :meth:`SimNode.poll` (nothing blocks).
+    ``period_s / substeps`` (``ehs_rt.plant.stability.substeps_for``). Sensor frames go out
+    ``latency_s`` after the SYNC they sampled on, from a due-time queue serviced by
+    :meth:`SimNode.poll` (nothing blocks).
     Valve timeout: an axis goes fail-safe once ``clock() - t_rx > valve_timeout_s``; the
     integration is split at ``t_rx + valve_timeout_s`` so the plant sees the switch at
     that instant, however late the next event comes. The receive time is taken from
@@ -88,6 +89,7 @@ from ehs_rt.drivers.codec import (
 from ehs_rt.drivers.faults import FaultInjector, new_message
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state, plant_vector
+from ehs_rt.plant.stability import substeps_for
 
 LOCKSTEP = "lockstep"
 REALTIME = "realtime"
@@ -170,7 +172,8 @@ class SimNode:
     """The simulated plant behind two servo axes and a load cell, on ``bus``.
 
     ``plant_vec`` overrides the parameter vector packed from ``plant`` (a perturbed plant);
-    ``plant`` still gives the initial state and the RK4 substeps. ``clock`` is the
+    ``plant`` still gives the initial state and ``substeps`` (resolved for ``plant_vec`` with
+    ``ehs_rt.plant.stability.substeps_for``: ConfigError if too few). ``clock`` is the
     monotonic time source of the realtime mode and of realtime heartbeats (inject a fake one
     in tests). ``send_timeout_s`` is passed to ``bus.send``: 0 never blocks (a full queue
     counts a send error instead).
@@ -211,7 +214,9 @@ class SimNode:
                 raise ValueError(f"plant_vec must have shape ({pm.N_PARAMS},), "
                                  f"got {self._p.shape}")
         self._x = initial_state(plant)
-        self._substeps = int(plant.substeps)
+        # The same resolution as the offline loop: ConfigError if plant.yaml's count is too
+        # few for this plant at this period (ehs_rt.plant.stability).
+        self._substeps = substeps_for(plant, self.period_s, self._p)
         self._max_step_s = self.period_s / self._substeps
         self._work = pm.new_work()
         self._sample = np.zeros(signals.N_CONTROL)
@@ -341,6 +346,11 @@ class SimNode:
     def timeout_periods(self) -> int:
         """Lockstep: the number of SYNCs without a valve frame that engages the fail-safe."""
         return self._timeout_periods
+
+    @property
+    def substeps(self) -> int:
+        """RK4 steps per period (realtime: the longest step is period_s / substeps)."""
+        return self._substeps
 
     @property
     def plant_vec(self) -> np.ndarray:

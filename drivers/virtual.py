@@ -11,11 +11,13 @@ monotonic time; in lockstep it advances one period per SYNC.
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 from ehs_rt.config.schema import Config
 from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import LOCKSTEP, REALTIME, SimNode
+from ehs_rt.plant.stability import substeps_for
 
 
 class VirtualBackend(CanBackend):
@@ -31,6 +33,9 @@ class VirtualBackend(CanBackend):
                     inject: tuple[str, ...] = ()) -> VirtualBackend:
         hardware = config.hardware
         frame_map = FrameMap(config.dbc_path)
+        # The sim node checks its RK4 substeps too; here first, naming the config's file,
+        # and before a bus is opened that a ConfigError would leave behind.
+        substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
         sim_cfg = replace(hardware.sim_node, timing=LOCKSTEP if lockstep else REALTIME,
                           inject=hardware.sim_node.inject + tuple(inject))
         sim_node = SimNode(make_bus(INPROCESS, channel), frame_map, config.plant, sim_cfg,

@@ -10,6 +10,7 @@ import pytest
 from ehs_rt.apps.bench_sim import bench_sim
 from ehs_rt.apps.cli import main
 from ehs_rt.config import Config
+from ehs_rt.plant.stability import substeps_for
 
 pytest.importorskip("scipy")
 
@@ -34,7 +35,7 @@ def test_bench_sim_json_structure(config: Config, tmp_path, capsys) -> None:
     assert figures["duration_s"] == pytest.approx(0.25)
     assert figures["periods"] == 50
     assert figures["period_s"] == config.period_s
-    assert figures["substeps"] == config.plant.substeps
+    assert figures["substeps"] == substeps_for(config.plant, config.period_s) == 1
     _check_timing_block(figures["numba"], 3)
     _check_timing_block(figures["scipy"], 2)
     assert set(figures["scipy"]["solver"]) >= {"method", "rtol", "atol_position_m"}

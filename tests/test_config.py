@@ -139,7 +139,7 @@ def test_default_config_loads_with_table_i_values() -> None:
     initial = config.plant.initial
     assert c1.return_pressure_pa <= initial.pressure_cap_pa <= c1.supply_pressure_pa
     assert c1.stroke_min_m <= initial.position_m <= c1.stroke_max_m
-    assert config.plant.substeps == 1
+    assert config.plant.substeps == "auto"
     assert config.runtime.rate_hz == 200.0
     assert config.period_s == pytest.approx(0.005)
     assert config.runtime.windows_s == ((0.0, 10.0), (10.0, 30.0), (30.0, 50.0))
@@ -408,7 +408,7 @@ def test_keys_with_defaults_may_be_left_out(cfg: Path) -> None:
     mutate(cfg, GAINS, deleter("force_adjust.enforce_stability_conditions"))
     mutate(cfg, RUNTIME, deleter("windows_s"))
     config = load_config(cfg)
-    assert config.plant.substeps == 1
+    assert config.plant.substeps == "auto"
     assert config.gains.force_adjust.enforce_stability_conditions is True
     assert config.runtime.windows_s == ()
 
@@ -435,7 +435,7 @@ def test_empty_cases_file_needs_at_least_one_case(cfg: Path) -> None:
     (PLANT, "initial.position_m", False, ["initial.position_m"], "expected a number, got False"),
     (CASES, "sine.duration_s", True, ["sine.duration_s"], "expected a number, got True"),
     (RUNTIME, "rate_hz", True, ["rate_hz"], "expected a number, got True"),
-    (PLANT, "substeps", True, ["substeps"], "expected an integer, got True"),
+    (PLANT, "substeps", True, ["substeps"], "expected an integer or auto, got True"),
     # list or number for a mapping
     (PLANT, "coupling", [1.0e5, 0.0], ["coupling"], "expected a mapping of keys, got [100000.0"),
     (PLANT, "cylinder1", [80.0, 2.0e8], ["cylinder1"], "expected a mapping of keys, got [80.0"),
@@ -522,11 +522,12 @@ BOTH = ("cylinder1", "cylinder2")
     ("coupling.stiffness_n_m", -1e5, ["coupling.stiffness_n_m"], "expected a number >= 0"),
     ("coupling.damping_n_s_m", -1.0, ["coupling.damping_n_s_m"], "expected a number >= 0"),
     # substeps
-    ("substeps", 0, ["substeps"], "expected an integer >= 1, got 0"),
-    ("substeps", -3, ["substeps"], "expected an integer >= 1, got -3"),
-    ("substeps", 1.5, ["substeps"], "expected an integer, got 1.5"),
-    ("substeps", 2.0, ["substeps"], "expected an integer, got 2.0"),
-    ("substeps", "2", ["substeps"], "expected an integer, got '2'"),
+    ("substeps", 0, ["substeps"], "expected an integer >= 1 or auto, got 0"),
+    ("substeps", -3, ["substeps"], "expected an integer >= 1 or auto, got -3"),
+    ("substeps", 1.5, ["substeps"], "expected an integer or auto, got 1.5"),
+    ("substeps", 2.0, ["substeps"], "expected an integer or auto, got 2.0"),
+    ("substeps", "2", ["substeps"], "expected an integer or auto, got '2'"),
+    ("substeps", "Auto", ["substeps"], "expected an integer or auto, got 'Auto'"),
     # NaN and inf
     ("shared.mass_kg", math.nan, ["shared.mass_kg"], "expected a finite number, got nan"),
     ("cylinder1.leakage_m5_n_s", math.inf, ["cylinder1.leakage_m5_n_s"],
@@ -537,7 +538,7 @@ BOTH = ("cylinder1", "cylinder2")
     ("initial.position_m", math.nan, ["initial.position_m"], "expected a finite number, got nan"),
     ("initial.pressure_cap_pa", math.inf, ["initial.pressure_cap_pa"],
      "expected a finite number, got inf"),
-    ("substeps", math.nan, ["substeps"], "expected an integer, got nan"),
+    ("substeps", math.nan, ["substeps"], "expected an integer or auto, got nan"),
 ])
 def test_non_physical_plant_value(cfg: Path, path: str, value: Any, keys: list[str],
                                   expected: str) -> None:

@@ -23,6 +23,7 @@ from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import NMT_OPERATIONAL, SimNode
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state
+from ehs_rt.plant.stability import substeps_for
 from ehs_rt.sim.offline import open_loop
 
 SENSOR_FRAMES = ("AXIS1_POSITION", "AXIS2_POSITION", "AXIS1_PRESSURE", "AXIS2_PRESSURE",
@@ -171,7 +172,7 @@ def test_lockstep_closed_loop_reproduces_offline_plant(config, frame_map, buses)
             send_valve(ctl, frame_map, axis, u, k)
         node.poll(0.0)
         np.testing.assert_array_equal(node.valve_input_v, commands[k])
-    states = open_loop(config.plant, commands, period, config.plant.substeps)
+    states = open_loop(config.plant, commands, period, substeps_for(config.plant, period))
     # The plant itself is the offline plant, bit for bit ...
     np.testing.assert_array_equal(node_states, states[:n])
     assert node.time_s == (n - 1) * period
@@ -290,7 +291,7 @@ def test_valve_timeout_in_lockstep(config, frame_map, buses, timeout_s, failsafe
     # The controller goes silent; axis 1 still gets stale frames, which keep nothing alive.
     # SYNCs 1 .. n_timeout after the last frame integrate with the command, so it is applied
     # for n_timeout periods in all, its own included.
-    substeps = config.plant.substeps
+    substeps = substeps_for(config.plant, period)
     for missed in range(1, n_timeout + 2):
         x = node.state
         sync_step(node, ctl, frame_map, k)
@@ -426,7 +427,7 @@ def test_realtime_plant_advances_by_the_elapsed_clock_time(config, frame_map, bu
     np.testing.assert_array_equal(node.state, initial_state(config.plant))  # no time passed
     receive(ctl, frame_map)
 
-    substeps = config.plant.substeps
+    substeps = substeps_for(config.plant, RT_PERIOD_S)
     x = initial_state(config.plant)
     work = pm.new_work()
     t_s = 0.0
@@ -463,7 +464,7 @@ def test_realtime_valve_timeout_switches_at_the_deadline(config, frame_map, buse
     assert node.stats.failsafe_engagements == [1, 1]
     np.testing.assert_array_equal(node.valve_input_v, [-0.25, -0.25])
     # The plant saw the command up to t_rx + timeout and the fail-safe input after it.
-    steps = round(timeout_s / RT_PERIOD_S) * config.plant.substeps
+    steps = round(timeout_s / RT_PERIOD_S) * substeps_for(config.plant, RT_PERIOD_S)
     x = initial_state(config.plant)
     work = pm.new_work()
     pm.rk4_advance(node.plant_vec, x, u, 0.0, timeout_s, steps, work)

@@ -23,6 +23,7 @@ import numba
 import numpy as np
 
 from ehs_rt.config.schema import Config
+from ehs_rt.plant.stability import substeps_for
 from ehs_rt.record import RunRecord, n_periods
 from ehs_rt.sim import reference
 from ehs_rt.sim.offline import simulate
@@ -114,9 +115,10 @@ def bench_sim(config: Config, repeats: int, scipy_repeats: int, json_path: str |
     periods = n_periods(sim_s, config.period_s)
     sim_s = periods * config.period_s
     tolerance = reference.BENCH
+    substeps = substeps_for(config.plant, config.period_s)
     print(f"bench --sim: case {CASE}, controller {CONTROLLER}, {sim_s:g} s simulated "
           f"({periods} periods of {config.period_s * 1e3:g} ms, "
-          f"{config.plant.substeps} RK4 step(s) each)")
+          f"{substeps} RK4 step(s) each)")
 
     def numba_run() -> RunRecord:
         return simulate(config, CASE, CONTROLLER, sim_s)
@@ -177,7 +179,7 @@ def bench_sim(config: Config, repeats: int, scipy_repeats: int, json_path: str |
             "duration_s": sim_s,
             "periods": periods,
             "period_s": config.period_s,
-            "substeps": config.plant.substeps,
+            "substeps": substeps,
             "numba": numba,
             "scipy": scipy_summary,
             "ratio_scipy_over_numba": {"median": speedup_median, "min": speedup_best},

@@ -4,18 +4,27 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from ehs_rt.config import check_directory, load_config
 from ehs_rt.drivers.codec import FrameMap, FrameMapError
+from ehs_rt.plant.stability import substeps_problem
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
     problems = check_directory(args.dir)
     if not problems:
+        # What the config layer cannot check on its own: the frame map's layout, and the
+        # plant's RK4 substeps at the control rate (the plant model is a layer above it).
+        config = load_config(args.dir)
         try:
-            FrameMap(load_config(args.dir).dbc_path)
+            FrameMap(config.dbc_path)
         except FrameMapError as exc:
             problems.append(str(exc))
+        substeps = substeps_problem(config.plant, config.period_s,
+                                    file=Path(config.directory) / "plant.yaml")
+        if substeps is not None:
+            problems.append(substeps)
     if problems:
         for line in problems:
             print(line, file=sys.stderr)

@@ -19,6 +19,7 @@ from ehs_rt.apps.options import (
     with_loop_flags,
     with_rate,
 )
+from ehs_rt.config import ConfigError
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.drivers import backend_names
 from ehs_rt.hal import HardwareError
@@ -63,8 +64,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  on_fault=args.on_fault, inject=tuple(args.inject))
     try:
         outcome = runtime.run(config, options)
-    except (HardwareError, ValueError):
-        raise  # cannot start: main() prints the advice, exit 2
+    except (ConfigError, HardwareError, ValueError):
+        # Cannot start (e.g. too few RK4 substeps for the virtual backend's plant at this
+        # rate): main() prints the problem or the advice, exit 2.
+        raise
     except Exception as exc:  # in the loop, the runtime sent the safe command first
         print(f"ehs-rt: internal error: {exc!r} (the internal_error log event has the "
               "traceback)", file=sys.stderr)

@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 from ehs_rt import log
 from ehs_rt.apps.options import add_inject_arg
@@ -16,6 +17,7 @@ from ehs_rt.config.schema import Config
 from ehs_rt.drivers.can_backend import open_bus
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import SimNode
+from ehs_rt.plant.stability import substeps_for
 from ehs_rt.runtime import write_metrics
 
 
@@ -29,6 +31,8 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     sim_cfg = replace(hardware.sim_node, timing=timing or hardware.sim_node.timing,
                       inject=hardware.sim_node.inject + tuple(inject))
     frame_map = FrameMap(config.dbc_path)
+    # Before the bus opens: too few RK4 substeps for the plant is a ConfigError (exit 2).
+    substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
     bus = open_bus(interface, channel, listen)

@@ -296,10 +296,10 @@ def load_plant(file: Path) -> PlantConfig:
         values.append(merged)
     coupling = build_flat(CouplingParams, data.get("coupling"), "coupling", problems)
     initial = check_fields(InitialState, data.get("initial"), "initial", problems)
-    substeps = data.get("substeps", 1)
-    expected = check_value("int>=1", substeps)
+    substeps = data.get("substeps", "auto")
+    expected = check_value("int>=1", substeps) if substeps != "auto" else None
     if expected is not None:
-        problems.add("substeps", f"expected {expected}, got {_describe(substeps)}")
+        problems.add("substeps", f"expected {expected} or auto, got {_describe(substeps)}")
     if initial is not None:
         _check_initial(initial, values, problems)
     problems.items = list(dict.fromkeys(problems.items))  # a shared problem, reported once

@@ -120,7 +120,9 @@ class PlantConfig:
     cylinders: tuple[CylinderParams, CylinderParams]
     coupling: CouplingParams
     initial: InitialState
-    substeps: int = rule("int>=1", "RK4 steps per control period")
+    # An integer >= 1, or "auto": ehs_rt.plant.stability.substeps_for resolves it with the
+    # control period (the loader alone does not know the rate a command line may set).
+    substeps: int | str = rule("int>=1", "RK4 steps per control period, or auto")
 
 
 @dataclass(frozen=True)
