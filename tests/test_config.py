@@ -143,7 +143,7 @@ def test_default_config_loads_with_table_i_values() -> None:
     assert config.runtime.rate_hz == 200.0
     assert config.period_s == pytest.approx(0.005)
     assert config.runtime.windows_s == ((0.0, 10.0), (10.0, 30.0), (30.0, 50.0))
-    assert set(config.cases) == {"sine", "square"}
+    assert set(config.cases) == {"sine", "square", "slow_sine", "square_ramped", "trapezoid"}
     assert config.cases["sine"].trajectory.kind == "sine"
     assert config.cases["sine"].trajectory.frequency_hz == pytest.approx(1 / (2 * math.pi))
     assert config.cases["square"].trajectory.period_s > 0
@@ -291,7 +291,7 @@ def test_cases_mapping_is_read_only() -> None:
     with pytest.raises(TypeError):
         del config.cases["sine"]  # type: ignore[attr-defined]
     assert not hasattr(config.cases, "pop")
-    assert set(config.cases) == {"sine", "square"}
+    assert {"sine", "square"} <= set(config.cases)
 
 
 # --- unknown keys ------------------------------------------------------------------------
@@ -457,9 +457,9 @@ def test_empty_cases_file_needs_at_least_one_case(cfg: Path) -> None:
     (GAINS, "force_adjust.source", "load_cell", ["force_adjust.source"],
      "expected one of coupling, hydraulic, acceleration, got 'load_cell'"),
     (CASES, "sine.trajectory.kind", 1, ["sine.trajectory.kind"],
-     "expected one of constant, sine, square, ramp, got 1"),
+     "expected one of constant, sine, square, ramp, trapezoid, got 1"),
     (CASES, "square.trajectory.kind", "triangle", ["square.trajectory.kind"],
-     "expected one of constant, sine, square, ramp, got 'triangle'"),
+     "expected one of constant, sine, square, ramp, trapezoid, got 'triangle'"),
     # number or string for a bool
     (GAINS, "force_adjust.enforce_stability_conditions", 1,
      ["force_adjust.enforce_stability_conditions"], "expected true or false, got 1"),
@@ -767,6 +767,20 @@ def test_ramp_needs_a_slope(cfg: Path) -> None:
     file = mutate(cfg, CASES, setter("ramp", {"trajectory": {"kind": "ramp", "amplitude_m": 0.5},
                                               "duration_s": 5.0}))
     find(problems_of(cfg), file, "ramp.trajectory.slope_m_s", "expected > 0 for a ramp")
+
+
+def test_trapezoid_needs_a_speed(cfg: Path) -> None:
+    file = mutate(cfg, CASES, setter("move", {"trajectory": {"kind": "trapezoid",
+                                                             "amplitude_m": 0.5,
+                                                             "dwell_s": -1.0},
+                                              "duration_s": 5.0}))
+    problems = problems_of(cfg)
+    find(problems, file, "move.trajectory.dwell_s", "expected a number >= 0, got -1.0")
+    file_problems = [p for p in problems if "move.trajectory" in p]
+    assert len(file_problems) == 1  # the speed is checked once the fields pass their rules
+    mutate(cfg, CASES, setter("move.trajectory.dwell_s", 1.0))
+    find(problems_of(cfg), file, "move.trajectory.slope_m_s",
+         "expected > 0 for a trapezoid (its speed)")
 
 
 @pytest.mark.parametrize(("value", "expected"), [

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from ehs_rt import hal, runtime, signals
+from ehs_rt.apps.comparison import PAPER_CASES
 from ehs_rt.apps.safety_table import (
     NOT_INJECTED,
     SCENARIOS,
@@ -215,7 +216,7 @@ def test_healthy_runs_raise_no_fault_and_no_warning(config, gains):
     room for them (no fault, not even a warning)."""
     if gains is not None:
         config = load_config(config.directory, Path(config.directory) / "gains" / f"{gains}.yaml")
-    for case in config.cases:
+    for case in PAPER_CASES:
         for controller in ("pid", "pid_prop", "pid_rise"):
             outcome = runtime.run(config, _options(f"healthy-{gains}-{case}-{controller}",
                                                    case=case, controller=controller,

@@ -1,4 +1,5 @@
-"""Reference trajectories r(t): constant, sine, square (optionally rate limited), ramp."""
+"""Reference trajectories r(t): constant, sine, square (optionally rate limited), ramp,
+trapezoid."""
 
 from __future__ import annotations
 
@@ -149,6 +150,70 @@ def test_ramp_zero_travel_stays_at_offset():
     assert r(tr, 5.0) == 0.3
 
 
+# --- trapezoid ------------------------------------------------------------------------------
+
+def test_trapezoid_moves_dwells_and_returns():
+    # 0.5 m at 0.1 m/s with 0.2 m/s^2: 0.5 s to full speed (0.025 m), 4.5 s cruising, 0.5 s
+    # braking: 5.5 s a move; 2 s dwell; a cycle of 2 (2 + 5.5) = 15 s.
+    off, travel, speed, accel, dwell = 0.05, 0.5, 0.1, 0.2, 2.0
+    tr = traj("trapezoid", amplitude_m=travel, slope_m_s=speed, acceleration_m_s2=accel,
+              dwell_s=dwell, offset_m=off)
+    for t in (-1.0, 0.0, 1.0, 1.999):  # rest at the offset first
+        assert r(tr, t) == off
+    assert r(tr, 2.25) == pytest.approx(off + 0.5 * accel * 0.25 ** 2, abs=1e-15)
+    for t in (3.0, 4.0, 6.0):  # cruising at the speed limit
+        assert r(tr, t) == pytest.approx(off + 0.025 + speed * (t - 2.5), abs=1e-12)
+    assert r(tr, 7.25) == pytest.approx(off + travel - 0.5 * accel * 0.25 ** 2, abs=1e-12)
+    for t in (7.5, 8.0, 9.499):  # the far end, held for the dwell
+        assert r(tr, t) == pytest.approx(off + travel, abs=1e-12)
+    assert r(tr, 12.0) == pytest.approx(off + travel - 0.025 - speed * 2.0, abs=1e-12)
+    for t in (15.0, 16.9):  # back at the offset: the next cycle
+        assert r(tr, t) == pytest.approx(off, abs=1e-12)
+    assert r(tr, 15.0 + 4.0) == pytest.approx(r(tr, 4.0), abs=1e-12)
+
+
+def test_trapezoid_triangle_and_negative_travel():
+    # 0.1 m at up to 1 m/s with 1 m/s^2: the speed limit is never reached, a triangle of
+    # 2 sqrt(0.1) s; a negative travel moves down.
+    tr = traj("trapezoid", amplitude_m=-0.1, slope_m_s=1.0, acceleration_m_s2=1.0, dwell_s=1.0)
+    half = math.sqrt(0.1)
+    assert r(tr, 1.0 + half) == pytest.approx(-0.05, abs=1e-12)
+    assert r(tr, 1.0 + 2 * half) == pytest.approx(-0.1, abs=1e-12)
+    assert tj.move_profile_s(0.1, 1.0, 1.0) == pytest.approx((2 * half, half), abs=1e-15)
+
+
+def test_trapezoid_without_acceleration_limit_is_ramps_and_dwells():
+    tr = traj("trapezoid", amplitude_m=0.2, slope_m_s=0.1, dwell_s=0.5)  # 2 s a move
+    assert r(tr, 1.5) == pytest.approx(0.1, abs=1e-15)
+    assert r(tr, 3.0) == pytest.approx(0.2, abs=1e-15)
+    assert r(tr, 4.0) == pytest.approx(0.1, abs=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    travel=st.floats(-1.0, 1.0).filter(lambda x: abs(x) > 1e-3),
+    speed=st.floats(0.01, 1.0),
+    accel=st.floats(0.0, 5.0),
+    dwell=st.floats(0.0, 3.0),
+    off=st.floats(-0.5, 0.5),
+)
+def test_trapezoid_respects_its_limits(travel, speed, accel, dwell, off):
+    """Continuous, never faster than the speed limit, never outside [offset, offset + travel];
+    with an acceleration limit the speed changes no faster than it."""
+    tr = traj("trapezoid", amplitude_m=travel, slope_m_s=speed, acceleration_m_s2=accel,
+              dwell_s=dwell, offset_m=off)
+    dt = 1e-3
+    t = dt * np.arange(20000)
+    values = np.array([r(tr, x) for x in t])
+    tol = 1e-9 * (1.0 + abs(off) + abs(travel))
+    assert np.all(np.abs(np.diff(values)) <= speed * dt * (1 + 1e-9) + tol)
+    assert values.min() >= min(off, off + travel) - tol
+    assert values.max() <= max(off, off + travel) + tol
+    if accel > 0:
+        velocity = np.diff(values) / dt
+        assert np.all(np.abs(np.diff(velocity)) <= accel * dt * (1 + 1e-6) + 1e-6)
+
+
 # --- parameter vector -----------------------------------------------------------------------
 
 FIELD_INDEX = {
@@ -160,6 +225,8 @@ FIELD_INDEX = {
     "rate_limit_m_s": tj.TR_RATE_LIMIT_M_S,
     "slope_m_s": tj.TR_SLOPE_M_S,
     "start_s": tj.TR_START_S,
+    "acceleration_m_s2": tj.TR_ACCELERATION_M_S2,
+    "dwell_s": tj.TR_DWELL_S,
 }
 
 

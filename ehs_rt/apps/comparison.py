@@ -11,16 +11,19 @@ from ehs_rt.record import RunRecord
 from ehs_rt.sim.offline import simulate
 
 CONTROLLER_ORDER = ("pid", "pid_prop", "pid_rise")
+# The paper's two test cases (Section V): what the comparison runs unless told otherwise;
+# cases.yaml holds more (other trajectories, for ehs-rt evaluate's scenarios).
+PAPER_CASES = ("sine", "square")
 
 
 def run_comparison(config: Config, cases: tuple[str, ...] | None = None
                    ) -> tuple[dict[str, dict[str, dict[str, float]]],
                               dict[str, dict[str, RunRecord]]]:
-    """Every case with the three controllers: ({case: {controller: {window: max |y1-y2|}}},
-    {case: {controller: RunRecord}})."""
+    """The paper's cases (or ``cases``) with the three controllers: ({case: {controller:
+    {window: max |y1-y2|}}}, {case: {controller: RunRecord}})."""
     table: dict[str, dict[str, dict[str, float]]] = {}
     runs: dict[str, dict[str, RunRecord]] = {}
-    for case in cases or tuple(config.cases):
+    for case in cases or PAPER_CASES:
         table[case] = {}
         runs[case] = {}
         for controller in CONTROLLER_ORDER:

@@ -104,7 +104,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=backend_names(), default=None,
                    help="hardware backend (default: config/hardware.yaml)")
     p.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: config)")
-    p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
+    p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds (default: the case's duration; 0: until stopped)")

@@ -31,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("simulate",
                               help="one case with one controller, offline, as fast as it runs")
     add_config_args(p)
-    p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
+    p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds (default: the case's duration)")

@@ -553,7 +553,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "tune", help="sweep gain sets offline; the sync / tracking Pareto front and a gain "
                      "set for --gains")
     add_config_args(p)
-    p.add_argument("--case", default="sine", help="a case of cases.yaml (sine, square)")
+    p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
     p.add_argument("--controller", choices=sorted(DEFAULT_PARAMS), default="pid_rise")
     p.add_argument("--samples", type=int, default=1000, metavar="N", help="gain sets to draw")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws")

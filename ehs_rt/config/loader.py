@@ -5,7 +5,7 @@ Layout of a config directory::
     plant.yaml          Table I for both cylinders, the coupling, the initial state
     gains/default.yaml  the gain set used unless --gains names another file
     gains/*.yaml        other named gain sets (paper.yaml: the paper's own values)
-    cases.yaml          the reference trajectories and durations (sine, square)
+    cases.yaml          the reference trajectories and durations (sine, square, ...)
     runtime.yaml        control rate and the evaluation windows
 
 Every problem found is collected, and all of them are reported together, each as
@@ -351,6 +351,9 @@ def _check_trajectory(tr: TrajectoryConfig, path: str, problems: _Problems) -> N
         problems.add(f"{path}.period_s", f"expected > 0 for a square wave, got {tr.period_s}")
     if tr.kind == "ramp" and not tr.slope_m_s > 0:
         problems.add(f"{path}.slope_m_s", f"expected > 0 for a ramp, got {tr.slope_m_s}")
+    if tr.kind == "trapezoid" and not tr.slope_m_s > 0:
+        problems.add(f"{path}.slope_m_s", f"expected > 0 for a trapezoid (its speed), got "
+                                          f"{tr.slope_m_s}")
 
 
 def load_cases(file: Path) -> dict[str, CaseConfig]:

@@ -159,15 +159,17 @@ class GainSet:
 
 @dataclass(frozen=True)
 class TrajectoryConfig:
-    kind: str = rule("choice:constant|sine|square|ramp")
-    amplitude_m: float = rule("finite", "sine/square amplitude; ramp: travel", 0.0)
+    kind: str = rule("choice:constant|sine|square|ramp|trapezoid")
+    amplitude_m: float = rule("finite", "sine/square amplitude; ramp, trapezoid: travel", 0.0)
     offset_m: float = rule("finite", "", 0.0)
     frequency_hz: float = rule("nonnegative", "sine", 0.0)
     phase_rad: float = rule("finite", "sine", 0.0)
     period_s: float = rule("nonnegative", "square: full period", 0.0)
     rate_limit_m_s: float = rule("nonnegative", "square: 0 = ideal steps", 0.0)
-    slope_m_s: float = rule("nonnegative", "ramp", 0.0)
+    slope_m_s: float = rule("nonnegative", "ramp; trapezoid: speed limit of a move", 0.0)
     start_s: float = rule("finite", "ramp", 0.0)
+    acceleration_m_s2: float = rule("nonnegative", "trapezoid: 0 = the speed at once", 0.0)
+    dwell_s: float = rule("nonnegative", "trapezoid: rest at each end of the travel", 0.0)
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """Position references r(t) in metres, evaluated by a numba kernel from a parameter vector.
 
-Kinds: constant, sine, square (optionally rate limited), ramp. Pure functions of time, so the
-offline simulation and the real-time loop compute the same reference for the same t.
+Kinds: constant, sine, square (optionally rate limited), ramp, trapezoid (point-to-point moves
+with a speed and an acceleration limit, and a dwell at each end). Pure functions of time, so
+the offline simulation and the real-time loop compute the same reference for the same t.
 """
 
 from __future__ import annotations
@@ -17,19 +18,23 @@ KIND_CONSTANT = 0
 KIND_SINE = 1
 KIND_SQUARE = 2
 KIND_RAMP = 3
-KINDS = {"constant": KIND_CONSTANT, "sine": KIND_SINE, "square": KIND_SQUARE, "ramp": KIND_RAMP}
+KIND_TRAPEZOID = 4
+KINDS = {"constant": KIND_CONSTANT, "sine": KIND_SINE, "square": KIND_SQUARE, "ramp": KIND_RAMP,
+         "trapezoid": KIND_TRAPEZOID}
 
 # Parameter vector (float64[N_TRAJ_PARAMS]).
 TR_KIND = 0
-TR_AMPLITUDE_M = 1  # sine / square amplitude; ramp: final value relative to offset
+TR_AMPLITUDE_M = 1  # sine / square amplitude; ramp, trapezoid: travel relative to offset
 TR_FREQUENCY_HZ = 2  # sine
 TR_PERIOD_S = 3  # square
 TR_OFFSET_M = 4
 TR_PHASE_RAD = 5  # sine
 TR_RATE_LIMIT_M_S = 6  # square; 0 = ideal steps
-TR_SLOPE_M_S = 7  # ramp
+TR_SLOPE_M_S = 7  # ramp; trapezoid: speed limit of a move
 TR_START_S = 8  # ramp: start time; before it r = offset
-N_TRAJ_PARAMS = 9
+TR_ACCELERATION_M_S2 = 9  # trapezoid: acceleration limit; 0 = the speed at once
+TR_DWELL_S = 10  # trapezoid: rest at each end of the travel
+N_TRAJ_PARAMS = 11
 
 
 @njit(cache=True, error_model="numpy")
@@ -38,6 +43,37 @@ def _square_level(a: float, period: float, t: float) -> float:
     if t < 0.0:
         return a
     return a if (t % period) < 0.5 * period else -a
+
+
+@njit(cache=True, error_model="numpy")
+def move_profile_s(travel_m: float, speed_m_s: float, accel_m_s2: float) -> tuple[float, float]:
+    """(duration, time spent accelerating) of one trapezoid move of ``travel_m`` >= 0 from
+    rest to rest: a triangle when the speed limit is not reached half way; no acceleration
+    phase when ``accel_m_s2`` is 0."""
+    if accel_m_s2 <= 0.0:
+        return travel_m / speed_m_s, 0.0
+    t_acc = min(speed_m_s / accel_m_s2, math.sqrt(travel_m / accel_m_s2))
+    if t_acc <= 0.0:
+        return 0.0, 0.0
+    return travel_m / (accel_m_s2 * t_acc) + t_acc, t_acc
+
+
+@njit(cache=True, error_model="numpy")
+def _moved_m(travel: float, speed: float, accel: float, tau: float) -> float:
+    # Distance covered tau seconds into that move.
+    duration, t_acc = move_profile_s(travel, speed, accel)
+    if tau <= 0.0:
+        return 0.0
+    if tau >= duration:
+        return travel
+    if accel <= 0.0:
+        return speed * tau
+    if tau < t_acc:
+        return 0.5 * accel * tau * tau
+    if tau > duration - t_acc:
+        rest = duration - tau
+        return travel - 0.5 * accel * rest * rest
+    return 0.5 * accel * t_acc * t_acc + accel * t_acc * (tau - t_acc)
 
 
 @njit(cache=True, error_model="numpy")
@@ -82,6 +118,27 @@ def reference_m(tr: np.ndarray, t_s: float) -> float:
         if final >= 0.0:
             return off + min(travel, final)
         return off + max(-travel, final)
+    if kind == KIND_TRAPEZOID:
+        # From rest at the offset: dwell, move to offset + travel, dwell, move back, ...
+        travel = tr[TR_AMPLITUDE_M]
+        length = abs(travel)
+        direction = 1.0 if travel >= 0.0 else -1.0
+        speed = tr[TR_SLOPE_M_S]
+        accel = tr[TR_ACCELERATION_M_S2]
+        dwell = tr[TR_DWELL_S]
+        move, _t_acc = move_profile_s(length, speed, accel)
+        cycle = 2.0 * (dwell + move)
+        if t_s <= 0.0 or cycle <= 0.0:
+            return off
+        phase = t_s % cycle
+        if phase < dwell:
+            return off
+        if phase < dwell + move:
+            return off + direction * _moved_m(length, speed, accel, phase - dwell)
+        if phase < 2.0 * dwell + move:
+            return off + travel
+        return off + travel - direction * _moved_m(length, speed, accel,
+                                                  phase - 2.0 * dwell - move)
     return off
 
 
@@ -97,4 +154,6 @@ def trajectory_vector(traj: TrajectoryConfig) -> np.ndarray:
     tr[TR_RATE_LIMIT_M_S] = traj.rate_limit_m_s
     tr[TR_SLOPE_M_S] = traj.slope_m_s
     tr[TR_START_S] = traj.start_s
+    tr[TR_ACCELERATION_M_S2] = traj.acceleration_m_s2
+    tr[TR_DWELL_S] = traj.dwell_s
     return tr
