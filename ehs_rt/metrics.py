@@ -43,3 +43,14 @@ def sync_and_tracking(time_s: np.ndarray, reference_m: np.ndarray, position1_m: 
         "sync_error_max_m": window_max(time_s, sync, windows_s),
         "tracking_error_max_m": window_max(time_s, tracking, windows_s),
     }
+
+
+def saturated_fraction(commands_v: np.ndarray, limits_v: np.ndarray) -> float:
+    """Share of the rows of ``commands_v`` (n, k) in which any command is at its limit,
+    |u_i| >= limits_v[i] (NaN commands count as not saturated); 0 for no rows."""
+    if commands_v.shape[0] == 0:
+        return 0.0
+    # A clipped command equals its limit exactly; the tolerance only absorbs a limit that
+    # went through another unit or type on its way.
+    at_limit = np.abs(commands_v) >= np.asarray(limits_v) * (1.0 - 1e-12)
+    return float(np.mean(at_limit.any(axis=1)))

@@ -1,11 +1,12 @@
-"""Per-window maxima of the synchronization and tracking errors (Tables II and III)."""
+"""Per-window maxima of the synchronization and tracking errors (Tables II and III); the share
+of cycles with a saturated valve command."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from ehs_rt.metrics import sync_and_tracking, window_label, window_max
+from ehs_rt.metrics import saturated_fraction, sync_and_tracking, window_label, window_max
 
 T = np.arange(11, dtype=float)  # 0, 1, ..., 10 s
 WINDOWS = ((0.0, 4.0), (4.0, 8.0), (8.0, 20.0))
@@ -117,3 +118,11 @@ def test_windows_of_the_runtime_config_on_a_full_run(config, extra):
     y1[-1] = 0.004  # the final sample belongs to the last window
     out = sync_and_tracking(t, np.zeros_like(t), y1, np.zeros_like(t), config.runtime.windows_s)
     assert out["sync_error_max_m"] == {"0-10": 0.0, "10-30": 0.0, "30-50": 0.004}
+
+
+def test_saturated_fraction_counts_rows_with_either_command_at_its_limit():
+    commands = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, -5.0], [-10.0, 5.0], [9.99, 4.99],
+                         [np.nan, 0.0], [12.0, 0.0], [0.0, 0.0]])
+    # Limits of 10 V and 5 V: rows 1, 2, 3 and 6 (beyond the limit counts too).
+    assert saturated_fraction(commands, np.array([10.0, 5.0])) == 4 / 8
+    assert saturated_fraction(commands[:0], np.array([10.0, 5.0])) == 0.0
