@@ -11,11 +11,12 @@ import argparse
 import shlex
 from collections.abc import Iterable
 from dataclasses import replace
+from pathlib import Path
 
 from ehs_rt.apps.executor import DASK_HINT
 from ehs_rt.config import CONFIG_FILES, Config, load_config
 from ehs_rt.config.inject import InjectionError, parse_injection
-from ehs_rt.config.loader import MAX_RATE_HZ, MIN_RATE_HZ
+from ehs_rt.config.loader import DEFAULT_CONFIG_DIR, MAX_RATE_HZ, MIN_RATE_HZ
 
 
 def add_set_arg(p: argparse.ArgumentParser) -> None:
@@ -54,6 +55,22 @@ def set_args_text(overrides: Iterable[str]) -> str:
     none (so that a report of a run without overrides reads as it did before --set)."""
     args = set_args(overrides)
     return " " + shlex.join(args) if args else ""
+
+
+def path_label(path: str | Path) -> str:
+    """How a report names a file or directory: never a machine's absolute path when it is
+    the package's config directory or lies in it (``config/...``) or under the current
+    directory (relative to it); elsewhere as it is."""
+    resolved = Path(path).resolve()
+    config = Path(DEFAULT_CONFIG_DIR).resolve()
+    if resolved == config:
+        return "config"
+    if config in resolved.parents:
+        return "config/" + resolved.relative_to(config).as_posix()
+    try:
+        return resolved.relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return str(resolved)
 
 
 def format_window_table(metrics: dict[str, dict[str, float]]) -> str:

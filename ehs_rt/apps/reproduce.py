@@ -10,8 +10,8 @@ from pathlib import Path
 
 from ehs_rt.apps import robustness
 from ehs_rt.apps.comparison import CONTROLLER_ORDER, claim_holds, run_comparison
-from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
-from ehs_rt.config.loader import DEFAULT_CONFIG_DIR, load_gains
+from ehs_rt.apps.options import add_config_args, config_from_args, path_label, set_args_text
+from ehs_rt.config.loader import load_gains
 from ehs_rt.config.schema import Config
 
 PAPER_LABELS = {"pid": "C1", "pid_prop": "C2", "pid_rise": "proposed"}
@@ -67,15 +67,10 @@ def _table_md(case: str, ours: dict[str, dict[str, float]],
 
 
 def config_label(directory: str | Path) -> str:
-    """How a report names its config directory: never a machine's absolute path when the
-    directory is the package's own or lies under the current one."""
-    d = Path(directory).resolve()
-    if d == Path(DEFAULT_CONFIG_DIR).resolve():
-        return "config/"
-    try:
-        return d.relative_to(Path.cwd().resolve()).as_posix() + "/"
-    except ValueError:
-        return str(d)
+    """How a report names its config directory (:func:`path_label`, with a slash when it is
+    not an absolute path)."""
+    label = path_label(directory)
+    return label if Path(label).is_absolute() else label + "/"
 
 
 def write_report(path: Path, config: Config, table: dict, paper_gains_table: dict | None,
