@@ -13,9 +13,10 @@ from ehs_rt.apps import cli
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ehs_rt"
 APPS = PACKAGE / "apps"
-# Every subcommand of ehs-rt before the apps wing; the wing keeps each one.
+# Every subcommand of ehs-rt before the apps wing (the wing keeps each one), and those added
+# since.
 SUBCOMMANDS = {"plot", "monitor", "check-config", "simulate", "run", "sim-node", "reproduce",
-               "tune", "safety-table", "bench"}
+               "tune", "safety-table", "bench", "evaluate"}
 
 
 def module_name(path: Path) -> str:

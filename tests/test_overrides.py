@@ -207,7 +207,7 @@ def test_a_numeric_case_name_is_the_case_of_the_file(cfg: Path) -> None:
     cases[1] = cases["sine"]  # YAML reads the key 1 as an int, the loader names it "1"
     (cfg / "cases.yaml").write_text(yaml.safe_dump(cases), encoding="utf-8")
     config = load_config(cfg, overrides=["cases.1.duration_s=5"])
-    assert set(config.cases) == {"sine", "square", "1"}
+    assert set(config.cases) == {str(name) for name in cases}  # "1" among the file's cases
     assert config.cases["1"].duration_s == 5.0
 
 
@@ -350,7 +350,7 @@ def test_check_directory_sets_gains_in_the_default_set_only(cfg: Path) -> None:
 # Each subcommand that loads config, with what else it needs to parse.
 COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune": [],
             "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
-            "plot": ["run-dir"]}
+            "plot": ["run-dir"], "evaluate": []}
 
 
 def test_every_command_that_loads_config_takes_set() -> None:

@@ -15,6 +15,7 @@ from ehs_rt import log
 from ehs_rt.apps import (
     bench,
     check_config,
+    evaluate,
     monitor,
     plot,
     reproduce,
@@ -28,8 +29,8 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, monitor, check_config, simulate, run, sim_node, reproduce, tune, safety_table,
-        bench)
+APPS = (plot, monitor, check_config, simulate, run, sim_node, reproduce, tune, evaluate,
+        safety_table, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
