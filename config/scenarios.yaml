@@ -100,11 +100,11 @@ scenarios:
   - name: coupling_1e7
     class: coupling
     case: sine
-    set: {plant.coupling.stiffness_n_m: 1.0e7, plant.substeps: 20}
+    set: {plant.coupling.stiffness_n_m: 1.0e7}
   - name: coupling_1e7_square
     class: coupling
     case: square
-    set: {plant.coupling.stiffness_n_m: 1.0e7, plant.substeps: 20}
+    set: {plant.coupling.stiffness_n_m: 1.0e7}
 
   # --- control rate ----------------------------------------------------------------------------
   - name: rate_100hz

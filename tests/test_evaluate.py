@@ -171,7 +171,7 @@ def test_bad_suite_gets_the_loaders_messages_and_exit_code(tmp_path, capsys):
      "scenarios[0].class: expected one of nominal, load, wear, coupling, rate, noise, "
      "trajectory, got 'misc'"),
     ("scenarios: [{name: a, case: sine, set: {plant.substeps: 0}}]\n",
-     "(--set substeps=0): substeps: expected an integer >= 1, got 0"),
+     "(--set substeps=0): substeps: expected an integer >= 1 or auto, got 0"),
 ])
 def test_bad_suite_messages(tmp_path, text, expected):
     suite = tmp_path / "s.yaml"
@@ -180,6 +180,19 @@ def test_bad_suite_messages(tmp_path, text, expected):
         load_suite(suite)
     assert any(expected in line for line in exc.value.problems), exc.value.problems
     assert all(line.startswith(f"{suite}: ") for line in exc.value.problems)
+
+
+def test_a_plant_too_stiff_for_its_substeps_is_a_config_error_before_anything_runs(tmp_path,
+                                                                                 capsys):
+    suite = write_suite(tmp_path / "stiff.yaml", [
+        TWO[0], {"name": "rigid", "case": "sine",
+                 "set": {"plant.coupling.stiffness_n_m": 1.0e7, "plant.substeps": 1}}])
+    assert cli.main(["evaluate", "--suite", str(suite), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1
+    assert err[0].startswith(f"{suite}: scenarios[1]: {DEFAULT_CONFIG_DIR / 'plant.yaml'}: "
+                             "substeps: 1 RK4 step per 5 ms period is unstable")
+    assert not (tmp_path / "o").exists()
 
 
 def test_a_bad_command_line_set_is_reported_once_not_per_scenario(tmp_path, capsys):

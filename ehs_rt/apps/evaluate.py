@@ -46,9 +46,10 @@ from ehs_rt.apps.options import (
     path_label,
     set_args_text,
 )
-from ehs_rt.config.schema import Config
+from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.config.suite import CLASSES, Scenario, load_suite
 from ehs_rt.metrics import saturated_fraction
+from ehs_rt.plant.stability import substeps_problem
 from ehs_rt.progress import Progress
 from ehs_rt.record import TEL, RunRecord
 from ehs_rt.sim.offline import simulate
@@ -129,6 +130,20 @@ def run_tasks(chunk: list[Task]) -> list[tuple[int, dict]]:
     return out
 
 
+def check_plants(scenarios: Sequence[Scenario]) -> None:
+    """ConfigError with every scenario whose plant cannot be simulated at its rate (too few
+    RK4 substeps, :func:`ehs_rt.plant.stability.substeps_problem`), before anything runs:
+    a worker's error would name no scenario."""
+    problems = []
+    for s in scenarios:
+        problem = substeps_problem(s.config.plant, s.config.period_s,
+                                   file=Path(s.config.directory) / "plant.yaml")
+        if problem is not None:
+            problems.append(f"{s.where}: {problem}")
+    if problems:
+        raise ConfigError(problems)
+
+
 def check_sensors(scenarios: Sequence[Scenario]) -> None:
     """ValueError naming the scenarios whose sensor model this build's offline simulation
     does not have (before anything runs, rather than a TypeError in a worker)."""
@@ -144,6 +159,7 @@ def check_sensors(scenarios: Sequence[Scenario]) -> None:
 def run_suite(scenarios: Sequence[Scenario], *, workers: int | None = None,
               executor: str | None = None, progress: bool = True) -> dict:
     """Every scenario with every controller: {"scenarios": {name: {controller: entry}}}."""
+    check_plants(scenarios)
     check_sensors(scenarios)
     tasks = []
     for scenario in scenarios:
@@ -456,12 +472,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     suite = Path(args.suite) if args.suite else Path(config.directory) / SUITE_FILE
     scenarios = select(load_suite(suite, args.config, args.gains, config.overrides),
                        args.scenarios)
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     doc = run_suite(scenarios, workers=args.workers, executor=args.executor,
                     progress=not args.quiet)
     wall_s = time.perf_counter() - start
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
     found = verdicts(scenarios, doc)
     names = []

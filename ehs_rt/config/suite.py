@@ -59,6 +59,7 @@ class Scenario:
     label: str  # its class (one of CLASSES), or "" when the suite gives none
     overrides: tuple[str, ...]  # its own FILE.key.path=VALUE, after the command's
     config: Config  # loaded with the command's overrides and then the scenario's
+    where: str  # "SUITE: scenarios[i]": how a message names it
 
 
 def override_text(path: str, value: Any) -> str:
@@ -150,7 +151,8 @@ def load_suite(file: str | Path, directory: str | Path | None = None,
         duration = entry.get("duration_s", config.cases[case].duration_s)
         scenarios.append(Scenario(name=name, case=case, duration_s=float(duration),
                                   sensors=entry.get("sensors", "ideal"),
-                                  label=entry.get("class", ""), overrides=own, config=config))
+                                  label=entry.get("class", ""), overrides=own, config=config,
+                                  where=f"{file}: {where}"))
     if problems.items:
         raise ConfigError(problems.items)
     return tuple(scenarios)
