@@ -12,7 +12,7 @@ import yaml
 
 from ehs_rt.apps import cli, evaluate
 from ehs_rt.apps.comparison import CONTROLLER_ORDER
-from ehs_rt.config import ConfigError, load_config
+from ehs_rt.config import ConfigError, load_config, parse_override
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.config.suite import CLASSES, SENSORS, load_suite, override_text
 from ehs_rt.record import N_TEL, TEL, RunRecord
@@ -205,8 +205,6 @@ def test_a_bad_command_line_set_is_reported_once_not_per_scenario(tmp_path, caps
 @pytest.mark.parametrize("value", [100, -3.5, 1.0e-5, 1.5e-11, 2.0e8, True, "auto", "1e3",
                                    "hydraulic", [0, 1], None, math.inf])
 def test_override_text_reads_back_the_value(value):
-    from ehs_rt.config import parse_override
-
     assert parse_override(override_text("plant.x", value)).value == value
 
 

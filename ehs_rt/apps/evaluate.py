@@ -435,7 +435,7 @@ def figure(path: Path, scenarios: Sequence[Scenario], found: dict[str, Verdict])
     ax.set_title("pid_rise against pid and pid_prop per scenario (light: soft coupling)",
                  fontsize=9)
     fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7)
-    fig.tight_layout(rect=(0, 0.9 / (1.2 + 0.32 * n), 1, 1))
+    fig.tight_layout(rect=(0, 0.45 / (1.2 + 0.32 * n), 1, 1))  # the legend below
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
