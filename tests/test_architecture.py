@@ -37,6 +37,10 @@ LAYERS = (
 # Side by side in a layer, and never importing each other: the hardware backends and the
 # offline simulation.
 APART = (("ehs_rt.drivers", "ehs_rt.sim"),)
+# ... except that the offline simulation reads the frame map to quantize its sensors as the
+# frames do (simulate(sensors="frame_map")): drivers/codec.py, the DBC compiled into codecs,
+# which is no backend and imports no other module of the drivers (checked below).
+APART_EXCEPT = {("ehs_rt.sim", "ehs_rt.drivers.codec")}
 
 
 def _module_files() -> dict[str, Path]:
@@ -101,13 +105,24 @@ def test_no_import_from_a_higher_layer():
     assert not bad, "\n".join(bad)
 
 
+def _excepted(module: str, target: str) -> bool:
+    return any(_component(module) == m and target == t for m, t in APART_EXCEPT)
+
+
 def test_components_kept_apart_do_not_import_each_other():
     graph = _graph()
     for a, b in APART:
         for m, targets in graph.items():
             for t in targets:
                 pair = {_component(m), _component(t)}
-                assert pair != {a, b}, f"{m} imports {t}"
+                assert pair != {a, b} or _excepted(m, t), f"{m} imports {t}"
+
+
+def test_an_excepted_module_brings_nothing_else_of_its_component():
+    graph = _graph()
+    for _, target in APART_EXCEPT:
+        own = [t for t in graph[target] if _component(t) == _component(target)]
+        assert not own, f"{target} imports {own}"
 
 
 def test_the_runtime_does_not_import_the_offline_simulation():
