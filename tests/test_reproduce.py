@@ -18,6 +18,7 @@ from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.plant.params import initial_state, plant_vector
 from ehs_rt.record import TEL, TEL_COLUMNS
 from ehs_rt.sim.kernel import run_closed_loop
+from ehs_rt.sim.sensors import sensor_table
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -61,7 +62,7 @@ def _sync_30_50(sign: float, case: str) -> float:
     tel = np.zeros((10000, len(TEL_COLUMNS)))
     run_closed_loop(plant_vector(config.plant), initial_state(config.plant), c,
                     np.zeros(layout.N_CTRL_STATE), trajectory_vector(config.cases[case].trajectory),
-                    config.period_s, 1, tel)
+                    config.period_s, 1, tel, sensor_table(config, "ideal"), False, 0)
     sync = np.abs(tel[:, TEL["position1_m"]] - tel[:, TEL["position2_m"]])
     return float(sync[tel[:, TEL["time_s"]] >= 30.0].max())
 

@@ -36,6 +36,7 @@ from ehs_rt.plant.stability import (
 )
 from ehs_rt.sim.kernel import run_closed_loop
 from ehs_rt.sim.offline import open_loop, simulate
+from ehs_rt.sim.sensors import sensor_table
 
 RIGID_N_M = 1e7  # the coupling of issue 13: one step per 5 ms diverges, 20 fix it
 DURATION_S = 10.0
@@ -56,7 +57,7 @@ def positions(config: Config, substeps: int) -> np.ndarray:
                     controller_vector("pid", config.gains, config.plant.cylinders),
                     np.zeros(layout.N_CTRL_STATE),
                     trajectory_vector(config.cases["sine"].trajectory), config.period_s,
-                    substeps, tel)
+                    substeps, tel, sensor_table(config, "ideal"), False, 0)
     return tel[:, [rec.COL_POSITION1_M, rec.COL_POSITION2_M]]
 
 

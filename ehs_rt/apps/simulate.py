@@ -9,14 +9,16 @@ from pathlib import Path
 from ehs_rt.apps.options import add_config_args, config_from_args, format_window_table
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.sim.offline import simulate
+from ehs_rt.sim.sensors import IDEAL, SENSORS
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    result = simulate(config, args.case, args.controller, args.duration)
+    result = simulate(config, args.case, args.controller, args.duration, sensors=args.sensors)
     metrics = result.metrics(config.runtime.windows_s)
+    sensors = f", sensors {args.sensors}" if args.sensors != IDEAL else ""
     print(f"case {args.case}, controller {args.controller}, gains {config.gains.name}, "
-          f"{result.telemetry.shape[0]} periods of {config.period_s * 1e3:g} ms")
+          f"{result.telemetry.shape[0]} periods of {config.period_s * 1e3:g} ms{sensors}")
     print(format_window_table(metrics))
     if args.out:
         result.save_npz(args.out)
@@ -35,6 +37,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds (default: the case's duration)")
+    p.add_argument("--sensors", choices=SENSORS, default=IDEAL,
+                   help="what the controller reads: ideal (the plant's state) or frame_map "
+                        "(the sim node's noise from hardware.yaml, then the DBC's resolution "
+                        "and range, as the CAN frames carry it); default: ideal")
     p.add_argument("--out", metavar="FILE.npz", default=None, help="write the telemetry")
     p.add_argument("--metrics-json", metavar="FILE", default=None,
                    help="write the per-window errors as JSON")

@@ -15,14 +15,18 @@ from ehs_rt.plant.params import initial_state, plant_vector
 from ehs_rt.plant.stability import substeps_for
 from ehs_rt.record import N_TEL, RunRecord, n_periods
 from ehs_rt.sim.kernel import run_closed_loop
+from ehs_rt.sim.sensors import FRAME_MAP, IDEAL, sensor_table
 
 
 def simulate(config: Config, case: str, controller: str, duration_s: float | None = None,
-             plant_vec: np.ndarray | None = None) -> RunRecord:
+             plant_vec: np.ndarray | None = None, *, sensors: str = IDEAL) -> RunRecord:
     """Run ``case`` with ``controller`` offline; ``plant_vec`` overrides the configured plant
-    (a perturbed copy, for instance)."""
+    (a perturbed copy, for instance). ``sensors``: ``"ideal"`` (the state itself) or
+    ``"frame_map"`` (what the sim node's frames carry: hardware.yaml's sim_node noise, seeded,
+    then the DBC's resolution and range; :mod:`ehs_rt.sim.sensors`)."""
     if case not in config.cases:
         raise ValueError(f"unknown case {case!r}; known: {', '.join(config.cases)}")
+    q = sensor_table(config, sensors)
     spec = config.cases[case]
     period = config.period_s
     n = n_periods(duration_s if duration_s is not None else spec.duration_s, period)
@@ -30,8 +34,12 @@ def simulate(config: Config, case: str, controller: str, duration_s: float | Non
     substeps = substeps_for(config.plant, period, p, Path(config.directory) / "plant.yaml")
     c = controller_vector(controller, config.gains, config.plant.cylinders)
     tel = np.zeros((n, N_TEL))
+    sim = config.hardware.sim_node if config.hardware is not None else None
+    # numba's generator takes a 32-bit seed; the sim node's numpy one takes any.
+    seed = (sim.seed if sim is not None else 0) & 0xFFFFFFFF
     run_closed_loop(p, initial_state(config.plant), c, np.zeros(layout.N_CTRL_STATE),
-                    trajectory_vector(spec.trajectory), period, substeps, tel)
+                    trajectory_vector(spec.trajectory), period, substeps, tel, q,
+                    sensors == FRAME_MAP, seed)
     return RunRecord(case=case, controller=controller, gains=config.gains.name,
                      period_s=period, telemetry=tel)
 
