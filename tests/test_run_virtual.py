@@ -37,7 +37,8 @@ def lockstep_runs(config):
                                       progress=False)
             bus_run = runtime.run(config, opts)
             offline = simulate(config, case, controller)
-            out[case, controller] = (bus_run, offline)
+            quantized = simulate(config, case, controller, sensors="frame_map")
+            out[case, controller] = (bus_run, offline, quantized)
     return out
 
 
@@ -45,7 +46,7 @@ def lockstep_runs(config):
 @pytest.mark.parametrize("controller", ["pid", "pid_prop", "pid_rise"])
 def test_lockstep_over_the_bus_reproduces_the_offline_simulation(config, lockstep_runs, case,
                                                                  controller):
-    bus_run, offline = lockstep_runs[case, controller]
+    bus_run, offline, quantized = lockstep_runs[case, controller]
     assert bus_run.cycles == offline.telemetry.shape[0]
     assert not bus_run.faults
     ours = bus_run.metrics(config.runtime.windows_s)["sync_error_max_m"]
@@ -56,10 +57,16 @@ def test_lockstep_over_the_bus_reproduces_the_offline_simulation(config, lockste
         # errors of 40 um a few position steps are more than 2 %: the blended e_f differences
         # the positions twice, so a 1 um step reads as 0.8 N for one period.
         assert ours[window] == pytest.approx(value, rel=0.02, abs=5e-6), window
+    # ... and the offline loop that reads through the same quantization gives the same run,
+    # to a few position steps (the bus carries the values the frame map rounds, not bit for bit
+    # the same doubles)
+    exact = quantized.metrics(config.runtime.windows_s)["sync_error_max_m"]
+    for window, value in exact.items():
+        assert ours[window] == pytest.approx(value, abs=3.01e-6), window  # 3 steps of 1 um
 
 
 def test_lockstep_positions_differ_from_offline_by_quantization_only(lockstep_runs):
-    bus_run, offline = lockstep_runs["sine", "pid"]
+    bus_run, offline, _quantized = lockstep_runs["sine", "pid"]
     tel = bus_run.result.telemetry
     # First sample: the initial state, read through 1 um frames.
     assert tel[0, TEL["position1_m"]] == offline.telemetry[0, TEL["position1_m"]]
