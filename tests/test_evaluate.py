@@ -16,6 +16,7 @@ from ehs_rt.config import ConfigError, load_config, parse_override
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.config.suite import CLASSES, SENSORS, load_suite, override_text
 from ehs_rt.record import N_TEL, TEL, RunRecord
+from ehs_rt.sim import sensors as sim_sensors
 from ehs_rt.sim.offline import simulate
 
 SHIPPED = DEFAULT_CONFIG_DIR / "scenarios.yaml"
@@ -33,7 +34,8 @@ TWO = [
     {"name": "fast_load", "class": "load", "case": "sine", "duration_s": 12,
      "set": {"plant.cylinder1.disturbance_constant_n": 100, "runtime.rate_hz": 400}},
     {"name": "square_soft", "class": "coupling", "case": "square", "duration_s": 12,
-     "set": {"plant.coupling.stiffness_n_m": 5.0e3}},
+     "sensors": "frame_map",
+     "set": {"plant.coupling.stiffness_n_m": 5.0e3, "hardware.sim_node.position_noise_m": 2e-6}},
 ]
 
 
@@ -69,14 +71,16 @@ def test_results_json_has_exactly_the_schema(two_runs):
 
 
 def test_each_scenario_runs_on_its_overrides_after_the_commands(two_runs):
-    """The numbers are simulate()'s on load_config(overrides=[--set..., set...]): the
-    scenario's rate_hz (400) wins over the command's (100), the other scenario keeps 100."""
+    """The numbers are simulate()'s on load_config(overrides=[--set..., set...]) with the
+    scenario's sensors: the scenario's rate_hz (400) wins over the command's (100), the other
+    scenario keeps 100 (and its seeded noise repeats in every worker)."""
     doc = two_runs["doc"]
     for scenario in TWO:
         own = [override_text(k, v) for k, v in scenario["set"].items()]
         config = load_config(overrides=["runtime.rate_hz=100", *own])
         for controller in CONTROLLER_ORDER:
-            record = simulate(config, scenario["case"], controller, duration_s=12.0)
+            record = simulate(config, scenario["case"], controller, duration_s=12.0,
+                              sensors=scenario.get("sensors", "ideal"))
             expected = evaluate.run_summary(record, config)
             assert doc["scenarios"][scenario["name"]][controller] == expected
     assert load_config(overrides=["runtime.rate_hz=100", "runtime.rate_hz=400"]
@@ -401,6 +405,10 @@ def test_shipped_suite_covers_rates_from_100_hz_to_1_khz(shipped):
     rates = {s.config.runtime.rate_hz for s in shipped["scenarios"]}
     assert {100.0, 1000.0} <= rates
     assert len(rates) >= 3
+
+
+def test_suite_sensors_are_the_offline_simulations():
+    assert SENSORS == sim_sensors.SENSORS  # the config layer cannot import ehs_rt.sim
 
 
 def test_shipped_suite_covers_sensor_noise_and_the_frame_maps_quantization(shipped):

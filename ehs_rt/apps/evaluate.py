@@ -9,7 +9,8 @@ applied after the command's own ``--set``). Each scenario runs offline
 
 - ``sync_error_max_m`` / ``tracking_error_max_m``: max |y1 - y2| and max(|r - y1|, |r - y2|)
   in each evaluation window of runtime.yaml that the run reaches (a 12 s run has 0-10 and
-  10-30; null where a window has no finite value);
+  10-30; null where a window has no finite value), of the positions as the sensors read
+  them (with ``sensors: frame_map``: noise and quantization included);
 - ``valve_saturated_fraction``: the share of control cycles in which either valve command
   is at its limit (the smaller of the PID's output limit and the valve's input limit);
 - ``diverged``: the run left the range where the loop is in control: a value not finite, a
@@ -26,7 +27,6 @@ is 0 when the evaluation ran, 2 for a bad suite or config.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import sys
@@ -122,10 +122,8 @@ def run_tasks(chunk: list[Task]) -> list[tuple[int, dict]]:
     """(task index, its results.json entry) for each task of the chunk."""
     out = []
     for task in chunk:
-        # Ideal sensors are simulate()'s default; only the other models are asked for.
-        sensors = {} if task.sensors == "ideal" else {"sensors": task.sensors}
         record = simulate(task.config, task.case, task.controller, duration_s=task.duration_s,
-                          **sensors)
+                          sensors=task.sensors)
         out.append((task.index, run_summary(record, task.config)))
     return out
 
@@ -144,23 +142,10 @@ def check_plants(scenarios: Sequence[Scenario]) -> None:
         raise ConfigError(problems)
 
 
-def check_sensors(scenarios: Sequence[Scenario]) -> None:
-    """ValueError naming the scenarios whose sensor model this build's offline simulation
-    does not have (before anything runs, rather than a TypeError in a worker)."""
-    if "sensors" in inspect.signature(simulate).parameters:
-        return
-    names = [s.name for s in scenarios if s.sensors != "ideal"]
-    if names:
-        raise ValueError(f"sensors: frame_map needs the offline simulation's frame-map sensor "
-                         f"model (simulate(..., sensors=)), which this build does not have; "
-                         f"scenarios: {', '.join(names)} (leave them out with --scenarios)")
-
-
 def run_suite(scenarios: Sequence[Scenario], *, workers: int | None = None,
               executor: str | None = None, progress: bool = True) -> dict:
     """Every scenario with every controller: {"scenarios": {name: {controller: entry}}}."""
     check_plants(scenarios)
-    check_sensors(scenarios)
     tasks = []
     for scenario in scenarios:
         config = portable(scenario.config)
