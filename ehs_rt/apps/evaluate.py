@@ -227,39 +227,38 @@ def goal_verdict(runs: dict[str, dict], coupling_n_m: float) -> Verdict:
     vs_prop = {w: _improvement(_error(rise, sync, w), _error(prop, sync, w)) for w in windows}
     track = "tracking_error_max_m"
     tracking = {w: _error(rise, track, w) / _error(pid, track, w) - 1.0 for w in windows}
-    failures: list[str] = []
     if not windows:
         return Verdict(coupling_n_m, regime, windows, exempt, vs_pid, vs_prop, tracking,
                        None, None, ("no goal window: the runs end before 10 s",))
+    broken: dict[int, list[str]] = {1: [], 2: []}  # what broke each goal
 
-    def check(goal: int, broken: list[str], text: str) -> None:
-        if broken:
-            failures.append(f"goal {goal}: {text} in {', '.join(broken)} s")
+    def check(goal: int, windows_broken: list[str], text: str) -> None:
+        if windows_broken:
+            broken[goal].append(f"goal {goal}: {text} in {', '.join(windows_broken)} s")
 
     e_rise = {w: _error(rise, sync, w) for w in windows}
     check(2, [w for w in judged if not e_rise[w] <= _error(pid, sync, w)], "above pid")
     if rise["diverged"] and not pid["diverged"]:
-        failures.append("goal 2: pid_rise diverged, pid did not")
-    goal2 = None if not judged else not failures
+        broken[2].append("goal 2: pid_rise diverged, pid did not")
+    goal2 = None if not judged else not broken[2]
     goal1 = None
     if regime == "stiff":
-        before = len(failures)
         check(1, [w for w in judged if not e_rise[w] <= (1.0 - VS_PID) * _error(pid, sync, w)],
               f"less than {100 * VS_PID:g} % below pid")
         check(1, [w for w in judged
                   if not e_rise[w] <= (1.0 - VS_PROP) * _error(prop, sync, w)],
               f"less than {100 * VS_PROP:g} % below pid_prop")
         if rise["diverged"]:
-            failures.append("goal 1: pid_rise diverged")
+            broken[1].append("goal 1: pid_rise diverged")
         if not rise["valve_saturated_fraction"] < SATURATED_MAX:
-            failures.append(f"goal 1: valve saturated in "
-                            f"{100 * rise['valve_saturated_fraction']:.1f} % of the cycles "
-                            f"(not < {100 * SATURATED_MAX:g} %)")
+            broken[1].append(f"goal 1: valve saturated in "
+                             f"{100 * rise['valve_saturated_fraction']:.1f} % of the cycles "
+                             f"(not < {100 * SATURATED_MAX:g} %)")
         check(1, [w for w in windows if not tracking[w] <= TRACKING_ABOVE_PID_MAX],
               f"tracking error more than {100 * TRACKING_ABOVE_PID_MAX:g} % above pid's")
-        goal1 = len(failures) == before
+        goal1 = not broken[1]
     return Verdict(coupling_n_m, regime, windows, exempt, vs_pid, vs_prop, tracking,
-                   goal1, goal2, tuple(failures))
+                   goal1, goal2, (*broken[1], *broken[2]))
 
 
 def _pct(fraction: float) -> str:
