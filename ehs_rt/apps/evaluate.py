@@ -9,7 +9,8 @@ applied after the command's own ``--set``). Each scenario runs offline
 
 - ``sync_error_max_m`` / ``tracking_error_max_m``: max |y1 - y2| and max(|r - y1|, |r - y2|)
   in each evaluation window of runtime.yaml that the run reaches (a 12 s run has 0-10 and
-  10-30; null where a window has no finite value);
+  10-30; null where a window has no finite value), of the positions as the sensors read
+  them (with ``sensors: frame_map``: noise and quantization included);
 - ``valve_saturated_fraction``: the share of control cycles in which either valve command
   is at its limit (the smaller of the PID's output limit and the valve's input limit);
 - ``diverged``: the run left the range where the loop is in control: a value not finite, a
@@ -26,7 +27,6 @@ is 0 when the evaluation ran, 2 for a bad suite or config.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import sys
@@ -122,10 +122,8 @@ def run_tasks(chunk: list[Task]) -> list[tuple[int, dict]]:
     """(task index, its results.json entry) for each task of the chunk."""
     out = []
     for task in chunk:
-        # Ideal sensors are simulate()'s default; only the other models are asked for.
-        sensors = {} if task.sensors == "ideal" else {"sensors": task.sensors}
         record = simulate(task.config, task.case, task.controller, duration_s=task.duration_s,
-                          **sensors)
+                          sensors=task.sensors)
         out.append((task.index, run_summary(record, task.config)))
     return out
 
@@ -144,23 +142,10 @@ def check_plants(scenarios: Sequence[Scenario]) -> None:
         raise ConfigError(problems)
 
 
-def check_sensors(scenarios: Sequence[Scenario]) -> None:
-    """ValueError naming the scenarios whose sensor model this build's offline simulation
-    does not have (before anything runs, rather than a TypeError in a worker)."""
-    if "sensors" in inspect.signature(simulate).parameters:
-        return
-    names = [s.name for s in scenarios if s.sensors != "ideal"]
-    if names:
-        raise ValueError(f"sensors: frame_map needs the offline simulation's frame-map sensor "
-                         f"model (simulate(..., sensors=)), which this build does not have; "
-                         f"scenarios: {', '.join(names)} (leave them out with --scenarios)")
-
-
 def run_suite(scenarios: Sequence[Scenario], *, workers: int | None = None,
               executor: str | None = None, progress: bool = True) -> dict:
     """Every scenario with every controller: {"scenarios": {name: {controller: entry}}}."""
     check_plants(scenarios)
-    check_sensors(scenarios)
     tasks = []
     for scenario in scenarios:
         config = portable(scenario.config)
@@ -242,39 +227,38 @@ def goal_verdict(runs: dict[str, dict], coupling_n_m: float) -> Verdict:
     vs_prop = {w: _improvement(_error(rise, sync, w), _error(prop, sync, w)) for w in windows}
     track = "tracking_error_max_m"
     tracking = {w: _error(rise, track, w) / _error(pid, track, w) - 1.0 for w in windows}
-    failures: list[str] = []
     if not windows:
         return Verdict(coupling_n_m, regime, windows, exempt, vs_pid, vs_prop, tracking,
                        None, None, ("no goal window: the runs end before 10 s",))
+    broken: dict[int, list[str]] = {1: [], 2: []}  # what broke each goal
 
-    def check(goal: int, broken: list[str], text: str) -> None:
-        if broken:
-            failures.append(f"goal {goal}: {text} in {', '.join(broken)} s")
+    def check(goal: int, windows_broken: list[str], text: str) -> None:
+        if windows_broken:
+            broken[goal].append(f"goal {goal}: {text} in {', '.join(windows_broken)} s")
 
     e_rise = {w: _error(rise, sync, w) for w in windows}
     check(2, [w for w in judged if not e_rise[w] <= _error(pid, sync, w)], "above pid")
     if rise["diverged"] and not pid["diverged"]:
-        failures.append("goal 2: pid_rise diverged, pid did not")
-    goal2 = None if not judged else not failures
+        broken[2].append("goal 2: pid_rise diverged, pid did not")
+    goal2 = None if not judged else not broken[2]
     goal1 = None
     if regime == "stiff":
-        before = len(failures)
         check(1, [w for w in judged if not e_rise[w] <= (1.0 - VS_PID) * _error(pid, sync, w)],
               f"less than {100 * VS_PID:g} % below pid")
         check(1, [w for w in judged
                   if not e_rise[w] <= (1.0 - VS_PROP) * _error(prop, sync, w)],
               f"less than {100 * VS_PROP:g} % below pid_prop")
         if rise["diverged"]:
-            failures.append("goal 1: pid_rise diverged")
+            broken[1].append("goal 1: pid_rise diverged")
         if not rise["valve_saturated_fraction"] < SATURATED_MAX:
-            failures.append(f"goal 1: valve saturated in "
-                            f"{100 * rise['valve_saturated_fraction']:.1f} % of the cycles "
-                            f"(not < {100 * SATURATED_MAX:g} %)")
+            broken[1].append(f"goal 1: valve saturated in "
+                             f"{100 * rise['valve_saturated_fraction']:.1f} % of the cycles "
+                             f"(not < {100 * SATURATED_MAX:g} %)")
         check(1, [w for w in windows if not tracking[w] <= TRACKING_ABOVE_PID_MAX],
               f"tracking error more than {100 * TRACKING_ABOVE_PID_MAX:g} % above pid's")
-        goal1 = len(failures) == before
+        goal1 = not broken[1]
     return Verdict(coupling_n_m, regime, windows, exempt, vs_pid, vs_prop, tracking,
-                   goal1, goal2, tuple(failures))
+                   goal1, goal2, (*broken[1], *broken[2]))
 
 
 def _pct(fraction: float) -> str:
