@@ -330,8 +330,8 @@ def report_md(scenarios: Sequence[Scenario], doc: dict, found: dict[str, Verdict
         "",
         f"**Summary: {summary_line(found)}.**",
         "",
-        "| scenario | class | k_c / N/m | pid error / µm | vs pid | vs pid_prop | valve sat. "
-        "| tracking | goal 1 | goal 2 |",
+        f"| scenario | class | k_c / N/m | pid error / µm ({' / '.join(GOAL_WINDOWS)} s) | "
+        "vs pid | vs pid_prop | valve sat. | tracking | goal 1 | goal 2 |",
         "|---|---|---:|---:|---:|---:|---:|---:|:---:|:---:|",
     ]
     for s in _ordered(scenarios):
