@@ -17,6 +17,9 @@ STYLE = {
     "pid_rise": {"color": "tab:green", "label": "proposed: PID + RISE u_F"},
 }
 ZOOM_S = (45.0, 50.0)
+# C2's line wide and pale, drawn under the others: where it coincides with the proposed
+# controller's, both still show.
+LINE = {"pid_prop": {"lw": 3.0, "alpha": 0.5}}
 
 
 def save_figure(fig: plt.Figure, out_dir: Path, name: str, names: list[str]) -> None:
@@ -35,11 +38,12 @@ def _error_plot(ax: plt.Axes, runs: dict[str, RunRecord], which: str,
         y2 = result.column("position2_m")
         r = result.column("reference_m")
         mask = slice(None) if window is None else (t >= window[0]) & (t <= window[1])
+        line = {"lw": 1.0, **LINE.get(controller, {})}
         if which == "sync":
-            ax.plot(t[mask], (y1 - y2)[mask] * 1e3, lw=1.0, **STYLE[controller])
+            ax.plot(t[mask], (y1 - y2)[mask] * 1e3, **line, **STYLE[controller])
         else:
-            ax.plot(t[mask], (r - y1)[mask] * 1e3, lw=1.0, **STYLE[controller])
-            ax.plot(t[mask], (r - y2)[mask] * 1e3, lw=1.0, ls="--",
+            ax.plot(t[mask], (r - y1)[mask] * 1e3, **line, **STYLE[controller])
+            ax.plot(t[mask], (r - y2)[mask] * 1e3, ls="--", **line,
                     color=STYLE[controller]["color"])
     ax.set_xlabel("time / s")
     ax.grid(True, alpha=0.3)
@@ -65,11 +69,8 @@ def _tracking_figure(case: str, runs: dict[str, RunRecord], out_dir: Path,
     base = mean_error(runs["pid"]) if "pid" in runs else None
     for controller, result in runs.items():
         if base is not None:
-            # C2's line wide and pale under the proposed one: both show where they coincide
-            wide = controller == "pid_prop"
             bottom.plot(result.column("time_s"), (mean_error(result) - base) * 1e3,
-                        lw=3.0 if wide else 1.0, alpha=0.5 if wide else 1.0,
-                        **STYLE[controller])
+                        **{"lw": 1.0, **LINE.get(controller, {})}, **STYLE[controller])
     bottom.set_xlabel("time / s")
     bottom.set_ylabel("mean r - y minus C1's / mm")
     bottom.grid(True, alpha=0.3)
