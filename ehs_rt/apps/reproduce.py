@@ -76,6 +76,15 @@ def config_label(directory: str | Path) -> str:
     return label if Path(label).is_absolute() else label + "/"
 
 
+def _case_tables(table: dict) -> list[str]:
+    """A table per case, each under its paper table's name as a subsection."""
+    lines: list[str] = []
+    for case, ours in table.items():
+        lines += [f"### {PAPER_TABLE_NAME.get(case, case)}", "",
+                  *_table_md(case, ours, PAPER_TABLES.get(case)), ""]
+    return lines
+
+
 def paper_like(config: Config) -> Config:
     """``config`` with the coupling of the paper-like reading."""
     coupling = replace(config.plant.coupling, stiffness_n_m=PAPER_LIKE_STIFFNESS_N_M)
@@ -124,11 +133,7 @@ def write_report(path: Path, config: Config, table: dict, paper_gains_table: dic
                if any(o.startswith("gains.") for o in config.overrides) else "."),
             "",
         ]
-        for case, ours in paper_gains_table.items():
-            lines.append(f"### {PAPER_TABLE_NAME.get(case, case)}")
-            lines.append("")
-            lines.extend(_table_md(case, ours, PAPER_TABLES.get(case)))
-            lines.append("")
+        lines += _case_tables(paper_gains_table)
     if paper_like_table is not None:
         verdict = "holds" if claim_holds(paper_like_table) else "does NOT hold"
         lines += [
@@ -140,11 +145,7 @@ def write_report(path: Path, config: Config, table: dict, paper_gains_table: dic
             f"**{verdict}** there.",
             "",
         ]
-        for case, ours in paper_like_table.items():
-            lines.append(f"### {PAPER_TABLE_NAME.get(case, case)}")
-            lines.append("")
-            lines.extend(_table_md(case, ours, PAPER_TABLES.get(case)))
-            lines.append("")
+        lines += _case_tables(paper_like_table)
     if ablation_lines:
         lines += ablation_lines
     if figures:
