@@ -3,10 +3,48 @@ readable ``key=value`` lines when stdout is a terminal."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 from typing import TextIO
 
 import structlog
+
+_dropped = [0]  # log lines that could not be written, since the process started
+
+
+class _SafeLogger:
+    """structlog's print logger, except that a log line can never end the run: a write that
+    fails (a pipe whose reader went away, a full disk) drops the line and counts it. After a
+    broken pipe every later line is dropped too, and stdout is pointed at /dev/null so that
+    the interpreter's exit does not complain about the unflushed stream."""
+
+    _broken = False
+
+    def __init__(self, stream: TextIO | None):
+        self._stream = stream
+
+    def msg(self, message: str) -> None:
+        if _SafeLogger._broken:
+            _dropped[0] += 1
+            return
+        stream = self._stream if self._stream is not None else sys.stdout
+        try:
+            print(message, file=stream, flush=True)
+        except BrokenPipeError:
+            _SafeLogger._broken = True
+            _dropped[0] += 1
+            with contextlib.suppress(OSError, ValueError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+        except (OSError, ValueError):
+            _dropped[0] += 1
+
+    debug = info = warning = warn = error = critical = exception = fatal = failure = msg
+
+
+def dropped_lines() -> int:
+    """How many log lines could not be written so far (see :class:`_SafeLogger`)."""
+    return _dropped[0]
 
 
 def configure(stream: TextIO | None = None, json: bool | None = None) -> None:
@@ -21,7 +59,7 @@ def configure(stream: TextIO | None = None, json: bool | None = None) -> None:
                     structlog.processors.TimeStamper(fmt="iso", utc=True),
                     structlog.processors.format_exc_info, renderer],
         # No stream given: whatever sys.stdout is when an event is written (tests swap it).
-        logger_factory=structlog.PrintLoggerFactory(stream),
+        logger_factory=lambda *_args: _SafeLogger(stream),
         cache_logger_on_first_use=False)
 
 

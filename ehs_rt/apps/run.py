@@ -4,12 +4,15 @@ process); SIGTERM / SIGINT stop it safely, SIGUSR1 resets a latched fault."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
-from ehs_rt import runtime
+from ehs_rt import log, runtime
 from ehs_rt.apps.options import (
     add_config_args,
     add_inject_arg,
@@ -19,7 +22,7 @@ from ehs_rt.apps.options import (
     with_loop_flags,
     with_rate,
 )
-from ehs_rt.config import ConfigError
+from ehs_rt.config import Config, ConfigError
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.drivers import backend_names
 from ehs_rt.hal import HardwareError
@@ -42,6 +45,12 @@ def format_timing(timing: dict) -> str:
     return "\n".join(lines)
 
 
+# Every signal that ends a process by default takes the stop path: the loop sees it within
+# one period, sends the safe command, flushes and exits.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
+EXIT_OUTPUT_FAILED = 1  # the run ended well, but writing its results failed
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     config = with_loop_flags(with_rate(config_from_args(args), args.rate), args)
     stop = threading.Event()
@@ -54,7 +63,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     def on_reset(signum: int, _frame: object) -> None:
         reset.set()  # an operator's reset of a latched fault
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
     previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
     options = runtime.RunOptions(case=args.case, controller=args.controller,
                                  backend=args.backend, channel=args.channel,
@@ -75,28 +84,73 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    if stop.is_set():
-        print("stopped by signal: safe command sent, telemetry flushed", file=sys.stderr)
+    # The status is the run's, fixed before any output: a run that ended in a fault exits 3
+    # whatever happens to stdout, the metrics file or the npz afterwards (systemd must not
+    # restart a unit whose fault is latched).
+    status = runtime.EXIT_FAULT if outcome.final_state == "fault" else runtime.EXIT_OK
+    failed = [step for step in _outputs(args, config, outcome, stop.is_set())
+              if not _guarded(step)]
+    if log.dropped_lines():
+        _guarded(lambda: print(f"ehs-rt: {log.dropped_lines()} log line(s) could not be "
+                               "written (stdout's reader gone or its disk full)",
+                               file=sys.stderr))
+    if failed and status == runtime.EXIT_OK:
+        return EXIT_OUTPUT_FAILED
+    return status
+
+
+def _outputs(args: argparse.Namespace, config: Config, outcome: runtime.RunResult,
+             stopped: bool) -> list[Callable[[], None]]:
+    """What a finished run writes, each step on its own: stderr notes, the summary on
+    stdout, the metrics JSON, the npz, where the files went."""
     metrics = outcome.metrics(config.runtime.windows_s)
-    print(f"{outcome.cycles} cycles; frames sent {metrics['frames']['sent']}, received "
-          f"{metrics['frames']['received']}, missing {metrics['frames']['missing']}, "
-          f"rejected {metrics['frames']['rejected']}; bus load "
-          f"{metrics['bus_load_percent']:.1f} %")
-    print(format_window_table(metrics))
-    if not args.lockstep:
-        print(format_timing(metrics["timing"]))
-    for fault in outcome.faults:
-        print(f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: {fault['cause']} "
-              + ", ".join(f"{k}={v}" for k, v in fault.items() if k not in ("time_s", "cause")))
+    steps: list[Callable[[], None]] = []
+    if stopped:
+        steps.append(lambda: print("stopped by signal: safe command sent, telemetry flushed",
+                                   file=sys.stderr))
+    steps.append(lambda: print(_summary(args, outcome, metrics)))
     if args.metrics_json:
-        runtime.write_metrics(args.metrics_json, metrics)
+        steps.append(lambda: runtime.write_metrics(args.metrics_json, metrics))
     if args.out:
-        outcome.result.save_npz(args.out)
+        steps.append(lambda: outcome.result.save_npz(args.out))
     if args.record:
-        print(f"frames recorded to {args.record}")
+        steps.append(lambda: print(f"frames recorded to {args.record}"))
     if args.run_dir:
-        print(f"telemetry written to {Path(args.run_dir) / runtime.TELEMETRY_FILE}")
-    return runtime.EXIT_FAULT if outcome.final_state == "fault" else runtime.EXIT_OK
+        steps.append(lambda: print("telemetry written to "
+                                   f"{Path(args.run_dir) / runtime.TELEMETRY_FILE}"))
+    return steps
+
+
+def _summary(args: argparse.Namespace, outcome: runtime.RunResult, metrics: dict) -> str:
+    lines = [f"{outcome.cycles} cycles; frames sent {metrics['frames']['sent']}, received "
+             f"{metrics['frames']['received']}, missing {metrics['frames']['missing']}, "
+             f"rejected {metrics['frames']['rejected']}; bus load "
+             f"{metrics['bus_load_percent']:.1f} %", format_window_table(metrics)]
+    if not args.lockstep:
+        lines.append(format_timing(metrics["timing"]))
+    for fault in outcome.faults:
+        lines.append(f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: "
+                     f"{fault['cause']} " + ", ".join(f"{k}={v}" for k, v in fault.items()
+                                                       if k not in ("time_s", "cause")))
+    return "\n".join(lines)
+
+
+def _guarded(step: Callable[[], None]) -> bool:
+    """Run one output step; False if it failed (said on stderr, if stderr still works). A
+    reader of stdout that went away (`| head -n 2`) chose to stop reading: not a failure."""
+    try:
+        step()
+        return True
+    except BrokenPipeError:
+        # Nothing more reaches that reader; Python would complain about the unflushed
+        # stream at exit, so point stdout at nothing.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return True
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            print(f"ehs-rt: could not write: {exc}", file=sys.stderr)
+        return False
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -258,9 +258,15 @@ _PROSE = """## Reaction and reset
 
 `configured` -> `active` -> `fault` -> (reset) `configured`, and `stopping` at the end; in the
 `state` log events and in the telemetry's `state` column (0 configured, 1 active, 2 fault,
-3 stopping; `fault_code` is the code above). SIGTERM / SIGINT end the run: safe command,
-telemetry flushed, exit 0 (3 if it was in the fault state). An unhandled exception in the
-loop sends the safe command before the process ends, logs `internal_error` and exits 4.
+3 stopping; `fault_code` is the code above). SIGTERM, SIGINT, SIGHUP and SIGQUIT end the run:
+safe command, telemetry flushed, exit 0 (3 if it was in the fault state). An unhandled
+exception in the loop sends the safe command before the process ends, logs `internal_error`
+and exits 4. The exit status is fixed from the final state before anything is written: a
+run that ended in a fault exits 3 even if its summary, `--metrics-json` or `--out` cannot be
+written (each failure is said on stderr); a run that ended well but could not write them
+exits 1. A log line that cannot be written (stdout's reader gone, `| head`; a full disk) is
+dropped and counted, never raised into the loop: the run goes on, and the count is printed
+on stderr at the end (`tests/test_run_exit.py`).
 
 ## Fault injection
 
