@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from ehs_rt.config.schema import Config
+from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import LOCKSTEP, REALTIME, SimNode
@@ -32,6 +32,9 @@ class VirtualBackend(CanBackend):
     def from_config(cls, config: Config, name: str, channel: str, *, lockstep: bool = False,
                     inject: tuple[str, ...] = ()) -> VirtualBackend:
         hardware = config.hardware
+        if hardware.sim_node is None:
+            raise ConfigError([f"{Path(config.directory) / 'hardware.yaml'}: sim_node: missing "
+                               "(the virtual backend's simulated plant is configured there)"])
         frame_map = FrameMap(config.dbc_path)
         # The sim node checks its RK4 substeps too; here first, naming the config's file,
         # and before a bus is opened that a ConfigError would leave behind.

@@ -540,7 +540,10 @@ def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, Case
         problems.add("", "expected at least one case")
     cases = {}
     for name, body in data.items():
-        path = str(name)
+        # A name of blanks or with a line break would hide or split the message's key path:
+        # such a name is quoted.
+        text = str(name)
+        path = text if text.strip() and text.isprintable() else repr(text)
         body = _mapping(body, path, problems)
         if body is None:
             continue
@@ -665,6 +668,9 @@ def _cross_file_problems(base: Path, parts: dict[str, Any],
     safety, plant = parts.get("safety"), parts.get("plant")
     if plant is not None and parts.get("gains") is not None:
         _stability_messages(parts["gains"], gain_problems, plant)
+    hardware_problems = _Problems(base / "hardware.yaml", overrides["hardware"])
+    if plant is not None and parts.get("hardware") is not None:
+        _safe_command_problems(parts["hardware"], plant, hardware_problems)
     if safety is not None and plant is not None:
         low = max(c.stroke_min_m for c in plant.cylinders)
         high = min(c.stroke_max_m for c in plant.cylinders)
@@ -679,7 +685,21 @@ def _cross_file_problems(base: Path, parts: dict[str, Any],
                 fallback_to_all=False)
             problems.add(f"soft_{key}", f"expected {word} the end stop {key} of {plant_label} "
                                         f"({limit:g}), got {getattr(safety, 'soft_' + key):g}")
-    return gain_problems.items + problems.items
+    return gain_problems.items + hardware_problems.items + problems.items
+
+
+def _safe_command_problems(hardware: HardwareConfig, plant: PlantConfig,
+                           problems: _Problems) -> None:
+    """A safe command the valves cannot take is not safe: the frame would carry a clamped,
+    other value (safe_command_v: 50 became +10 V on both valves)."""
+    limit = min(c.valve_limit_v for c in plant.cylinders)
+    commands = [("safe_command_v", hardware.safe_command_v)]
+    if hardware.sim_node is not None:
+        commands.append(("sim_node.failsafe_command_v", hardware.sim_node.failsafe_command_v))
+    for key, value in commands:
+        if abs(value) > limit:
+            problems.add(key, f"expected a valve command within the valves' range ±{limit:g} V "
+                              f"(plant.yaml valve_limit_v), got {value:g}")
 
 
 # --- the whole directory ------------------------------------------------------------------
