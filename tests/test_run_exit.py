@@ -31,23 +31,46 @@ def _run(tmp_path, *extra: str) -> int:
                  "--channel", f"exit-{tmp_path.name}", *extra])
 
 
-def test_a_fault_exits_3_even_when_the_metrics_cannot_be_written(tmp_path, capsys):
-    unwritable = tmp_path / "no-such-dir" / "m.json"
-    assert _run(tmp_path, *FAULT, "--metrics-json", str(unwritable),
-                "--out", str(tmp_path / "no-such-dir" / "r.npz")) == runtime.EXIT_FAULT
+# Writable at start, full when written: /dev/full answers every write with ENOSPC.
+FULL_DISK = "/dev/full"
+
+
+def test_a_fault_exits_3_even_when_the_disk_is_full(tmp_path, capsys):
+    assert _run(tmp_path, *FAULT, "--metrics-json", FULL_DISK) == runtime.EXIT_FAULT
     err = capsys.readouterr().err
-    assert err.count("ehs-rt: could not write:") == 2  # metrics and npz, each said
-    assert "no-such-dir" in err
+    assert "ehs-rt: could not write: [Errno 28] No space left on device" in err
 
 
 def test_a_good_run_whose_results_cannot_be_written_exits_1(tmp_path, capsys):
-    unwritable = tmp_path / "no-such-dir" / "m.json"
-    assert _run(tmp_path, "--metrics-json", str(unwritable)) == run_app.EXIT_OUTPUT_FAILED
+    assert _run(tmp_path, "--metrics-json", FULL_DISK) == run_app.EXIT_OUTPUT_FAILED
     assert "ehs-rt: could not write:" in capsys.readouterr().err
     # ... and with a writable path it is 0, with the file written
     good = tmp_path / "m.json"
     assert _run(tmp_path, "--metrics-json", str(good)) == runtime.EXIT_OK
     assert json.loads(good.read_text())["final_state"] != "fault"
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (("--metrics-json", "{tmp}/no-such-dir/m.json"), "--metrics-json {tmp}/no-such-dir/m.json: "
+                                                    "the directory {tmp}/no-such-dir does not"),
+    (("--out", "{tmp}"), "--out {tmp}: is a directory, expected a file"),
+    (("--record", "{tmp}/none/r.log"), "--record {tmp}/none/r.log: the directory"),
+    (("--run-dir", "{tmp}/file"), "--run-dir {tmp}/file: {tmp}/file exists and is not a"),
+    (("--run-dir", "{tmp}/file/b"), "--run-dir {tmp}/file/b: {tmp}/file exists and is not a"),
+    (("--duration", "1e308"), "--duration takes 0 (until stopped) or up to 604800 s"),
+    (("--duration", "nan"), "got nan"),
+    (("--duration", "-1"), "got -1"),
+])
+def test_bad_outputs_and_durations_are_refused_before_the_bus_opens(tmp_path, capsys, extra,
+                                                                    message):
+    (tmp_path / "file").write_text("")
+    args = [a.replace("{tmp}", str(tmp_path)) for a in extra]
+    status = main(["run", "--backend", "virtual", "--lockstep", "--quiet",
+                   "--channel", f"refuse-{tmp_path.name}", *args])
+    assert status == runtime.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert message.replace("{tmp}", str(tmp_path)) in err
+    assert "state" not in err  # nothing ran: no lifecycle event
 
 
 @pytest.mark.parametrize("faulted", [False, True])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -51,7 +52,44 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 EXIT_OUTPUT_FAILED = 1  # the run ended well, but writing its results failed
 
 
+# A finite run keeps its telemetry in memory (23 float64 columns a cycle): a week at 1 kHz is
+# 1.1e8 rows, 20 GB. Longer runs go with --duration 0 (until stopped, into a ring).
+MAX_DURATION_S = 7 * 24 * 3600.0
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every path the run will write, checked before the bus opens: a ValueError naming it
+    (exit 2), not an error after the run (or an internal error at its start)."""
+    duration = args.duration
+    if duration is not None and not (math.isfinite(duration) and 0 <= duration
+                                     <= MAX_DURATION_S):
+        raise ValueError(f"--duration takes 0 (until stopped) or up to {MAX_DURATION_S:g} s "
+                         f"(a week), got {duration:g}")
+    for flag, path in (("--metrics-json", args.metrics_json), ("--out", args.out),
+                       ("--record", args.record)):
+        if path is None:
+            continue
+        target = Path(path)
+        if target.is_dir():
+            raise ValueError(f"{flag} {path}: is a directory, expected a file")
+        parent = target.parent
+        if not parent.is_dir():
+            raise ValueError(f"{flag} {path}: the directory {parent} does not exist")
+        if not os.access(parent, os.W_OK | os.X_OK) and not (
+                target.exists() and os.access(target, os.W_OK)):
+            raise ValueError(f"{flag} {path}: cannot write in {parent}")
+    if args.run_dir is not None:
+        # The run creates the directory and its parents; what is already there must allow it.
+        existing = Path(args.run_dir)
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            raise ValueError(f"--run-dir {args.run_dir}: {existing} exists and is not a "
+                             "directory")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    check_outputs(args)
     config = with_loop_flags(with_rate(config_from_args(args), args.rate), args)
     stop = threading.Event()
     reset = threading.Event()

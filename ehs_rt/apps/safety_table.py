@@ -266,7 +266,9 @@ run that ended in a fault exits 3 even if its summary, `--metrics-json` or `--ou
 written (each failure is said on stderr); a run that ended well but could not write them
 exits 1. A log line that cannot be written (stdout's reader gone, `| head`; a full disk) is
 dropped and counted, never raised into the loop: the run goes on, and the count is printed
-on stderr at the end (`tests/test_run_exit.py`).
+on stderr at the end. The paths a run writes (`--metrics-json`, `--out`, `--record`,
+`--run-dir`) and `--duration` (0, or up to a week) are checked before the bus opens: a bad
+one is exit 2 naming it (`tests/test_run_exit.py`).
 
 ## Fault injection
 
