@@ -137,7 +137,9 @@ def test_recorded_time_rates_per_sync(config, recorded):
     state = _feed(_state(config, sync_clock=False), frames, until_sync=151)
     sync_frames = state.rate_hz("SYNC") * state.span_s
     for name in SENSORS_AND_VALVES:
-        assert abs(state.rate_hz(name) * state.span_s - sync_frames) <= 1, name
+        # Frame counts, recovered as rate x span: at most one frame apart, up to the float
+        # rounding of that product (1 + 3e-14 was seen).
+        assert abs(state.rate_hz(name) * state.span_s - sync_frames) <= 1 + 1e-9, name
         assert state.per_sync(name) == 1.0, name
     assert "recorded time" in monitor.render(state)
 
