@@ -34,12 +34,18 @@ class _SafeLogger:
         except BrokenPipeError:
             _SafeLogger._broken = True
             _dropped[0] += 1
-            with contextlib.suppress(OSError, ValueError):
-                os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+            discard(stream)
         except (OSError, ValueError):
             _dropped[0] += 1
 
     debug = info = warning = warn = error = critical = exception = fatal = failure = msg
+
+
+def discard(stream: TextIO) -> None:
+    """Point a stream whose pipe broke at /dev/null: nothing more reaches its reader, and the
+    interpreter's exit then has nothing to complain about (best effort)."""
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
 
 
 def dropped_lines() -> int:

@@ -180,10 +180,7 @@ def _guarded(step: Callable[[], None]) -> bool:
         step()
         return True
     except BrokenPipeError:
-        # Nothing more reaches that reader; Python would complain about the unflushed
-        # stream at exit, so point stdout at nothing.
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        log.discard(sys.stdout)
         return True
     except OSError as exc:
         with contextlib.suppress(OSError):
