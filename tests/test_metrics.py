@@ -3,10 +3,20 @@ of cycles with a saturated valve command."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from ehs_rt.metrics import saturated_fraction, sync_and_tracking, window_label, window_max
+from ehs_rt.metrics import (
+    SyncTracking,
+    saturated_fraction,
+    sync_and_tracking,
+    window_label,
+    window_max,
+)
 
 T = np.arange(11, dtype=float)  # 0, 1, ..., 10 s
 WINDOWS = ((0.0, 4.0), (4.0, 8.0), (8.0, 20.0))
@@ -126,3 +136,22 @@ def test_saturated_fraction_counts_rows_with_either_command_at_its_limit():
     # Limits of 10 V and 5 V: rows 1, 2, 3 and 6 (beyond the limit counts too).
     assert saturated_fraction(commands, np.array([10.0, 5.0])) == 4 / 8
     assert saturated_fraction(commands[:0], np.array([10.0, 5.0])) == 0.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=1, max_size=8),
+       st.lists(st.floats(-1.0, 1.0) | st.just(float("nan")), min_size=1, max_size=200))
+def test_folding_in_blocks_gives_the_figures_of_all_rows_at_once(cuts, values):
+    n = len(values)
+    t = np.arange(n) * 0.05
+    y1 = np.array(values)
+    ref, y2 = np.sin(t), np.cos(t) * 0.1
+    windows = ((0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (1.0, 3.0))
+    acc = SyncTracking(windows)
+    start = 0
+    for cut in [*sorted(c % (n + 1) for c in cuts), n]:
+        cut = max(cut, start)
+        acc.update(t[start:cut], ref[start:cut], y1[start:cut], y2[start:cut])
+        start = cut
+    expected = sync_and_tracking(t, ref, y1, y2, windows)
+    assert json.dumps(acc.result()) == json.dumps(expected)  # NaN-aware equality
