@@ -13,6 +13,7 @@ import pytest
 
 from ehs_rt import runtime
 from ehs_rt.loop.stats import TIMING_COLUMNS
+from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.record import SAFETY_COLUMNS, TEL_COLUMNS
 from ehs_rt.telemetry import read_telemetry
 
@@ -106,3 +107,26 @@ def test_duration_0_runs_until_stopped_keeping_the_last_rows_in_memory(config, r
 def test_a_negative_duration_is_a_clear_error(config):
     with pytest.raises(ValueError, match="duration must be a number of seconds >= 0"):
         runtime.run(config, runtime.RunOptions(case="sine", controller="pid", duration_s=-1.0))
+
+
+def test_a_long_finite_run_keeps_a_window_in_memory_and_its_figures_whole(config, request,
+                                                                          tmp_path,
+                                                                          monkeypatch):
+    # 86400 s no longer means 86400 s of rows in memory:
+    plan = runtime._plan(config, runtime.RunOptions(case="sine", controller="pid",
+                                                    duration_s=86400.0))
+    assert plan.cycles == 86400 * 200
+    assert plan.capacity == runtime.MEMORY_WINDOW_S * 200
+    monkeypatch.setattr(runtime, "MEMORY_WINDOW_S", 1.0)  # 200 rows in memory
+    outcome = runtime.run(config, runtime.RunOptions(
+        case="sine", controller="pid_rise", backend="virtual", channel=f"lf-{request.node.name}",
+        lockstep=True, duration_s=12.0, progress=False, run_dir=str(tmp_path / "run")))
+    assert outcome.cycles == 2400 and outcome.result.telemetry.shape[0] == 200
+    data = read_telemetry(tmp_path / "run" / runtime.TELEMETRY_FILE)
+    assert len(data) == 2400
+    whole = sync_and_tracking(data["time_s"], data["reference_m"], data["position1_m"],
+                              data["position2_m"], config.runtime.windows_s)
+    metrics = outcome.metrics(config.runtime.windows_s)
+    assert metrics["sync_error_max_m"] == whole["sync_error_max_m"]
+    assert metrics["tracking_error_max_m"] == whole["tracking_error_max_m"]
+    assert set(whole["sync_error_max_m"]) == {"0-10", "10-30"}  # the early window too

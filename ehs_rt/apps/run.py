@@ -52,8 +52,8 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 EXIT_OUTPUT_FAILED = 1  # the run ended well, but writing its results failed
 
 
-# A finite run keeps its telemetry in memory (23 float64 columns a cycle): a week at 1 kHz is
-# 1.1e8 rows, 20 GB. Longer runs go with --duration 0 (until stopped, into a ring).
+# A bound on what a number of seconds can mean here (memory keeps at most the last
+# runtime.MEMORY_WINDOW_S of any run); longer runs go with --duration 0 (until stopped).
 MAX_DURATION_S = 7 * 24 * 3600.0
 
 
@@ -151,6 +151,12 @@ def _outputs(args: argparse.Namespace, config: Config, outcome: runtime.RunResul
         steps.append(lambda: runtime.write_metrics(args.metrics_json, metrics))
     if args.out:
         steps.append(lambda: outcome.result.save_npz(args.out))
+        kept = outcome.result.telemetry.shape[0]
+        if kept < outcome.cycles:
+            steps.append(lambda: print(
+                f"--out {args.out}: the last {kept} of {outcome.cycles} cycles (memory keeps "
+                f"{runtime.MEMORY_WINDOW_S:g} s; --run-dir's telemetry.ehst has every cycle)",
+                file=sys.stderr))
     if args.record:
         steps.append(lambda: print(f"frames recorded to {args.record}"))
     if args.run_dir:
@@ -209,7 +215,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", metavar="FILE", default=None,
                    help="record every frame (.log candump, .asc or .blf by suffix)")
     p.add_argument("--metrics-json", metavar="FILE", default=None)
-    p.add_argument("--out", metavar="FILE.npz", default=None, help="write the telemetry")
+    p.add_argument("--out", metavar="FILE.npz", default=None,
+                   help="write the telemetry (of a run longer than 300 s: its last 300 s)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--run-dir", metavar="DIR", default=None,
                    help="write every cycle's telemetry and timing to DIR/telemetry.ehst "

@@ -33,7 +33,7 @@ from ehs_rt.drivers.recorder import Recorder
 from ehs_rt.loop.rt import FrozenGc, RtSettings, apply_rt_settings
 from ehs_rt.loop.scheduler import FixedRateScheduler, OverrunFault
 from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog
-from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.metrics import SyncTracking
 from ehs_rt.notify import Notifier
 from ehs_rt.progress import Progress
 from ehs_rt.runtime.cycle import (
@@ -57,7 +57,7 @@ EXIT_USAGE = 2  # bad config or arguments, hardware that cannot be opened
 EXIT_FAULT = 3  # the run ended in the fault state
 EXIT_INTERNAL = 4  # an unhandled exception (the safe command was sent first)
 UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
-MEMORY_WINDOW_S = 300.0  # an endless run keeps this much telemetry in memory
+MEMORY_WINDOW_S = 300.0  # a longer run (or an endless one) keeps its last 300 s in memory
 TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
 
 
@@ -112,12 +112,16 @@ class RunResult:
     bus_events: list[dict] = field(default_factory=list)  # what the backend saw on the bus
     warnings: int = 0
     sim_node: dict | None = None  # the in-process plant's counters
+    # The whole run's figures, folded while it ran (``result`` keeps the last MEMORY_WINDOW_S
+    # of a longer run), over runtime.yaml's windows.
+    sync_tracking: SyncTracking | None = None
 
     def metrics(self, windows_s: tuple[tuple[float, float], ...]) -> dict:
-        rows = self.result.telemetry[: self.cycles]
-        out = sync_and_tracking(rows[:, rec.COL_TIME_S], rows[:, rec.COL_REFERENCE_M],
-                                rows[:, rec.COL_POSITION1_M], rows[:, rec.COL_POSITION2_M],
-                                windows_s)
+        if self.sync_tracking is None or tuple(windows_s) != self.sync_tracking.windows_s:
+            raise ValueError(f"the run's figures were folded over the windows "
+                             f"{self.sync_tracking and self.sync_tracking.windows_s}, "
+                             f"not {windows_s} (runtime.yaml's windows_s)")
+        out = self.sync_tracking.result()
         frames = self.stats.as_dict()
         out.update({
             "cycles": self.cycles,
@@ -157,9 +161,10 @@ def _plan(config: Config, options: RunOptions) -> _Plan:
                          f"got {duration_s!r}")
     until_stopped = duration_s == 0
     n = UNTIL_STOPPED_CYCLES if until_stopped else rec.n_periods(duration_s, config.period_s)
-    # Rows kept in memory: the whole run, or the last MEMORY_WINDOW_S of an endless one (a
-    # ring; the run directory's telemetry file has every cycle).
-    capacity = rec.n_periods(MEMORY_WINDOW_S, config.period_s) if until_stopped else n
+    # Rows kept in memory: the whole run, or the last MEMORY_WINDOW_S of a longer or endless
+    # one (a ring; the run directory's telemetry file has every cycle, and the figures of the
+    # whole run are folded as it goes).
+    capacity = min(n, rec.n_periods(MEMORY_WINDOW_S, config.period_s))
     return _Plan(safety_cfg, n, capacity, until_stopped)
 
 
@@ -181,7 +186,8 @@ def _build_cycle(config: Config, options: RunOptions, plan: _Plan) -> ControlCyc
     monitor = SafetyMonitor(plan.safety, config.period_s, backend.heartbeat_names,
                             warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
     cycle = ControlCycle(backend, controller, monitor, traj, config.period_s,
-                         CycleRows(plan.capacity), Notifier(), logger)
+                         CycleRows(plan.capacity, windows_s=config.runtime.windows_s),
+                         Notifier(), logger)
     cycle.warm_up()
     return cycle
 
@@ -293,7 +299,7 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
             options: RunOptions, progress: Progress) -> float:
     """The loop: wait for the deadline, reset if asked, one cycle, until the end. Returns
     the process's age at the first cycle (s)."""
-    clock, notifier, period = cycle.clock, cycle.notifier, cycle.period_s
+    clock, notifier, period, rows = cycle.clock, cycle.notifier, cycle.period_s, cycle.rows
     stop, reset, lockstep = options.stop, options.reset, options.lockstep
     exit_on_fault = plan.safety.on_fault == "exit"
     watchdog_on = notifier.watchdog_interval_s > 0
@@ -312,6 +318,8 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
         latency = float("nan") if lockstep else wake - scheduler.deadline(k)
         t_end = cycle.step(k, wake, latency, last_wake)
         last_wake = wake
+        if rows.count - rows.folded >= rows.fold_rows:
+            rows.fold()
         progress.update(k * period)
         if (stop is not None and stop.is_set()) or (cycle.state == FAULT and exit_on_fault):
             break
@@ -331,6 +339,7 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
 def _result(config: Config, options: RunOptions, cycle: ControlCycle,
             scheduler: FixedRateScheduler, startup_s: float, load_percent: float) -> RunResult:
     rows, backend, monitor = cycle.rows, cycle.backend, cycle.monitor
+    rows.fold()
     record = rec.RunRecord(case=options.case, controller=options.controller,
                            gains=config.gains.name, period_s=config.period_s,
                            telemetry=rows.in_order(rows.tel))
@@ -344,7 +353,8 @@ def _result(config: Config, options: RunOptions, cycle: ControlCycle,
                      held_cycles=cycle.held, timing=timing, timing_log=rows.timing,
                      states=rows.in_order(rows.states), final_state=STATE_NAMES[cycle.state],
                      bus_events=list(backend.faults()), warnings=monitor.warnings,
-                     sim_node=peer_stats() if peer_stats is not None else None)
+                     sim_node=peer_stats() if peer_stats is not None else None,
+                     sync_tracking=rows.metrics)
 
 
 def process_age_s() -> float:

@@ -25,6 +25,7 @@ from ehs_rt import record as rec
 from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import reference_m
 from ehs_rt.loop.stats import TimingLog
+from ehs_rt.metrics import SyncTracking
 from ehs_rt.notify import Notifier
 from ehs_rt.runtime import kernel
 from ehs_rt.safety import HOLD, SafetyMonitor
@@ -43,13 +44,19 @@ CONFIGURED, ACTIVE, FAULT, STOPPING = RuntimeState
 SEND_NOTHING, SEND_CONTROL, SEND_SAFE, SEND_ERROR = range(4)  # what a cycle puts on the bus
 # Telemetry rows on disk: the record's columns, the safety columns, the timing columns.
 N_RECORD = rec.N_TEL + len(rec.SAFETY_COLUMNS)
+FOLD_ROWS = 200  # rows folded into the run's metrics at a time (1 s at 200 Hz: ~0.1 ms)
 
 
 class CycleRows:
     """Where the cycles are recorded: telemetry, states and timing rows, allocated once (a
-    ring of ``capacity`` rows), and every row to ``ring`` (a run directory's file) if given."""
+    ring of ``capacity`` rows), and every row to ``ring`` (a run directory's file) if given.
 
-    def __init__(self, capacity: int, ring: TelemetryRing | None = None):
+    The run's synchronization and tracking figures (``metrics``, over ``windows_s``) are
+    folded from the rows every ``fold_rows``, before the ring can overwrite them, so they
+    cover the whole run however few rows memory keeps."""
+
+    def __init__(self, capacity: int, ring: TelemetryRing | None = None,
+                 windows_s: tuple[tuple[float, float], ...] = ()):
         self.capacity = capacity
         self.tel = np.full((capacity, rec.N_TEL), np.nan)
         self.states = np.zeros((capacity, len(rec.SAFETY_COLUMNS)))
@@ -57,6 +64,21 @@ class CycleRows:
         self.ring = ring
         self.disk_row = np.zeros(N_RECORD + self.timing.rows.shape[1])
         self.count = 0  # rows written
+        self.metrics = SyncTracking(windows_s)
+        self.folded = 0  # rows folded into metrics
+        self.fold_rows = max(1, min(capacity, FOLD_ROWS))
+
+    def fold(self) -> None:
+        """The rows written since the last fold into ``metrics`` (oldest first)."""
+        start, end, cap = self.folded, self.count, self.capacity
+        while start < end:
+            i = start % cap
+            n = min(end - start, cap - i)
+            block = self.tel[i:i + n]
+            self.metrics.update(block[:, rec.COL_TIME_S], block[:, rec.COL_REFERENCE_M],
+                                block[:, rec.COL_POSITION1_M], block[:, rec.COL_POSITION2_M])
+            start += n
+        self.folded = end
 
     def in_order(self, rows: np.ndarray) -> np.ndarray:
         """The rows written so far, oldest first (a ring that wrapped keeps its last rows)."""
