@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from ehs_rt import runtime
+from ehs_rt.apps.cli import main
 from ehs_rt.loop.stats import TIMING_COLUMNS
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.record import SAFETY_COLUMNS, TEL_COLUMNS
@@ -130,3 +131,24 @@ def test_a_long_finite_run_keeps_a_window_in_memory_and_its_figures_whole(config
     assert metrics["sync_error_max_m"] == whole["sync_error_max_m"]
     assert metrics["tracking_error_max_m"] == whole["tracking_error_max_m"]
     assert set(whole["sync_error_max_m"]) == {"0-10", "10-30"}  # the early window too
+
+
+def test_record_never_overwrites_and_run_dir_refuses_a_previous_run(request, tmp_path, capsys):
+    frames = tmp_path / "frames.log"
+    frames.write_text("the crashed run's frames\n")
+    args = ["run", "--backend", "virtual", "--lockstep", "--duration", "0.5", "--quiet",
+            "--channel", f"ow-{request.node.name}"]
+    assert main([*args, "--record", str(frames)]) == runtime.EXIT_OK
+    assert frames.read_text() == "the crashed run's frames\n"
+    fresh = tmp_path / "frames.1.log"
+    assert fresh.stat().st_size > 0
+    out = capsys.readouterr()
+    assert f"recording to {fresh}" in out.err and f"frames recorded to {fresh}" in out.out
+    assert main([*args, "--record", str(frames)]) == runtime.EXIT_OK
+    assert (tmp_path / "frames.2.log").stat().st_size > 0
+    run_dir = tmp_path / "run"
+    assert main([*args, "--run-dir", str(run_dir)]) == runtime.EXIT_OK
+    before = (run_dir / runtime.TELEMETRY_FILE).read_bytes()
+    assert main([*args, "--run-dir", str(run_dir)]) == runtime.EXIT_USAGE
+    assert f"{run_dir / runtime.TELEMETRY_FILE} exists" in capsys.readouterr().err
+    assert (run_dir / runtime.TELEMETRY_FILE).read_bytes() == before

@@ -57,14 +57,36 @@ EXIT_OUTPUT_FAILED = 1  # the run ended well, but writing its results failed
 MAX_DURATION_S = 7 * 24 * 3600.0
 
 
+def fresh_path(path: Path) -> Path:
+    """``path`` unless a regular file is there, else the first free ``stem.N.suffix`` beside
+    it (frames.log -> frames.1.log): the suffix chooses the recording's format. A device or
+    a pipe (/dev/null, a FIFO) is written as it is."""
+    if not path.is_file():
+        return path
+    n = 1
+    while (candidate := path.with_name(f"{path.stem}.{n}{path.suffix}")).exists():
+        n += 1
+    return candidate
+
+
 def check_outputs(args: argparse.Namespace) -> None:
     """Every path the run will write, checked before the bus opens: a ValueError naming it
-    (exit 2), not an error after the run (or an internal error at its start)."""
+    (exit 2), not an error after the run (or an internal error at its start). A run never
+    overwrites a previous one: a run directory that holds telemetry is refused, and an
+    existing --record file makes the recording go to a fresh name beside it (a service
+    restarted with the same --record keeps the crashed run's frames); ``args.record`` is
+    set to that name."""
     duration = args.duration
     if duration is not None and not (math.isfinite(duration) and 0 <= duration
                                      <= MAX_DURATION_S):
         raise ValueError(f"--duration takes 0 (until stopped) or up to {MAX_DURATION_S:g} s "
                          f"(a week), got {duration:g}")
+    if args.record is not None:
+        chosen = fresh_path(Path(args.record))
+        if str(chosen) != args.record:
+            print(f"ehs-rt: --record {args.record} exists (a previous run's frames): "
+                  f"recording to {chosen}", file=sys.stderr)
+            args.record = str(chosen)
     for flag, path in (("--metrics-json", args.metrics_json), ("--out", args.out),
                        ("--record", args.record)):
         if path is None:
@@ -86,6 +108,10 @@ def check_outputs(args: argparse.Namespace) -> None:
         if not existing.is_dir():
             raise ValueError(f"--run-dir {args.run_dir}: {existing} exists and is not a "
                              "directory")
+        telemetry = Path(args.run_dir) / runtime.TELEMETRY_FILE
+        if telemetry.exists() or telemetry.is_symlink():
+            raise ValueError(f"--run-dir {args.run_dir}: {telemetry} exists (a previous run's "
+                             "telemetry); give each run a directory of its own")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -213,7 +239,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="control rate, 100 to 1000 Hz (default: runtime.yaml)")
     add_loop_args(p)
     p.add_argument("--record", metavar="FILE", default=None,
-                   help="record every frame (.log candump, .asc or .blf by suffix)")
+                   help="record every frame (.log candump, .asc or .blf by suffix); an "
+                        "existing FILE is kept: the frames go to FILE's stem.1.suffix, ...")
     p.add_argument("--metrics-json", metavar="FILE", default=None)
     p.add_argument("--out", metavar="FILE.npz", default=None,
                    help="write the telemetry (of a run longer than 300 s: its last 300 s)")
