@@ -22,3 +22,7 @@ on_fault: hold                   # hold: cycle on in the safe state until reset 
                                  # exit: end the run (status 3)
 warn_fraction: 0.8               # warn at 80 % of a limit,
 warn_interval_s: 1.0             # at most once a second per kind
+telemetry_required: false        # true: a telemetry row (--run-dir) or recorded frame
+                                 # (--record) that cannot be written, e.g. a full disk, is a
+                                 # fault; false: a warning (the cause at once, then every 10 s)
+                                 # and the count in the metrics (telemetry_lost)

@@ -63,10 +63,12 @@ def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> ca
 INPROCESS = "inprocess"  # drivers/inprocess.py: the simulation's lean in-process bus
 
 
-def make_bus(interface: str, channel: str) -> can.BusABC:
-    """A bus that receives everything on ``channel`` (a recorder, a simulated plant)."""
+def make_bus(interface: str, channel: str, max_queue: int | None = None) -> can.BusABC:
+    """A bus that receives everything on ``channel`` (a recorder, a simulated plant). An
+    in-process bus holds at most ``max_queue`` frames (None: unbounded); a socket's receive
+    buffer is bounded by the kernel."""
     if interface == INPROCESS:
-        return InProcessBus(channel=channel, receive_own_messages=False)
+        return InProcessBus(channel=channel, receive_own_messages=False, max_queue=max_queue)
     return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
 
 

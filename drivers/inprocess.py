@@ -48,12 +48,16 @@ class InProcessBus(can.BusABC):
     """Buses on the same ``channel`` name in this process see each other's frames."""
 
     def __init__(self, channel: str = "ehs", receive_own_messages: bool = False,
-                 can_filters: can.typechecking.CanFilters | None = None, **kwargs: object):
+                 can_filters: can.typechecking.CanFilters | None = None,
+                 max_queue: int | None = None, **kwargs: object):
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
         self.channel_id = str(channel)
         self.channel_info = f"in-process CAN channel {self.channel_id!r}"
         self.receive_own_messages = receive_own_messages
-        self._queue: deque[can.Message] = deque()
+        # Bounded (a recorder's bus): a full queue drops its oldest frame, counted here.
+        self._queue: deque[can.Message] = deque(maxlen=max_queue)
+        self.max_queue = max_queue
+        self.dropped = 0
         self._open = True
         with _channels_lock:
             self._peers = _channels.setdefault(self.channel_id, [])
@@ -65,7 +69,10 @@ class InProcessBus(can.BusABC):
         now = time.time()
         for bus in self._peers:
             if bus is not self or self.receive_own_messages:
-                bus._queue.append(_copy(msg, now, self.channel_id))
+                queue = bus._queue
+                if bus.max_queue is not None and len(queue) == bus.max_queue:
+                    bus.dropped += 1
+                queue.append(_copy(msg, now, self.channel_id))
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         # The loop's case, without BusABC.recv's clock reads and logging: no filters.

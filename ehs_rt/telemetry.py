@@ -7,6 +7,12 @@ since its last pass every ``flush_interval_s`` and appends them to an append-onl
 self-describing chunk, then fsyncs. ``close()`` writes the rest (call it on SIGTERM and on normal
 exit); after a SIGKILL or power loss at most about one flush interval of rows is missing.
 
+A write that fails (a full disk: ENOSPC) loses that pass's rows, never the loop: the file is cut
+back to its last complete chunk and the next pass tries again, so writing resumes when space
+comes back. Every lost row is counted (``TelemetryWriter.lost_rows``, with the rows the ring
+dropped) and told by a :class:`LossReport`: a warning with the cause and the path at once, then
+at most one per ``LOSS_REPORT_INTERVAL_S`` while rows go on being lost, and the total at close.
+
 File format (all integers little-endian)::
 
     file header : b"EHSTEL01" | u32 json_len | u32 crc32(json) | json (utf-8)
@@ -27,17 +33,23 @@ chunk that is incomplete or fails a check and says so (``truncated``). The paylo
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import math
 import os
 import struct
 import threading
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ehs_rt import log
 
 FILE_MAGIC = b"EHSTEL01"
 FORMAT_VERSION = 1
@@ -49,6 +61,7 @@ _DTYPE = np.dtype("<f8")  # fixed byte order: the file reads the same on any hos
 
 DEFAULT_CAPACITY_ROWS = 8192  # > 8 s at 1 kHz: the writer (4 passes a second) never laps
 MAX_FLUSH_INTERVAL_S = 1.0  # the requirement: at most 1 s of rows lost on SIGKILL
+LOSS_REPORT_INTERVAL_S = 10.0  # while losses go on, one warning per this interval
 
 
 class TelemetryRing:
@@ -154,18 +167,87 @@ def _fsync_dir(path: Path) -> None:
 _datasync = getattr(os, "fdatasync", os.fsync)
 
 
+def describe_error(exc: BaseException) -> str:
+    """'ENOSPC: No space left on device' for an OSError, the repr otherwise."""
+    if isinstance(exc, OSError) and exc.errno is not None:
+        return f"{errno.errorcode.get(exc.errno, exc.errno)}: {exc.strerror}"
+    return repr(exc)
+
+
+class LossReport:
+    """Losses of one recording (telemetry rows, recorded frames) told loudly, not endlessly.
+
+    The first loss is a warning at once, with its cause and the path; while losses go on, at
+    most one warning per ``interval_s`` with the count so far; a recovery is told once; and
+    ``final()`` tells the total. ``lost`` is the count (a plain int: the loop may read it every
+    cycle). ``warn(event, **values)`` defaults to the run's log.
+    """
+
+    def __init__(self, source: str, path: str | os.PathLike[str], unit: str,
+                 warn: Callable[..., object] | None = None,
+                 interval_s: float = LOSS_REPORT_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic):
+        self.source = source
+        self.path = str(path)
+        self.unit = unit  # "rows", "frames"
+        self.lost = 0
+        self.cause: str | None = None  # the first cause
+        self.failing = False  # the last attempt lost
+        self._warn = warn
+        self._interval_s = interval_s
+        self._clock = clock
+        self._next_s = -math.inf
+        self._told = 0  # lost as of the last warning
+
+    def _say(self, event: str, **values: object) -> None:
+        warn = self._warn if self._warn is not None else log.get().warning
+        # A report that fails (its stream gone) must not end the recording.
+        with contextlib.suppress(Exception):
+            warn(event, source=self.source, path=self.path, **values)
+
+    def lost_some(self, n: int, cause: str) -> None:
+        """``n`` more lost because of ``cause``."""
+        if n <= 0:
+            return
+        self.lost += n
+        self.failing = True
+        now = self._clock()
+        first = self.cause is None
+        if first:
+            self.cause = cause
+        if first or now >= self._next_s:
+            self._next_s = now + self._interval_s
+            self._told = self.lost
+            self._say(f"{self.source}_lost", cause=cause, first=first,
+                      **{f"{self.unit}_lost": self.lost})
+
+    def recovered(self) -> None:
+        """A write succeeded after losses."""
+        if self.failing:
+            self.failing = False
+            self._say(f"{self.source}_resumed", **{f"{self.unit}_lost": self.lost})
+
+    def final(self) -> None:
+        """The total, if anything was lost (at close)."""
+        if self.lost:
+            self._say(f"{self.source}_lost", cause=self.cause, final=True,
+                      **{f"{self.unit}_lost": self.lost})
+
+
 class TelemetryWriter:
     """Appends the ring's rows to ``path`` (created; an existing file is an error, so a run
     never clobbers another) as one chunk per pass, every ``flush_interval_s``, fsynced.
 
     ``start=False`` runs no thread: the caller drives ``write_pending()`` itself (tests, or an
-    integration that drains from a thread of its own). A write error stops the writing, is
-    kept in ``error`` and raised by ``close()``; the loop's ``push`` is never affected.
+    integration that drains from a thread of its own). A failed write (OSError) loses that
+    pass's rows, cuts the file back to its last complete chunk and is tried again next pass;
+    losses are counted in ``lost_rows`` and told by ``loss`` (a :class:`LossReport`; ``warn``
+    is its sink). ``error`` keeps the first failure. The loop's ``push`` is never affected.
     """
 
     def __init__(self, ring: TelemetryRing, path: str | os.PathLike[str],
                  flush_interval_s: float = 0.25, meta: dict[str, Any] | None = None,
-                 start: bool = True):
+                 start: bool = True, warn: Callable[..., object] | None = None):
         if not 0.0 < flush_interval_s <= MAX_FLUSH_INTERVAL_S:
             raise ValueError(f"flush_interval_s must be in (0, {MAX_FLUSH_INTERVAL_S}] s")
         self.ring = ring
@@ -174,10 +256,13 @@ class TelemetryWriter:
         self.chunks_written = 0
         self.rows_written = 0
         self.error: BaseException | None = None
+        self.loss = LossReport("telemetry", self.path, "rows", warn)
         self._scratch = np.zeros_like(ring._buf)  # allocated once, like the ring
         self._lock = threading.Lock()  # the thread and close() / write_pending() callers
         self._stop = threading.Event()
         self._closed = False
+        self._cannot_cut = False  # the file could not be cut back: nothing more is appended
+        self._dropped_seen = 0  # ring.dropped as of the last pass
         header = json.dumps({"format": "ehs-rt telemetry", "version": FORMAT_VERSION,
                              "dtype": _DTYPE.str, "columns": list(ring.columns),
                              "meta": meta or {}}).encode()
@@ -190,6 +275,7 @@ class TelemetryWriter:
         except BaseException:
             os.close(self._fd)
             raise
+        self._good_bytes = _FILE_HEADER.size + len(header)  # the file up to its last chunk
         _fsync_dir(self.path.parent)
         self._thread: threading.Thread | None = None
         if start:
@@ -197,24 +283,34 @@ class TelemetryWriter:
                                             daemon=True)
             self._thread.start()
 
+    @property
+    def lost_rows(self) -> int:
+        """Rows pushed that are not in the file: failed writes and the ring's overflow."""
+        return self.loss.lost + self.ring.dropped - self._dropped_seen
+
     def _run(self) -> None:
         # Absolute deadlines, so the time spent writing does not stretch the interval.
         next_s = time.monotonic() + self.flush_interval_s
         while not self._stop.wait(max(next_s - time.monotonic(), 0.0)):
             next_s = max(next_s + self.flush_interval_s, time.monotonic())
-            try:
-                self.write_pending()
-            except Exception:
-                return  # kept in self.error by write_pending; close() raises it
+            self.write_pending()
 
     def write_pending(self) -> int:
         """Append everything pushed since the last pass as one chunk and fsync it; returns the
-        number of rows written (0: nothing to do, no I/O)."""
+        number of rows written (0: nothing to do, or the write failed and was counted)."""
         with self._lock:
-            if self._closed or self.error is not None:
+            if self._closed:
                 return 0
             first_row, n = self.ring.drain_into(self._scratch)
+            dropped = self.ring.dropped
+            if dropped > self._dropped_seen:
+                self.loss.lost_some(dropped - self._dropped_seen,
+                                    "the writer fell a whole ring behind")
+                self._dropped_seen = dropped
             if n == 0:
+                return 0
+            if self._cannot_cut:
+                self.loss.lost_some(n, self.loss.cause or "the file cannot be appended to")
                 return 0
             payload = memoryview(self._scratch[:n]).cast("B")
             header = CHUNK_HEADER.pack(CHUNK_MAGIC, n, first_row, self.ring.n_cols,
@@ -224,29 +320,43 @@ class TelemetryWriter:
                 _write_all(self._fd, header)
                 _write_all(self._fd, payload)
                 _datasync(self._fd)
-            except BaseException as exc:
-                self.error = exc
-                raise
+            except OSError as exc:
+                self._lost_chunk(n, exc)
+                return 0
+            self._good_bytes += len(header) + len(payload)
             self.chunks_written += 1
             self.rows_written += n
+            self.loss.recovered()
             return n
 
+    def _lost_chunk(self, n: int, exc: OSError) -> None:
+        if self.error is None:
+            self.error = exc
+        # A partial chunk would end what a reader can read: cut it off, so that the chunks
+        # written once space comes back are readable (the gap in first_row shows the loss).
+        try:
+            os.ftruncate(self._fd, self._good_bytes)
+        except OSError:
+            self._cannot_cut = True
+        self.loss.lost_some(n, f"{describe_error(exc)} ({self.path})")
+
     def close(self) -> None:
-        """Stop the thread, write every row pushed so far, fsync, close. Idempotent; safe from
-        a SIGTERM handler (nothing here waits on the loop). Raises a kept write error."""
+        """Stop the thread, write every row pushed so far, fsync, close; tell the total of any
+        losses. Idempotent; safe from a SIGTERM handler (nothing here waits on the loop).
+        Write errors are counted and reported, never raised: the run's end (its safe command,
+        its exit status) must not depend on the disk."""
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join()
         try:
-            if not self._closed and self.error is None:
-                self.write_pending()
+            self.write_pending()
         finally:
             with self._lock:
                 if not self._closed:
                     self._closed = True
-                    os.close(self._fd)
-        if self.error is not None:
-            raise OSError(f"telemetry writing to {self.path} failed") from self.error
+                    with contextlib.suppress(OSError):
+                        os.close(self._fd)
+                    self.loss.final()
 
     def __enter__(self) -> TelemetryWriter:
         return self

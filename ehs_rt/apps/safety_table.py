@@ -85,6 +85,8 @@ NOT_INJECTED = {
     "loop_overruns": "tests/test_loop.py::test_slow_controller_faults_with_own_work_overruns_"
                      "and_safe_state",
     "internal_error": "tests/test_safety.py::test_exception_in_the_loop_sends_the_safe_command",
+    "telemetry_lost": "tests/test_telemetry_loss.py::test_telemetry_required_makes_a_full_"
+                      "disk_a_fault_and_exit_3",
 }
 
 
@@ -269,6 +271,20 @@ dropped and counted, never raised into the loop: the run goes on, and the count 
 on stderr at the end. The paths a run writes (`--metrics-json`, `--out`, `--record`,
 `--run-dir`) and `--duration` (0, or up to a week) are checked before the bus opens: a bad
 one is exit 2 naming it (`tests/test_run_exit.py`).
+
+Telemetry and recording losses are never silent: a telemetry row (`--run-dir`) or a recorded
+frame (`--record`) that cannot be written (ENOSPC, EIO; or the writer a whole ring behind) is
+a `telemetry_lost` / `recording_lost` warning at once, with the cause and the path, then at
+most one every 10 s while losses go on, and the total at the end; the metrics count them
+(`telemetry_lost` rows, `recording_lost` frames). The loop and the valves never wait on the
+disk: the telemetry file is cut back to its last complete chunk and writing resumes when
+space comes back; the recording stops at its first write error but its thread goes on
+draining the bus, whose queue is bounded (dropped frames counted). With `telemetry_required:
+true` (safety.yaml) a loss is the latched fault `telemetry_lost`. A run never overwrites a
+previous one: an existing `--run-dir DIR/telemetry.ehst` is refused (exit 2), and an existing
+`--record FILE` makes the run record to a fresh name beside it (`frames.1.log`,
+`frames.2.log`, ...; said on stderr), so a unit restarted with the same `--record` keeps the
+crashed run's frames.
 
 ## Fault injection
 

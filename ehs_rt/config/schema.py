@@ -270,6 +270,9 @@ class SafetyConfig:
     warn_fraction: float = rule("fraction", "warn when a value passes this share of its limit",
                                 0.8)
     warn_interval_s: float = rule("positive", "at most one warning of a kind per interval", 1.0)
+    telemetry_required: bool = rule(
+        "bool", "a telemetry row or recorded frame that cannot be written (a full disk) is a "
+                "fault (telemetry_lost); false: a warning and the telemetry_lost count", False)
 
 
 @dataclass(frozen=True)

@@ -115,6 +115,8 @@ class RunResult:
     # The whole run's figures, folded while it ran (``result`` keeps the last MEMORY_WINDOW_S
     # of a longer run), over runtime.yaml's windows.
     sync_tracking: SyncTracking | None = None
+    telemetry_lost: int = 0  # rows of the run directory's telemetry that are not in its file
+    recording_lost: int = 0  # frames that are not in the --record file
 
     def metrics(self, windows_s: tuple[tuple[float, float], ...]) -> dict:
         if self.sync_tracking is None or tuple(windows_s) != self.sync_tracking.windows_s:
@@ -133,6 +135,8 @@ class RunResult:
             "final_state": self.final_state,
             "faults": self.faults,
             "warnings": self.warnings,
+            "telemetry_lost": self.telemetry_lost,
+            "recording_lost": self.recording_lost,
             "bus_events": self.bus_events[:100],
         })
         return out
@@ -213,9 +217,29 @@ def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterfac
     return load.percent
 
 
+@dataclass
+class _Recordings:
+    """What the run writes beside the bus; their losses (warned by themselves) are counted
+    in the metrics and, with ``telemetry_required``, are a fault."""
+
+    writer: TelemetryWriter | None = None
+    recorder: Recorder | None = None
+
+    def lost(self) -> tuple[int, int]:
+        """(telemetry rows, recorded frames) lost so far."""
+        return (self.writer.lost_rows if self.writer is not None else 0,
+                self.recorder.lost_frames if self.recorder is not None else 0)
+
+    def cause(self) -> str | None:
+        for loss in (w.loss for w in (self.writer, self.recorder) if w is not None):
+            if loss.cause is not None:
+                return loss.cause
+        return None
+
+
 def _open_run_dir(stack: contextlib.ExitStack, config: Config,
-                  options: RunOptions) -> TelemetryRing | None:
-    """The run directory's telemetry file, closed (and its losses reported) by ``stack``."""
+                  options: RunOptions) -> TelemetryWriter | None:
+    """The run directory's telemetry file, closed (and its losses told) by ``stack``."""
     if not options.run_dir:
         return None
     run_dir = Path(options.run_dir)
@@ -225,15 +249,8 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config,
         "case": options.case, "controller": options.controller, "gains": config.gains.name,
         "period_s": config.period_s, "lockstep": options.lockstep,
         "states": list(STATE_NAMES), "causes": list(CAUSE_NAMES)})
-
-    def close() -> None:
-        writer.close()
-        if ring.dropped:
-            log.get().warning("telemetry_dropped", rows=ring.dropped,
-                              reason="the writer fell a whole ring behind")
-
-    stack.callback(close)
-    return ring
+    stack.callback(writer.close)
+    return writer
 
 
 def run(config: Config, options: RunOptions) -> RunResult:
@@ -244,6 +261,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
     scheduler = FixedRateScheduler(config.period_s, spin_s=loop_cfg.spin_s,
                                    max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
                                    log=_overrun_warning)
+    recordings = _Recordings()
     with contextlib.ExitStack() as stack:  # the teardown, last step first:
         cycle = _build_cycle(config, options, plan)
         backend = cycle.backend
@@ -258,20 +276,22 @@ def run(config: Config, options: RunOptions) -> RunResult:
             note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")))
         try:
             load_percent = _announce(config, options, backend)
-            cycle.rows.ring = _open_run_dir(files, config, options)
+            recordings.writer = _open_run_dir(files, config, options)
+            cycle.rows.ring = recordings.writer.ring if recordings.writer else None
             for line in apply_rt_settings(RtSettings(
                     fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
                     lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
                 log.get().info("rt_setup", step=line)
             if options.record_path:
-                files.callback(Recorder(backend.interface, backend.channel,
-                                        options.record_path).close)
+                recordings.recorder = Recorder(backend.interface, backend.channel,
+                                               options.record_path)
+                files.callback(recordings.recorder.close)
             # The heap is prepared (collect, freeze) before the bus is configured: the
             # collection takes tens of ms, which between configure's safe command and the
             # first cycle would let the amplifiers' communication timeout expire.
             with FrozenGc(loop_cfg.freeze_gc):
                 _configure(cycle, config, options, plan, load_percent)
-                startup_s = _cycles(cycle, scheduler, plan, options, progress)
+                startup_s = _cycles(cycle, scheduler, plan, options, progress, recordings)
         except BaseException as exc:
             # Whatever broke, the valves get the safe command before the process goes on.
             backend.error()
@@ -280,7 +300,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
                                    error=repr(exc))
                 log.get().error("fault", **cycle.monitor.faults[-1], exc_info=True)
             raise
-    return _result(config, options, cycle, scheduler, startup_s, load_percent)
+    return _result(config, options, cycle, scheduler, startup_s, load_percent, recordings,
+                   plan)
 
 
 def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _Plan,
@@ -296,10 +317,13 @@ def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _
 
 
 def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
-            options: RunOptions, progress: Progress) -> float:
+            options: RunOptions, progress: Progress, recordings: _Recordings) -> float:
     """The loop: wait for the deadline, reset if asked, one cycle, until the end. Returns
     the process's age at the first cycle (s)."""
     clock, notifier, period, rows = cycle.clock, cycle.notifier, cycle.period_s, cycle.rows
+    watch_losses = plan.safety.telemetry_required and (
+        recordings.writer is not None or recordings.recorder is not None)
+    lost_seen = (0, 0)
     stop, reset, lockstep = options.stop, options.reset, options.lockstep
     exit_on_fault = plan.safety.on_fault == "exit"
     watchdog_on = notifier.watchdog_interval_s > 0
@@ -320,6 +344,11 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
         last_wake = wake
         if rows.count - rows.folded >= rows.fold_rows:
             rows.fold()
+        if watch_losses and (lost := recordings.lost()) != lost_seen:
+            # Each new loss trips again after a reset: a disk still full stays a fault.
+            lost_seen = lost
+            cycle.telemetry_lost(k, rows_lost=lost[0], frames_lost=lost[1],
+                                 error=recordings.cause())
         progress.update(k * period)
         if (stop is not None and stop.is_set()) or (cycle.state == FAULT and exit_on_fault):
             break
@@ -337,9 +366,19 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
 
 
 def _result(config: Config, options: RunOptions, cycle: ControlCycle,
-            scheduler: FixedRateScheduler, startup_s: float, load_percent: float) -> RunResult:
+            scheduler: FixedRateScheduler, startup_s: float, load_percent: float,
+            recordings: _Recordings, plan: _Plan) -> RunResult:
     rows, backend, monitor = cycle.rows, cycle.backend, cycle.monitor
     rows.fold()
+    telemetry_lost, recording_lost = recordings.lost()  # the files are closed: final counts
+    if (plan.safety.telemetry_required and (telemetry_lost or recording_lost)
+            and cycle.state != FAULT):
+        # Lost in the last pass, at close (the valves have had their safe command): the run
+        # still ends in the fault, so that its status says the required record is incomplete.
+        monitor.trip(max(rows.count - 1, 0), "telemetry_lost", rows_lost=telemetry_lost,
+                     frames_lost=recording_lost, error=recordings.cause(), at="close")
+        log.get().error("fault", **monitor.fault)
+        cycle.state = FAULT
     record = rec.RunRecord(case=options.case, controller=options.controller,
                            gains=config.gains.name, period_s=config.period_s,
                            telemetry=rows.in_order(rows.tel))
@@ -354,7 +393,8 @@ def _result(config: Config, options: RunOptions, cycle: ControlCycle,
                      states=rows.in_order(rows.states), final_state=STATE_NAMES[cycle.state],
                      bus_events=list(backend.faults()), warnings=monitor.warnings,
                      sim_node=peer_stats() if peer_stats is not None else None,
-                     sync_tracking=rows.metrics)
+                     sync_tracking=rows.metrics, telemetry_lost=telemetry_lost,
+                     recording_lost=recording_lost)
 
 
 def process_age_s() -> float:

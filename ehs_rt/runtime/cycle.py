@@ -161,6 +161,14 @@ class ControlCycle:
             self.fault(k)
             self.backend.error()
 
+    def telemetry_lost(self, k: int, **why: object) -> None:
+        """With telemetry_required, rows or frames that could not be written: a fault, safe
+        command now."""
+        if self.state != FAULT:
+            self.monitor.trip(k, "telemetry_lost", **why)
+            self.fault(k)
+            self.backend.error()
+
     def reset(self, k: int) -> None:
         """An explicit reset: a latched fault is cleared and the runtime is configured again;
         with nothing latched the request is dropped (never kept for a later fault)."""

@@ -66,6 +66,9 @@ CAUSES = (
     Cause(16, "loop_overruns", "cycles ending past the next deadline",
           "max_consecutive_overruns (runtime.yaml) in a row"),
     Cause(17, "internal_error", "an unhandled exception in the loop", "the cycle it happens"),
+    Cause(25, "telemetry_lost", "with telemetry_required: a telemetry row or recorded frame "
+          "could not be written (full disk, the writer a whole ring behind)",
+          "the cycle after the writer's pass (flush interval 0.25 s)"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_NAMES = ("", *(c.name for c in CAUSES))  # by code
@@ -371,7 +374,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
                            if monitor.heartbeat_timeout_cycles else None),
         "bus_off": 1, "bus_errors": None, "controller_output_invalid": 1,
         "activation_timeout": monitor.activation_timeout_cycles + 1,
-        "loop_overruns": None, "internal_error": 1,
+        "loop_overruns": None, "internal_error": 1, "telemetry_lost": None,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
