@@ -250,3 +250,14 @@ def test_the_recorders_queue_stays_bounded_when_its_thread_stalls(request, tmp_p
     lines = (tmp_path / "frames.log").read_text().splitlines()
     assert rec.frames_written == len(lines) and rec.lost_frames == 2000 - len(lines) > 0
     assert "queue of 100 frames was full" in warn.named("recording_lost")[0]["cause"]
+
+
+def test_a_run_dir_on_a_disk_full_already_is_refused_naming_it(request, tiny_disk, capsys):
+    fill(tiny_disk)
+    run_dir = tiny_disk / "run"
+    status = main(["run", "--backend", "virtual", "--lockstep", "--duration", "1", "--quiet",
+                   "--channel", f"tl-{request.node.name}", "--run-dir", str(run_dir)])
+    assert status == runtime.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert (f"--run-dir {run_dir}: cannot write {run_dir / runtime.TELEMETRY_FILE}: ENOSPC"
+            in err)

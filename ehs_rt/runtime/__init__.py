@@ -47,10 +47,10 @@ from ehs_rt.runtime.cycle import (
     RuntimeState,
 )
 from ehs_rt.safety import CAUSE_NAMES, SafetyMonitor
-from ehs_rt.telemetry import TelemetryRing, TelemetryWriter
+from ehs_rt.telemetry import TelemetryRing, TelemetryWriter, describe_error
 
-__all__ = ["ACTIVE", "CONFIGURED", "FAULT", "STATE_NAMES", "STOPPING", "AtCycle", "Recorder",
-           "RunOptions", "RunResult", "RuntimeState", "run", "write_metrics"]
+__all__ = ["ACTIVE", "CONFIGURED", "FAULT", "STATE_NAMES", "STOPPING", "AtCycle", "OutputError",
+           "Recorder", "RunOptions", "RunResult", "RuntimeState", "run", "write_metrics"]
 
 EXIT_OK = 0
 EXIT_USAGE = 2  # bad config or arguments, hardware that cannot be opened
@@ -59,6 +59,11 @@ EXIT_INTERNAL = 4  # an unhandled exception (the safe command was sent first)
 UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
 MEMORY_WINDOW_S = 300.0  # a longer run (or an endless one) keeps its last 300 s in memory
 TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
+
+
+class OutputError(ValueError):
+    """A file the run writes (--run-dir's telemetry, --record) cannot be opened at start: a
+    refusal naming the path (exit 2), not an internal error."""
 
 
 class AtCycle:
@@ -243,12 +248,17 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config,
     if not options.run_dir:
         return None
     run_dir = Path(options.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     ring = TelemetryRing(rec.TEL_COLUMNS + rec.SAFETY_COLUMNS + TIMING_COLUMNS)
-    writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
-        "case": options.case, "controller": options.controller, "gains": config.gains.name,
-        "period_s": config.period_s, "lockstep": options.lockstep,
-        "states": list(STATE_NAMES), "causes": list(CAUSE_NAMES)})
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
+            "case": options.case, "controller": options.controller,
+            "gains": config.gains.name, "period_s": config.period_s,
+            "lockstep": options.lockstep, "states": list(STATE_NAMES),
+            "causes": list(CAUSE_NAMES)})
+    except OSError as exc:  # a full disk already, a file where the directory should be
+        raise OutputError(f"--run-dir {run_dir}: cannot write {run_dir / TELEMETRY_FILE}: "
+                          f"{describe_error(exc)}") from exc
     stack.callback(writer.close)
     return writer
 
@@ -283,8 +293,12 @@ def run(config: Config, options: RunOptions) -> RunResult:
                     lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
                 log.get().info("rt_setup", step=line)
             if options.record_path:
-                recordings.recorder = Recorder(backend.interface, backend.channel,
-                                               options.record_path)
+                try:
+                    recordings.recorder = Recorder(backend.interface, backend.channel,
+                                                   options.record_path)
+                except OSError as exc:
+                    raise OutputError(f"--record {options.record_path}: cannot write: "
+                                      f"{describe_error(exc)}") from exc
                 files.callback(recordings.recorder.close)
             # The heap is prepared (collect, freeze) before the bus is configured: the
             # collection takes tens of ms, which between configure's safe command and the
@@ -295,7 +309,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
         except BaseException as exc:
             # Whatever broke, the valves get the safe command before the process goes on.
             backend.error()
-            if not isinstance(exc, (KeyboardInterrupt, SystemExit, hal.HardwareError)):
+            if not isinstance(exc, (KeyboardInterrupt, SystemExit, hal.HardwareError,
+                                    OutputError)):
                 cycle.monitor.trip(max(cycle.rows.count - 1, 0), "internal_error",
                                    error=repr(exc))
                 log.get().error("fault", **cycle.monitor.faults[-1], exc_info=True)
