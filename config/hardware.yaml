@@ -5,6 +5,10 @@ bitrate_bit_s: 500000            # of the real bus: used for the bus-load figure
 dbc_file: ehs.dbc                # the frame map (docs/can.md), relative to this directory
 receive_window: 0.4              # wait at most 40 % of the period for the sensor frames
 safe_command_v: 0.0              # valve command of the safe state: spool centred
+safe_command_band_v: 0.5         # |safe_command_v| above this is refused, unless
+allow_safe_command_outside_band: false  # true: a safe state that drives the valves, chosen
+allow_network: false             # udp_multicast only in a network namespace whose only
+                                 # interface is lo (tools/lo-netns); true: on any network
 
 # The simulated plant as CAN devices: `ehs-rt sim-node`, or in-process with --backend virtual.
 # Its nodes' heartbeat period is the DBC's GenMsgCycleTime of the heartbeat messages.

@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import array
 import errno
+import socket
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import can
 import numpy as np
 
 from ehs_rt import hal
-from ehs_rt.config.schema import Config, HardwareConfig
+from ehs_rt.config.schema import Config, ConfigError, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
@@ -28,6 +30,7 @@ from ehs_rt.drivers.codec import (
     SENSOR_SLOTS,
     VALVE_FRAMES,
     FrameMap,
+    FrameMapError,
 )
 from ehs_rt.drivers.inprocess import InProcessBus
 
@@ -86,6 +89,35 @@ def open_advice(interface: str, channel: str, exc: OSError) -> str:
     if exc.errno in (errno.EPERM, errno.EACCES):
         return f"{what}. Not permitted: run with CAP_NET_RAW or as a member of the CAN group."
     return what
+
+
+# python-can interfaces that reach beyond this machine through the network stack: their
+# frames follow the default route unless the network namespace has nothing but lo.
+NETWORK_INTERFACES = ("udp_multicast",)
+
+
+def network_interfaces() -> list[str]:
+    """The network interfaces of this process's network namespace, by name."""
+    try:
+        return sorted(name for _, name in socket.if_nameindex())
+    except OSError:
+        return []
+
+
+def network_problem(config: Config, interface: str) -> str:
+    """Why ``interface`` may not run here, or '': a network bus runs only in a namespace
+    whose one interface is lo (tools/lo-netns), unless hardware.yaml allows it."""
+    if interface not in NETWORK_INTERFACES or config.hardware.allow_network:
+        return ""
+    names = network_interfaces()
+    if names == ["lo"]:
+        return ""
+    file = Path(config.directory) / "hardware.yaml"
+    return (f"{file}: allow_network: the {interface} backend in a network namespace with "
+            f"interfaces {', '.join(names) or 'unknown'}, not only lo: its frames would follow "
+            "the default route off this machine; run it inside a loopback-only namespace "
+            "(tools/lo-netns), or set allow_network: true (--set hardware.allow_network=true) "
+            "to send them onto this network")
 
 
 class CanBackend(hal.HardwareInterface):
@@ -181,8 +213,26 @@ class CanBackend(hal.HardwareInterface):
     def from_config(cls, config: Config, name: str, channel: str, *, lockstep: bool = False,
                     inject: tuple[str, ...] = ()) -> CanBackend:
         """Over python-can interface ``name`` (hardware, or a plant in another process)."""
+        problems = cls.config_problems(config, name, inject)
+        if problems:
+            raise ConfigError(problems)
         return cls(config.hardware, FrameMap(config.dbc_path), config.period_s,
                    interface=name, channel=channel, lockstep=lockstep)
+
+    @classmethod
+    def config_problems(cls, config: Config, name: str,
+                        inject: tuple[str, ...] = ()) -> list[str]:
+        """The frame map's problems (FrameMapError: layout, counters, DLC), a network bus
+        outside a loopback-only namespace, and the base class's (injections)."""
+        problems = super().config_problems(config, name, inject)
+        try:
+            FrameMap(config.dbc_path)
+        except FrameMapError as exc:
+            problems.append(str(exc))
+        network = network_problem(config, name)
+        if network:
+            problems.append(network)
+        return problems
 
     def _warm_up(self) -> None:
         """Load (or compile) the frame kernels now, not in the first cycle."""

@@ -234,7 +234,9 @@ CAN_ERR_PROT = 0x00000008  # protocol violation (an error frame on the bus)
 CAN_ERR_BUSOFF = 0x00000040  # the controller went bus-off
 
 
-MAX_FRAME_BYTES = 64  # CAN FD's largest frame; classical CAN carries 8
+MAX_FRAME_BYTES = 64  # CAN FD's largest frame: what the DBC parser is given at most
+CLASSICAL_FRAME_BYTES = 8  # what the backends send and receive (no CAN FD)
+COUNTER_MODULUS = 256  # the SYNC count and every frame counter run 0..255, then 0
 MAX_CYCLE_TIME_MS = 3_600_000  # a GenMsgCycleTime above an hour is taken for none
 _BO_LINE = re.compile(rb"^[ \t]*BO_[ \t]+\d+[ \t]+(\w+)[ \t]*:[ \t]*(\d+)", re.M)
 _SG_LINE = re.compile(rb"^[ \t]*SG_[ \t]+(\w+)[^:\n]*:[ \t]*(\d+)[ \t]*\|[ \t]*(\d+)", re.M)
@@ -255,6 +257,25 @@ def _check_sizes(path: Path, text: bytes) -> None:
             raise FrameMapError(f"{path}: signal {m[1].decode(errors='replace')} at bit "
                                 f"{int(m[2])}, {int(m[3])} bits long, lies beyond a "
                                 f"{MAX_FRAME_BYTES}-byte frame")
+
+
+def _counter_problem(codec: FrameCodec | None) -> str:
+    """What keeps a message's Counter from counting as the SYNC count does, or ''. The
+    backend locks each sensor's counter to the SYNC count modulo 256 and sends the valve
+    counter 0..255 (drivers/frame_kernel.py): the signal must carry each of 0..255 as
+    itself. A 4-bit counter saturates at 15 and a scale-2 one rounds odd counts, and the
+    amplifier then rejects half its frames."""
+    if codec is None or "Counter" not in codec.index:
+        return ""
+    sig = codec.signals[codec.index["Counter"]]
+    if (sig.scale == 1.0 and sig.offset == 0.0 and sig.raw_min <= 0
+            and sig.raw_max >= COUNTER_MODULUS - 1):
+        return ""
+    return (f"message {codec.name} signal Counter: expected a counter that carries 0 to "
+            f"{COUNTER_MODULUS - 1} as they are (scale 1, offset 0, at least 8 bits, its "
+            f"range [0, {COUNTER_MODULUS - 1}] or wider), got {sig.length_bits} bits"
+            f"{', signed' if sig.signed else ''}, scale {sig.scale:g}, offset {sig.offset:g}, "
+            f"range [{sig.minimum:g}, {sig.maximum:g}]")
 
 
 class FrameMap:
@@ -298,6 +319,15 @@ class FrameMap:
                 if sig not in codec.index:
                     problems.append(f"message {name} has no signal {sig} "
                                     f"(has: {', '.join(codec.index) or 'none'})")
+        for codec in self.by_name.values():
+            if codec.dlc > CLASSICAL_FRAME_BYTES:
+                problems.append(f"message {codec.name} has DLC {codec.dlc}; ehs-rt sends and "
+                                f"receives classical CAN frames, at most "
+                                f"{CLASSICAL_FRAME_BYTES} bytes")
+        for name in REQUIRED:
+            problem = _counter_problem(self.by_name.get(name))
+            if problem:
+                problems.append(problem)
         sync = self.by_name.get("SYNC")
         if sync is not None and sync.dlc and "Counter" not in sync.index:
             problems.append("message SYNC with data must carry a Counter signal")

@@ -17,7 +17,7 @@ from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import LOCKSTEP, REALTIME, SimNode
-from ehs_rt.plant.stability import substeps_for
+from ehs_rt.plant.stability import substeps_problem
 
 
 class VirtualBackend(CanBackend):
@@ -29,16 +29,30 @@ class VirtualBackend(CanBackend):
         self.sim_node = sim_node
 
     @classmethod
+    def config_problems(cls, config: Config, name: str,
+                        inject: tuple[str, ...] = ()) -> list[str]:
+        """The frame map's problems, its simulated plant's section and the plant's RK4
+        substeps at the control rate (the sim node checks them too; here first, naming the
+        config's file); faults to inject are this backend's to act on."""
+        problems = super().config_problems(config, name)
+        if config.hardware.sim_node is None:
+            problems.append(f"{Path(config.directory) / 'hardware.yaml'}: sim_node: missing "
+                            "(the virtual backend's simulated plant is configured there)")
+        substeps = substeps_problem(config.plant, config.period_s,
+                                    file=Path(config.directory) / "plant.yaml")
+        if substeps is not None:
+            problems.append(substeps)
+        return problems
+
+    @classmethod
     def from_config(cls, config: Config, name: str, channel: str, *, lockstep: bool = False,
                     inject: tuple[str, ...] = ()) -> VirtualBackend:
         hardware = config.hardware
-        if hardware.sim_node is None:
-            raise ConfigError([f"{Path(config.directory) / 'hardware.yaml'}: sim_node: missing "
-                               "(the virtual backend's simulated plant is configured there)"])
+        # Before a bus is opened that a ConfigError would leave behind.
+        problems = cls.config_problems(config, name, inject)
+        if problems:
+            raise ConfigError(problems)
         frame_map = FrameMap(config.dbc_path)
-        # The sim node checks its RK4 substeps too; here first, naming the config's file,
-        # and before a bus is opened that a ConfigError would leave behind.
-        substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
         sim_cfg = replace(hardware.sim_node, timing=LOCKSTEP if lockstep else REALTIME,
                           inject=hardware.sim_node.inject + tuple(inject))
         sim_node = SimNode(make_bus(INPROCESS, channel), frame_map, config.plant, sim_cfg,

@@ -32,7 +32,7 @@ def test_check_config_loads_the_dbc(tmp_path, capsys):
     shutil.copytree(DEFAULT_CONFIG_DIR, cfg)
     dbc = cfg / "ehs.dbc"
     dbc.write_text(dbc.read_text().replace(" SG_ Force : ", " SG_ Forc : "))
-    assert main(["check-config", str(cfg)]) == 1
+    assert main(["check-config", str(cfg)]) == 2
     err = capsys.readouterr().err
     assert f"{dbc}: message LOADCELL_FORCE has no signal Force (has: Forc, Counter)" in err
 
@@ -41,7 +41,7 @@ def test_check_config_names_a_missing_dbc(tmp_path, capsys):
     cfg = tmp_path / "config"
     shutil.copytree(DEFAULT_CONFIG_DIR, cfg)
     (cfg / "ehs.dbc").unlink()
-    assert main(["check-config", str(cfg)]) == 1
+    assert main(["check-config", str(cfg)]) == 2
     assert "hardware.yaml: dbc_file: expected a DBC file" in capsys.readouterr().err
 
 

@@ -526,8 +526,8 @@ BOTH = ("cylinder1", "cylinder2")
     ("coupling.stiffness_n_m", -1e5, ["coupling.stiffness_n_m"], "expected a number >= 0"),
     ("coupling.damping_n_s_m", -1.0, ["coupling.damping_n_s_m"], "expected a number >= 0"),
     # substeps
-    ("substeps", 0, ["substeps"], "expected an integer >= 1 or auto, got 0"),
-    ("substeps", -3, ["substeps"], "expected an integer >= 1 or auto, got -3"),
+    ("substeps", 0, ["substeps"], "expected an integer from 1 to 10000 or auto, got 0"),
+    ("substeps", -3, ["substeps"], "expected an integer from 1 to 10000 or auto, got -3"),
     ("substeps", 1.5, ["substeps"], "expected an integer or auto, got 1.5"),
     ("substeps", 2.0, ["substeps"], "expected an integer or auto, got 2.0"),
     ("substeps", "2", ["substeps"], "expected an integer or auto, got '2'"),

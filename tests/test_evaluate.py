@@ -175,7 +175,7 @@ def test_bad_suite_gets_the_loaders_messages_and_exit_code(tmp_path, capsys):
      "scenarios[0].class: expected one of nominal, load, wear, coupling, rate, noise, "
      "trajectory, got 'misc'"),
     ("scenarios: [{name: a, case: sine, set: {plant.substeps: 0}}]\n",
-     "(--set substeps=0): substeps: expected an integer >= 1 or auto, got 0"),
+     "(--set substeps=0): substeps: expected an integer from 1 to 10000 or auto, got 0"),
 ])
 def test_bad_suite_messages(tmp_path, text, expected):
     suite = tmp_path / "s.yaml"

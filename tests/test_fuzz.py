@@ -13,7 +13,7 @@ The goal: no input crashes the runtime, and every bad input gives a clear error.
 - ``ehs_rt/config/loader.py`` and ``ehs-rt check-config``: a config directory with values
   replaced by arbitrary YAML data, keys deleted or added, files garbled, emptied, removed or
   not UTF-8 either loads or gives ConfigError lines ``FILE: key.path: ...`` naming the
-  changed file; the command exits 0 or 1.
+  changed file; the command exits 0 or 2.
 
 Bugs these properties found are pinned as strict xfail tests with their minimal example
 (``reason="BUG: ..."``); the properties leave out exactly those inputs (each place says so,
@@ -1084,7 +1084,7 @@ _dbc_op = st.lists(_dbc_ops, min_size=1, max_size=2).map(lambda ops: ("ehs.dbc",
 
 @fuzz(60)
 @given(st.lists(st.one_of(_tree_op(), _raw_op, _dbc_op), min_size=1, max_size=2))
-def test_check_config_exits_0_or_1_and_prints_each_problem(ops):
+def test_check_config_exits_0_or_2_and_prints_each_problem(ops):
     with _config_copy() as directory:
         changed = set()
         for op in ops:
@@ -1101,7 +1101,7 @@ def test_check_config_exits_0_or_1_and_prints_each_problem(ops):
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             rc = main(["check-config", str(directory)])
         problems = check_directory(directory)
-        assert rc in (0, 1)
+        assert rc in (0, 2)
         if rc == 0:
             assert problems == [] and out.getvalue() == "ok\n"
             return
@@ -1158,7 +1158,7 @@ def test_deeply_nested_yaml_is_a_config_error(tmp_path, via):
         _assert_clear(info.value.problems, directory, {"runtime.yaml"})
     else:
         with contextlib.redirect_stderr(io.StringIO()):
-            assert main(["check-config", str(directory)]) == 1
+            assert main(["check-config", str(directory)]) == 2
 
 
 @pytest.mark.parametrize("via", ["load_config", "check-config"])
@@ -1174,7 +1174,7 @@ def test_a_too_long_dbc_file_name_is_a_config_error(tmp_path, via):
         assert any(": dbc_file: " in line for line in info.value.problems)
     else:
         with contextlib.redirect_stderr(io.StringIO()):
-            assert main(["check-config", str(directory)]) == 1
+            assert main(["check-config", str(directory)]) == 2
 
 
 def test_yaml_merge_keys_work_as_in_safe_load(tmp_path):

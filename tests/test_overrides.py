@@ -399,14 +399,14 @@ def test_check_config_checks_the_overridden_config(capsys: pytest.CaptureFixture
     assert cli.main(["check-config", "--set", "runtime.rate_hz=1000"]) == 0
     assert capsys.readouterr().out == "ok\n"
     assert cli.main(["check-config", "--set", "runtime.rate_hz=5000", "--set",
-                     "plant.cylinder1.foo=1"]) == 1
+                     "plant.cylinder1.foo=1"]) == 2
     err = capsys.readouterr().err.splitlines()
     assert err[0].startswith(f"{DEFAULT_CONFIG_DIR / 'plant.yaml'} (--set cylinder1.foo=1): "
                              "cylinder1.foo: unknown key (known: area_cap_m2, ")
     assert err[1:] == [f"{DEFAULT_CONFIG_DIR / 'runtime.yaml'} (--set rate_hz=5000): rate_hz: "
                        "expected a rate from 100 to 1000 Hz, got 5000", "2 problem(s)"]
     # The DBC that check-config loads is the one the overrides name.
-    assert cli.main(["check-config", "--set", "hardware.dbc_file=runtime.yaml"]) == 1
+    assert cli.main(["check-config", "--set", "hardware.dbc_file=runtime.yaml"]) == 2
     assert "runtime.yaml" in capsys.readouterr().err
 
 

@@ -227,7 +227,7 @@ def _stiff_config_dir(tmp_path: Path, substeps: str) -> Path:
 
 def test_check_config_reports_too_few_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     target = _stiff_config_dir(tmp_path, "1")
-    assert main(["check-config", str(target)]) == 1
+    assert main(["check-config", str(target)]) == 2
     err = capsys.readouterr().err.splitlines()
     assert err == [f"{target / 'plant.yaml'}: substeps: 1 RK4 step per 5 ms period is unstable "
                    "for this plant (fastest mode 707 rad/s, coupling stiffness 1e7 N/m); needs "

@@ -1,37 +1,30 @@
 """``ehs-rt check-config [DIR] [--set FILE.key.path=VALUE]``: a config directory checked (with
-the overrides, as every command that loads it would); prints ok or the problems."""
+the overrides, as every command that loads it would); prints ok, or the problems and exits 2
+as run does with them."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from ehs_rt.apps.options import add_set_arg
 from ehs_rt.config import check_directory, load_config
-from ehs_rt.drivers.codec import FrameMap, FrameMapError
-from ehs_rt.plant.stability import substeps_problem
+from ehs_rt.runtime import EXIT_USAGE
+from ehs_rt.runtime.preflight import preflight_problems
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
     problems = check_directory(args.dir, overrides=args.overrides)
     if not problems:
-        # What the config layer cannot check on its own: the frame map's layout, and the
-        # plant's RK4 substeps at the control rate (the plant model is a layer above it).
-        config = load_config(args.dir, overrides=args.overrides)
-        try:
-            FrameMap(config.dbc_path)
-        except FrameMapError as exc:
-            problems.append(str(exc))
-        substeps = substeps_problem(config.plant, config.period_s,
-                                    file=Path(config.directory) / "plant.yaml")
-        if substeps is not None:
-            problems.append(substeps)
+        # What the config layer cannot check on its own, as run checks it before it opens
+        # anything: the backend's (frame map, simulated plant, network), the injections,
+        # the loop at the rate.
+        problems = preflight_problems(load_config(args.dir, overrides=args.overrides))
     if problems:
         for line in problems:
             print(line, file=sys.stderr)
         print(f"{len(problems)} problem(s)", file=sys.stderr)
-        return 1
+        return EXIT_USAGE
     print("ok")
     return 0
 

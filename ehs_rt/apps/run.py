@@ -24,6 +24,7 @@ from ehs_rt.apps.options import (
     with_rate,
 )
 from ehs_rt.config import Config, ConfigError
+from ehs_rt.config.schema import MAX_DURATION_S
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.drivers import backend_names
 from ehs_rt.hal import HardwareError
@@ -51,10 +52,6 @@ def format_timing(timing: dict) -> str:
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 EXIT_OUTPUT_FAILED = 1  # the run ended well, but writing its results failed
 
-
-# A finite run keeps its telemetry in memory (23 float64 columns a cycle): a week at 1 kHz is
-# 1.1e8 rows, 20 GB. Longer runs go with --duration 0 (until stopped, into a ring).
-MAX_DURATION_S = 7 * 24 * 3600.0
 
 
 def check_outputs(args: argparse.Namespace) -> None:

@@ -13,8 +13,8 @@ from pathlib import Path
 from ehs_rt import log
 from ehs_rt.apps.options import add_inject_arg, add_set_arg
 from ehs_rt.config import load_config
-from ehs_rt.config.schema import Config
-from ehs_rt.drivers.can_backend import open_bus
+from ehs_rt.config.schema import Config, ConfigError
+from ehs_rt.drivers.can_backend import network_problem, open_bus
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.plant.stability import substeps_for
@@ -33,6 +33,9 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     frame_map = FrameMap(config.dbc_path)
     # Before the bus opens: too few RK4 substeps for the plant is a ConfigError (exit 2).
     substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
+    network = network_problem(config, interface)
+    if network:
+        raise ConfigError([network])
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
     bus = open_bus(interface, channel, listen)

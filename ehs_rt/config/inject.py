@@ -24,6 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from ehs_rt.config.schema import MAX_BITRATE_BIT_S
+
 SENSOR_TARGETS = {
     "position1": "AXIS1_POSITION",
     "position2": "AXIS2_POSITION",
@@ -49,6 +51,18 @@ KINDS: dict[str, tuple[tuple[str, ...], str | None]] = {
     "error_frames": (("bus",), "error frames per second"),
 }
 CORRUPT_MODES = ("dlc", "range")
+# The shortest error frame is 17 bits (a 6-bit flag, an 8-bit delimiter, 3 bits of
+# intermission): no bus carries more than its bit rate / 17 of them a second, 58,823 at
+# classical CAN's fastest 1 Mbit/s (the run checks the configured bit rate). The sim node
+# sends the due ones at each SYNC: 1e9 a second never ended a cycle.
+ERROR_FRAME_BITS = 17
+# A frame later than this is a dropped one (drop:); each one delayed waits in memory.
+MAX_DELAY_S = 1.0
+
+
+def max_error_frames_per_s(bitrate_bit_s: float) -> float:
+    """The most error frames a second a bus at ``bitrate_bit_s`` can carry."""
+    return bitrate_bit_s / ERROR_FRAME_BITS
 
 
 class InjectionError(ValueError):
@@ -135,6 +149,14 @@ def parse_injection(spec: object) -> Injection:
         value = _number(given, positional, text)
         if kind in ("noise", "delay", "error_frames") and value <= 0:
             raise InjectionError(f"{text!r}: {positional} must be > 0, got {value:g}")
+        if kind == "delay" and value > MAX_DELAY_S:
+            raise InjectionError(f"{text!r}: {positional} must be <= {MAX_DELAY_S:g} s (a frame "
+                                 f"that late is a dropped one: drop:{target}), got {value:g}")
+        limit = max_error_frames_per_s(MAX_BITRATE_BIT_S)
+        if kind == "error_frames" and value > limit:
+            raise InjectionError(f"{text!r}: {positional} must be <= {limit:.0f} (a bus at "
+                                 f"{MAX_BITRATE_BIT_S / 1e6:g} Mbit/s carries no more), got "
+                                 f"{value:g}")
     if kind == "error_frames" and given is None:
         value = 100.0
     return Injection(kind=kind, target=target, time_s=time_s, duration_s=duration_s,

@@ -35,6 +35,8 @@ import yaml
 
 from ehs_rt.config.inject import InjectionError, parse_injection
 from ehs_rt.config.schema import (
+    MAX_DURATION_S,
+    MAX_SUBSTEPS,
     CaseConfig,
     Config,
     ConfigError,
@@ -71,6 +73,10 @@ DEFAULT_CONFIG_DIR = _default_config_dir()
 MIN_RATE_HZ = 100.0
 MAX_RATE_HZ = 1000.0
 MAX_CPU = 4095  # CPU numbers beyond a kernel's CPU mask size are not CPUs
+# A config file is a few kB; these bound what a file (or a --set VALUE) can make the loader
+# and its messages do: the bytes read, and the values its aliases expand to.
+MAX_YAML_BYTES = 1_000_000
+MAX_YAML_NODES = 100_000
 
 
 class _Loader(yaml.SafeLoader):
@@ -96,6 +102,45 @@ class _Loader(yaml.SafeLoader):
             seen.add(key)
         self.flatten_mapping(node)
         return super().construct_mapping(node, deep=deep)
+
+
+    def compose_document(self) -> yaml.Node:
+        # PyYAML composes an alias as the node it names, once: the document stays small,
+        # but whatever walks its values (a message's repr, a copy) walks every expansion;
+        # nine lists of nine aliases, nine deep, are 387 million values.
+        node = super().compose_document()
+        nodes = _expanded_nodes(node, {}, set())
+        if nodes > MAX_YAML_NODES:
+            raise yaml.composer.ComposerError(
+                None, None, f"its aliases expand to more than {MAX_YAML_NODES} values",
+                node.start_mark)
+        return node
+
+
+def _expanded_nodes(node: yaml.Node, seen: dict[int, int], open_: set[int]) -> int:
+    """How many nodes ``node`` is with every alias written out (an alias inside the node it
+    names counts as more than any bound); each node is counted once, by its identity."""
+    key = id(node)
+    if key in seen:
+        return seen[key]
+    if key in open_:
+        return MAX_YAML_NODES + 1
+    open_.add(key)
+    total = 1
+    if isinstance(node, yaml.SequenceNode):
+        for child in node.value:
+            total += _expanded_nodes(child, seen, open_)
+            if total > MAX_YAML_NODES:
+                break
+    elif isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            total += (_expanded_nodes(key_node, seen, open_)
+                      + _expanded_nodes(value_node, seen, open_))
+            if total > MAX_YAML_NODES:
+                break
+    open_.discard(key)
+    seen[key] = total
+    return total
 
 
 _Loader.add_implicit_resolver(
@@ -211,7 +256,16 @@ def _describe(value: Any) -> str:
 def read_yaml(file: Path) -> Any:
     """The parsed YAML document; a missing or unparsable file is a ConfigError."""
     try:
-        text = file.read_text(encoding="utf-8")
+        size = file.stat().st_size
+        if size > MAX_YAML_BYTES:
+            raise ConfigError([f"{file}: {size} bytes; a config file may have at most "
+                               f"{MAX_YAML_BYTES}"])
+        with file.open(encoding="utf-8") as f:
+            # stat does not bound what a FIFO or a growing file gives: read one byte more.
+            text = f.read(MAX_YAML_BYTES + 1)
+        if len(text.encode("utf-8")) > MAX_YAML_BYTES:
+            raise ConfigError([f"{file}: more than {MAX_YAML_BYTES} bytes; a config file may "
+                               f"have at most {MAX_YAML_BYTES}"])
     except FileNotFoundError:
         raise ConfigError([f"{file}: file not found"]) from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -327,6 +381,9 @@ def check_fields(cls: type, data: Any, path: str, problems: _Problems,
             continue
         value = mapping[f.name]
         expected = check_value(f.metadata["check"], value)
+        at_most = f.metadata.get("at_most")
+        if expected is None and at_most is not None and value > at_most:
+            expected = f"a number <= {at_most:g}"
         if expected is not None:
             problems.add(where(f.name), f"expected {expected}, got {_describe(value)}")
             continue
@@ -439,7 +496,7 @@ def load_plant(file: Path, overrides: Sequence[Override] = ()) -> PlantConfig:
     coupling = build_flat(CouplingParams, data.get("coupling"), "coupling", problems)
     initial = check_fields(InitialState, data.get("initial"), "initial", problems)
     substeps = data.get("substeps", "auto")
-    expected = check_value("int>=1", substeps) if substeps != "auto" else None
+    expected = check_value(f"int:1..{MAX_SUBSTEPS}", substeps) if substeps != "auto" else None
     if expected is not None:
         problems.add("substeps", f"expected {expected} or auto, got {_describe(substeps)}")
     if initial is not None:
@@ -553,6 +610,8 @@ def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, Case
             _check_trajectory(tr, f"{path}.trajectory", problems)
         duration = body.get("duration_s")
         expected = check_value("positive", duration) if duration is not None else "a number > 0"
+        if expected is None and duration > MAX_DURATION_S:
+            expected = f"a number <= {MAX_DURATION_S:g} (a week)"
         if expected is not None:
             problems.add(f"{path}.duration_s", f"expected {expected}, got {_describe(duration)}")
         if tr is not None and expected is None:
@@ -700,6 +759,12 @@ def _safe_command_problems(hardware: HardwareConfig, plant: PlantConfig,
         if abs(value) > limit:
             problems.add(key, f"expected a valve command within the valves' range ±{limit:g} V "
                               f"(plant.yaml valve_limit_v), got {value:g}")
+        elif (key == "safe_command_v" and abs(value) > hardware.safe_command_band_v
+              and not hardware.allow_safe_command_outside_band):
+            # The simulated amplifier's fail-safe is the plant's, not a choice of this config.
+            problems.add(key, f"expected a safe command within safe_command_band_v "
+                              f"±{hardware.safe_command_band_v:g} V, got {value:g} (a safe state "
+                              "that drives the valves: allow_safe_command_outside_band: true)")
 
 
 # --- the whole directory ------------------------------------------------------------------

@@ -23,11 +23,28 @@ class ConfigError(Exception):
 
 
 _REQUIRED = object()
+# The longest timeout, interval or period a config may give (an hour): longer ones are no
+# supervision, and 1e308 s overflows when counted in cycles.
+MAX_TIMEOUT_S = 3600.0
+# Beyond this many RK4 steps per period a plant is too stiff for a fixed-step simulation
+# (ehs_rt.plant.stability), and an explicit count this large never ends a period.
+MAX_SUBSTEPS = 10_000
+MAX_BITRATE_BIT_S = 1e6  # classical CAN's fastest
+# The longest run or case: a finite run keeps its telemetry in memory (23 float64 columns a
+# cycle), a week at 1 kHz is 1.1e8 rows, 20 GB. Longer runs go with --duration 0 (until
+# stopped, into a ring).
+MAX_DURATION_S = 7 * 24 * 3600.0
+# A count of cycles in a config: up to 1e6 (83 min at 200 Hz); the kernels keep counts in
+# int64, which a YAML integer can exceed.
+COUNT_0, COUNT_1 = "int:0..1000000", "int:1..1000000"
 
 
-def rule(check: str, doc: str = "", default: Any = _REQUIRED) -> Any:
-    """A dataclass field with a value rule: 'positive', 'nonnegative', 'finite', 'int>=1', ..."""
-    meta = {"check": check, "doc": doc}
+def rule(check: str, doc: str = "", default: Any = _REQUIRED, *,
+         at_most: float | None = None) -> Any:
+    """A dataclass field with a value rule: 'positive', 'nonnegative', 'finite', 'int>=1', ...;
+    ``at_most``: the largest value the rule takes too (a time or a rate far beyond any
+    use turns into an overflow or a loop that never ends)."""
+    meta = {"check": check, "doc": doc, "at_most": at_most}
     if default is _REQUIRED:
         return field(metadata=meta)
     return field(default=default, metadata=meta)
@@ -193,7 +210,7 @@ class LoopConfig:
 
     spin_s: float = rule("nonnegative", "spin on the clock for this long before each deadline",
                          0.0)
-    max_consecutive_overruns: int = rule("int>=1", "this many overruns in a row fault", 10)
+    max_consecutive_overruns: int = rule(COUNT_1, "this many overruns in a row fault", 10)
     fifo_priority: int = rule("int:0..99", "SCHED_FIFO priority 1..99; 0 = default scheduler", 0)
     cpu_affinity: tuple[int, ...] = ()  # CPUs to run on; empty = all
     lock_memory: bool = rule("bool", "mlockall(MCL_CURRENT | MCL_FUTURE)", False)
@@ -214,15 +231,18 @@ class SimNodeConfig:
     timing: str = rule("choice:lockstep|realtime",
                        "lockstep: each SYNC advances the plant by one period; realtime: by "
                        "the elapsed monotonic time")
-    valve_timeout_s: float = rule("positive", "no valve frame for this long: fail-safe spool")
+    valve_timeout_s: float = rule("positive", "no valve frame for this long: fail-safe spool",
+                                  at_most=MAX_TIMEOUT_S)
     failsafe_command_v: float = rule("finite", "valve input of the fail-safe spool position")
-    latency_s: float = rule("nonnegative", "delay between SYNC and the sensor frames")
+    latency_s: float = rule("nonnegative", "delay between SYNC and the sensor frames",
+                            at_most=1.0)
     position_noise_m: float = rule("nonnegative", "standard deviation of sensor noise", 0.0)
     pressure_noise_pa: float = rule("nonnegative", "", 0.0)
     force_noise_n: float = rule("nonnegative", "", 0.0)
     seed: int = rule("int>=0", "random seed of the noise", 0)
     heartbeat_period_s: float = rule(
-        "nonnegative", "override of the heartbeat period that the DBC's GenMsgCycleTime gives", 0.0)
+        "nonnegative", "override of the heartbeat period that the DBC's GenMsgCycleTime gives", 0.0,
+        at_most=MAX_TIMEOUT_S)
     inject: tuple[str, ...] = ()  # faults to inject, KIND:TARGET@TIME[:ARGS] (docs/safety.md)
 
 
@@ -232,10 +252,20 @@ class HardwareConfig:
 
     backend: str = rule("choice:virtual|socketcan|udp_multicast", "hardware backend")
     channel: str = rule("str", "virtual channel name, or the CAN interface (vcan0, can0)")
-    bitrate_bit_s: float = rule("positive", "CAN bitrate, for the bus-load figure")
+    bitrate_bit_s: float = rule("positive", "CAN bitrate, for the bus-load figure",
+                                at_most=MAX_BITRATE_BIT_S)
     dbc_file: str = rule("str", "the frame map, relative to the config directory")
     receive_window: float = rule("fraction", "share of the period to wait for sensor frames")
     safe_command_v: float = rule("finite", "valve command of the safe state (both valves)")
+    safe_command_band_v: float = rule(
+        "nonnegative", "|safe_command_v| above this is refused unless allowed below: a safe "
+                       "state that drives the spool is a choice to write down", 0.5)
+    allow_safe_command_outside_band: bool = rule(
+        "bool", "take a safe_command_v outside safe_command_band_v (still within the valves' "
+                "range)", False)
+    allow_network: bool = rule(
+        "bool", "udp_multicast outside a network namespace whose only interface is lo (its "
+                "frames then follow the default route off the machine)", False)
     sim_node: SimNodeConfig | None = None
 
 
@@ -249,27 +279,31 @@ class SafetyConfig:
     following_error_max_m: float = rule("positive", "limit of |r - y| per cylinder")
     sync_error_max_m: float = rule("positive", "limit of |y1 - y2|")
     heartbeat_timeout_s: float = rule(
-        "nonnegative", "a node's heartbeat older than this faults (0: not checked)")
+        "nonnegative", "a node's heartbeat older than this faults (0: not checked)",
+        at_most=MAX_TIMEOUT_S)
     max_missing_cycles: int = rule(
-        "int>=0", "cycles in a row a sensor frame may be missing, late or rejected; in such a "
-                  "cycle the controller does not step and no valve frame is sent", 3)
+        COUNT_0, "cycles in a row a sensor frame may be missing, late or rejected; in such a "
+                 "cycle the controller does not step and no valve frame is sent", 3)
     max_stale_cycles: int = rule(
-        "int>=0", "cycles in a row a sensor may repeat its counter (0: the first repeat faults)", 0)
+        COUNT_0, "cycles in a row a sensor may repeat its counter (0: the first repeat faults)",
+        0)
     frozen_position_cycles: int = rule(
-        "int>=1", "cycles a position may stay bit-identical while its valve is driven", 20)
+        COUNT_1, "cycles a position may stay bit-identical while its valve is driven", 20)
     frozen_min_command_v: float = rule(
         "positive", "valve command magnitude that must move the rod within those cycles", 1.0)
     max_bus_errors_per_s: float = rule(
         "nonnegative", "error frames, send and receive errors: more than this many in a second "
                        "(leaky bucket) fault; bus-off faults at once", 10.0)
     activation_timeout_s: float = rule(
-        "positive", "the loop must see every sensor plausible within this time of start", 1.0)
+        "positive", "the loop must see every sensor plausible within this time of start", 1.0,
+        at_most=MAX_TIMEOUT_S)
     on_fault: str = rule("choice:hold|exit",
                          "hold: keep cycling in the safe state until reset or stop; exit: end "
                          "the run", "hold")
     warn_fraction: float = rule("fraction", "warn when a value passes this share of its limit",
                                 0.8)
-    warn_interval_s: float = rule("positive", "at most one warning of a kind per interval", 1.0)
+    warn_interval_s: float = rule("positive", "at most one warning of a kind per interval", 1.0,
+                                  at_most=MAX_TIMEOUT_S)
 
 
 @dataclass(frozen=True)

@@ -142,6 +142,17 @@ class HardwareInterface(ABC):
         """The backend registered as ``name`` on ``channel``, from the config directory
         (``lockstep`` and ``inject`` only mean something to a simulated plant)."""
 
+    @classmethod
+    def config_problems(cls, config: Config, name: str,
+                        inject: tuple[str, ...] = ()) -> list[str]:
+        """What keeps this backend from running ``config`` with faults ``inject`` (--inject),
+        each naming its file and key or option; run refuses them before anything opens and
+        check-config reports them (ehs_rt.runtime.preflight). Here: any injection, which only
+        a simulated plant in this process acts on (a backend that has one says so)."""
+        return [f"--inject {spec}: the {name} backend has no simulated plant in this process "
+                "to inject it into (--backend virtual, or ehs-rt sim-node --inject for a "
+                "plant in its own process)" for spec in inject]
+
     # --- lifecycle ------------------------------------------------------------------------
     def configure(self) -> None:
         self._expect(LifecycleState.UNCONFIGURED, "configure")

@@ -45,13 +45,12 @@ from pathlib import Path
 import numpy as np
 
 from ehs_rt import log
-from ehs_rt.config.schema import ConfigError, PlantConfig
+from ehs_rt.config.schema import MAX_SUBSTEPS, ConfigError, PlantConfig
 from ehs_rt.plant import model as pm
 from ehs_rt.plant.params import initial_state, plant_vector
 
 AUTO = "auto"
 STEP_MARGIN = 4.0  # n such that STEP_MARGIN * h λ / n is still inside the stability region
-MAX_SUBSTEPS = 10_000  # beyond this the plant is too stiff for a fixed-step simulation
 # RK4's stability region lies within |z| < 2.96 (its widest point, near arg z = 100°): a
 # lower bound for the search.
 _REGION_RADIUS = 2.96

@@ -24,7 +24,7 @@ import numpy as np
 
 from ehs_rt import hal, log
 from ehs_rt import record as rec
-from ehs_rt.config.schema import Config, SafetyConfig
+from ehs_rt.config.schema import Config, ConfigError, SafetyConfig
 from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.drivers import backend_class
@@ -46,6 +46,7 @@ from ehs_rt.runtime.cycle import (
     CycleRows,
     RuntimeState,
 )
+from ehs_rt.runtime.preflight import preflight_problems
 from ehs_rt.safety import CAUSE_NAMES, SafetyMonitor
 from ehs_rt.telemetry import TelemetryRing, TelemetryWriter
 
@@ -155,6 +156,9 @@ def _plan(config: Config, options: RunOptions) -> _Plan:
     if not (duration_s >= 0 and math.isfinite(duration_s)):
         raise ValueError(f"duration must be a number of seconds >= 0 (0: until stopped), "
                          f"got {duration_s!r}")
+    problems = preflight_problems(config, options.backend, options.inject, duration_s)
+    if problems:
+        raise ConfigError(problems)
     until_stopped = duration_s == 0
     n = UNTIL_STOPPED_CYCLES if until_stopped else rec.n_periods(duration_s, config.period_s)
     # Rows kept in memory: the whole run, or the last MEMORY_WINDOW_S of an endless one (a

@@ -1,0 +1,91 @@
+"""What ``ehs-rt run`` refuses before anything opens, and ``ehs-rt check-config`` reports: one
+function for both, so that a config the one passes the other does not refuse.
+
+The config layer checks each file and the relations between files; what needs the layers
+above it is here: the backend's own problems (``HardwareInterface.config_problems``: the
+frame map, a simulated plant's section and RK4 substeps, a network bus outside a
+loopback-only namespace, faults to inject where nothing acts on them), injections that can
+never fire in the run or that no bus could carry, and the loop's settings at the rate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from ehs_rt.config.inject import (
+    HEARTBEAT_TARGETS,
+    InjectionError,
+    max_error_frames_per_s,
+    parse_injection,
+)
+from ehs_rt.config.schema import Config
+from ehs_rt.drivers import backend_class
+from ehs_rt.drivers.codec import FrameMap, FrameMapError
+from ehs_rt.hal import HardwareError
+
+
+def preflight_problems(config: Config, backend: str | None = None,
+                       inject: Sequence[str] = (), duration_s: float | None = None) -> list[str]:
+    """Every problem that keeps ``config`` from running on ``backend`` (default: hardware.yaml's)
+    with the faults ``inject`` (--inject) for ``duration_s`` (None: unknown, as for
+    check-config; 0: until stopped); [] if none. Opens nothing."""
+    name = backend or config.hardware.backend
+    try:
+        cls = backend_class(name)
+    except HardwareError as exc:
+        return [str(exc)]
+    problems = cls.config_problems(config, name, tuple(inject))
+    problems += _loop_problems(config)
+    try:
+        frame_map = FrameMap(config.dbc_path)
+    except FrameMapError:
+        frame_map = None  # the backend reported it
+    hardware_file = Path(config.directory) / "hardware.yaml"
+    specs = [(f"{hardware_file}: sim_node.inject[{j}]", spec) for j, spec in
+             enumerate(config.hardware.sim_node.inject if config.hardware.sim_node else ())]
+    specs += [(f"--inject {spec}", spec) for spec in inject]
+    for where, spec in specs:
+        problems += [f"{where}: {p}" for p in _injection_problems(config, spec, frame_map,
+                                                                  duration_s)]
+    return problems
+
+
+def _loop_problems(config: Config) -> list[str]:
+    spin_s = config.runtime.loop.spin_s
+    if spin_s < config.period_s:
+        return []
+    return [f"{Path(config.directory) / 'runtime.yaml'}: loop.spin_s (or --spin): expected "
+            f"less than the period {config.period_s * 1e3:g} ms, got {spin_s:g} s (the loop "
+            "would spin through every period)"]
+
+
+def _injection_problems(config: Config, spec: str, frame_map: FrameMap | None,
+                        duration_s: float | None) -> list[str]:
+    """Why an injection (already parsed once, at load or by argparse) cannot act in this
+    run: it starts after the run ends, lasts less than a period (so that no SYNC may fall
+    in it), sends more error frames than the bus carries, or aims at a heartbeat the frame
+    map does not have."""
+    try:
+        inj = parse_injection(spec)
+    except InjectionError as exc:
+        return [str(exc)]
+    period_s = config.period_s
+    problems = []
+    if duration_s and inj.time_s >= duration_s:
+        problems.append(f"starts at {inj.time_s:g} s, at or after the run's end ({duration_s:g} "
+                        "s, --duration or the case's): it never fires")
+    if inj.duration_s < period_s:
+        problems.append(f"for={inj.duration_s:g} s is shorter than a period "
+                        f"({period_s * 1e3:g} ms): the sim node may see no SYNC in it")
+    if inj.kind == "error_frames":
+        limit = max_error_frames_per_s(config.hardware.bitrate_bit_s)
+        if inj.value > limit:
+            problems.append(f"{inj.value:g} error frames per second is more than a bus at "
+                            f"hardware.yaml bitrate_bit_s {config.hardware.bitrate_bit_s:g} "
+                            f"carries ({math.floor(limit)})")
+    if (frame_map is not None and inj.target in HEARTBEAT_TARGETS
+            and inj.frame not in frame_map.by_name):
+        problems.append(f"the frame map has no message {inj.frame}: it never fires")
+    return problems
