@@ -82,7 +82,8 @@ def test_the_virtual_backend_without_its_sim_node_section_is_refused_by_both(cap
 
 # --- the frame map ----------------------------------------------------------------------------
 
-@pytest.mark.parametrize(("old", "new", "message"), [
+# (text of config/ehs.dbc, what it becomes, the problem): also tests/test_config_agree.py's
+BAD_DBC_EDITS = [
     (" SG_ Counter : 24|8@1+ (1,0) [0|255]", " SG_ Counter : 24|4@1+ (1,0) [0|15]",
      "message AXIS1_POSITION signal Counter: expected a counter that carries 0 to 255 as they "
      "are (scale 1, offset 0, at least 8 bits, its range [0, 255] or wider), got 4 bits, "
@@ -98,7 +99,10 @@ def test_the_virtual_backend_without_its_sim_node_section_is_refused_by_both(cap
     ("BO_ 641 AXIS1_PRESSURE: 5", "BO_ 641 AXIS1_PRESSURE: 9",
      "message AXIS1_PRESSURE has DLC 9; ehs-rt sends and receives classical CAN frames, at "
      "most 8 bytes"),
-])
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), BAD_DBC_EDITS)
 def test_a_frame_map_the_backend_cannot_serve_is_refused(tmp_path, capsys, old, new, message):
     cfg = _config_copy(tmp_path)
     dbc = cfg / "ehs.dbc"
@@ -179,7 +183,8 @@ def test_injection_parameters_are_bounded(capsys, spec, message):
 
 # --- durations, rates, counts -----------------------------------------------------------------
 
-@pytest.mark.parametrize(("override", "message"), [
+# (--set, the problem): also tests/test_config_agree.py's
+BAD_BOUNDS = [
     ("safety.heartbeat_timeout_s=1e308", "safety.yaml (--set heartbeat_timeout_s=1e308): "
                                          "heartbeat_timeout_s: expected a number <= 3600"),
     ("safety.activation_timeout_s=1e308", "activation_timeout_s: expected a number <= 3600"),
@@ -202,7 +207,10 @@ def test_injection_parameters_are_bounded(capsys, spec, message):
                                   "the period 5 ms, got 0.005 s"),
     ("plant.substeps=1000000000", "substeps: expected an integer from 1 to 10000 or auto"),
     ("cases.sine.duration_s=1e308", "sine.duration_s: expected a number <= 604800 (a week)"),
-])
+]
+
+
+@pytest.mark.parametrize(("override", "message"), BAD_BOUNDS)
 def test_durations_rates_and_counts_beyond_any_use_are_refused(capsys, override, message):
     _refused_by_both(capsys, ["--set", override], message)
 
@@ -236,7 +244,7 @@ def test_a_recursive_alias_is_refused(tmp_path):
     cfg = _config_copy(tmp_path)
     with open(cfg / "runtime.yaml", "a") as f:
         f.write("loop2: &loop [1, *loop]\n")
-    with pytest.raises(ConfigError, match="runtime.yaml: not valid YAML: its aliases expand"):
+    with pytest.raises(ConfigError, match=r"runtime\.yaml: not valid YAML: its aliases expand"):
         load_config(cfg)
 
 
