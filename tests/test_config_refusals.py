@@ -134,7 +134,7 @@ def test_inject_is_refused_where_no_simulated_plant_acts_on_it(capsys, backend):
 
 @pytest.mark.parametrize(("spec", "message"), [
     ("drop:position1@0.1", "--inject drop:position1@0.1: starts at 0.1 s, at or after the "
-                           "run's end (0.1 s, --duration or the case's): it never fires"),
+                           "end of the run (0.1 s): it never fires"),
     ("drop:position1@0.05:for=0.001", "--inject drop:position1@0.05:for=0.001: for=0.001 s is "
                                       "shorter than a period (5 ms)"),
     ("error_frames:bus@0.05:40000", "--inject error_frames:bus@0.05:40000: 40000 error frames "
@@ -144,6 +144,15 @@ def test_inject_is_refused_where_no_simulated_plant_acts_on_it(capsys, backend):
 def test_an_injection_that_cannot_act_in_the_run_is_refused(capsys, spec, message):
     assert main([*RUN, "--channel", "refuse-inject", "--inject", spec]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_sim_node_refuses_an_injection_that_cannot_act(capsys):
+    assert main(["sim-node", "--interface", "udp_multicast", "--duration", "1",
+                 "--set", "hardware.allow_network=true",
+                 "--inject", "drop:position1@2", "--inject", "bias:force@0.5:10,for=0.002"]) == 2
+    err = capsys.readouterr().err
+    assert "--inject drop:position1@2: starts at 2 s, at or after the end of the run (1 s)" in err
+    assert "--inject bias:force@0.5:10,for=0.002: for=0.002 s is shorter than a period" in err
 
 
 def test_an_injection_in_hardware_yaml_is_checked_by_both(capsys):

@@ -19,6 +19,7 @@ from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.plant.stability import substeps_for
 from ehs_rt.runtime import write_metrics
+from ehs_rt.runtime.preflight import injection_problems
 
 
 def serve(config: Config, interface: str, channel: str | None, timing: str | None,
@@ -33,9 +34,12 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     frame_map = FrameMap(config.dbc_path)
     # Before the bus opens: too few RK4 substeps for the plant is a ConfigError (exit 2).
     substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
+    problems = injection_problems(config, inject, duration_s)
     network = network_problem(config, interface)
     if network:
-        raise ConfigError([network])
+        problems.append(network)
+    if problems:
+        raise ConfigError(problems)
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
     bus = open_bus(interface, channel, listen)

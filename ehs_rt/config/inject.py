@@ -17,6 +17,12 @@ one, and ``for=S`` to end the fault after S seconds (default: it lasts). Example
     silence:all@2.0                  the plant stops answering entirely
     busoff:bus@2.0                   a bus-off error frame (as the CAN controller reports it)
     error_frames:bus@2.0:50          50 error frames a second
+
+A delay is at most 1 s, an error-frame rate at most what the bus carries (bitrate / 17).
+``ehs-rt run`` and ``check-config`` refuse an injection that cannot act (ehs_rt.runtime
+.preflight): one given to a backend without a simulated plant in the process, one that
+starts at or after the run's end, lasts less than a period, or aims at a heartbeat the
+frame map lacks.
 """
 
 from __future__ import annotations

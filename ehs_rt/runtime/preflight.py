@@ -36,20 +36,25 @@ def preflight_problems(config: Config, backend: str | None = None,
         cls = backend_class(name)
     except HardwareError as exc:
         return [str(exc)]
-    problems = cls.config_problems(config, name, tuple(inject))
-    problems += _loop_problems(config)
+    return (cls.config_problems(config, name, tuple(inject)) + _loop_problems(config)
+            + injection_problems(config, inject, duration_s))
+
+
+def injection_problems(config: Config, inject: Sequence[str] = (),
+                       duration_s: float | None = None) -> list[str]:
+    """The problems of hardware.yaml's sim_node.inject and of ``inject`` (--inject) in a run
+    of ``duration_s`` (None: unknown; 0: until stopped), each naming where it was given (run
+    and check-config through :func:`preflight_problems`, and sim-node)."""
     try:
         frame_map = FrameMap(config.dbc_path)
     except FrameMapError:
-        frame_map = None  # the backend reported it
+        frame_map = None  # the backend reports it
     hardware_file = Path(config.directory) / "hardware.yaml"
     specs = [(f"{hardware_file}: sim_node.inject[{j}]", spec) for j, spec in
              enumerate(config.hardware.sim_node.inject if config.hardware.sim_node else ())]
     specs += [(f"--inject {spec}", spec) for spec in inject]
-    for where, spec in specs:
-        problems += [f"{where}: {p}" for p in _injection_problems(config, spec, frame_map,
-                                                                  duration_s)]
-    return problems
+    return [f"{where}: {problem}" for where, spec in specs
+            for problem in _injection_problems(config, spec, frame_map, duration_s)]
 
 
 def _loop_problems(config: Config) -> list[str]:
@@ -74,8 +79,8 @@ def _injection_problems(config: Config, spec: str, frame_map: FrameMap | None,
     period_s = config.period_s
     problems = []
     if duration_s and inj.time_s >= duration_s:
-        problems.append(f"starts at {inj.time_s:g} s, at or after the run's end ({duration_s:g} "
-                        "s, --duration or the case's): it never fires")
+        problems.append(f"starts at {inj.time_s:g} s, at or after the end of the run "
+                        f"({duration_s:g} s): it never fires")
     if inj.duration_s < period_s:
         problems.append(f"for={inj.duration_s:g} s is shorter than a period "
                         f"({period_s * 1e3:g} ms): the sim node may see no SYNC in it")
