@@ -103,7 +103,6 @@ class _Loader(yaml.SafeLoader):
         self.flatten_mapping(node)
         return super().construct_mapping(node, deep=deep)
 
-
     def compose_document(self) -> yaml.Node:
         # PyYAML composes an alias as the node it names, once: the document stays small,
         # but whatever walks its values (a message's repr, a copy) walks every expansion;
