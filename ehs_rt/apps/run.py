@@ -24,6 +24,7 @@ from ehs_rt.apps.options import (
     with_rate,
 )
 from ehs_rt.config import Config, ConfigError
+from ehs_rt.config.schema import MAX_DURATION_S
 from ehs_rt.control.controllers import CONTROLLERS
 from ehs_rt.drivers import backend_names
 from ehs_rt.hal import HardwareError
@@ -51,10 +52,6 @@ def format_timing(timing: dict) -> str:
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 EXIT_OUTPUT_FAILED = 1  # the run ended well, but writing its results failed
 
-
-# A bound on what a number of seconds can mean here (memory keeps at most the last
-# runtime.MEMORY_WINDOW_S of any run); longer runs go with --duration 0 (until stopped).
-MAX_DURATION_S = 7 * 24 * 3600.0
 
 
 def fresh_path(path: Path) -> Path:

@@ -13,12 +13,13 @@ from pathlib import Path
 from ehs_rt import log
 from ehs_rt.apps.options import add_inject_arg, add_set_arg
 from ehs_rt.config import load_config
-from ehs_rt.config.schema import Config
-from ehs_rt.drivers.can_backend import open_bus
+from ehs_rt.config.schema import Config, ConfigError
+from ehs_rt.drivers.can_backend import network_problem, open_bus
 from ehs_rt.drivers.codec import FrameMap
 from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.plant.stability import substeps_for
 from ehs_rt.runtime import write_metrics
+from ehs_rt.runtime.preflight import injection_problems
 
 
 def serve(config: Config, interface: str, channel: str | None, timing: str | None,
@@ -33,6 +34,12 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     frame_map = FrameMap(config.dbc_path)
     # Before the bus opens: too few RK4 substeps for the plant is a ConfigError (exit 2).
     substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
+    problems = injection_problems(config, inject, duration_s)
+    network = network_problem(config, interface)
+    if network:
+        problems.append(network)
+    if problems:
+        raise ConfigError(problems)
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
     bus = open_bus(interface, channel, listen)
