@@ -10,6 +10,18 @@ max_stale_cycles: 0              # a repeated counter is a stuck sensor: the fir
 frozen_position_cycles: 20       # a position bit-identical for 20 cycles (0.1 s) while its
 frozen_min_command_v: 0.5        # valve is driven at >= 0.5 V (~0.13 m/s): frozen sensor or
                                  # blocked axis
+frozen_pressure_cycles: 600      # a chamber pressure bit-identical over 3 s of its valve driven
+                                 # (cycles at rest pause the count: a pressure may hold there);
+                                 # a slow steady motion holds one within its 1 kPa DBC step for
+                                 # up to 1.5 s (the paper's cases without noise: slow_sine, pid)
+frozen_force_cycles: 100         # the coupling force (0.01 N steps) over 0.5 s of a valve
+                                 # driven (the paper's cases: at most 9 cycles)
+max_frames_lost_fraction: 0.5    # a sensor's frames missing / late / rejected in more than half
+frames_lost_window_s: 1.0        # of the last second fault, even when never 4 in a row
+babbling_margin: 2.0             # frames faster than twice what the frame map expects (sensor
+                                 # frames, our own echoed, heartbeats): a babbling bus
+max_stall_s: 0.05                # a cycle ending 50 ms after its deadline faults: hardware.yaml's
+                                 # sim_node.valve_timeout_s, the amplifiers' own timeout
 soft_stroke_min_m: -1.35         # inside the end stops of plant.yaml (+-1.5 m); the sine
 soft_stroke_max_m: 1.35          # case reaches 1.05 m, below the 80 % warning
 pressure_max_pa: 6.5e6           # supply is 7 MPa; the paper's cases stay below 5.1 MPa

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import array
 import errno
+import math
 import time
 from collections.abc import Callable
 
@@ -86,6 +87,43 @@ def open_advice(interface: str, channel: str, exc: OSError) -> str:
     if exc.errno in (errno.EPERM, errno.EACCES):
         return f"{what}. Not permitted: run with CAP_NET_RAW or as a member of the CAN group."
     return what
+
+
+Receive = Callable[[float, float], "can.Message | None"]
+
+
+def receiver(bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> Receive:
+    """``receive(wait_s, deadline_s)``: one frame from ``bus`` (its filters applied), waiting
+    at most ``wait_s`` (0: only a frame already queued) and never past ``deadline_s`` on
+    ``clock`` (monotonic); None if none came.
+
+    python-can's ``BusABC.recv`` measures its timeout on the wall clock (``time.time()``): a
+    step back of the wall clock while it waits makes it wait that much longer (a 3 s step
+    blocked a read for 3 s), and any frame its filters drop restarts the wait with the
+    wall-clock remainder. The interface's ``_recv_internal`` waits on a relative timeout
+    (select, a poll): it is called with what is left on ``clock``. An interface that
+    overrides only ``recv`` (python-can's older ones) keeps its own.
+    """
+    if type(bus)._recv_internal is can.BusABC._recv_internal:
+        return lambda wait_s, deadline_s: bus.recv(wait_s)
+    internal, matches = bus._recv_internal, bus._matches_filters
+
+    def receive(wait_s: float, deadline_s: float) -> can.Message | None:
+        # The caller has just read the clock for wait_s: the clock is read again only when
+        # a frame was filtered out or the wait ended early.
+        while True:
+            msg, filtered = internal(timeout=wait_s)
+            if msg is not None:
+                if filtered or matches(msg):
+                    return msg
+            elif wait_s <= 0.0:
+                return None
+            left = deadline_s - clock()
+            if left < 0.0:
+                return None
+            wait_s = min(wait_s, left)
+
+    return receive
 
 
 class CanBackend(hal.HardwareInterface):
@@ -175,6 +213,18 @@ class CanBackend(hal.HardwareInterface):
                                   + [(c.frame_id, c.is_extended) for c in valves])
         self.sent_saturated = 0
         self._syncs = 0  # SYNCs sent
+        # What a healthy bus brings per cycle: one frame per sensor, the echoes of our own
+        # SYNC and valve frames (udp_multicast delivers them; counted everywhere, so the
+        # allowance errs high), the heartbeats at their DBC period.
+        self.expected_frames_per_cycle = (
+            len(sensors) + len(self._tx_keys)
+            + sum(period_s / c.cycle_time_s if c.cycle_time_s else 1.0
+                  for c in (frame_map[n] for n in present)))
+        # The most frames one read() takes; a safety monitor sets it from its allowance
+        # (ControlCycle); until then four times what is expected (the default margin's).
+        self.max_frames_per_read = math.ceil(4 * self.expected_frames_per_cycle)
+        self._frames_left = 0  # of this read's bound
+        self._recv: Receive | None = None
         self._warm_up()
 
     @classmethod
@@ -197,6 +247,7 @@ class CanBackend(hal.HardwareInterface):
             frames = [(i, self._sensor_ext[j]) for i, j in self._sensor_of.items()]
             frames += [(i, self.frame_map.by_id[i].is_extended) for i in self._heartbeat_ids]
             self.bus = open_bus(self.interface, self.channel, frames)
+        self._recv = None  # bound to the bus on the first read
 
     def on_shutdown(self) -> None:
         if self.bus is not None and self._own_bus:
@@ -217,29 +268,44 @@ class CanBackend(hal.HardwareInterface):
             self._sync_msg.data[:] = self._sync_payloads[cycle & 0xFF]
         self._first_call = True
         self._batch_n = 0
-        self._drain_late()
-        m.sync_time_s = self.clock()
+        if self._recv is None:
+            self._recv = receiver(self.bus, self.clock)
+        # However many frames arrive, one read takes at most this many: a flood costs a
+        # bounded time per cycle, and shows as one (the babbling-bus check).
+        self._frames_left = self.max_frames_per_read
+        clock = self.clock
+        self._drain_late(clock() + self.window_s)
+        m.sync_time_s = clock()
         self._syncs += 1
         self._send(self._sync_msg)
-        if self.peer is not None:
+        no_wait = self.peer is not None
+        if no_wait:
             self._call_peer()
         pending = self._all_sensors  # sensors without a frame taken
         candidates = 0  # pending sensors with a frame in the batch
         # Locals: the loop runs with cold caches every cycle, each lookup a cost.
         sensor_of, sensor_ext, put, recv = (self._sensor_of, self._sensor_ext, self._put,
-                                            self.bus.recv)
-        no_wait = self.peer is not None
-        deadline = m.sync_time_s + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
+                                            self._recv)
+        # The window opens at SYNC; an in-process peer answers inside our call (its frames
+        # are queued when it returns), so then it opens when the peer is done.
+        opened = clock() if no_wait else m.sync_time_s
+        deadline = opened + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
         received = 0
-        while pending:
+        left = self._frames_left
+        while pending and left:
+            # The clock on every frame: frames that keep arriving never hold the loop open.
+            wait = deadline - clock()
+            if wait < 0.0:
+                break
             try:
-                msg = recv(0.0 if no_wait else max(0.0, deadline - self.clock()))
+                msg = recv(0.0 if no_wait else wait, deadline)
             except (can.CanError, OSError) as exc:
                 self.stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
                 break
             if msg is None:
                 break
+            left -= 1
             j = sensor_of.get(msg.arbitration_id)
             if j is None or msg.is_error_frame or msg.is_extended_id != sensor_ext[j]:
                 self._accept(msg)
@@ -253,6 +319,8 @@ class CanBackend(hal.HardwareInterface):
                 pending &= ~self._process()
                 candidates = 0
         self.stats.received += received
+        self.stats.bus_frames += self._frames_left - left
+        self._frames_left = left
         if self._batch_n or self._first_call:
             pending &= ~self._process()
         if pending:
@@ -298,23 +366,27 @@ class CanBackend(hal.HardwareInterface):
                     self._rejects_seen[i] = count
         return result & self._all_sensors
 
-    def _drain_late(self) -> None:
+    def _drain_late(self, deadline_s: float) -> None:
         """Frames still queued from an earlier cycle answered after its window closed: they
-        are late, counted as such, and never taken for this cycle's measurements."""
-        while True:
+        are late, counted as such, and never taken for this cycle's measurements. They
+        count against the read's bound of frames."""
+        recv, stats = self._recv, self.stats
+        while self._frames_left:
             try:
-                msg = self.bus.recv(0.0)
+                msg = recv(0.0, deadline_s)
             except (can.CanError, OSError) as exc:
-                self.stats.receive_errors += 1
+                stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
                 return
             if msg is None:
                 return
+            self._frames_left -= 1
+            stats.bus_frames += 1
             j = self._sensor_of.get(msg.arbitration_id)
             if j is None or msg.is_error_frame or msg.is_extended_id != self._sensor_ext[j]:
                 self._accept(msg)  # heartbeats, error frames: as usual
                 continue
-            self.stats.received += 1
+            stats.received += 1
             self._put(j, msg, fk.DRAINED)  # its counter only: a repeat of it is stale
 
     def _accept(self, msg: can.Message) -> None:

@@ -393,10 +393,20 @@ def test_a_burst_above_the_limit_faults_in_its_cycle(config):
 
 def test_errors_before_arm_do_not_count(config):
     mon, _ = monitor(config)
-    stats = hal.FrameStats(error_frames=500, send_errors=20, bus_off=1)
+    stats = hal.FrameStats(error_frames=500, send_errors=20)
     mon.arm(10, stats)
     for k in range(10, 100):
         assert check(mon, k, stats=stats) == 0
+
+
+def test_a_bus_off_before_arm_is_not_forgotten(config):
+    """Issue 14: arm() took the bus-off count as its baseline, so a bus-off before activation
+    was never reported."""
+    mon, _ = monitor(config)
+    stats = hal.FrameStats(error_frames=1, bus_off=1)
+    mon.arm(10, stats)
+    assert check(mon, 10, stats=stats) == CAUSE["bus_off"].code
+    assert (mon.fault["cause"], mon.fault["cycle"]) == ("bus_off", 10)
 
 
 def test_bus_off_faults_at_once(config):
@@ -408,6 +418,149 @@ def test_bus_off_faults_at_once(config):
     assert check(mon, 1, stats=stats) == CAUSE["bus_off"].code
     assert (mon.fault["cause"], mon.fault["cycle"], mon.fault["error_frames"]) == ("bus_off",
                                                                                    1, 1)
+
+
+def _lost_oracle(pattern, window: int, fraction: float) -> int | None:
+    """The first cycle whose last ``window`` cycles hold more than ``fraction`` of them
+    invalid (pattern(k) True: invalid), by plain counting."""
+    history = []
+    for k in range(10_000):
+        history.append(pattern(k))
+        if sum(history[-window:]) > fraction * window:
+            return k
+    return None
+
+
+@pytest.mark.parametrize("name, pattern", [
+    ("3 of every 4 lost", lambda k: k % 4 != 3),
+    ("2 of every 3 lost", lambda k: k % 3 != 0),
+    ("bursts of 3 in 5", lambda k: k % 5 < 3)])
+def test_frames_lost_often_but_never_4_in_a_row_fault_as_sensor_frames_lost(config, name,
+                                                                            pattern):
+    """Issue 14, item 13: losing 3 of every 4 frames for 9 s never faulted (only 'in a row'
+    counted)."""
+    mon, _ = monitor(config)  # max_missing_cycles 3; more than 0.5 of 1 s
+    expected = _lost_oracle(pattern, 200, 0.5)
+    assert expected is not None and expected < 9 / PERIOD_S
+    bad = meas(status={"p2_cyl1_pa": signals.MISSING})
+    for k in range(expected):
+        assert check(mon, k, bad if pattern(k) else meas()) in (0, HOLD), name
+    assert check(mon, expected, bad) == CAUSE["sensor_frames_lost"].code
+    f = mon.fault
+    assert (f["cause"], f["signal"], f["window_cycles"], f["limit_fraction"]) == (
+        "sensor_frames_lost", "p2_cyl1_pa", 200, 0.5)
+    assert f["invalid_cycles"] == 101
+
+
+def test_half_the_frames_lost_is_at_the_limit_and_does_not_fault(config):
+    mon, _ = monitor(config)
+    bad = meas(status={"position1_m": signals.LATE})
+    for k in range(int(9 / PERIOD_S)):
+        assert check(mon, k, bad if k % 2 else meas()) in (0, HOLD)
+    assert not mon.latched
+
+
+def test_frames_lost_on_different_signals_are_counted_apart(config):
+    mon, _ = monitor(config)
+    names = ("position1_m", "position2_m", "force_n")
+    for k in range(int(9 / PERIOD_S)):  # each signal lost 1 in 2, all together 3 in 4
+        name = names[k % 4] if k % 4 < 3 else None
+        assert check(mon, k, meas(status={name: signals.MISSING}) if name else meas()) in (
+            0, HOLD)
+    assert not mon.latched
+
+
+def test_arm_starts_the_lost_frames_window_afresh(config):
+    mon, _ = monitor(config)
+    bad = meas(status={"force_n": signals.COUNTER_JUMP})
+    for k in range(100):
+        check(mon, k, bad if k % 4 != 3 else meas())  # 75 of 100 lost
+    mon.arm(100, hal.FrameStats())
+    for k in range(100, 233):  # 100 more lost after arm: 100, not above the limit
+        assert check(mon, k, bad if k % 4 != 3 else meas()) in (0, HOLD)
+    assert not mon.latched
+
+
+EXPECTED_FRAMES = 8.15  # per cycle: 5 sensors, 3 echoes, 3 heartbeats at 100 ms and 200 Hz
+
+
+def _feed_frames(mon: SafetyMonitor, per_cycle, cycles: int, start: int = 0,
+                 stats: hal.FrameStats | None = None) -> int | None:
+    """Cycles with per_cycle(k) frames taken off the bus; the cycle babbling_bus trips."""
+    stats = stats or hal.FrameStats()
+    for k in range(start, start + cycles):
+        stats.bus_frames += per_cycle(k)
+        code = mon.check_bus(k, stats)
+        if code:
+            assert code == CAUSE["babbling_bus"].code
+            return k
+    return None
+
+
+def test_the_read_bound_is_twice_the_allowed_frames(config):
+    mon, _ = monitor(config)  # babbling_margin 2
+    assert mon.watch_frame_rate(EXPECTED_FRAMES) == math.ceil(2 * 2 * EXPECTED_FRAMES)
+    assert mon.frames_allowed_per_cycle == pytest.approx(2 * EXPECTED_FRAMES)
+
+
+def test_a_bus_at_its_allowance_is_not_babbling(config):
+    mon, _ = monitor(config)
+    mon.watch_frame_rate(EXPECTED_FRAMES)
+    # Twice the expected frames, every cycle, as integers around the allowance.
+    assert _feed_frames(mon, lambda k: 16 + (k % 20 == 0) * 6, 20_000) is None
+    # Unwatched (a backend without a bus to watch): never.
+    assert _feed_frames(monitor(config)[0], lambda k: 10_000, 1000) is None
+
+
+@pytest.mark.parametrize("times", [1.1, 1.5, 2.0, 100.0])
+def test_frames_beyond_the_allowance_are_babbling_bus_within_100_ms(config, times):
+    """Issue 14, item 10: a flood stalled the loop; a babbling bus is a fault, within 100 ms
+    at any rate 10 % above the allowance (20 cycles at 200 Hz)."""
+    mon, _ = monitor(config)
+    bound = mon.watch_frame_rate(EXPECTED_FRAMES)
+    allowed = mon.frames_allowed_per_cycle
+    # A read takes at most its bound, so the fastest flood shows as that many per cycle.
+    per_cycle = min(bound, math.ceil(times * allowed))
+    k = _feed_frames(mon, lambda k: per_cycle, 100)
+    assert k is not None and k + 1 <= 2 + 2 / (per_cycle / allowed - 1) + 1e-9
+    assert k + 1 <= 0.1 / PERIOD_S
+    f = mon.fault
+    assert (f["cause"], f["frames"], f["allowed_per_s"]) == ("babbling_bus", per_cycle,
+                                                             round(allowed / PERIOD_S, 1))
+    if times >= 2.0:
+        assert k <= 2  # by the 3rd cycle at the read bound: before 4 starved sensor frames
+
+
+def test_the_babbling_bucket_drains_over_the_cycles_it_did_not_look(config):
+    mon, _ = monitor(config)
+    mon.watch_frame_rate(EXPECTED_FRAMES)
+    stats = hal.FrameStats()
+    assert _feed_frames(mon, lambda k: 8, 10, stats=stats) is None
+    # 500 cycles not looked at (a fault held, then a reset): 8 frames a cycle came meanwhile.
+    stats.bus_frames += 8 * 500
+    assert _feed_frames(mon, lambda k: 8, 10, start=510, stats=stats) is None
+    # 500 cycles of a flood at 3 times the allowance meanwhile: babbling at the first look.
+    stats.bus_frames += round(3 * mon.frames_allowed_per_cycle * 500)
+    assert _feed_frames(mon, lambda k: 8, 10, start=1020, stats=stats) == 1020
+
+
+def test_a_single_cycle_ending_past_max_stall_s_is_cycle_stall(config):
+    """Issue 14, item 11: a single 205 ms stall ended with exit 0 (only 10 overruns in a row
+    counted)."""
+    mon, _ = monitor(config)
+    assert config.safety.max_stall_s == config.hardware.sim_node.valve_timeout_s == 0.05
+    assert mon.check_stall(7, 0.05) == 0
+    assert mon.check_stall(7, NAN) == 0  # lockstep: no deadline
+    assert not mon.latched
+    assert mon.check_stall(8, 0.205) == CAUSE["cycle_stall"].code
+    assert (mon.fault["cause"], mon.fault["cycle"], mon.fault["stall_ms"],
+            mon.fault["limit_ms"]) == ("cycle_stall", 8, 205.0, 50.0)
+
+
+def test_a_bus_off_is_seen_by_check_bus_before_any_arm(config):
+    mon, _ = monitor(config)
+    assert mon.check_bus(0, hal.FrameStats()) == 0
+    assert mon.check_bus(1, hal.FrameStats(error_frames=1, bus_off=1)) == CAUSE["bus_off"].code
 
 
 HEARTBEATS = ("node1", "node2")
@@ -483,13 +636,24 @@ def test_implausible_lists_every_reason(config):
     assert "force_n not finite" in mon.implausible(meas(force_n=math.inf), 0.0)
 
 
+def _moving(k: int) -> dict[str, float]:
+    """Pressures and force that change every cycle, as they do while a valve is driven."""
+    return {name: GOOD[IDX[name]] + 1e3 * (k % 7) for name in
+            ("p1_cyl1_pa", "p2_cyl1_pa", "p1_cyl2_pa", "p2_cyl2_pa", "force_n")}
+
+
 def _frozen_trip_cycle(mon: SafetyMonitor, command_v: tuple[float, float], cycles: int,
-                       position=lambda k: 0.1) -> int | None:
+                       position=lambda k: 0.1, cause: str = "position_frozen",
+                       **fixed: float) -> int | None:
+    """The cycle a frozen-value check trips (None: not in ``cycles``); ``fixed`` signals keep
+    their value, the others move."""
     for k in range(cycles):
         y = position(k)
-        code = check(mon, k, meas(position1_m=y, position2_m=y), command_v=command_v)
+        code = check(mon, k, meas(position1_m=y + 1e-6 * k if cause != "position_frozen" else y,
+                                  position2_m=y + 1e-6 * k if cause != "position_frozen" else y,
+                                  **{**_moving(k), **fixed}), command_v=command_v)
         if code:
-            assert code == CAUSE["position_frozen"].code
+            assert code == CAUSE[cause].code
             return k
     return None
 
@@ -518,6 +682,58 @@ def test_a_changing_position_resets_the_frozen_count(config):
     mon2, _ = monitor(config)
     # One change at cycle 10: the count starts again there, the fault comes 20 later.
     assert _frozen_trip_cycle(mon2, (1.0, 0.0), 100, lambda k: 0.1 if k < 10 else 0.2) == 30
+
+
+@pytest.mark.parametrize("signal, command_v", [
+    ("p1_cyl1_pa", (0.5, 0.0)), ("p2_cyl1_pa", (-0.6, 0.0)), ("p1_cyl2_pa", (0.0, 0.5)),
+    ("p2_cyl2_pa", (0.0, 2.0)), ("force_n", (0.0, -0.5)), ("force_n", (0.5, 0.0))])
+def test_a_stuck_pressure_or_load_cell_is_value_frozen_while_a_valve_is_driven(
+        config, signal, command_v):
+    """Issue 14, item 13: a stuck pressure transducer or load cell (value frozen, counter
+    running) was never detected."""
+    mon, _ = monitor(config, frozen_pressure_cycles=300, frozen_force_cycles=40)
+    cycles = 40 if signal == "force_n" else 300
+    assert _frozen_trip_cycle(mon, command_v, 1000, cause="value_frozen",
+                              **{signal: 1.234e6}) == cycles
+    f = mon.fault
+    assert (f["cause"], f["signal"], f["value"], f["cycles"]) == ("value_frozen", signal,
+                                                                  1.234e6, cycles)
+    assert f["command_v"] == max(command_v, key=abs)
+
+
+@pytest.mark.parametrize("signal", ["p1_cyl1_pa", "p2_cyl2_pa", "force_n"])
+def test_a_constant_pressure_or_force_with_the_valves_at_rest_is_not_frozen(config, signal):
+    # Valves closed, rods at rest: the pressures and the force may stay put for ever.
+    mon, _ = monitor(config, frozen_pressure_cycles=300, frozen_force_cycles=40)
+    assert _frozen_trip_cycle(mon, (0.49, -0.49), 2000, cause="value_frozen",
+                              **{signal: 1.234e6}) is None
+
+
+def test_a_pressure_held_for_less_than_its_window_while_driven_is_not_frozen(config):
+    # A slow steady motion holds a pressure within one DBC step (1 kPa) for a while: the
+    # paper's slow_sine with pid held one for 302 cycles, under the default 600.
+    assert config.safety.frozen_pressure_cycles == 600
+    mon, _ = monitor(config)
+    held = {"p1_cyl1_pa": 2e6}
+    assert _frozen_trip_cycle(mon, (1.0, 1.0), 599, cause="value_frozen", **held) is None
+    assert _frozen_trip_cycle(monitor(config)[0], (1.0, 1.0), 601, cause="value_frozen",
+                              **held) == 600
+
+
+def test_cycles_at_rest_pause_the_frozen_value_count(config):
+    """A sine's valve command crosses zero every half period: the driven cycles add up over
+    the pauses (a stuck pressure is found during the paper's sine case too)."""
+    mon, _ = monitor(config, frozen_pressure_cycles=300)
+    k, driven = 0, 0
+    while not mon.latched and k < 2000:
+        command_v = (1.0, 1.0) if k % 3 else (0.0, 0.0)  # at rest one cycle in three
+        driven += k % 3 != 0
+        check(mon, k, meas(position1_m=1e-6 * k, position2_m=1e-6 * k,
+                           **{**_moving(k), "p2_cyl2_pa": 3e6}), command_v=command_v)
+        k += 1
+    assert (mon.fault["cause"], mon.fault["signal"], mon.fault["cycles"]) == (
+        "value_frozen", "p2_cyl2_pa", 300)
+    assert driven == 300
 
 
 # === 2. parse_injection ========================================================================

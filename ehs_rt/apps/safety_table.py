@@ -61,6 +61,10 @@ SCENARIOS = (
              ("freeze:position1@1.0", "freeze:position2@1.0"), "position_frozen",
              start="command", note="counted from the first cycle the valve is driven at "
                                    ">= frozen_min_command_v"),
+    Scenario("load cell stuck, counter running", ("freeze:force@1.0",), "value_frozen",
+             start="command", bounded=False,
+             note="counted from the first cycle a valve is driven at >= frozen_min_command_v; "
+                  "the bound, frozen_force_cycles, counts driven cycles only"),
     Scenario("one position stuck, counter running", ("freeze:position2@1.0",), "sync_error",
              start="next", bounded=False,
              note="the synchronization check trips before the frozen-value check"),
@@ -85,6 +89,11 @@ NOT_INJECTED = {
     "loop_overruns": "tests/test_loop.py::test_slow_controller_faults_with_own_work_overruns_"
                      "and_safe_state",
     "internal_error": "tests/test_safety.py::test_exception_in_the_loop_sends_the_safe_command",
+    "babbling_bus": "tests/test_flood_and_stalls.py::test_a_flood_is_babbling_bus_within_100_"
+                    "ms_and_no_cycle_works_over_2_periods",
+    "cycle_stall": "tests/test_flood_and_stalls.py::test_a_single_200_ms_stall_is_cycle_stall",
+    "sensor_frames_lost": "tests/test_safety_units.py::test_frames_lost_often_but_never_4_in_a_"
+                          "row_fault_as_sensor_frames_lost",
 }
 
 

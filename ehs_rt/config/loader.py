@@ -653,6 +653,10 @@ def load_safety(file: Path, overrides: Sequence[Override] = ()) -> SafetyConfig:
         problems.add("soft_stroke_min_m", f"expected less than soft_stroke_max_m "
                                           f"({safety.soft_stroke_max_m:g}), got "
                                           f"{safety.soft_stroke_min_m:g}")
+    if safety is not None and not safety.babbling_margin > 1:
+        problems.add("babbling_margin", "expected a number > 1 (at 1 or less a healthy bus, "
+                                        f"which carries what is expected, is babbling), got "
+                                        f"{safety.babbling_margin:g}")
     if problems.items:
         raise ConfigError(problems.items)
     return safety
@@ -671,6 +675,20 @@ def _cross_file_problems(base: Path, parts: dict[str, Any],
     hardware_problems = _Problems(base / "hardware.yaml", overrides["hardware"])
     if plant is not None and parts.get("hardware") is not None:
         _safe_command_problems(parts["hardware"], plant, hardware_problems)
+    runtime = parts.get("runtime")
+    if safety is not None and runtime is not None:
+        period_s = 1.0 / runtime.rate_hz
+        # A cycle ends after its own deadline whenever it takes any time, and one period
+        # late is an ordinary overrun on a noisy machine: the bound must leave room for it.
+        if not safety.max_stall_s > 2 * period_s:
+            problems.add("max_stall_s", f"expected more than two periods ({2 * period_s:g} s "
+                                        f"at runtime.yaml rate_hz {runtime.rate_hz:g}), got "
+                                        f"{safety.max_stall_s:g}")
+        if safety.frames_lost_window_s < period_s:
+            problems.add("frames_lost_window_s", f"expected at least one period ({period_s:g} "
+                                                 f"s at runtime.yaml rate_hz "
+                                                 f"{runtime.rate_hz:g}), got "
+                                                 f"{safety.frames_lost_window_s:g}")
     if safety is not None and plant is not None:
         low = max(c.stroke_min_m for c in plant.cylinders)
         high = min(c.stroke_max_m for c in plant.cylinders)

@@ -259,6 +259,25 @@ class SafetyConfig:
         "int>=1", "cycles a position may stay bit-identical while its valve is driven", 20)
     frozen_min_command_v: float = rule(
         "positive", "valve command magnitude that must move the rod within those cycles", 1.0)
+    frozen_pressure_cycles: int = rule(
+        "int>=1", "cycles with its valve driven a chamber pressure may stay bit-identical "
+                  "(cycles at rest pause the count; a slow steady motion holds a pressure "
+                  "within one DBC step for a long time)", 600)
+    frozen_force_cycles: int = rule(
+        "int>=1", "cycles with a valve driven the coupling force may stay bit-identical "
+                  "(cycles at rest pause the count)", 100)
+    max_frames_lost_fraction: float = rule(
+        "fraction", "a sensor's frames missing, late or rejected in more than this share of the "
+                    "last frames_lost_window_s fault, however they are spread", 0.5)
+    frames_lost_window_s: float = rule(
+        "positive", "the window of max_frames_lost_fraction", 1.0)
+    babbling_margin: float = rule(
+        "positive", "frames received faster than this many times what the frame map expects "
+                    "(sensor frames and our own echoed per period, heartbeats at their DBC "
+                    "period) are a babbling bus", 2.0)
+    max_stall_s: float = rule(
+        "positive", "a cycle ending this long after its deadline faults (default: "
+                    "hardware.yaml sim_node.valve_timeout_s, the amplifiers' own timeout)", 0.05)
     max_bus_errors_per_s: float = rule(
         "nonnegative", "error frames, send and receive errors: more than this many in a second "
                        "(leaky bucket) fault; bus-off faults at once", 10.0)

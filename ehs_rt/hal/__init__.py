@@ -109,6 +109,9 @@ class FrameStats:
     receive_errors: int = 0
     error_frames: int = 0
     bus_off: int = 0  # bus-off error frames among error_frames
+    # Every frame taken off the bus, echoes and error frames included: what a babbling
+    # bus is measured by (ehs_rt.safety.SafetyMonitor.check_bus).
+    bus_frames: int = 0
     rejected_by_cause: dict[str, int] = field(default_factory=dict)
 
     def reject(self, cause: str, count: int = 1) -> None:
@@ -119,7 +122,7 @@ class FrameStats:
         return {"sent": self.sent, "received": self.received, "missing": self.missing,
                 "rejected": self.rejected, "send_errors": self.send_errors,
                 "receive_errors": self.receive_errors, "error_frames": self.error_frames,
-                "bus_off": self.bus_off,
+                "bus_off": self.bus_off, "bus_frames": self.bus_frames,
                 "rejected_by_cause": dict(sorted(self.rejected_by_cause.items()))}
 
 
@@ -134,6 +137,11 @@ class HardwareInterface(ABC):
         # Per device heartbeat (drivers.codec.HEARTBEATS order): the cycle of the last one
         # received, -1 before the first. Empty when the frame map has no heartbeats.
         self.heartbeat_cycle: list[int] = []
+        # Frames a backend with a bus expects to take off it per cycle (0: none to watch), and
+        # the most one read() takes, whatever arrives (the babbling-bus check sets it:
+        # ehs_rt.safety.SafetyMonitor.watch_frame_rate).
+        self.expected_frames_per_cycle = 0.0
+        self.max_frames_per_read = 0
 
     @classmethod
     @abstractmethod

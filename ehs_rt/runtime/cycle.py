@@ -100,6 +100,9 @@ class ControlCycle:
         self.peer = backend if hasattr(backend, "peer_cpu_s") else _NoPeer()
         self.clock: Callable[[], float] = time.monotonic
         self.control_phase = kernel.control_phase  # looked up once: tests may wrap it
+        if backend.expected_frames_per_cycle:
+            backend.max_frames_per_read = monitor.watch_frame_rate(
+                backend.expected_frames_per_cycle)
 
     def warm_up(self) -> None:
         """Load (or compile) the cycle's kernels now, on scratch arrays, not in cycle 0."""
@@ -136,8 +139,12 @@ class ControlCycle:
         if self.state != FAULT:
             self.monitor.trip(k, "loop_overruns", consecutive=consecutive,
                               work_ms=round(work_s * 1e3, 3))
-            self.fault(k)
-            self.backend.error()
+            self._fault_after_write(k)
+
+    def _fault_after_write(self, k: int) -> None:
+        """A fault found once the cycle's frames are out: the safe command goes now."""
+        self.fault(k)
+        self.backend.error()
 
     def reset(self, k: int) -> None:
         """An explicit reset: a latched fault is cleared and the runtime is configured again;
@@ -189,6 +196,10 @@ class ControlCycle:
         elif send == SEND_ERROR:
             backend.error()
         t_end = self.clock()
+        # A single cycle ending long after its deadline (a stall: the amplifiers got no frame
+        # for that long) is a fault, not only overruns in a row. NaN in lockstep: no deadline.
+        if self.state != FAULT and self.monitor.check_stall(k, t_end - wake_s + latency_s):
+            self._fault_after_write(k)
         fault = self.monitor.fault
         rows.states[index] = (self.state, fault["code"] if fault is not None else 0)
         plant = peer.peer_time_s - plant_before
@@ -209,6 +220,9 @@ class ControlCycle:
         return t_end
 
     def _try_activation(self, k: int, m: hal.Measurements) -> int:
+        # The bus first: a bus-off since the bus opened, or a babbling bus, refuses activation.
+        if self.monitor.check_bus(k, self.backend.stats):
+            return self.fault(k)
         problems = self.monitor.implausible(m, self.start_m)
         if not problems:
             self.backend.activate()

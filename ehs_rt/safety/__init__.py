@@ -66,6 +66,20 @@ CAUSES = (
     Cause(16, "loop_overruns", "cycles ending past the next deadline",
           "max_consecutive_overruns (runtime.yaml) in a row"),
     Cause(17, "internal_error", "an unhandled exception in the loop", "the cycle it happens"),
+    Cause(21, "babbling_bus", "frames received (any ID, echoes and error frames included) "
+          "faster than babbling_margin times what the frame map expects; a read takes at most "
+          "twice that many per cycle", "2 + 2 / (r - 1) cycles at r times the allowed rate"),
+    Cause(22, "cycle_stall", "one cycle ending more than max_stall_s after its deadline "
+          "(the valves got no frame for that long)", "the cycle it ends"),
+    Cause(23, "value_frozen", "a chamber pressure or the coupling force bit-identical over "
+          "cycles with its valve (the force: either) driven at >= frozen_min_command_v, "
+          "cycles at rest pausing the count (stuck transducer or load cell; at rest a value "
+          "may hold, and a slow steady motion holds a pressure within one DBC step for long, "
+          "so its window is the longer)", "frozen_pressure_cycles / frozen_force_cycles "
+          "driven cycles"),
+    Cause(24, "sensor_frames_lost", "a sensor's frames missing, late or rejected in more than "
+          "max_frames_lost_fraction of the last frames_lost_window_s, even when never "
+          "max_missing_cycles + 1 in a row", "fraction x window + 1 invalid cycles"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_NAMES = ("", *(c.name for c in CAUSES))  # by code
@@ -113,7 +127,8 @@ class SafetyMonitor:
         self.limits = sk.pack_limits(c.soft_stroke_min_m, c.soft_stroke_max_m, *warn_stroke,
                                       c.pressure_max_pa, c.pressure_max_pa * f,
                                       c.sync_error_max_m, c.sync_error_max_m * f,
-                                      c.frozen_position_cycles, c.frozen_min_command_v)
+                                      c.frozen_position_cycles, c.frozen_min_command_v,
+                                      c.frozen_pressure_cycles, c.frozen_force_cycles)
         self.value_state = sk.new_state()
         sk.check_values(self.limits, sk.new_state(), np.zeros(signals.N_SIGNALS), 0.0, 0.0)
         self._warned_at: dict[str, int] = {}
@@ -126,8 +141,25 @@ class SafetyMonitor:
         self._any_invalid = False
         self._bus_errors_seen = 0
         self._bucket = 0.0
+        # A bus-off is remembered from the bus's opening: one before activation refuses it.
         self._bus_off_seen = 0
         self._armed_cycle = 0
+        # The babbling-bus check: frames taken off the bus (stats.bus_frames) against what
+        # the backend expects per cycle (watch_frame_rate), a leaky bucket in frames.
+        self.frames_allowed_per_cycle = 0.0  # 0: not watched
+        self._frames_seen = 0
+        self._frames_cycle = -1
+        self._frames_bucket = 0.0
+        self.max_stall_s = c.max_stall_s
+        # The share of invalid frames per sensor over a window: a ring of per-cycle bit sets
+        # (bit i: control signal i invalid) and the count per signal in it.
+        self._lost_cycles = max(1, round(c.frames_lost_window_s / period_s))
+        self._lost_limit = c.max_frames_lost_fraction * self._lost_cycles
+        self._lost_ring = [0] * self._lost_cycles
+        self._lost_at = 0
+        self._lost_count = [0] * signals.N_CONTROL
+        self._lost_total = 0
+        self._lost_mask = 0
 
     # --- latch ------------------------------------------------------------------------------
     @property
@@ -159,9 +191,50 @@ class SafetyMonitor:
         self._any_invalid = False
         self.value_state[:] = sk.new_state()
         self._bus_errors_seen = stats.error_frames + stats.send_errors + stats.receive_errors
-        self._bus_off_seen = stats.bus_off
+        # Not the bus-off count: one before activation is never forgotten (check_bus).
         self._bucket = 0.0
         self._armed_cycle = cycle
+        self._lost_ring[:] = [0] * self._lost_cycles
+        self._lost_count[:] = [0] * signals.N_CONTROL
+        self._lost_total = 0
+
+    def watch_frame_rate(self, expected_per_cycle: float) -> int:
+        """Watch the bus for babbling: ``expected_per_cycle`` frames per cycle are what the
+        backend's frame map expects. Returns how many frames a read may take per cycle:
+        twice the allowance, so that a flood is seen as one (at that bound, babbling_bus
+        trips in its 3rd cycle, before a sensor starved of the bus is missing 4 in a row)."""
+        self.frames_allowed_per_cycle = self.config.babbling_margin * expected_per_cycle
+        return max(1, math.ceil(2 * self.frames_allowed_per_cycle))
+
+    def check_bus(self, cycle: int, stats: hal.FrameStats) -> int:
+        """The bus as a whole, in every state but fault: a bus-off not seen before (since
+        the bus opened: one before activation is not forgotten), a babbling bus. 0 or a
+        fault code."""
+        if stats.bus_off != self._bus_off_seen:
+            self._bus_off_seen = stats.bus_off
+            return self.trip(cycle, "bus_off", error_frames=stats.error_frames)
+        allowed = self.frames_allowed_per_cycle
+        if allowed:
+            # The bucket drains by the allowance for every cycle since the last look (the
+            # scheduler skips cycles after an overrun; a fault held the checks back).
+            elapsed = cycle - self._frames_cycle if self._frames_cycle >= 0 else 1
+            new = stats.bus_frames - self._frames_seen
+            self._frames_seen = stats.bus_frames
+            self._frames_cycle = cycle
+            self._frames_bucket = max(0.0, self._frames_bucket + new - allowed * elapsed)
+            if self._frames_bucket > 2 * allowed:
+                return self.trip(cycle, "babbling_bus", frames=new,
+                                 allowed_per_s=round(allowed / self.period_s, 1),
+                                 excess_frames=round(self._frames_bucket, 1))
+        return 0
+
+    def check_stall(self, cycle: int, stall_s: float) -> int:
+        """A cycle that ended ``stall_s`` after its deadline: longer than max_stall_s is a
+        fault (the amplifiers went that long without a frame). 0 or the fault code."""
+        if stall_s > self.max_stall_s:
+            return self.trip(cycle, "cycle_stall", stall_ms=round(stall_s * 1e3, 3),
+                             limit_ms=round(self.max_stall_s * 1e3, 3))
+        return 0
 
     # --- activation ---------------------------------------------------------------------------
     def implausible(self, m: hal.Measurements, start_m: float) -> list[str]:
@@ -209,10 +282,10 @@ class SafetyMonitor:
         """The part of check_inputs before the values: the bus, the heartbeats and each
         frame's status. 0 (go on to the values), HOLD or a fault code."""
         c = self.config
-        # Bus: bus-off at once, other errors through the leaky bucket.
-        if stats.bus_off != self._bus_off_seen:
-            self._bus_off_seen = stats.bus_off
-            return self.trip(cycle, "bus_off", error_frames=stats.error_frames)
+        # Bus: bus-off and babbling at once, other errors through the leaky bucket.
+        code = self.check_bus(cycle, stats)
+        if code:
+            return code
         errors = stats.error_frames + stats.send_errors + stats.receive_errors
         if errors != self._bus_errors_seen:
             self._bucket += errors - self._bus_errors_seen
@@ -245,16 +318,44 @@ class SafetyMonitor:
                 for i in range(signals.N_CONTROL):
                     self._invalid_run[i] = 0
                     self._stale_run[i] = 0
-        else:
-            code = self._check_status(cycle, m, m.status)
-            if code:
-                return code
-            return HOLD
+            if self._lost_total:  # else the window holds nothing to move on
+                return self._count_lost(cycle, 0)
+            return 0
+        code = self._check_status(cycle, m, m.status)
+        if code:
+            return code
+        return self._count_lost(cycle, self._lost_mask) or HOLD
+
+    def _count_lost(self, cycle: int, mask: int) -> int:
+        """This cycle's invalid control signals (bit set) into the window; a signal invalid
+        in more than max_frames_lost_fraction of it faults."""
+        at = self._lost_at
+        ring, count = self._lost_ring, self._lost_count
+        old = ring[at]
+        ring[at] = mask
+        self._lost_at = at + 1 if at + 1 < self._lost_cycles else 0
+        if old:
+            for i in range(signals.N_CONTROL):
+                if old >> i & 1:
+                    count[i] -= 1
+                    self._lost_total -= 1
+        if mask:
+            for i in range(signals.N_CONTROL):
+                if mask >> i & 1:
+                    count[i] += 1
+                    self._lost_total += 1
+                    if count[i] > self._lost_limit:
+                        c = self.config
+                        return self.trip(cycle, "sensor_frames_lost",
+                                         signal=signals.SIGNAL_NAMES[i], invalid_cycles=count[i],
+                                         window_cycles=self._lost_cycles,
+                                         limit_fraction=c.max_frames_lost_fraction)
         return 0
 
     def _check_status(self, cycle: int, m: hal.Measurements, status: np.ndarray) -> int:
         c = self.config
         self._any_invalid = True
+        self._lost_mask = 0
         for i in range(signals.N_CONTROL):
             s = int(status[i])
             name = signals.SIGNAL_NAMES[i]
@@ -265,6 +366,7 @@ class SafetyMonitor:
             if s == signals.OUT_OF_RANGE:
                 return self.trip(cycle, "sensor_out_of_range", signal=name,
                                  value=float(m.rejected_value[i]))
+            self._lost_mask |= 1 << i
             self._invalid_run[i] += 1
             if s == signals.STALE:
                 self._stale_run[i] += 1
@@ -315,6 +417,12 @@ class SafetyMonitor:
             return self.trip(cycle, "position_frozen", signal=name, position_m=x,
                              command_v=command_v[axis],
                              cycles=int(self.value_state[sk.S_FROZEN_RUN + axis]))
+        if code == sk.VALUE_FROZEN:
+            driven = (command_v[0] if slot in (signals.P1_CYL1_PA, signals.P2_CYL1_PA)
+                      else command_v[1] if slot != signals.FORCE_N
+                      else max(command_v, key=abs))
+            return self.trip(cycle, "value_frozen", signal=name, value=x, command_v=driven,
+                             cycles=int(self.value_state[sk.S_FROZEN_RUN + slot]))
         return self.trip(cycle, "pressure_limit", signal=name, pressure_pa=x,
                          limit_pa=c.pressure_max_pa)
 
@@ -372,6 +480,11 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "bus_off": 1, "bus_errors": None, "controller_output_invalid": 1,
         "activation_timeout": monitor.activation_timeout_cycles + 1,
         "loop_overruns": None, "internal_error": 1,
+        "babbling_bus": 3,  # at a flood, the read bound: twice the allowed rate
+        "cycle_stall": 1,
+        "value_frozen": min(c.frozen_pressure_cycles, c.frozen_force_cycles),
+        "sensor_frames_lost": math.floor(c.max_frames_lost_fraction
+                                         * monitor._lost_cycles) + 1,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
