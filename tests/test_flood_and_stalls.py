@@ -11,7 +11,12 @@ bus-off before activation.
 
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -256,3 +261,103 @@ def test_a_bus_off_before_activation_refuses_it(config):
     assert [f["cause"] for f in outcome.faults] == ["bus_off"]
     assert outcome.final_state == "fault"
     assert runtime.ACTIVE not in outcome.states[:, 0]  # never activated
+
+
+# === 3. udp_multicast, in a loopback-only namespace ===============================================
+
+LO_NETNS = Path(__file__).resolve().parents[1] / "tools" / "lo-netns"
+
+FLOODER = """
+import sys
+import can
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], receive_own_messages=False)
+msg = can.Message(arbitration_id=int(sys.argv[2], 0), is_extended_id=False, data=bytes(4))
+print("ready", flush=True)
+sys.stdin.readline()
+while True:  # as fast as the bus takes them, until killed
+    bus.send(msg)
+"""
+
+# The controller's side of a cycle, without a plant: SYNC, the receive window, the valve
+# frames, the bus checks; the flood begins at cycle FLOOD_FROM.
+UDP_CYCLES = """
+import json, subprocess, sys, time
+from ehs_rt.config import load_config
+from ehs_rt.drivers.can_backend import CanBackend
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.safety import SafetyMonitor
+group, flood_id, flooder_src, flood_from = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+config = load_config()
+period = config.period_s
+backend = CanBackend(config.hardware, FrameMap(config.dbc_path), period,
+                     interface="udp_multicast", channel=group)
+monitor = SafetyMonitor(config.safety, period)
+backend.max_frames_per_read = monitor.watch_frame_rate(backend.expected_frames_per_cycle)
+backend.configure()
+backend.activate()
+flooder = subprocess.Popen([sys.executable, "-c", flooder_src, group, flood_id],
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+assert flooder.stdout.readline().strip() == "ready"
+work, frames, fault = [], [], None
+start = time.monotonic()
+try:
+    for k in range(flood_from + 200):
+        delay = start + k * period - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        if k == flood_from:
+            flooder.stdin.write("go\\n")
+            flooder.stdin.flush()
+        cpu = time.thread_time()
+        before = backend.stats.bus_frames
+        backend.read(k, k * period)
+        backend.write_safe()
+        code = monitor.check_bus(k, backend.stats)
+        work.append(time.thread_time() - cpu)
+        frames.append(backend.stats.bus_frames - before)
+        if code and fault is None:
+            fault = dict(monitor.fault)
+        if fault is not None and k >= fault["cycle"] + 20:
+            break
+finally:
+    flooder.kill()
+    backend.shutdown()
+print(json.dumps({"work_s": work, "frames": frames, "fault": fault, "period_s": period,
+                  "bound": backend.max_frames_per_read}))
+"""
+
+
+def _lo_netns_or_skip() -> None:
+    pytest.importorskip("msgpack", reason="python-can's udp_multicast bus needs msgpack")
+    if shutil.which("nsenter") is None or shutil.which("ip") is None:
+        pytest.skip("nsenter or ip is not installed")
+    probe = subprocess.run([str(LO_NETNS), "true"], capture_output=True, text=True, timeout=30)
+    if probe.returncode != 0:
+        pytest.skip(f"no loopback-only network namespace here (tools/lo-netns: "
+                    f"{probe.stderr.strip() or probe.returncode})")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flood_id", ["0x181", "0x123"])
+def test_a_udp_multicast_flood_is_babbling_bus_within_100_ms(flood_id):
+    """A second process sends as fast as python-can's udp_multicast lets it; the controller's
+    cycle keeps its own work under 2 periods and faults babbling_bus within 20 cycles."""
+    _lo_netns_or_skip()
+    flood_from = 40
+    done = subprocess.run([str(LO_NETNS), sys.executable, "-c", UDP_CYCLES, "239.74.163.2",
+                           flood_id, FLOODER, str(flood_from)], capture_output=True,
+                          text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    fault, period_s = out["fault"], out["period_s"]
+    work = np.array(out["work_s"])
+    flooded = np.array(out["frames"][flood_from:])
+    print(f"udp_multicast flood on {flood_id}: frames per cycle before "
+          f"{max(out['frames'][:flood_from])}, during (max, median) {flooded.max()}, "
+          f"{np.median(flooded):g} (bound {out['bound']}); own work max before "
+          f"{work[:flood_from].max() * 1e3:.3f} ms, during {work[flood_from:].max() * 1e3:.3f}"
+          f" ms; fault {fault}")
+    assert fault is not None and fault["cause"] == "babbling_bus", out["frames"]
+    assert fault["cycle"] - flood_from <= 0.1 / period_s  # within 100 ms of the flood
+    assert np.all(work <= 2 * period_s), work.max()
+    assert flooded.max() <= out["bound"]
