@@ -171,8 +171,12 @@ def _config_line(config: Config) -> str:
     c = config.safety
     return (f"max_missing_cycles {c.max_missing_cycles}, max_stale_cycles "
             f"{c.max_stale_cycles}, frozen_position_cycles {c.frozen_position_cycles}, "
+            f"frozen_pressure_cycles {c.frozen_pressure_cycles}, frozen_force_cycles "
+            f"{c.frozen_force_cycles}, max_frames_lost_fraction {c.max_frames_lost_fraction:g} "
+            f"of frames_lost_window_s {c.frames_lost_window_s:g}, "
             f"heartbeat_timeout_s {c.heartbeat_timeout_s:g}, max_bus_errors_per_s "
-            f"{c.max_bus_errors_per_s:g}, activation_timeout_s {c.activation_timeout_s:g}, "
+            f"{c.max_bus_errors_per_s:g}, babbling_margin {c.babbling_margin:g}, max_stall_s "
+            f"{c.max_stall_s:g}, activation_timeout_s {c.activation_timeout_s:g}, "
             f"{config.runtime.rate_hz:g} Hz")
 
 
