@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 
 from ehs_rt import runtime
+from ehs_rt.apps.cli import main
+from ehs_rt.config import ConfigError, load_config
 from ehs_rt.drivers import can_backend
 from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
 from ehs_rt.drivers.codec import FrameMap
@@ -361,3 +363,31 @@ def test_a_udp_multicast_flood_is_babbling_bus_within_100_ms(flood_id):
     assert fault["cycle"] - flood_from <= 0.1 / period_s  # within 100 ms of the flood
     assert np.all(work <= 2 * period_s), work.max()
     assert flooded.max() <= out["bound"]
+
+
+# === 4. the keys refused ========================================================================
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("babbling_margin", 1, "expected a number > 1 (at 1 or less a healthy bus"),
+    ("babbling_margin", 0, "expected a number > 0"),
+    ("max_stall_s", 0.01, "expected more than two periods (0.01 s at runtime.yaml rate_hz "
+                          "200), got 0.01"),
+    ("max_stall_s", -1, "expected a number > 0"),
+    ("frames_lost_window_s", 0.001, "expected at least one period (0.005 s at runtime.yaml "
+                                    "rate_hz 200), got 0.001"),
+    ("max_frames_lost_fraction", 1.5, "expected a number in (0, 1]"),
+    ("frozen_pressure_cycles", 0, "expected an integer >= 1"),
+    ("frozen_force_cycles", 2.5, "expected an integer"),
+])
+def test_the_new_safety_keys_are_refused_naming_the_key(key, value, message):
+    with pytest.raises(ConfigError) as info:
+        load_config(overrides=[f"safety.{key}={value}"])
+    [problem] = info.value.problems
+    assert "safety.yaml" in problem and f"{key}: {message}" in problem, problem
+    assert main(["check-config", "--set", f"safety.{key}={value}"]) == 1
+
+
+def test_a_stall_bound_of_the_valve_timeout_at_1_khz_is_accepted():
+    config = load_config(overrides=["runtime.rate_hz=1000"])
+    assert config.safety.max_stall_s == config.hardware.sim_node.valve_timeout_s
