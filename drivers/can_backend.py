@@ -286,19 +286,21 @@ class CanBackend(hal.HardwareInterface):
         # Locals: the loop runs with cold caches every cycle, each lookup a cost.
         sensor_of, sensor_ext, put, recv = (self._sensor_of, self._sensor_ext, self._put,
                                             self._recv)
-        # The window opens at SYNC; an in-process peer answers inside our call (its frames
-        # are queued when it returns), so then it opens when the peer is done.
-        opened = clock() if no_wait else m.sync_time_s
-        deadline = opened + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
+        deadline = m.sync_time_s + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
         received = 0
         left = self._frames_left
         while pending and left:
-            # The clock on every frame: frames that keep arriving never hold the loop open.
-            wait = deadline - clock()
-            if wait < 0.0:
-                break
+            if no_wait:
+                # An in-process peer answered inside our call: its frames are queued, and
+                # came in time however long taking them takes (the bound of frames holds).
+                wait = 0.0
+            else:
+                # The clock on every frame: frames that keep arriving never hold it open.
+                wait = deadline - clock()
+                if wait < 0.0:
+                    break
             try:
-                msg = recv(0.0 if no_wait else wait, deadline)
+                msg = recv(wait, deadline)
             except (can.CanError, OSError) as exc:
                 self.stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
@@ -369,9 +371,9 @@ class CanBackend(hal.HardwareInterface):
     def _drain_late(self, deadline_s: float) -> None:
         """Frames still queued from an earlier cycle answered after its window closed: they
         are late, counted as such, and never taken for this cycle's measurements. They
-        count against the read's bound of frames."""
-        recv, stats = self._recv, self.stats
-        while self._frames_left:
+        count against the read's bound of frames, and take at most a window's time."""
+        recv, stats, clock = self._recv, self.stats, self.clock
+        while self._frames_left and clock() <= deadline_s:
             try:
                 msg = recv(0.0, deadline_s)
             except (can.CanError, OSError) as exc:

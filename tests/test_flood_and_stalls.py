@@ -96,18 +96,16 @@ def test_read_stops_at_its_window_while_frames_keep_coming(config, frame_map):
     ms cycles in a flood)."""
     clock = StepClock(1e-4)  # 0.1 ms per reading; the window is 2 ms
     backend = _backend(config, frame_map, "flood-window", clock=clock)
-    flood = _frames(0x123, 100_000)
-    # The flood comes with SYNC, from a peer answering inside the call, as the simulated
-    # plant does; then the window opens.
-    backend.peer = lambda: backend.bus._queue.extend(flood) if not backend.bus._queue else None
     try:
         backend.max_frames_per_read = 10**9  # only the window bounds it
+        backend.bus._queue.extend(_frames(0x123, 100_000))
         backend.read(0, 0.0)
         taken = backend.stats.bus_frames
-        # One clock reading per frame taken: the window's worth of readings, not 100 000.
+        # One clock reading per frame taken: the late-frame drain before SYNC takes a
+        # window's worth of readings, the window after it as many; not 100 000.
         window_readings = backend.window_s / clock.step_s
         assert window_readings == pytest.approx(20)
-        assert abs(taken - window_readings) <= 1, taken
+        assert abs(taken - 2 * window_readings) <= 3, taken
         assert len(backend.bus._queue) == 100_000 - taken
     finally:
         backend.shutdown()
