@@ -61,6 +61,10 @@ SCENARIOS = (
              ("freeze:position1@1.0", "freeze:position2@1.0"), "position_frozen",
              start="command", note="counted from the first cycle the valve is driven at "
                                    ">= frozen_min_command_v"),
+    Scenario("load cell stuck, counter running", ("freeze:force@1.0",), "value_frozen",
+             start="command", bounded=False,
+             note="counted from the first cycle a valve is driven at >= frozen_min_command_v; "
+                  "the bound, frozen_force_cycles, counts driven cycles only"),
     Scenario("one position stuck, counter running", ("freeze:position2@1.0",), "sync_error",
              start="next", bounded=False,
              note="the synchronization check trips before the frozen-value check"),
@@ -87,6 +91,11 @@ NOT_INJECTED = {
     "internal_error": "tests/test_safety.py::test_exception_in_the_loop_sends_the_safe_command",
     "telemetry_lost": "tests/test_telemetry_loss.py::test_telemetry_required_makes_a_full_"
                       "disk_a_fault_and_exit_3",
+    "babbling_bus": "tests/test_flood_and_stalls.py::test_a_flood_is_babbling_bus_within_100_"
+                    "ms_and_no_cycle_works_over_2_periods",
+    "cycle_stall": "tests/test_flood_and_stalls.py::test_a_single_200_ms_stall_is_cycle_stall",
+    "sensor_frames_lost": "tests/test_safety_units.py::test_frames_lost_often_but_never_4_in_a_"
+                          "row_fault_as_sensor_frames_lost",
 }
 
 
@@ -164,8 +173,12 @@ def _config_line(config: Config) -> str:
     c = config.safety
     return (f"max_missing_cycles {c.max_missing_cycles}, max_stale_cycles "
             f"{c.max_stale_cycles}, frozen_position_cycles {c.frozen_position_cycles}, "
+            f"frozen_pressure_cycles {c.frozen_pressure_cycles}, frozen_force_cycles "
+            f"{c.frozen_force_cycles}, max_frames_lost_fraction {c.max_frames_lost_fraction:g} "
+            f"of frames_lost_window_s {c.frames_lost_window_s:g}, "
             f"heartbeat_timeout_s {c.heartbeat_timeout_s:g}, max_bus_errors_per_s "
-            f"{c.max_bus_errors_per_s:g}, activation_timeout_s {c.activation_timeout_s:g}, "
+            f"{c.max_bus_errors_per_s:g}, babbling_margin {c.babbling_margin:g}, max_stall_s "
+            f"{c.max_stall_s:g}, activation_timeout_s {c.activation_timeout_s:g}, "
             f"{config.runtime.rate_hz:g} Hz")
 
 
