@@ -8,11 +8,21 @@ codecs, so the controller cannot tell them from the real devices:
 * **SYNC**: the sensors sample the plant and send AXIS1/2_POSITION, AXIS1/2_PRESSURE and
   LOADCELL_FORCE, each with its own 8-bit counter (one increment per frame, 255 -> 0),
   quantized exactly as the frame scaling allows, plus optional Gaussian noise.
-* **AXISn_VALVE**: the amplifier takes the command unless the frame has the wrong DLC, a
-  value out of its DBC range, or repeats the last accepted counter (stale frame).
+* **AXISn_VALVE**: the amplifier takes the command only with the right DLC, values in their
+  DBC range and the counter that follows the last accepted one (last + 1, 255 -> 0); in
+  fail-safe (power-up, or after its timeout) any counter but a repeat of the last starts
+  the sequence again. So a second writer on the ID is visible: a hijacker that sends c + 1
+  right after the controller's c has the controller's c + 1 rejected; a frame that repeats
+  the last accepted counter with another payload counts in ``stats.foreign_writer`` (two
+  writers on one counter), every rejected counter in ``rejected_by_cause["counter"]``.
+  (A lost valve frame costs the same: rejects until the timeout, then fail-safe and a new
+  sequence, as an amplifier with a strict sequence check does.)
 * **Heartbeat**: each node sends its NMT heartbeat (state 5, operational) at node time
   j * ``heartbeat_period_s`` (j = 0, 1, ...: the first on the first poll or SYNC), on the
   first event at or after it; after a stall the missed ones are skipped, not sent in a burst.
+  Operational from the first one: the node behaves as a CANopen device set to start on its
+  own (ehs-rt sends no NMT start command; the controller accepts pre-operational, 127, only
+  before activation).
 * **Valve communication timeout**: without a valid valve frame for ``valve_timeout_s`` the
   amplifier drives its valve to ``failsafe_command_v`` until a valid frame arrives again.
   Before its first valid frame an amplifier is in that fail-safe state too (not counted as
@@ -124,6 +134,10 @@ class SimNodeStats:
     send_errors: int = 0  # bus.send raised (queue full, bus-off, ...): the frame is lost
     receive_errors: int = 0  # bus.recv raised (the interface went down, ...)
     valve_accepted: list[int] = field(default_factory=lambda: [0, 0])
+    # Per axis: valve frames with the last accepted counter but another payload (a second
+    # writer on the ID), and rejected for their counter.
+    foreign_writer: list[int] = field(default_factory=lambda: [0, 0])
+    counter_rejected: list[int] = field(default_factory=lambda: [0, 0])
     rejected: int = 0
     rejected_by_cause: dict[str, int] = field(
         default_factory=lambda: dict.fromkeys(VALVE_REJECT_CAUSES, 0))
@@ -147,6 +161,8 @@ class SimNodeStats:
                 "frames_sent": self.frames_sent, "heartbeats_sent": self.heartbeats_sent,
                 "send_errors": self.send_errors, "receive_errors": self.receive_errors,
                 "valve_accepted": list(self.valve_accepted),
+                "foreign_writer": list(self.foreign_writer),
+                "counter_rejected": list(self.counter_rejected),
                 "rejected": self.rejected, "rejected_by_cause": dict(self.rejected_by_cause),
                 "ignored": self.ignored, "error_frames": self.error_frames,
                 "sensor_saturations": self.sensor_saturations,
@@ -234,6 +250,7 @@ class SimNode:
         self._u_v = np.full(2, float(sim.failsafe_command_v))  # the input the plant sees
         self._failsafe = [True, True]  # no command yet: the amplifier's power-up state
         self._last_counter = [-1, -1]
+        self._last_payload = [bytearray(), bytearray()]  # of the last accepted valve frame
         self._rx_sync = [-1, -1]  # lockstep: index of the last SYNC before the valve frame
         self._rx_time_s = [math.nan, math.nan]  # lockstep: simulated time; realtime: clock
         self._timeout_periods = max(1, math.ceil(sim.valve_timeout_s / self.period_s
@@ -414,8 +431,12 @@ class SimNode:
             self.stats.reject("range")
             return
         counter = int(values[self._valve_cnt_idx[axis]])
-        if counter == self._last_counter[axis]:
+        last = self._last_counter[axis]
+        if counter == last or (not self._failsafe[axis] and counter != (last + 1) & 0xFF):
             self.stats.reject("counter")
+            self.stats.counter_rejected[axis] += 1
+            if counter == last and msg.data != self._last_payload[axis]:
+                self.stats.foreign_writer[axis] += 1
             return
         if self.lockstep:
             self._rx_sync[axis] = self._sync_count - 1
@@ -426,6 +447,7 @@ class SimNode:
             self._advance_realtime(now_s)
             self._rx_time_s[axis] = now_s
         self._last_counter[axis] = counter
+        self._last_payload[axis][:] = msg.data
         self._u_v[axis] = values[self._valve_cmd_idx[axis]]
         self._failsafe[axis] = False
         self.stats.valve_accepted[axis] += 1
