@@ -6,6 +6,18 @@ set-points. Every frame is checked: unknown ID, wrong DLC, a value outside its D
 repeated counter (a stale sensor) or a counter that jumped (frames lost) are counted and
 rejected, never used. A signal whose frame is missing or rejected is NaN and invalid for
 that cycle: nothing is carried over from an earlier one.
+
+Bus integrity (docs/safety.md, threat model). The backend receives the IDs it transmits
+(SYNC, the valve set-points) too. On a bus that echoes what it sends (udp_multicast always;
+socketcan, opened with ``receive_own_messages``) each frame sent waits, per ID, in a short
+FIFO for its echo; a frame on one of those IDs that is not the next echo expected (or a
+later one: an echo may be lost) was sent by someone else, and is counted in
+``stats.foreign_frames`` (the monitor latches ``foreign_transmitter``). On a bus that does not
+echo (the in-process bus, python-can's virtual one) every frame on those IDs is foreign.
+socketcan's ``Message.is_rx`` cannot tell ours apart: python-can derives it from
+MSG_DONTROUTE, which the kernel sets for every frame sent on this host, a local user's too.
+Heartbeats are checked for their DLC and NMT state: operational (5) once active,
+operational or pre-operational (127) before; any other is ``stats.heartbeats_invalid``.
 """
 
 from __future__ import annotations
@@ -13,6 +25,7 @@ from __future__ import annotations
 import array
 import errno
 import time
+from collections import deque
 from collections.abc import Callable
 
 import can
@@ -32,6 +45,11 @@ from ehs_rt.drivers.codec import (
 from ehs_rt.drivers.inprocess import InProcessBus
 
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
+# Frames sent per ID whose echo may be outstanding: more than one cycle's worth, so a late
+# echo still matches; an echo lost on the way ages out of it.
+ECHO_DEPTH = 4
+NMT_OPERATIONAL = 0x05
+NMT_PRE_OPERATIONAL = 0x7F
 
 
 def sensor_table(codecs: list) -> np.ndarray:
@@ -51,8 +69,9 @@ def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> ca
         return make_bus(interface, channel)  # the backend checks every frame itself
     try:
         if interface == "socketcan":
+            # Our own frames back, so that a foreign one on our IDs can be told from them.
             return can.Bus(interface="socketcan", channel=channel, can_filters=filters,
-                           receive_own_messages=False)
+                           receive_own_messages=True)
         return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
     except OSError as exc:
         raise hal.HardwareError(open_advice(interface, channel, exc)) from exc
@@ -68,6 +87,20 @@ def make_bus(interface: str, channel: str) -> can.BusABC:
     if interface == INPROCESS:
         return InProcessBus(channel=channel, receive_own_messages=False)
     return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+
+
+def receives_own(bus: can.BusABC) -> bool:
+    """Whether ``bus`` hands back the frames sent on it (the echoes CanBackend expects)."""
+    if isinstance(bus, InProcessBus):
+        return bus.receive_own_messages
+    module = type(bus).__module__
+    if module.startswith("can.interfaces.udp_multicast"):
+        return True  # multicast loopback: python-can cannot turn it off
+    if module.startswith("can.interfaces.socketcan"):
+        from can.interfaces.socketcan import constants  # Linux only: imported where used
+        return bool(bus.socket.getsockopt(constants.SOL_CAN_RAW,
+                                          constants.CAN_RAW_RECV_OWN_MSGS))
+    return bool(getattr(bus, "receive_own_messages", False))  # python-can's virtual bus
 
 
 def open_advice(interface: str, channel: str, exc: OSError) -> str:
@@ -148,6 +181,8 @@ class CanBackend(hal.HardwareInterface):
         self._heartbeat_ids = {frame_map[n].frame_id: j for j, n in enumerate(present)}
         self.heartbeat_names = tuple(present)
         self.heartbeat_cycle = [-1] * len(present)
+        self._heartbeat_codecs = tuple(frame_map[n] for n in present)
+        self._heartbeat_values = tuple([0.0] * len(c.signals) for c in self._heartbeat_codecs)
         self._sync = frame_map["SYNC"]
         self._sync_msg = can.Message(
             arbitration_id=self._sync.frame_id, is_extended_id=self._sync.is_extended,
@@ -171,8 +206,10 @@ class CanBackend(hal.HardwareInterface):
         # The kernel writes the payloads into the messages' own bytes.
         self._valve_views = [np.frombuffer(msg.data, dtype=np.uint8) for msg in self._valve_msgs]
         self._valve_counter = 0
-        self._tx_keys = frozenset([(self._sync.frame_id, self._sync.is_extended)]
-                                  + [(c.frame_id, c.is_extended) for c in valves])
+        # Per ID we transmit: its ID length, and the payloads sent whose echo has not come.
+        self._tx_ext = {c.frame_id: c.is_extended for c in (self._sync, *valves)}
+        self._echo_queues = {i: deque(maxlen=ECHO_DEPTH) for i in self._tx_ext}
+        self._echoes = False  # the bus hands back what we send (set on configure)
         self.sent_saturated = 0
         self._syncs = 0  # SYNCs sent
         self._warm_up()
@@ -196,7 +233,9 @@ class CanBackend(hal.HardwareInterface):
         if self.bus is None:
             frames = [(i, self._sensor_ext[j]) for i, j in self._sensor_of.items()]
             frames += [(i, self.frame_map.by_id[i].is_extended) for i in self._heartbeat_ids]
+            frames += list(self._tx_ext.items())  # ours, to see a foreign sender on them
             self.bus = open_bus(self.interface, self.channel, frames)
+        self._echoes = receives_own(self.bus)
 
     def on_shutdown(self) -> None:
         if self.bus is not None and self._own_bus:
@@ -329,8 +368,11 @@ class CanBackend(hal.HardwareInterface):
                 cause = "error_frame"
             self._fault(cause, error_class=hex(msg.arbitration_id))
             return
-        if (msg.arbitration_id, msg.is_extended_id) in self._tx_keys:
-            return  # our own SYNC or valve frame, echoed by the bus (udp_multicast)
+        echoes = self._echo_queues.get(msg.arbitration_id)
+        if echoes is not None and msg.is_extended_id == self._tx_ext[msg.arbitration_id]:
+            if not self._own_echo(echoes, msg):
+                self._foreign(msg)
+            return
         self.stats.received += 1
         known = self.frame_map.by_id.get(msg.arbitration_id)
         if known is None or known.is_extended != msg.is_extended_id:
@@ -338,8 +380,51 @@ class CanBackend(hal.HardwareInterface):
             return
         node = self._heartbeat_ids.get(msg.arbitration_id)
         # A remote frame on a heartbeat ID is a node-guarding request, not a heartbeat.
-        if node is not None and not msg.is_remote_frame and msg.dlc >= 1:
+        if node is not None and not msg.is_remote_frame:
+            self._heartbeat(node, msg)
+
+    @staticmethod
+    def _own_echo(echoes: deque, msg: can.Message) -> bool:
+        """Whether msg is the echo of a frame we sent on its ID (taken off ``echoes``, with
+        any sent before it whose echo was lost). The next one expected first: one compare."""
+        if not echoes or msg.is_remote_frame:
+            return False
+        data = msg.data
+        if echoes[0] == data:
+            echoes.popleft()
+            return True
+        for i in range(1, len(echoes)):
+            if echoes[i] == data:
+                for _ in range(i + 1):
+                    echoes.popleft()
+                return True
+        return False
+
+    def _foreign(self, msg: can.Message) -> None:
+        """A frame on an ID we transmit that we did not send: another transmitter."""
+        self.stats.foreign_frames += 1
+        self.stats.last_foreign_id = msg.arbitration_id
+        self._fault("foreign_transmitter", frame=hex(msg.arbitration_id),
+                    data=bytes(msg.data).hex(), remote=msg.is_remote_frame)
+
+    def _heartbeat(self, node: int, msg: can.Message) -> None:
+        """A heartbeat counts as alive only with its DLC and an NMT state allowed now."""
+        codec = self._heartbeat_codecs[node]
+        active = self.state is hal.LifecycleState.ACTIVE
+        state = None
+        if msg.dlc == codec.dlc and len(msg.data) == codec.dlc:
+            values = self._heartbeat_values[node]
+            if not codec.decode(msg.data, values):  # a state outside the DBC range: none
+                state = int(values[codec.index["State"]])
+        if state == NMT_OPERATIONAL or (state == NMT_PRE_OPERATIONAL and not active):
             self.heartbeat_cycle[node] = self.measurements.cycle
+            return
+        self.stats.heartbeats_invalid += 1
+        self.stats.last_invalid_heartbeat = {
+            "device": self.heartbeat_names[node], "state": state,
+            "data": bytes(msg.data).hex(), "dlc": msg.dlc, "expected_dlc": codec.dlc,
+            "expected": ("operational (5)" if active
+                         else "operational (5) or pre-operational (127)")}
 
     def send_commands(self, commands: hal.Commands) -> None:
         self._valve_counter = (self._valve_counter + 1) & 0xFF
@@ -367,6 +452,8 @@ class CanBackend(hal.HardwareInterface):
         try:
             self.bus.send(msg, timeout=self._send_timeout)
             self.stats.sent += 1
+            if self._echoes:  # the payload as sent: msg.data is rewritten next cycle
+                self._echo_queues[msg.arbitration_id].append(bytes(msg.data))
         except (can.CanError, OSError) as exc:
             self.stats.send_errors += 1
             self._fault("send_error", frame=hex(msg.arbitration_id), detail=str(exc))

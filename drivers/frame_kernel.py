@@ -34,13 +34,17 @@ F_NSIG, F_DLC, F_BIG, F_COUNTER, F_COMMAND = 0, 1, 2, 3, 4  # row 0 (F_COMMAND: 
 S_SHIFT, S_LEN, S_SIGNED, S_SLOT, S_RMIN, S_RMAX, S_SCALE, S_OFFSET = range(8)  # rows 1..
 N_COLUMNS = 8
 # Per sensor state (``st``): the last counter received, a frame taken this cycle, a frame
-# came late this cycle, the counter offset to the SYNC count (-1: not learnt).
-ST_LAST, ST_ARRIVED, ST_LATE, ST_OFFSET = 0, 1, 2, 3
-N_ST = 4
+# came late this cycle, the counter offset to the SYNC count (-1: not learnt), the counter
+# of the last frame taken and the SYNC count it was taken at, a second frame with a taken
+# frame's counter came this cycle (a second source on the ID).
+ST_LAST, ST_ARRIVED, ST_LATE, ST_OFFSET, ST_TAKEN, ST_TAKEN_SYNC, ST_SOURCES = range(7)
+N_ST = 7
 # Reject causes (``rej``, cumulative counts), in FrameStats.rejected_by_cause's words.
+# "duplicate": a second frame in the window with another SYNC's counter (a late one);
+# "duplicate_source": a second frame with the counter of the frame taken for that SYNC.
 REJECT_CAUSES = ("late", "counter_repeat", "counter_jump", "out_of_range", "duplicate",
-                 "wrong_dlc")
-R_LATE, R_REPEAT, R_JUMP, R_RANGE, R_DUPLICATE, R_DLC = range(len(REJECT_CAUSES))
+                 "wrong_dlc", "duplicate_source")
+R_LATE, R_REPEAT, R_JUMP, R_RANGE, R_DUPLICATE, R_DLC, R_SOURCE = range(len(REJECT_CAUSES))
 # What accept_frames returns, besides the bit set of the sensors that have a frame taken.
 CONTROL_OK = 1 << 8  # every signal the controller needs is valid
 REJECTED = 1 << 9  # this call rejected a frame (rej changed)
@@ -70,6 +74,7 @@ def new_state(n_sensors: int) -> np.ndarray:
     st = np.zeros((n_sensors, N_ST), dtype=np.int64)
     st[:, ST_LAST] = -1
     st[:, ST_OFFSET] = -1
+    st[:, ST_TAKEN] = -1
     return st
 
 
@@ -139,7 +144,12 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
     blocks of ehs_rt.hal.Measurements); ``first``: the cycle's first call (the measurements
     and the per-cycle state are cleared). ``syncs``: SYNCs sent so far; ``active``: the
     backend is cycling (otherwise a counter that does not follow re-learns the offset).
-    Returns the bit set of sensors with a frame taken, | CONTROL_OK, | REJECTED."""
+    Returns the bit set of sensors with a frame taken, | CONTROL_OK, | REJECTED.
+
+    A sensor sends one frame per SYNC. A second frame with the counter of the one taken
+    for that SYNC (in this window, or drained from the last one's) means a second sender
+    on the ID: the sensor's signals are DUPLICATE_SOURCE for the whole cycle, whichever
+    frame came first, and none of them is used."""
     n_sensors = tab.shape[0]
     status = mi[_STATUS]
     if first:
@@ -152,6 +162,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         for j in range(n_sensors):
             st[j, ST_ARRIVED] = 0
             st[j, ST_LATE] = 0
+            st[j, ST_SOURCES] = 0
     rejected = 0
     for k in range(n):
         frame = frames[k]
@@ -159,24 +170,35 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         nsig = int(tab[j, 0, F_NSIG])
         dlc_ok = frame[1] != 0
         if frame[0] & DRAINED:
-            rej[R_LATE] += 1
             rejected = REJECTED
+            if dlc_ok:
+                c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]),
+                                    _frame_int(tab, j, frame)))
+                # Queued since the last window: the last SYNC's frame was taken, so a
+                # second one with its counter came from another sender.
+                if c == st[j, ST_TAKEN] and syncs - st[j, ST_TAKEN_SYNC] <= 1:
+                    rej[R_SOURCE] += 1
+                    st[j, ST_SOURCES] = 1
+                    continue
+                st[j, ST_LAST] = c  # its counter: a frame that repeats it is a stale one
+            rej[R_LATE] += 1
             st[j, ST_LATE] = 1
-            if dlc_ok:  # its counter: a frame that repeats it is a stale one
-                st[j, ST_LAST] = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]),
-                                                 _frame_int(tab, j, frame)))
             continue
         if not dlc_ok:
             rej[R_DLC] += 1
             rejected = REJECTED
             _set_status(tab, j, status, signals.WRONG_DLC)
             continue
-        if st[j, ST_ARRIVED]:
-            rej[R_DUPLICATE] += 1
-            rejected = REJECTED
-            continue
         v = _frame_int(tab, j, frame)
         c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]), v))
+        if st[j, ST_ARRIVED]:
+            rejected = REJECTED
+            if c == st[j, ST_TAKEN]:
+                rej[R_SOURCE] += 1
+                st[j, ST_SOURCES] = 1
+            else:
+                rej[R_DUPLICATE] += 1
+            continue
         last = st[j, ST_LAST]
         st[j, ST_LAST] = c
         offset = st[j, ST_OFFSET]
@@ -217,6 +239,8 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
                     mf[_REJECTED, slot] = _value(tab, j, i, v)
             continue
         st[j, ST_ARRIVED] = 1
+        st[j, ST_TAKEN] = c
+        st[j, ST_TAKEN_SYNC] = syncs
         for i in range(nsig):
             slot = int(tab[j, 1 + i, S_SLOT])
             if slot >= 0:
@@ -227,7 +251,17 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
                 status[slot] = signals.OK
     taken = 0
     for j in range(n_sensors):
-        if st[j, ST_ARRIVED]:
+        if st[j, ST_SOURCES]:  # nothing more to wait for: none of its frames is used
+            taken |= 1 << j
+            for i in range(int(tab[j, 0, F_NSIG])):
+                slot = int(tab[j, 1 + i, S_SLOT])
+                if slot >= 0:
+                    mf[_VALUES, slot] = np.nan
+                    mf[_RX, slot] = np.nan
+                    mi[_COUNTER, slot] = -1
+                    valid[slot] = False
+                    status[slot] = signals.DUPLICATE_SOURCE
+        elif st[j, ST_ARRIVED]:
             taken |= 1 << j
         elif st[j, ST_LATE]:  # no frame this cycle, but the last one came after its window
             for i in range(int(tab[j, 0, F_NSIG])):

@@ -31,4 +31,8 @@ STALE = 3  # the frame repeated its counter: a stuck sensor
 COUNTER_JUMP = 4  # the counter skipped: frames were lost
 WRONG_DLC = 5
 OUT_OF_RANGE = 6  # a value outside its DBC range
-STATUS_NAMES = ("ok", "missing", "late", "stale", "counter_jump", "wrong_dlc", "out_of_range")
+# Two frames of the sensor carried the counter of one SYNC: a second sender on its ID, and
+# which of the two is the sensor cannot be known.
+DUPLICATE_SOURCE = 7
+STATUS_NAMES = ("ok", "missing", "late", "stale", "counter_jump", "wrong_dlc", "out_of_range",
+                "duplicate_source")

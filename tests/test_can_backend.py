@@ -370,10 +370,16 @@ def _bad_unknown_id(d):
             d.frame(POS1)]
 
 
-def _bad_duplicate(d):
+def _bad_duplicate_source(d):
     first = d.frame(POS1)
     return [first, can.Message(arbitration_id=first.arbitration_id, is_extended_id=False,
                                data=first.data)]
+
+
+def _bad_duplicate(d):
+    # After this SYNC's frame, one with the last SYNC's counter (late): not a second source.
+    first = d.frame(POS1)
+    return [first, d.frame(POS1, counter=(d.counters[POS1] - 2) & 0xFF)]
 
 
 BAD = {  # cause: (the AXIS1_POSITION frames of the bad cycle, position 1 still valid?)
@@ -383,7 +389,9 @@ BAD = {  # cause: (the AXIS1_POSITION frames of the bad cycle, position 1 still 
     "counter_jump": (_bad_jump, False),
     "out_of_range": (_bad_out_of_range, False),
     "unknown_id": (_bad_unknown_id, True),  # no signal of its own; the real frame still counts
-    "duplicate": (_bad_duplicate, True),  # the first copy is used, the second rejected
+    "duplicate": (_bad_duplicate, True),  # the first one is used, the late one rejected
+    # The same counter twice: two senders, neither frame is used (the monitor faults).
+    "duplicate_source": (_bad_duplicate_source, False),
 }
 
 
@@ -404,7 +412,8 @@ def test_a_bad_frame_is_counted_under_its_cause_and_rejected(rig, case):
     assert m.valid[signals.POSITION1_M] == position_valid
     if not position_valid:
         assert math.isnan(m.values[signals.POSITION1_M])
-        assert backend.stats.missing == 1
+        # A second source is no missing frame: both came.
+        assert backend.stats.missing == (0 if cause == "duplicate_source" else 1)
     else:
         assert m.values[signals.POSITION1_M] == pytest.approx(expected(POS1)[0])
     for slot in range(1, signals.N_CONTROL):

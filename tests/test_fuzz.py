@@ -665,7 +665,8 @@ def _passes_every_stateless_check(msg: can.Message, codec: FrameCodec) -> bool:
 
 def _check_measurements(m: hal.Measurements, sent: list[can.Message]) -> int:
     """Every valid signal came from a frame of this cycle that passes every check; every
-    invalid one is NaN. Returns how many sensor frames were taken."""
+    invalid one is NaN. Returns how many sensors had a frame taken, or set aside with its
+    second source's (duplicate_source: received, not missing, not used)."""
     taken = 0
     mapped = set()
     for name in SENSOR_FRAMES:
@@ -674,6 +675,9 @@ def _check_measurements(m: hal.Measurements, sent: list[can.Message]) -> int:
                  if sig in codec.index]
         mapped.update(slot for _, slot in slots)
         assert len({bool(m.valid[slot]) for _, slot in slots}) == 1  # a frame's signals
+        if m.status[slots[0][1]] == signals.DUPLICATE_SOURCE:
+            taken += 1
+            continue
         if not m.valid[slots[0][1]]:
             continue
         taken += 1
@@ -743,16 +747,16 @@ def test_any_frames_never_raise_and_are_each_counted_once(config, kind, batches,
     data = [msg for msg in frames if not msg.is_error_frame]
     stats = backend.stats
     assert stats.error_frames == len(errors)
-    # Every frame counted once ... except frames with our own SYNC / valve IDs, which the
-    # backend may drop uncounted as its own frames echoed by the bus (udp_multicast).
-    own = [msg for msg in data if msg.arbitration_id in OWN_TX_IDS]
-    assert len(data) - len(own) <= stats.received <= len(data)
+    # Every frame counted once: frames on our own SYNC / valve IDs (these buses do not echo
+    # what the backend sends) as foreign, every other one as received.
+    own = [msg for msg in data if msg.arbitration_id in OWN_TX_IDS and not msg.is_extended_id]
+    assert stats.foreign_frames == len(own)
+    assert stats.received == len(data) - len(own)
     assert stats.rejected == sum(stats.rejected_by_cause.values())  # ... each with a cause
     assert all(CAUSE.fullmatch(cause) and n > 0 for cause, n in stats.rejected_by_cause.items())
     assert stats.missing == sum(len(SENSOR_FRAMES) - t for t in taken)
-    # What is neither taken nor rejected is a frame of the map that is not a sensor frame
-    # (SYNC or valve frames of another controller, heartbeats): ignored, as docs/can.md says.
-    # A remote request for one may be ignored or rejected; one with our own IDs may be dropped.
+    # What is neither taken nor rejected is a heartbeat (or an invalid one, counted apart), as
+    # docs/can.md says; a remote request on a heartbeat ID may be ignored or rejected.
     ignored = stats.received - stats.rejected - sum(taken)
     others = [msg for msg in data if msg.arbitration_id in OTHER_IDS and not msg.is_extended_id]
     surely = [m for m in others if not m.is_remote_frame and m.arbitration_id not in OWN_TX_IDS]
@@ -761,7 +765,7 @@ def test_any_frames_never_raise_and_are_each_counted_once(config, kind, batches,
     other_length = [msg for msg in data if msg.arbitration_id in SENSOR_IDS and msg.is_extended_id]
     assert len(unknown) <= stats.rejected_by_cause.get("unknown_id", 0)
     assert stats.rejected_by_cause.get("unknown_id", 0) <= len(unknown) + len(other_length)
-    assert [f["cause"] for f in backend.faults()] == [
+    assert [f["cause"] for f in backend.faults() if f["cause"] != "foreign_transmitter"] == [
         "bus_off" if msg.arbitration_id & 0x40 else "error_frame" for msg in errors][:1000]
     assert _heartbeats_seen(backend) <= {HEARTBEAT_IDS[msg.arbitration_id] for msg in data
                                          if msg.arbitration_id in HEARTBEAT_IDS}

@@ -44,7 +44,7 @@ def test_every_cause_is_injected_or_has_its_own_test():
 
 
 @pytest.mark.parametrize("j", range(len(SCENARIOS)),
-                         ids=["+".join(s.inject) for s in SCENARIOS])
+                         ids=["+".join(s.inject) or s.intruder for s in SCENARIOS])
 def test_injected_fault_is_caught_and_the_valves_go_safe(results, config, j):
     scenario = SCENARIOS[j]
     r = results[j]

@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import can
 import numpy as np
 import structlog
 
@@ -26,6 +27,8 @@ from ehs_rt import runtime
 from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
 from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import Config
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.record import TEL
 from ehs_rt.safety import describe
 
@@ -45,6 +48,77 @@ class Scenario:
     # first cycle whose valve command reaches frozen_min_command_v: the frozen check's start).
     start: str = "inject"
     bounded: bool = True  # False: found by another check, whose bound counts from elsewhere
+    intruder: str = ""  # a third node on the bus from t_inject_s on (Intruder.KINDS)
+
+
+class Intruder:
+    """A third node on the run's in-process channel, from cycle ``first`` on: the bus abuse
+    of the threat model (docs/safety.md), deterministic in lockstep.
+
+    It acts at the start of each cycle, before the controller's SYNC, by riding on
+    ``RunOptions.reset``'s once-per-cycle question (:meth:`is_set` never asks for a reset).
+    Like any node it sees the frames of the cycle before, and answers them:
+
+    ``valve``      AXIS1_VALVE at +3 V with the controller's last counter + 1, for ``cycles``
+                   cycles (the hijacker: the amplifier takes it, and rejects the controller's
+                   next frame, whose counter it repeats)
+    ``sync``       a SYNC with the counter the controller's next one will have
+    ``sensor``     the sensor's last AXIS1_POSITION frame again, 3 mm higher, its counter
+                   unchanged (a second source with the right counter)
+    ``heartbeat``  AXIS1_HEARTBEAT in NMT state 4 (stopped)
+    """
+
+    KINDS = ("valve", "sync", "sensor", "heartbeat")
+
+    def __init__(self, kind: str, frame_map: FrameMap, channel: str, first: int,
+                 cycles: int = 1):
+        if kind not in self.KINDS:
+            raise ValueError(f"intruder kind {kind!r}: one of {', '.join(self.KINDS)}")
+        self.kind = kind
+        self.first = first
+        self.cycles = cycles
+        self.sent = 0
+        self._calls = 0
+        self._codec = frame_map[{"valve": "AXIS1_VALVE", "sync": "SYNC",
+                                 "sensor": "AXIS1_POSITION",
+                                 "heartbeat": "AXIS1_HEARTBEAT"}[kind]]
+        self._values = [0.0] * len(self._codec.signals)
+        self._last: bytearray | None = None  # the last frame of that ID it saw
+        self.bus = InProcessBus(channel=channel)
+
+    def is_set(self) -> bool:
+        k = self._calls
+        self._calls += 1
+        codec, values = self._codec, self._values
+        while (msg := self.bus.recv(0.0)) is not None:
+            if msg.arbitration_id == codec.frame_id:
+                self._last = msg.data
+        if not self.first <= k < self.first + self.cycles:
+            return False
+        if self.kind == "heartbeat":
+            values[codec.index["State"]] = 4
+        elif self._last is None:
+            return False  # nothing to answer yet
+        else:
+            codec.decode(self._last, values)
+            if self.kind == "valve":
+                values[codec.index["Command"]] = 3.0
+            if self.kind in ("valve", "sync"):
+                values[codec.index["Counter"]] = (int(values[codec.index["Counter"]]) + 1) & 0xFF
+            if self.kind == "sensor":
+                values[codec.index["Position"]] += 0.003
+        data = bytearray(codec.dlc)
+        codec.encode(values, data)
+        self.bus.send(can.Message(arbitration_id=codec.frame_id,
+                                  is_extended_id=codec.is_extended, data=data))
+        self.sent += 1
+        return False
+
+    def clear(self) -> None:
+        """Never asked for (is_set() is always False)."""
+
+    def close(self) -> None:
+        self.bus.shutdown()
 
 
 SCENARIOS = (
@@ -78,7 +152,15 @@ SCENARIOS = (
     Scenario("50 error frames a second", ("error_frames:bus@1.0:50",), "bus_errors"),
     Scenario("no sensor ever answers", ("silence:all@0.0",), "activation_timeout",
              t_inject_s=0.0, duration_s=1.5),
+    Scenario("a third node drives valve 1 (+3 V, the controller's counter + 1, 20 cycles)",
+             (), "foreign_transmitter", intruder="valve"),
+    Scenario("a third node sends SYNC", (), "foreign_transmitter", intruder="sync"),
+    Scenario("a second sender on position 1 (3 mm high, the right counter)", (),
+             "duplicate_source", intruder="sensor"),
+    Scenario("a heartbeat in NMT state stopped (4)", (), "heartbeat_invalid",
+             intruder="heartbeat"),
 )
+INTRUDER_CYCLES = {"valve": 20}  # cycles each intruder sends (default 1)
 # Faults that the bus cannot cause; each has its own test.
 NOT_INJECTED = {
     "controller_output_invalid": "tests/test_safety.py::test_nan_controller_output_faults",
@@ -108,16 +190,28 @@ class ScenarioResult:
 
 def run_scenario(config: Config, scenario: Scenario, reset: object | None = None,
                  channel: str | None = None) -> ScenarioResult:
+    """``reset`` is the run's reset request; a scenario with an intruder uses that slot for
+    it (the two do not go together)."""
     if scenario.safety:
         config = replace(config, safety=replace(config.safety, **scenario.safety))
+    period = config.period_s
+    inject_cycle = round(scenario.t_inject_s / period)
+    channel = channel or f"safety-{'-'.join(scenario.inject) or scenario.intruder}"
+    intruder = None
+    if scenario.intruder:
+        if reset is not None:
+            raise ValueError("a scenario with an intruder takes no reset request")
+        reset = intruder = Intruder(scenario.intruder, FrameMap(config.dbc_path), channel,
+                                    inject_cycle, INTRUDER_CYCLES.get(scenario.intruder, 1))
     options = runtime.RunOptions(
         case=scenario.case, controller="pid_rise", backend="virtual", lockstep=True,
         duration_s=scenario.duration_s, progress=False, announce=False, on_fault="hold",
-        inject=scenario.inject, reset=reset,
-        channel=channel or f"safety-{'-'.join(scenario.inject)}")
-    outcome = runtime.run(config, options)
-    period = config.period_s
-    inject_cycle = round(scenario.t_inject_s / period)
+        inject=scenario.inject, reset=reset, channel=channel)
+    try:
+        outcome = runtime.run(config, options)
+    finally:
+        if intruder is not None:
+            intruder.close()
     fault = outcome.faults[0] if outcome.faults else None
     bounds = {row["cause"]: row["detection_cycles"] for row in describe(config.safety, period)}
     bound = bounds.get(scenario.cause) if scenario.bounded else None
@@ -202,7 +296,8 @@ def markdown(config: Config, results: list[ScenarioResult]) -> str:
         after = ("-" if r.detection_cycles is None
                  else f"{(r.detection_cycles - 1) * period_ms:g}")
         title = s.title + (f" ({s.note})" if s.note else "")
-        lines.append(f"| {title} | `{' '.join(s.inject)}` | `{got}` | {detected} | {bound} | "
+        how = f"`{' '.join(s.inject)}`" if s.inject else f"third node: {s.intruder}"
+        lines.append(f"| {title} | {how} | `{got}` | {detected} | {bound} | "
                      f"{after} | {reaction} |")
     lines += [
         "",
@@ -269,6 +364,63 @@ dropped and counted, never raised into the loop: the run goes on, and the count 
 on stderr at the end. The paths a run writes (`--metrics-json`, `--out`, `--record`,
 `--run-dir`) and `--duration` (0, or up to a week) are checked before the bus opens: a bad
 one is exit 2 naming it (`tests/test_run_exit.py`).
+
+## Threat model: who else is on the bus
+
+**What CAN cannot authenticate.** A classic CAN frame carries an ID, a DLC and up to 8 bytes;
+nothing in it says who sent it, and the bus arbitrates on the ID alone. Any node on the wire,
+and on Linux any local process (opening a CAN_RAW socket needs no capability), can send
+SYNC, the valve set-points or any sensor's frames, with counters that follow. The counters
+protect against loss, repetition and delay, not against a sender who reads them off the
+bus. ehs-rt therefore cannot *prevent* spoofing; it detects a second sender wherever one
+shows on the bus, and the deployment keeps other senders off it.
+
+**What ehs-rt detects, and how fast** (the rows "third node" above, measured; the in-process
+bus in lockstep, the two-process tests over udp_multicast and the VM's vcan0 check the same):
+
+- *A frame on an ID the controller transmits* (SYNC, AXIS1/2_VALVE) that it did not send:
+  `foreign_transmitter`, naming the ID, in the cycle the frame is received (1 cycle: before
+  the next valve frame). The controller receives its own IDs too and matches each echo
+  against a short FIFO of the payloads it sent (`drivers/can_backend.py`; on socketcan
+  `receive_own_messages` and kernel filters for its own IDs; socketcan's `is_rx` cannot
+  tell a local user's frame from ours). A foreign frame seen before activation trips in the
+  first active cycle.
+- *A second sender on a sensor's ID* with the right counter: two frames with the counter of
+  one SYNC, in one window or the second queued from the window before, are
+  `duplicate_source` (1 cycle, at most 2 when the second frame comes after the window);
+  neither frame is used.
+- *A heartbeat that is not the device's normal one*: wrong DLC, or an NMT state other than
+  operational (5) once active (pre-operational, 127, is allowed before activation):
+  `heartbeat_invalid`, naming the device, the state and what was expected, in the cycle it
+  arrives.
+- *The amplifier's side*: the simulated amplifier takes only counter = last + 1, so a
+  hijacker that sends c + 1 right after each controller frame c has the controller's
+  frames rejected; `ehs-rt sim-node --stats-json` (and a virtual run's `sim_node` metrics)
+  count them per axis (`counter_rejected`) and the frames that repeat an accepted counter
+  with another payload (`foreign_writer`). Until the controller's fault stops it, a hijacker
+  of a valve ID does drive that valve: a real amplifier has no way to know better.
+
+What stays undetectable: a sender that replaces a device completely (the device silent or
+cut off, the impostor sending its frames with plausible values and counters) looks like the
+device; only the plausibility checks above (limits, following error, synchronization,
+frozen values) bound what it can make the controller do. Likewise a heartbeat ID carries no
+proof of its sender.
+
+**Deployment: keep other senders off the bus.**
+
+- *A bus of its own*: controller, amplifiers and sensors on one CAN segment with no gateway
+  or other node on it.
+- *The CAN interface in a network namespace only the service enters*: a process sees only
+  the network interfaces of its own namespace, and entering another (setns) needs
+  CAP_SYS_ADMIN, so no local user can open a socket on it. `systemd/can-netns/` has the
+  optional setup unit `ehs-can-netns.service` (creates `/run/netns/ehs-can`, moves the
+  interface there, sets its bitrate inside) and the drop-in `ehs-rt-can-netns.conf` for
+  `ehs-rt.service` (and `ehs-sim.service`): `NetworkNamespacePath=/run/netns/ehs-can`,
+  `Requires=`/`After=` the setup unit. `PrivateNetwork=yes` is no substitute: it gives the
+  service a namespace with loopback only, without the CAN interface. Root can still enter
+  the namespace; systemd-networkd no longer manages the interface (the setup unit does).
+- *udp_multicast* (tests, benches) runs only in a namespace whose one interface is loopback
+  (`tools/lo-netns`), which likewise no other process on the machine shares.
 
 ## Fault injection
 

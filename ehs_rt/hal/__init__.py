@@ -110,6 +110,14 @@ class FrameStats:
     error_frames: int = 0
     bus_off: int = 0  # bus-off error frames among error_frames
     rejected_by_cause: dict[str, int] = field(default_factory=dict)
+    # Frames on an ID this backend transmits that it did not send (another transmitter),
+    # and the ID of the last one.
+    foreign_frames: int = 0
+    last_foreign_id: int = -1
+    # Heartbeats with the wrong DLC or an NMT state the backend's lifecycle state does not
+    # allow (see CanBackend), and what the last one was: device, state, dlc, expected.
+    heartbeats_invalid: int = 0
+    last_invalid_heartbeat: dict | None = None
 
     def reject(self, cause: str, count: int = 1) -> None:
         self.rejected += count
@@ -120,7 +128,12 @@ class FrameStats:
                 "rejected": self.rejected, "send_errors": self.send_errors,
                 "receive_errors": self.receive_errors, "error_frames": self.error_frames,
                 "bus_off": self.bus_off,
-                "rejected_by_cause": dict(sorted(self.rejected_by_cause.items()))}
+                "rejected_by_cause": dict(sorted(self.rejected_by_cause.items())),
+                "foreign_frames": self.foreign_frames,
+                "last_foreign_id": (hex(self.last_foreign_id) if self.last_foreign_id >= 0
+                                    else None),
+                "heartbeats_invalid": self.heartbeats_invalid,
+                "last_invalid_heartbeat": self.last_invalid_heartbeat}
 
 
 class HardwareInterface(ABC):

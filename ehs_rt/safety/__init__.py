@@ -66,6 +66,13 @@ CAUSES = (
     Cause(16, "loop_overruns", "cycles ending past the next deadline",
           "max_consecutive_overruns (runtime.yaml) in a row"),
     Cause(17, "internal_error", "an unhandled exception in the loop", "the cycle it happens"),
+    Cause(18, "foreign_transmitter", "a frame on an ID the controller transmits (SYNC, valve "
+          "set-points) that it did not send", "the cycle it is received (before activation: "
+          "the first active cycle)"),
+    Cause(19, "duplicate_source", "two frames of one sensor with the counter of one SYNC "
+          "(a second sender on its ID)", "the cycle the second one is received, or the next"),
+    Cause(20, "heartbeat_invalid", "a heartbeat with the wrong DLC or an NMT state other "
+          "than operational (5) once active", "the cycle it is received"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_NAMES = ("", *(c.name for c in CAUSES))  # by code
@@ -128,6 +135,10 @@ class SafetyMonitor:
         self._bucket = 0.0
         self._bus_off_seen = 0
         self._armed_cycle = 0
+        # Not reset by arm(): a foreign transmitter seen before activation trips the first
+        # active cycle (a hijacker present at start-up is still one).
+        self._foreign_seen = 0
+        self._heartbeats_invalid_seen = 0
 
     # --- latch ------------------------------------------------------------------------------
     @property
@@ -162,6 +173,8 @@ class SafetyMonitor:
         self._bus_off_seen = stats.bus_off
         self._bucket = 0.0
         self._armed_cycle = cycle
+        # Before activation a node may still be pre-operational or booting: counted from now.
+        self._heartbeats_invalid_seen = stats.heartbeats_invalid
 
     # --- activation ---------------------------------------------------------------------------
     def implausible(self, m: hal.Measurements, start_m: float) -> list[str]:
@@ -226,6 +239,15 @@ class SafetyMonitor:
                        send_errors=stats.send_errors, receive_errors=stats.receive_errors)
         if self._bucket > 0.0:
             self._bucket = max(0.0, self._bucket - self._leak)
+        # Another sender on our IDs; heartbeats of the wrong form or state (two compares).
+        if stats.foreign_frames != self._foreign_seen:
+            frames = stats.foreign_frames - self._foreign_seen
+            self._foreign_seen = stats.foreign_frames
+            return self.trip(cycle, "foreign_transmitter", frame_id=hex(stats.last_foreign_id),
+                             frames=frames)
+        if stats.heartbeats_invalid != self._heartbeats_invalid_seen:
+            self._heartbeats_invalid_seen = stats.heartbeats_invalid
+            return self.trip(cycle, "heartbeat_invalid", **(stats.last_invalid_heartbeat or {}))
         # Heartbeats: the device's last one, or activation if none came yet. The oldest one
         # first (one call), the device only when it is too old.
         timeout = self.heartbeat_timeout_cycles
@@ -265,6 +287,8 @@ class SafetyMonitor:
             if s == signals.OUT_OF_RANGE:
                 return self.trip(cycle, "sensor_out_of_range", signal=name,
                                  value=float(m.rejected_value[i]))
+            if s == signals.DUPLICATE_SOURCE:
+                return self.trip(cycle, "duplicate_source", signal=name)
             self._invalid_run[i] += 1
             if s == signals.STALE:
                 self._stale_run[i] += 1
@@ -372,6 +396,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "bus_off": 1, "bus_errors": None, "controller_output_invalid": 1,
         "activation_timeout": monitor.activation_timeout_cycles + 1,
         "loop_overruns": None, "internal_error": 1,
+        "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
