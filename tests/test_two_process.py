@@ -393,3 +393,180 @@ def test_sim_node_with_a_duration_exits_soon_after_sigterm(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+# --- a third node on the bus (issue 14, item 3; docs/safety.md, "Threat model") ---------------
+
+INTRUDER = r"""
+import json, sys, time
+import can
+from ehs_rt.drivers.codec import FrameMap
+
+kind, group, dbc, out = sys.argv[1:5]
+start_syncs, frames, limit_s = int(sys.argv[5]), int(sys.argv[6]), float(sys.argv[7])
+fm = FrameMap(dbc)
+sync, valve, pos = fm["SYNC"], fm["AXIS1_VALVE"], fm["AXIS1_POSITION"]
+bus = can.Bus(interface="udp_multicast", channel=group)
+
+
+def decode(codec, data):
+    values = [0.0] * len(codec.signals)
+    codec.decode(data, values)
+    return {s.name: values[i] for i, s in enumerate(codec.signals)}
+
+
+def send(codec, **signals):
+    values = [0.0] * len(codec.signals)
+    for name, x in signals.items():
+        values[codec.signal(name)] = x
+    data = bytearray(codec.dlc)
+    codec.encode(values, data)
+    bus.send(can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
+                         data=data))
+    ours.add((codec.frame_id, bytes(data)))
+
+
+ours = set()  # what this process sent: its own echoes are not the others' frames
+syncs, sent, last_sync, first_sync, last_pos = 0, 0, None, None, None
+print("listening", flush=True)
+give_up = time.monotonic() + limit_s
+try:
+    while sent < frames and time.monotonic() < give_up:
+        msg = bus.recv(0.05)
+        if msg is None or msg.is_error_frame:
+            continue
+        data = bytes(msg.data)
+        if (msg.arbitration_id, data) in ours:
+            continue
+        if msg.arbitration_id == sync.frame_id:
+            syncs += 1
+            last_sync = int(decode(sync, data)["Counter"])
+            if kind == "sensor" and syncs > start_syncs and last_pos is not None:
+                # Answer this SYNC before the sensor does, with the counter it will send.
+                send(pos, Position=last_pos[0] + 0.003, Counter=(last_pos[1] + 1) & 0xFF)
+            else:
+                continue
+        elif msg.arbitration_id == pos.frame_id:
+            d = decode(pos, data)
+            last_pos = (d["Position"], int(d["Counter"]))
+            continue
+        elif kind == "valve" and msg.arbitration_id == valve.frame_id and syncs > start_syncs:
+            # The hijacker: +3 V with the controller's counter + 1, right after its frame.
+            send(valve, Command=3.0, Counter=(int(decode(valve, data)["Counter"]) + 1) & 0xFF)
+        else:
+            continue
+        if first_sync is None:
+            first_sync = last_sync
+        sent += 1
+finally:
+    bus.shutdown()
+    with open(out, "w") as f:
+        json.dump({"sent": sent, "first_sync": first_sync, "syncs": syncs}, f)
+"""
+INTRUDER_START_SYNCS = 600  # 3 s of cycles: the controller is active by then
+INTRUDER_FRAMES = 30
+DETECTION_LIMIT_CYCLES = 10  # the issue's bound, from the first foreign frame
+
+
+@dataclass
+class Intrusion:
+    controller_rc: int
+    metrics: dict
+    stats: dict  # the sim node's
+    intruder: dict  # sent, first_sync (the SYNC counter before its first frame), syncs
+    controller_err: str
+
+
+def run_intrusion(work: Path, group: str, port: int, kind: str, dbc: Path) -> Intrusion:
+    """Sim node, an intruder of ``kind`` and the controller in one fresh namespace; the
+    controller is stopped (SIGTERM) once the intruder has sent its frames."""
+    work.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
+    procs: list[subprocess.Popen] = []
+    ns = LoNetns()
+
+    def start(name: str, args: list[str]) -> subprocess.Popen:
+        with (work / f"{name}.out").open("w") as out, (work / f"{name}.err").open("w") as err:
+            proc = ns.spawn(args, stdout=out, stderr=err, env=env, cwd=REPO)
+        procs.append(proc)
+        return proc
+
+    try:
+        sim = start("sim", [*CLI, "sim-node", "--interface", "udp_multicast", "--channel",
+                            group, "--timing", "realtime",
+                            "--stats-json", str(work / "stats.json")])
+        _wait_for_line(work / "sim.err", "sim node on", sim)
+        intruder = start("intruder", [sys.executable, "-c", INTRUDER, kind, group, str(dbc),
+                                      str(work / "intruder.json"), str(INTRUDER_START_SYNCS),
+                                      str(INTRUDER_FRAMES), str(START_LIMIT_S + 60)])
+        _wait_for_line(work / "intruder.out", "listening", intruder)
+        controller = start("controller", [
+            *CLI, "run", "--backend", "udp_multicast", "--channel", group, "--quiet",
+            "--duration", "0", "--metrics-json", str(work / "metrics.json")])
+        assert intruder.wait(START_LIMIT_S + 90) == 0, (work / "intruder.err").read_text()
+        time.sleep(0.2)  # the controller handles the last frames
+        assert controller.poll() is None, (work / "controller.err").read_text()
+        controller.send_signal(signal.SIGTERM)
+        controller_rc = controller.wait(EXIT_LIMIT_S)
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(EXIT_LIMIT_S) == 0, (work / "sim.err").read_text()
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        ns.close()
+    return Intrusion(controller_rc=controller_rc,
+                     metrics=json.loads((work / "metrics.json").read_text()),
+                     stats=json.loads((work / "stats.json").read_text()),
+                     intruder=json.loads((work / "intruder.json").read_text()),
+                     controller_err=(work / "controller.err").read_text())
+
+
+def _check_intrusion_latched(out: Intrusion, cause: str, **named: str) -> None:
+    """The run ended in the fault ``cause`` naming what ``named`` says, within
+    DETECTION_LIMIT_CYCLES of the first foreign frame; or, if the machine faulted the run
+    first (a starved loop), the backend still saw the intrusion."""
+    assert out.intruder["sent"] == INTRUDER_FRAMES, out.intruder
+    faults = out.metrics["faults"]
+    assert faults, out.controller_err
+    first = faults[0]
+    if first["cause"] in MACHINE_CAUSED:
+        print(f"a machine-caused fault latched first: {first}")
+        return
+    assert {k: first.get(k) for k in named} == named, first
+    assert first["cause"] == cause, first
+    # The SYNC counter is the cycle mod 256: the cycles from the SYNC before the first
+    # foreign frame to the fault.
+    cycles = (first["cycle"] - out.intruder["first_sync"]) & 0xFF
+    print(f"{cause}: latched in cycle {first['cycle']}, {cycles} cycle(s) after the SYNC "
+          f"before the first foreign frame; exit {out.controller_rc}")
+    assert cycles <= DETECTION_LIMIT_CYCLES
+    assert out.controller_rc == 3, out.controller_err  # ended in the fault, latched
+    assert out.metrics["final_state"] == "fault"
+
+
+def test_a_third_node_on_a_valve_id_is_a_latched_foreign_transmitter(lo_netns_ok, config,
+                                                                    tmp_path):
+    out = run_intrusion(tmp_path, "239.74.163.23", 43123, "valve", config.dbc_path)
+    frames = out.metrics["frames_detail"]
+    print(f"controller: {frames['foreign_frames']} foreign frames, last "
+          f"{frames['last_foreign_id']}; sim node: counter_rejected "
+          f"{out.stats['counter_rejected']}, foreign_writer {out.stats['foreign_writer']}")
+    assert frames["foreign_frames"] >= 1 and frames["last_foreign_id"] == "0x201"
+    _check_intrusion_latched(out, "foreign_transmitter", frame_id="0x201")
+    # The hijacker's counter trick, as the amplifier saw it: the controller's frames whose
+    # counter the intruder had taken are rejected, with another payload than the accepted
+    # one. Axis 2 had no second writer.
+    assert out.stats["counter_rejected"][0] >= 1
+    assert out.stats["foreign_writer"][0] >= 1
+    assert out.stats["foreign_writer"][1] == 0
+
+
+def test_a_second_sender_on_a_sensor_id_is_a_latched_duplicate_source(lo_netns_ok, config,
+                                                                     tmp_path):
+    out = run_intrusion(tmp_path, "239.74.163.24", 43124, "sensor", config.dbc_path)
+    rejected = out.metrics["frames_detail"]["rejected_by_cause"]
+    print(f"controller: rejected {rejected}")
+    assert rejected.get("duplicate_source", 0) >= 1
+    _check_intrusion_latched(out, "duplicate_source", signal="position1_m")
