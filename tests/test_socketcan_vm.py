@@ -24,6 +24,9 @@ Scenarios, each with a fresh sim node (its plant starts from the initial state):
   back; the sim node rides the ENETDOWN out (counted in its receive_errors).
 * **SIGKILL**: the controller at 100 Hz in real time against the sim node in realtime
   timing, then SIGKILLed: valve frames stop and each amplifier goes fail-safe.
+* **third node**: tools/bus_intruder.py on vcan0 hijacks valve 1 or sends a second
+  position 1 source: a latched ``foreign_transmitter`` / ``duplicate_source`` within 10
+  cycles of its first frame (the same scenarios as tests/test_two_process.py's).
 
 Python under TCG is many times slower than on the host: the runs are short, the time limits
 only stop a broken run, and no time is asserted (docs/architecture.md); ``pytest -rP``
@@ -596,6 +599,88 @@ def test_sigkilled_controller_leaves_the_amplifiers_fail_safe(kill_run, frame_ma
         assert _wall(last) >= times[-1], (axis, last, times[-1])
         assert last["silent_s"] >= timeout_s - 1e-6
         assert run.stats["failsafe_engagements"][axis - 1] == len(events)
+
+
+# --- a third node on vcan0 (issue 14, item 3; docs/safety.md, "Threat model") ----------------
+INTRUDER = REPO / "tools" / "bus_intruder.py"
+INTRUDER_START_SYNCS = 300  # 3 s at REALTIME_RATE_HZ: the controller is active by then
+INTRUDER_FRAMES = 20
+DETECTION_LIMIT_CYCLES = 10  # from the first foreign frame
+# Faults a starved loop under TCG may latch before the intruder starts (nothing else).
+MACHINE_CAUSED = {"sensor_missing", "sensor_late", "sensor_frame_invalid", "loop_overruns",
+                  "heartbeat_lost", "sync_error", "following_error"}
+
+
+@dataclass
+class IntrusionRun:
+    controller_rc: int
+    metrics: dict
+    stats: dict  # the sim node's
+    intruder: dict
+    controller_err: str
+
+
+def _intrusion(tmp_path_factory, kind: str) -> IntrusionRun:
+    work = tmp_path_factory.mktemp(f"intruder-{kind}")
+    with Processes(work) as procs:
+        sim = start_sim_node(procs, "realtime", work / "stats.json")
+        intruder = procs.start("intruder", [
+            sys.executable, str(INTRUDER), kind, "--interface", "socketcan", "--channel",
+            CHANNEL, "--start", str(INTRUDER_START_SYNCS), "--frames", str(INTRUDER_FRAMES),
+            "--limit-s", str(START_LIMIT_S + RUN_LIMIT_S), "--out", str(work / "intruder.json")])
+        intruder.wait_for("listening", which="out")
+        controller = procs.start("controller", [
+            *CLI, "run", "--backend", "socketcan", "--channel", CHANNEL,
+            "--rate", f"{REALTIME_RATE_HZ:g}", "--duration", "0", "--quiet",
+            "--metrics-json", str(work / "metrics.json")])
+        try:
+            assert intruder.popen.wait(START_LIMIT_S + RUN_LIMIT_S) == 0, intruder.text()
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the intruder did not finish:\n{controller.text()[-3000:]}")
+        time.sleep(0.5)  # the controller handles the last frames
+        controller_rc = controller.stop()
+        sim.stop()
+    return IntrusionRun(controller_rc=controller_rc,
+                        metrics=json.loads((work / "metrics.json").read_text()),
+                        stats=json.loads((work / "stats.json").read_text()),
+                        intruder=json.loads((work / "intruder.json").read_text()),
+                        controller_err=controller.text())
+
+
+def _check_latched(run: IntrusionRun, cause: str, **named: str) -> None:
+    """``cause`` latched, naming ``named``, within DETECTION_LIMIT_CYCLES of the first
+    foreign frame (the SYNC counter is the cycle mod 256); or a machine-caused fault first."""
+    assert run.intruder["sent"] == INTRUDER_FRAMES, run.intruder
+    first = run.metrics["faults"][0]
+    if first["cause"] in MACHINE_CAUSED:
+        print(f"a machine-caused fault latched first: {first}")
+        return
+    assert first["cause"] == cause and {k: first.get(k) for k in named} == named, first
+    cycles = (first["cycle"] - run.intruder["first_sync"]) & 0xFF
+    print(f"{cause}: latched {cycles} cycle(s) after the SYNC before the first foreign frame")
+    assert cycles <= DETECTION_LIMIT_CYCLES
+    assert run.controller_rc == 3, run.controller_err
+
+
+@socketcan
+def test_a_third_node_on_a_valve_id_is_a_latched_foreign_transmitter(vcan0, offline,
+                                                                    tmp_path_factory):
+    run = _intrusion(tmp_path_factory, "valve")
+    frames = run.metrics["frames_detail"]
+    # A local process's CAN_RAW socket: the kernel marks its frames as it marks ours
+    # (MSG_DONTROUTE, python-can's is_rx False); the echo FIFO tells them apart.
+    assert frames["foreign_frames"] >= 1 and frames["last_foreign_id"] == "0x201", frames
+    _check_latched(run, "foreign_transmitter", frame_id="0x201")
+    assert run.stats["counter_rejected"][0] >= 1 and run.stats["foreign_writer"][0] >= 1
+    assert run.stats["foreign_writer"][1] == 0
+
+
+@socketcan
+def test_a_second_sender_on_a_sensor_id_is_a_latched_duplicate_source(vcan0, offline,
+                                                                     tmp_path_factory):
+    run = _intrusion(tmp_path_factory, "sensor")
+    assert run.metrics["frames_detail"]["rejected_by_cause"].get("duplicate_source", 0) >= 1
+    _check_latched(run, "duplicate_source", signal="position1_m")
 
 
 # --- from the host: the subset above, in the VM ----------------------------------------------

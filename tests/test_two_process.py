@@ -397,72 +397,7 @@ def test_sim_node_with_a_duration_exits_soon_after_sigterm(tmp_path):
 
 # --- a third node on the bus (issue 14, item 3; docs/safety.md, "Threat model") ---------------
 
-INTRUDER = r"""
-import json, sys, time
-import can
-from ehs_rt.drivers.codec import FrameMap
-
-kind, group, dbc, out = sys.argv[1:5]
-start_syncs, frames, limit_s = int(sys.argv[5]), int(sys.argv[6]), float(sys.argv[7])
-fm = FrameMap(dbc)
-sync, valve, pos = fm["SYNC"], fm["AXIS1_VALVE"], fm["AXIS1_POSITION"]
-bus = can.Bus(interface="udp_multicast", channel=group)
-
-
-def decode(codec, data):
-    values = [0.0] * len(codec.signals)
-    codec.decode(data, values)
-    return {s.name: values[i] for i, s in enumerate(codec.signals)}
-
-
-def send(codec, **signals):
-    values = [0.0] * len(codec.signals)
-    for name, x in signals.items():
-        values[codec.signal(name)] = x
-    data = bytearray(codec.dlc)
-    codec.encode(values, data)
-    bus.send(can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
-                         data=data))
-    ours.add((codec.frame_id, bytes(data)))
-
-
-ours = set()  # what this process sent: its own echoes are not the others' frames
-syncs, sent, last_sync, first_sync, last_pos = 0, 0, None, None, None
-print("listening", flush=True)
-give_up = time.monotonic() + limit_s
-try:
-    while sent < frames and time.monotonic() < give_up:
-        msg = bus.recv(0.05)
-        if msg is None or msg.is_error_frame:
-            continue
-        data = bytes(msg.data)
-        if (msg.arbitration_id, data) in ours:
-            continue
-        if msg.arbitration_id == sync.frame_id:
-            syncs += 1
-            last_sync = int(decode(sync, data)["Counter"])
-            if kind == "sensor" and syncs > start_syncs and last_pos is not None:
-                # Answer this SYNC before the sensor does, with the counter it will send.
-                send(pos, Position=last_pos[0] + 0.003, Counter=(last_pos[1] + 1) & 0xFF)
-            else:
-                continue
-        elif msg.arbitration_id == pos.frame_id:
-            d = decode(pos, data)
-            last_pos = (d["Position"], int(d["Counter"]))
-            continue
-        elif kind == "valve" and msg.arbitration_id == valve.frame_id and syncs > start_syncs:
-            # The hijacker: +3 V with the controller's counter + 1, right after its frame.
-            send(valve, Command=3.0, Counter=(int(decode(valve, data)["Counter"]) + 1) & 0xFF)
-        else:
-            continue
-        if first_sync is None:
-            first_sync = last_sync
-        sent += 1
-finally:
-    bus.shutdown()
-    with open(out, "w") as f:
-        json.dump({"sent": sent, "first_sync": first_sync, "syncs": syncs}, f)
-"""
+INTRUDER = REPO / "tools" / "bus_intruder.py"  # the third node (safety_table.Intruder)
 INTRUDER_START_SYNCS = 600  # 3 s of cycles: the controller is active by then
 INTRUDER_FRAMES = 30
 DETECTION_LIMIT_CYCLES = 10  # the issue's bound, from the first foreign frame
@@ -477,7 +412,7 @@ class Intrusion:
     controller_err: str
 
 
-def run_intrusion(work: Path, group: str, port: int, kind: str, dbc: Path) -> Intrusion:
+def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
     """Sim node, an intruder of ``kind`` and the controller in one fresh namespace; the
     controller is stopped (SIGTERM) once the intruder has sent its frames."""
     work.mkdir(parents=True, exist_ok=True)
@@ -496,9 +431,10 @@ def run_intrusion(work: Path, group: str, port: int, kind: str, dbc: Path) -> In
                             group, "--timing", "realtime",
                             "--stats-json", str(work / "stats.json")])
         _wait_for_line(work / "sim.err", "sim node on", sim)
-        intruder = start("intruder", [sys.executable, "-c", INTRUDER, kind, group, str(dbc),
-                                      str(work / "intruder.json"), str(INTRUDER_START_SYNCS),
-                                      str(INTRUDER_FRAMES), str(START_LIMIT_S + 60)])
+        intruder = start("intruder", [
+            sys.executable, str(INTRUDER), kind, "--interface", "udp_multicast", "--channel",
+            group, "--start", str(INTRUDER_START_SYNCS), "--frames", str(INTRUDER_FRAMES),
+            "--limit-s", str(START_LIMIT_S + 60), "--out", str(work / "intruder.json")])
         _wait_for_line(work / "intruder.out", "listening", intruder)
         controller = start("controller", [
             *CLI, "run", "--backend", "udp_multicast", "--channel", group, "--quiet",
@@ -548,7 +484,7 @@ def _check_intrusion_latched(out: Intrusion, cause: str, **named: str) -> None:
 
 def test_a_third_node_on_a_valve_id_is_a_latched_foreign_transmitter(lo_netns_ok, config,
                                                                     tmp_path):
-    out = run_intrusion(tmp_path, "239.74.163.23", 43123, "valve", config.dbc_path)
+    out = run_intrusion(tmp_path, "239.74.163.23", 43123, "valve")
     frames = out.metrics["frames_detail"]
     print(f"controller: {frames['foreign_frames']} foreign frames, last "
           f"{frames['last_foreign_id']}; sim node: counter_rejected "
@@ -565,7 +501,7 @@ def test_a_third_node_on_a_valve_id_is_a_latched_foreign_transmitter(lo_netns_ok
 
 def test_a_second_sender_on_a_sensor_id_is_a_latched_duplicate_source(lo_netns_ok, config,
                                                                      tmp_path):
-    out = run_intrusion(tmp_path, "239.74.163.24", 43124, "sensor", config.dbc_path)
+    out = run_intrusion(tmp_path, "239.74.163.24", 43124, "sensor")
     rejected = out.metrics["frames_detail"]["rejected_by_cause"]
     print(f"controller: rejected {rejected}")
     assert rejected.get("duplicate_source", 0) >= 1

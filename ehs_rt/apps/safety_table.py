@@ -52,73 +52,103 @@ class Scenario:
 
 
 class Intruder:
-    """A third node on the run's in-process channel, from cycle ``first`` on: the bus abuse
-    of the threat model (docs/safety.md), deterministic in lockstep.
+    """A third node on the bus: the bus abuse of the threat model (docs/safety.md). It
+    answers the frames it sees (:meth:`answer`), from the ``start``-th SYNC on and for
+    ``frames`` frames:
 
-    It acts at the start of each cycle, before the controller's SYNC, by riding on
-    ``RunOptions.reset``'s once-per-cycle question (:meth:`is_set` never asks for a reset).
-    Like any node it sees the frames of the cycle before, and answers them:
-
-    ``valve``      AXIS1_VALVE at +3 V with the controller's last counter + 1, for ``cycles``
-                   cycles (the hijacker: the amplifier takes it, and rejects the controller's
+    ``valve``      after each AXIS1_VALVE of the controller's, one at +3 V with its counter
+                   + 1 (the hijacker: the amplifier takes it, and rejects the controller's
                    next frame, whose counter it repeats)
-    ``sync``       a SYNC with the counter the controller's next one will have
-    ``sensor``     the sensor's last AXIS1_POSITION frame again, 3 mm higher, its counter
-                   unchanged (a second source with the right counter)
-    ``heartbeat``  AXIS1_HEARTBEAT in NMT state 4 (stopped)
+    ``sync``       on each SYNC, a SYNC with the counter the controller's next one will have
+    ``sensor``     on each SYNC, AXIS1_POSITION 3 mm above the sensor's last, with the counter
+                   the sensor will send (a second source with the right counter)
+    ``heartbeat``  on each SYNC, AXIS1_HEARTBEAT in NMT state 4 (stopped)
+
+    In the safety table it is on the run's in-process channel and acts at the start of each
+    cycle, on the frames of the cycle before (:meth:`is_set`, riding on
+    ``RunOptions.reset``'s once-per-cycle question; it never asks for a reset); the
+    two-process tests run it as a process of its own on any python-can bus (``main``).
     """
 
     KINDS = ("valve", "sync", "sensor", "heartbeat")
 
-    def __init__(self, kind: str, frame_map: FrameMap, channel: str, first: int,
-                 cycles: int = 1):
+    def __init__(self, kind: str, frame_map: FrameMap, start: int, frames: int = 1,
+                 bus: can.BusABC | None = None):
         if kind not in self.KINDS:
             raise ValueError(f"intruder kind {kind!r}: one of {', '.join(self.KINDS)}")
         self.kind = kind
-        self.first = first
-        self.cycles = cycles
+        self.start = start
+        self.frames = frames
+        self.bus = bus
         self.sent = 0
-        self._calls = 0
-        self._codec = frame_map[{"valve": "AXIS1_VALVE", "sync": "SYNC",
-                                 "sensor": "AXIS1_POSITION",
-                                 "heartbeat": "AXIS1_HEARTBEAT"}[kind]]
-        self._values = [0.0] * len(self._codec.signals)
-        self._last: bytearray | None = None  # the last frame of that ID it saw
-        self.bus = InProcessBus(channel=channel)
+        self.syncs = 0  # SYNCs seen
+        self.first_sync: int | None = None  # the SYNC counter before its first frame
+        self._sync = frame_map["SYNC"]
+        self._sensor = frame_map["AXIS1_POSITION"]
+        self._codec = {"valve": frame_map["AXIS1_VALVE"], "sync": self._sync,
+                       "sensor": self._sensor,
+                       "heartbeat": frame_map["AXIS1_HEARTBEAT"]}[kind]
+        self._last_sync = -1
+        self._last_position: tuple[float, int] | None = None  # the sensor's, and its counter
+        self._own: set[tuple[int, bytes]] = set()  # what it sent: its echoes are not others'
+
+    def _decode(self, codec, data: bytes) -> dict[str, float]:
+        values = [0.0] * len(codec.signals)
+        codec.decode(data, values)
+        return {sig.name: values[i] for i, sig in enumerate(codec.signals)}
+
+    def answer(self, msg: can.Message) -> can.Message | None:
+        """What it sends after ``msg`` (None: nothing)."""
+        data = bytes(msg.data)
+        if msg.is_error_frame or (msg.arbitration_id, data) in self._own:
+            return None
+        values: dict[str, float] = {}
+        if msg.arbitration_id == self._sync.frame_id:
+            self.syncs += 1
+            self._last_sync = int(self._decode(self._sync, data).get("Counter", -1))
+            if self.kind == "sync":
+                values = {"Counter": (self._last_sync + 1) & 0xFF}
+            elif self.kind == "heartbeat":
+                values = {"State": 4}
+            elif self.kind == "sensor" and self._last_position is not None:
+                position_m, counter = self._last_position
+                values = {"Position": position_m + 0.003, "Counter": (counter + 1) & 0xFF}
+        elif msg.arbitration_id == self._sensor.frame_id:
+            d = self._decode(self._sensor, data)
+            self._last_position = (d["Position"], int(d["Counter"]))
+        elif self.kind == "valve" and msg.arbitration_id == self._codec.frame_id:
+            counter = int(self._decode(self._codec, data)["Counter"])
+            values = {"Command": 3.0, "Counter": (counter + 1) & 0xFF}
+        if not values or self.syncs < self.start or self.sent >= self.frames:
+            return None
+        codec = self._codec
+        out = [0.0] * len(codec.signals)
+        for name, x in values.items():
+            out[codec.signal(name)] = x
+        payload = bytearray(codec.dlc)
+        codec.encode(out, payload)
+        self._own.add((codec.frame_id, bytes(payload)))
+        if self.first_sync is None:
+            self.first_sync = self._last_sync
+        self.sent += 1
+        return can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
+                           data=payload)
+
+    def _answer_queued(self) -> None:
+        while (msg := self.bus.recv(0.0)) is not None:
+            reply = self.answer(msg)
+            if reply is not None:
+                self.bus.send(reply)
 
     def is_set(self) -> bool:
-        k = self._calls
-        self._calls += 1
-        codec, values = self._codec, self._values
-        while (msg := self.bus.recv(0.0)) is not None:
-            if msg.arbitration_id == codec.frame_id:
-                self._last = msg.data
-        if not self.first <= k < self.first + self.cycles:
-            return False
-        if self.kind == "heartbeat":
-            values[codec.index["State"]] = 4
-        elif self._last is None:
-            return False  # nothing to answer yet
-        else:
-            codec.decode(self._last, values)
-            if self.kind == "valve":
-                values[codec.index["Command"]] = 3.0
-            if self.kind in ("valve", "sync"):
-                values[codec.index["Counter"]] = (int(values[codec.index["Counter"]]) + 1) & 0xFF
-            if self.kind == "sensor":
-                values[codec.index["Position"]] += 0.003
-        data = bytearray(codec.dlc)
-        codec.encode(values, data)
-        self.bus.send(can.Message(arbitration_id=codec.frame_id,
-                                  is_extended_id=codec.is_extended, data=data))
-        self.sent += 1
+        self._answer_queued()
         return False
 
     def clear(self) -> None:
         """Never asked for (is_set() is always False)."""
 
-    def close(self) -> None:
-        self.bus.shutdown()
+    def done(self) -> bool:
+        return self.sent >= self.frames
 
 
 SCENARIOS = (
@@ -160,7 +190,7 @@ SCENARIOS = (
     Scenario("a heartbeat in NMT state stopped (4)", (), "heartbeat_invalid",
              intruder="heartbeat"),
 )
-INTRUDER_CYCLES = {"valve": 20}  # cycles each intruder sends (default 1)
+INTRUDER_FRAMES = {"valve": 20}  # frames each intruder sends (default 1)
 # Faults that the bus cannot cause; each has its own test.
 NOT_INJECTED = {
     "controller_output_invalid": "tests/test_safety.py::test_nan_controller_output_faults",
@@ -201,8 +231,9 @@ def run_scenario(config: Config, scenario: Scenario, reset: object | None = None
     if scenario.intruder:
         if reset is not None:
             raise ValueError("a scenario with an intruder takes no reset request")
-        reset = intruder = Intruder(scenario.intruder, FrameMap(config.dbc_path), channel,
-                                    inject_cycle, INTRUDER_CYCLES.get(scenario.intruder, 1))
+        reset = intruder = Intruder(scenario.intruder, FrameMap(config.dbc_path), inject_cycle,
+                                    INTRUDER_FRAMES.get(scenario.intruder, 1),
+                                    bus=InProcessBus(channel=channel))
     options = runtime.RunOptions(
         case=scenario.case, controller="pid_rise", backend="virtual", lockstep=True,
         duration_s=scenario.duration_s, progress=False, announce=False, on_fault="hold",
@@ -211,7 +242,7 @@ def run_scenario(config: Config, scenario: Scenario, reset: object | None = None
         outcome = runtime.run(config, options)
     finally:
         if intruder is not None:
-            intruder.close()
+            intruder.bus.shutdown()
     fault = outcome.faults[0] if outcome.faults else None
     bounds = {row["cause"]: row["detection_cycles"] for row in describe(config.safety, period)}
     bound = bounds.get(scenario.cause) if scenario.bounded else None
