@@ -24,6 +24,7 @@ from ehs_rt import hal
 from ehs_rt.apps.safety_table import SCENARIOS, run_scenario
 from ehs_rt.drivers.can_backend import ECHO_DEPTH, CanBackend, receives_own
 from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.faults import new_message
 from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.safety import SafetyMonitor
@@ -39,13 +40,10 @@ def frame_map(config) -> FrameMap:
 
 def frame(frame_map: FrameMap, name: str, **values: float) -> can.Message:
     codec = frame_map[name]
-    out = [0.0] * len(codec.signals)
-    for sig, value in values.items():
-        out[codec.signal(sig)] = value
-    data = bytearray(codec.dlc)
-    assert codec.encode(out, data) == 0
-    return can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
-                       data=data)
+    msg = new_message(codec)
+    signals = [values.get(sig.name, 0.0) for sig in codec.signals]
+    assert codec.encode(signals, msg.data) == 0
+    return msg
 
 
 class Rig:
@@ -78,9 +76,13 @@ class Rig:
 def rig(config, frame_map, request):
     made = []
 
-    def make(echo: bool) -> Rig:
+    def make(echo: bool, active: bool = True) -> Rig:
+        """configured, and activated unless ``active`` is False."""
         r = Rig(config, frame_map, f"bus-integrity-{request.node.name}-{len(made)}", echo)
         made.append(r)
+        r.backend.configure()
+        if active:
+            r.backend.activate()
         return r
 
     yield make
@@ -102,8 +104,6 @@ def test_receives_own_says_which_buses_echo():
 @pytest.mark.parametrize("echo", [True, False])
 def test_own_frames_are_not_foreign_on_either_kind_of_bus(rig, echo):
     r = rig(echo)
-    r.backend.configure()
-    r.backend.activate()
     for _ in range(20):
         r.cycle()
     assert r.backend.stats.foreign_frames == 0
@@ -116,8 +116,6 @@ def test_own_frames_are_not_foreign_on_either_kind_of_bus(rig, echo):
 @pytest.mark.parametrize("name", ["SYNC", "AXIS1_VALVE", "AXIS2_VALVE"])
 def test_a_frame_on_our_id_that_we_did_not_send_is_foreign(rig, frame_map, echo, name):
     r = rig(echo)
-    r.backend.configure()
-    r.backend.activate()
     for _ in range(5):
         r.cycle()
     values = {"Counter": 77} if name == "SYNC" else {"Command": 3.0, "Counter": 9}
@@ -135,8 +133,6 @@ def test_a_replay_of_our_own_frame_is_foreign(rig, age):
     """A copy of the valve frame just sent (its echo came first) or of one two cycles old:
     its payload is no longer awaited, so it is not ours."""
     r = rig(True)
-    r.backend.configure()
-    r.backend.activate()
     r.cycle()
     sent = r.backend._valve_msgs[0]
     copy = can.Message(arbitration_id=sent.arbitration_id, is_extended_id=sent.is_extended_id,
@@ -150,8 +146,6 @@ def test_a_replay_of_our_own_frame_is_foreign(rig, age):
 
 def test_a_lost_echo_does_not_make_the_next_one_foreign(rig):
     r = rig(True)
-    r.backend.configure()
-    r.backend.activate()
     r.cycle()
     r.cycle()
     # The bus loses the echoes of this cycle's valve frames (a full socket buffer).
@@ -171,8 +165,6 @@ def test_a_lost_echo_does_not_make_the_next_one_foreign(rig):
 
 def test_echo_depth_bounds_the_payloads_kept(rig):
     r = rig(True)
-    r.backend.configure()
-    r.backend.activate()
     r.bus.receive_own_messages = False  # the echoes stop coming: nothing grows
     for _ in range(3 * ECHO_DEPTH):
         r.cycle()
@@ -185,8 +177,7 @@ def _heartbeat(frame_map: FrameMap, name: str, data: bytes) -> can.Message:
 
 
 def test_pre_operational_is_alive_only_before_activation(rig, frame_map):
-    r = rig(False)
-    r.backend.configure()
+    r = rig(False, active=False)
     r.third.send(_heartbeat(frame_map, "AXIS2_HEARTBEAT", b"\x7f"))
     r.cycle()
     names = r.backend.heartbeat_names
@@ -206,8 +197,6 @@ def test_pre_operational_is_alive_only_before_activation(rig, frame_map):
                                              (b"\x05\x00", None), (b"\x85", None)])
 def test_a_heartbeat_of_the_wrong_form_or_state_is_invalid(rig, frame_map, data, state):
     r = rig(False)
-    r.backend.configure()
-    r.backend.activate()
     r.third.send(_heartbeat(frame_map, "LOADCELL_HEARTBEAT", data))
     r.cycle()
     invalid = r.backend.stats.last_invalid_heartbeat

@@ -144,6 +144,35 @@ class LoNetns:
             self.holder.wait()
 
 
+class Scenario:
+    """The processes of one scenario: in a fresh namespace, on the UDP port ``port``, their
+    output in ``work``; every one still running is killed at the end, whatever happens."""
+
+    def __init__(self, work: Path, port: int):
+        work.mkdir(parents=True, exist_ok=True)
+        self.work = work
+        self.env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
+        self.procs: list[subprocess.Popen] = []
+        self.ns = LoNetns()
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        with ((self.work / f"{name}.out").open("w") as out,
+              (self.work / f"{name}.err").open("w") as err):
+            proc = self.ns.spawn(args, stdout=out, stderr=err, env=self.env, cwd=REPO)
+        self.procs.append(proc)
+        return proc
+
+    def __enter__(self) -> Scenario:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        self.ns.close()
+
+
 def _wait_for_line(path: Path, text: str, proc: subprocess.Popen) -> None:
     give_up = time.monotonic() + START_LIMIT_S
     while time.monotonic() < give_up:
@@ -174,18 +203,8 @@ def run_scenario(work: Path, group: str, port: int, stop_signal: int) -> Outcome
     """Recorder, sim node, controller in one fresh namespace; stop_signal to the controller
     after CYCLING_S of cycles, SIGTERM to the sim node AFTER_STOP_S after the controller is
     gone. Every process is ended, whatever happens."""
-    work.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
-    procs: list[subprocess.Popen] = []
-    ns = LoNetns()
-
-    def start(name: str, args: list[str]) -> subprocess.Popen:
-        with (work / f"{name}.out").open("w") as out, (work / f"{name}.err").open("w") as err:
-            proc = ns.spawn(args, stdout=out, stderr=err, env=env, cwd=REPO)
-        procs.append(proc)
-        return proc
-
-    try:
+    with Scenario(work, port) as scenario:
+        start = scenario.start
         recorder = start("recorder", [sys.executable, "-c", RECORDER, group,
                                       str(work / "frames.json")])
         _wait_for_line(work / "recorder.out", "recording", recorder)
@@ -211,12 +230,6 @@ def run_scenario(work: Path, group: str, port: int, stop_signal: int) -> Outcome
         sim_rc = sim.wait(EXIT_LIMIT_S)
         recorder.send_signal(signal.SIGTERM)
         assert recorder.wait(EXIT_LIMIT_S) == 0, (work / "recorder.err").read_text()
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        ns.close()
     metrics_path = work / "metrics.json"
     return Outcome(
         controller_rc=controller_rc, sim_rc=sim_rc, t_signal=t_signal, t_gone=t_gone,
@@ -415,18 +428,8 @@ class Intrusion:
 def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
     """Sim node, an intruder of ``kind`` and the controller in one fresh namespace; the
     controller is stopped (SIGTERM) once the intruder has sent its frames."""
-    work.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
-    procs: list[subprocess.Popen] = []
-    ns = LoNetns()
-
-    def start(name: str, args: list[str]) -> subprocess.Popen:
-        with (work / f"{name}.out").open("w") as out, (work / f"{name}.err").open("w") as err:
-            proc = ns.spawn(args, stdout=out, stderr=err, env=env, cwd=REPO)
-        procs.append(proc)
-        return proc
-
-    try:
+    with Scenario(work, port) as scenario:
+        start = scenario.start
         sim = start("sim", [*CLI, "sim-node", "--interface", "udp_multicast", "--channel",
                             group, "--timing", "realtime",
                             "--stats-json", str(work / "stats.json")])
@@ -446,12 +449,6 @@ def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
         controller_rc = controller.wait(EXIT_LIMIT_S)
         sim.send_signal(signal.SIGTERM)
         assert sim.wait(EXIT_LIMIT_S) == 0, (work / "sim.err").read_text()
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        ns.close()
     return Intrusion(controller_rc=controller_rc,
                      metrics=json.loads((work / "metrics.json").read_text()),
                      stats=json.loads((work / "stats.json").read_text()),
