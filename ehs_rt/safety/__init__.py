@@ -67,8 +67,8 @@ CAUSES = (
           "max_consecutive_overruns (runtime.yaml) in a row"),
     Cause(17, "internal_error", "an unhandled exception in the loop", "the cycle it happens"),
     Cause(18, "foreign_transmitter", "a frame on an ID the controller transmits (SYNC, valve "
-          "set-points) that it did not send", "the cycle it is received (before activation: "
-          "the first active cycle)"),
+          "set-points) that it did not send", "the cycle it is received (one received while "
+          "not active, before activation or in the fault state: the first active cycle)"),
     Cause(19, "duplicate_source", "two frames of one sensor with the counter of one SYNC "
           "(a second sender on its ID)", "the cycle the second one is received, or the next"),
     Cause(20, "heartbeat_invalid", "a heartbeat with the wrong DLC or an NMT state other "
@@ -135,8 +135,8 @@ class SafetyMonitor:
         self._bucket = 0.0
         self._bus_off_seen = 0
         self._armed_cycle = 0
-        # Not reset by arm(): a foreign transmitter seen before activation trips the first
-        # active cycle (a hijacker present at start-up is still one).
+        # Not reset by arm(): a foreign transmitter seen while not active (at start-up, or
+        # in the fault state before a reset) trips the first active cycle: it is still one.
         self._foreign_seen = 0
         self._heartbeats_invalid_seen = 0
 
