@@ -62,7 +62,8 @@ def sensor_table(codecs: list) -> np.ndarray:
 
 def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> can.BusABC:
     """Open a python-can bus that receives exactly ``frames`` ((ID, extended) pairs; kernel
-    filters on socketcan); on failure, a HardwareError that says what to do."""
+    filters on socketcan, where its own frames on them come back too: the echoes CanBackend
+    matches); on failure, a HardwareError that says what to do."""
     filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
                for i, ext in frames]
     if interface == INPROCESS:

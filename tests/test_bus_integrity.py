@@ -171,6 +171,44 @@ def test_echo_depth_bounds_the_payloads_kept(rig):
     assert all(len(q) == ECHO_DEPTH for q in r.backend._echo_queues.values())
 
 
+def test_on_socketcan_the_backend_receives_its_own_ids_and_its_own_frames(
+        monkeypatch, config, frame_map, request):
+    """The kernel filters pass SYNC and the valve IDs too, and the socket is opened with
+    receive_own_messages (python-can's virtual bus stands in: the same filter semantics)."""
+    opened = []
+    real_bus = can.Bus
+    channel = f"bus-integrity-{request.node.name}"
+
+    def fake_bus(**kw):
+        opened.append(dict(kw))
+        bus = real_bus(**{**kw, "interface": "virtual", "channel": channel})
+        opened.append(bus)
+        return bus
+
+    monkeypatch.setattr(can, "Bus", fake_bus)
+    backend = CanBackend(config.hardware, frame_map, config.period_s, interface="socketcan",
+                         channel="can0")
+    sender = real_bus(interface="virtual", channel=channel)
+    try:
+        backend.configure()
+        kw = opened[0]
+        assert kw["interface"] == "socketcan" and kw["receive_own_messages"] is True
+        ids = {f["can_id"] for f in kw["can_filters"]}
+        assert {frame_map[n].frame_id for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")} <= ids
+        assert backend._echoes  # the bus hands back what the backend sends
+        backend.activate()
+        sender.send(frame(frame_map, "AXIS2_VALVE", Command=1.0, Counter=3))
+        backend.read(0, 0.0)
+        # Its own SYNC and safe commands came back as echoes; the sender's frame did not.
+        assert backend.stats.foreign_frames == 1
+        assert backend.stats.last_foreign_id == frame_map["AXIS2_VALVE"].frame_id
+    finally:
+        backend.shutdown()
+        sender.shutdown()
+        for bus in opened[1::2]:
+            bus.shutdown()
+
+
 def _heartbeat(frame_map: FrameMap, name: str, data: bytes) -> can.Message:
     return can.Message(arbitration_id=frame_map[name].frame_id, is_extended_id=False,
                        data=data)
