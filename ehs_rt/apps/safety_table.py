@@ -406,8 +406,11 @@ protect against loss, repetition and delay, not against a sender who reads them 
 bus. ehs-rt therefore cannot *prevent* spoofing; it detects a second sender wherever one
 shows on the bus, and the deployment keeps other senders off it.
 
-**What ehs-rt detects, and how fast** (the rows "third node" above, measured; the in-process
-bus in lockstep, the two-process tests over udp_multicast and the VM's vcan0 check the same):
+**What ehs-rt detects, and how fast** (the rows "third node" above, measured on the
+in-process bus in lockstep; tests/test_two_process.py over udp_multicast and
+tests/test_socketcan_vm.py over vcan0 check the same within 10 cycles of the first foreign
+frame, with `tools/bus_intruder.py KIND --interface I --channel C` as the third node, which
+also checks a bench's own bus — never a machine in use):
 
 - *A frame on an ID the controller transmits* (SYNC, AXIS1/2_VALVE) that it did not send:
   `foreign_transmitter`, naming the ID, in the cycle the frame is received (1 cycle: before
