@@ -45,9 +45,11 @@ from ehs_rt.drivers.codec import (
 from ehs_rt.drivers.inprocess import InProcessBus
 
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
-# Frames sent per ID whose echo may be outstanding: more than one cycle's worth, so a late
-# echo still matches; an echo lost on the way ages out of it.
-ECHO_DEPTH = 4
+# Frames sent per ID whose echo may be outstanding: a late echo must still match, and on
+# socketcan an echo comes only once the frame is on the wire, so as many as the interface
+# can hold back (txqueuelen 10 by default: three frames a cycle, under four cycles) with
+# room to spare; an echo lost on the way ages out.
+ECHO_DEPTH = 8
 NMT_OPERATIONAL = 0x05
 NMT_PRE_OPERATIONAL = 0x7F
 

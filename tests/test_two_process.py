@@ -17,6 +17,10 @@ test knows how many fail-safe engagements the controller's own pauses in valve f
 (its start-up, a stall), so the engagement the kill must add is asserted, not assumed: the
 amplifier starts in fail-safe and may engage once more before the kill.
 
+A third node (tools/bus_intruder.py, the safety table's Intruder) hijacks valve 1, sends a
+second position 1 source or a heartbeat in state stopped: each is a latched fault naming
+the cause within 10 cycles of its first frame (counted in cycles, through the SYNC counter).
+
 Timing is never asserted (docs/architecture.md): the figures are printed (``pytest -rP``
 shows them),
 the bounds on waits only stop a broken run. The amplifier's timeout logic itself, on a fake
@@ -456,7 +460,7 @@ def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
                      controller_err=(work / "controller.err").read_text())
 
 
-def _check_intrusion_latched(out: Intrusion, cause: str, **named: str) -> None:
+def _check_intrusion_latched(out: Intrusion, cause: str, **named: object) -> None:
     """The run ended in the fault ``cause`` naming what ``named`` says, within
     DETECTION_LIMIT_CYCLES of the first foreign frame; or, if the machine faulted the run
     first (a starved loop), the backend still saw the intrusion."""
@@ -503,3 +507,11 @@ def test_a_second_sender_on_a_sensor_id_is_a_latched_duplicate_source(lo_netns_o
     print(f"controller: rejected {rejected}")
     assert rejected.get("duplicate_source", 0) >= 1
     _check_intrusion_latched(out, "duplicate_source", signal="position1_m")
+
+
+def test_a_third_node_with_a_stopped_heartbeat_is_a_latched_heartbeat_invalid(lo_netns_ok,
+                                                                            tmp_path):
+    out = run_intrusion(tmp_path, "239.74.163.25", 43125, "heartbeat")
+    print(f"controller: invalid heartbeats {out.metrics['frames_detail']['heartbeats_invalid']}")
+    assert out.metrics["frames_detail"]["heartbeats_invalid"] >= 1
+    _check_intrusion_latched(out, "heartbeat_invalid", device="AXIS1_HEARTBEAT", state=4)
