@@ -17,6 +17,10 @@ test knows how many fail-safe engagements the controller's own pauses in valve f
 (its start-up, a stall), so the engagement the kill must add is asserted, not assumed: the
 amplifier starts in fail-safe and may engage once more before the kill.
 
+A third node (tools/bus_intruder.py, the safety table's Intruder) hijacks valve 1, sends a
+second position 1 source or a heartbeat in state stopped: each is a latched fault naming
+the cause within 10 cycles of its first frame (counted in cycles, through the SYNC counter).
+
 Timing is never asserted (docs/architecture.md): the figures are printed (``pytest -rP``
 shows them),
 the bounds on waits only stop a broken run. The amplifier's timeout logic itself, on a fake
@@ -144,6 +148,35 @@ class LoNetns:
             self.holder.wait()
 
 
+class Scenario:
+    """The processes of one scenario: in a fresh namespace, on the UDP port ``port``, their
+    output in ``work``; every one still running is killed at the end, whatever happens."""
+
+    def __init__(self, work: Path, port: int):
+        work.mkdir(parents=True, exist_ok=True)
+        self.work = work
+        self.env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
+        self.procs: list[subprocess.Popen] = []
+        self.ns = LoNetns()
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        with ((self.work / f"{name}.out").open("w") as out,
+              (self.work / f"{name}.err").open("w") as err):
+            proc = self.ns.spawn(args, stdout=out, stderr=err, env=self.env, cwd=REPO)
+        self.procs.append(proc)
+        return proc
+
+    def __enter__(self) -> Scenario:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        self.ns.close()
+
+
 def _wait_for_line(path: Path, text: str, proc: subprocess.Popen) -> None:
     give_up = time.monotonic() + START_LIMIT_S
     while time.monotonic() < give_up:
@@ -174,18 +207,8 @@ def run_scenario(work: Path, group: str, port: int, stop_signal: int) -> Outcome
     """Recorder, sim node, controller in one fresh namespace; stop_signal to the controller
     after CYCLING_S of cycles, SIGTERM to the sim node AFTER_STOP_S after the controller is
     gone. Every process is ended, whatever happens."""
-    work.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
-    procs: list[subprocess.Popen] = []
-    ns = LoNetns()
-
-    def start(name: str, args: list[str]) -> subprocess.Popen:
-        with (work / f"{name}.out").open("w") as out, (work / f"{name}.err").open("w") as err:
-            proc = ns.spawn(args, stdout=out, stderr=err, env=env, cwd=REPO)
-        procs.append(proc)
-        return proc
-
-    try:
+    with Scenario(work, port) as scenario:
+        start = scenario.start
         recorder = start("recorder", [sys.executable, "-c", RECORDER, group,
                                       str(work / "frames.json")])
         _wait_for_line(work / "recorder.out", "recording", recorder)
@@ -211,12 +234,6 @@ def run_scenario(work: Path, group: str, port: int, stop_signal: int) -> Outcome
         sim_rc = sim.wait(EXIT_LIMIT_S)
         recorder.send_signal(signal.SIGTERM)
         assert recorder.wait(EXIT_LIMIT_S) == 0, (work / "recorder.err").read_text()
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        ns.close()
     metrics_path = work / "metrics.json"
     return Outcome(
         controller_rc=controller_rc, sim_rc=sim_rc, t_signal=t_signal, t_gone=t_gone,
@@ -393,3 +410,108 @@ def test_sim_node_with_a_duration_exits_soon_after_sigterm(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+# --- a third node on the bus (issue 14, item 3; docs/safety.md, "Threat model") ---------------
+
+INTRUDER = REPO / "tools" / "bus_intruder.py"  # the third node (safety_table.Intruder)
+INTRUDER_START_SYNCS = 600  # 3 s of cycles: the controller is active by then
+INTRUDER_FRAMES = 30
+DETECTION_LIMIT_CYCLES = 10  # the issue's bound, from the first foreign frame
+
+
+@dataclass
+class Intrusion:
+    controller_rc: int
+    metrics: dict
+    stats: dict  # the sim node's
+    intruder: dict  # sent, first_sync (the SYNC counter before its first frame), syncs
+    controller_err: str
+
+
+def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
+    """Sim node, an intruder of ``kind`` and the controller in one fresh namespace; the
+    controller is stopped (SIGTERM) once the intruder has sent its frames."""
+    with Scenario(work, port) as scenario:
+        start = scenario.start
+        sim = start("sim", [*CLI, "sim-node", "--interface", "udp_multicast", "--channel",
+                            group, "--timing", "realtime",
+                            "--stats-json", str(work / "stats.json")])
+        _wait_for_line(work / "sim.err", "sim node on", sim)
+        intruder = start("intruder", [
+            sys.executable, str(INTRUDER), kind, "--interface", "udp_multicast", "--channel",
+            group, "--start", str(INTRUDER_START_SYNCS), "--frames", str(INTRUDER_FRAMES),
+            "--limit-s", str(START_LIMIT_S + 60), "--out", str(work / "intruder.json")])
+        _wait_for_line(work / "intruder.out", "listening", intruder)
+        controller = start("controller", [
+            *CLI, "run", "--backend", "udp_multicast", "--channel", group, "--quiet",
+            "--duration", "0", "--metrics-json", str(work / "metrics.json")])
+        assert intruder.wait(START_LIMIT_S + 90) == 0, (work / "intruder.err").read_text()
+        time.sleep(0.2)  # the controller handles the last frames
+        assert controller.poll() is None, (work / "controller.err").read_text()
+        controller.send_signal(signal.SIGTERM)
+        controller_rc = controller.wait(EXIT_LIMIT_S)
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(EXIT_LIMIT_S) == 0, (work / "sim.err").read_text()
+    return Intrusion(controller_rc=controller_rc,
+                     metrics=json.loads((work / "metrics.json").read_text()),
+                     stats=json.loads((work / "stats.json").read_text()),
+                     intruder=json.loads((work / "intruder.json").read_text()),
+                     controller_err=(work / "controller.err").read_text())
+
+
+def _check_intrusion_latched(out: Intrusion, cause: str, **named: object) -> None:
+    """The run ended in the fault ``cause`` naming what ``named`` says, within
+    DETECTION_LIMIT_CYCLES of the first foreign frame; or, if the machine faulted the run
+    first (a starved loop), the backend still saw the intrusion."""
+    assert out.intruder["sent"] == INTRUDER_FRAMES, out.intruder
+    faults = out.metrics["faults"]
+    assert faults, out.controller_err
+    first = faults[0]
+    if first["cause"] in MACHINE_CAUSED:
+        print(f"a machine-caused fault latched first: {first}")
+        return
+    assert {k: first.get(k) for k in named} == named, first
+    assert first["cause"] == cause, first
+    # The SYNC counter is the cycle mod 256: the cycles from the SYNC before the first
+    # foreign frame to the fault.
+    cycles = (first["cycle"] - out.intruder["first_sync"]) & 0xFF
+    print(f"{cause}: latched in cycle {first['cycle']}, {cycles} cycle(s) after the SYNC "
+          f"before the first foreign frame; exit {out.controller_rc}")
+    assert cycles <= DETECTION_LIMIT_CYCLES
+    assert out.controller_rc == 3, out.controller_err  # ended in the fault, latched
+    assert out.metrics["final_state"] == "fault"
+
+
+def test_a_third_node_on_a_valve_id_is_a_latched_foreign_transmitter(lo_netns_ok, config,
+                                                                    tmp_path):
+    out = run_intrusion(tmp_path, "239.74.163.23", 43123, "valve")
+    frames = out.metrics["frames_detail"]
+    print(f"controller: {frames['foreign_frames']} foreign frames, last "
+          f"{frames['last_foreign_id']}; sim node: counter_rejected "
+          f"{out.stats['counter_rejected']}, foreign_writer {out.stats['foreign_writer']}")
+    assert frames["foreign_frames"] >= 1 and frames["last_foreign_id"] == "0x201"
+    _check_intrusion_latched(out, "foreign_transmitter", frame_id="0x201")
+    # The hijacker's counter trick, as the amplifier saw it: the controller's frames whose
+    # counter the intruder had taken are rejected, with another payload than the accepted
+    # one. Axis 2 had no second writer.
+    assert out.stats["counter_rejected"][0] >= 1
+    assert out.stats["foreign_writer"][0] >= 1
+    assert out.stats["foreign_writer"][1] == 0
+
+
+def test_a_second_sender_on_a_sensor_id_is_a_latched_duplicate_source(lo_netns_ok, config,
+                                                                     tmp_path):
+    out = run_intrusion(tmp_path, "239.74.163.24", 43124, "sensor")
+    rejected = out.metrics["frames_detail"]["rejected_by_cause"]
+    print(f"controller: rejected {rejected}")
+    assert rejected.get("duplicate_source", 0) >= 1
+    _check_intrusion_latched(out, "duplicate_source", signal="position1_m")
+
+
+def test_a_third_node_with_a_stopped_heartbeat_is_a_latched_heartbeat_invalid(lo_netns_ok,
+                                                                            tmp_path):
+    out = run_intrusion(tmp_path, "239.74.163.25", 43125, "heartbeat")
+    print(f"controller: invalid heartbeats {out.metrics['frames_detail']['heartbeats_invalid']}")
+    assert out.metrics["frames_detail"]["heartbeats_invalid"] >= 1
+    _check_intrusion_latched(out, "heartbeat_invalid", device="AXIS1_HEARTBEAT", state=4)

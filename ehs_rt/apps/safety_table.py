@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import can
 import numpy as np
 import structlog
 
@@ -26,6 +27,8 @@ from ehs_rt import runtime
 from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
 from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import Config
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.record import TEL
 from ehs_rt.safety import describe
 
@@ -45,6 +48,107 @@ class Scenario:
     # first cycle whose valve command reaches frozen_min_command_v: the frozen check's start).
     start: str = "inject"
     bounded: bool = True  # False: found by another check, whose bound counts from elsewhere
+    intruder: str = ""  # a third node on the bus from t_inject_s on (Intruder.KINDS)
+
+
+class Intruder:
+    """A third node on the bus: the bus abuse of the threat model (docs/safety.md). It
+    answers the frames it sees (:meth:`answer`), from the ``start``-th SYNC on and for
+    ``frames`` frames:
+
+    ``valve``      after each AXIS1_VALVE of the controller's, one at +3 V with its counter
+                   + 1 (the hijacker: the amplifier takes it, and rejects the controller's
+                   next frame, whose counter it repeats)
+    ``sync``       on each SYNC, a SYNC with the counter the controller's next one will have
+    ``sensor``     on each SYNC, AXIS1_POSITION 3 mm above the sensor's last, with the counter
+                   the sensor will send (a second source with the right counter)
+    ``heartbeat``  on each SYNC, AXIS1_HEARTBEAT in NMT state 4 (stopped)
+
+    In the safety table it is on the run's in-process channel and acts at the start of each
+    cycle, on the frames of the cycle before (:meth:`is_set`, riding on
+    ``RunOptions.reset``'s once-per-cycle question; it never asks for a reset); the
+    two-process tests run it as a process of its own on any python-can bus (``main``).
+    """
+
+    KINDS = ("valve", "sync", "sensor", "heartbeat")
+
+    def __init__(self, kind: str, frame_map: FrameMap, start: int, frames: int = 1,
+                 bus: can.BusABC | None = None):
+        if kind not in self.KINDS:
+            raise ValueError(f"intruder kind {kind!r}: one of {', '.join(self.KINDS)}")
+        self.kind = kind
+        self.start = start
+        self.frames = frames
+        self.bus = bus
+        self.sent = 0
+        self.syncs = 0  # SYNCs seen
+        self.first_sync: int | None = None  # the SYNC counter before its first frame
+        self._sync = frame_map["SYNC"]
+        self._sensor = frame_map["AXIS1_POSITION"]
+        self._codec = {"valve": frame_map["AXIS1_VALVE"], "sync": self._sync,
+                       "sensor": self._sensor,
+                       "heartbeat": frame_map["AXIS1_HEARTBEAT"]}[kind]
+        self._last_sync = -1
+        self._last_position: tuple[float, int] | None = None  # the sensor's, and its counter
+        self._own: set[tuple[int, bytes]] = set()  # what it sent: its echoes are not others'
+
+    def _decode(self, codec, data: bytes) -> dict[str, float]:
+        values = [0.0] * len(codec.signals)
+        codec.decode(data, values)
+        return {sig.name: values[i] for i, sig in enumerate(codec.signals)}
+
+    def answer(self, msg: can.Message) -> can.Message | None:
+        """What it sends after ``msg`` (None: nothing)."""
+        data = bytes(msg.data)
+        if msg.is_error_frame or (msg.arbitration_id, data) in self._own:
+            return None
+        values: dict[str, float] = {}
+        if msg.arbitration_id == self._sync.frame_id:
+            self.syncs += 1
+            self._last_sync = int(self._decode(self._sync, data).get("Counter", -1))
+            if self.kind == "sync":
+                values = {"Counter": (self._last_sync + 1) & 0xFF}
+            elif self.kind == "heartbeat":
+                values = {"State": 4}
+            elif self.kind == "sensor" and self._last_position is not None:
+                position_m, counter = self._last_position
+                values = {"Position": position_m + 0.003, "Counter": (counter + 1) & 0xFF}
+        elif msg.arbitration_id == self._sensor.frame_id:
+            d = self._decode(self._sensor, data)
+            self._last_position = (d["Position"], int(d["Counter"]))
+        elif self.kind == "valve" and msg.arbitration_id == self._codec.frame_id:
+            counter = int(self._decode(self._codec, data)["Counter"])
+            values = {"Command": 3.0, "Counter": (counter + 1) & 0xFF}
+        if not values or self.syncs < self.start or self.sent >= self.frames:
+            return None
+        codec = self._codec
+        out = [0.0] * len(codec.signals)
+        for name, x in values.items():
+            out[codec.signal(name)] = x
+        payload = bytearray(codec.dlc)
+        codec.encode(out, payload)
+        self._own.add((codec.frame_id, bytes(payload)))
+        if self.first_sync is None:
+            self.first_sync = self._last_sync
+        self.sent += 1
+        return can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
+                           data=payload)
+
+    def _answer_queued(self) -> None:
+        while (msg := self.bus.recv(0.0)) is not None:
+            reply = self.answer(msg)
+            if reply is not None:
+                self.bus.send(reply)
+
+    def is_set(self) -> bool:
+        self._answer_queued()
+        return False
+
+    def clear(self) -> None:
+        """Never asked for (is_set() is always False)."""
+
+    def done(self) -> bool:
+        return self.sent >= self.frames
 
 
 SCENARIOS = (
@@ -82,7 +186,15 @@ SCENARIOS = (
     Scenario("50 error frames a second", ("error_frames:bus@1.0:50",), "bus_errors"),
     Scenario("no sensor ever answers", ("silence:all@0.0",), "activation_timeout",
              t_inject_s=0.0, duration_s=1.5),
+    Scenario("a third node drives valve 1 (+3 V, the controller's counter + 1, 20 cycles)",
+             (), "foreign_transmitter", intruder="valve"),
+    Scenario("a third node sends SYNC", (), "foreign_transmitter", intruder="sync"),
+    Scenario("a second sender on position 1 (3 mm high, the right counter)", (),
+             "duplicate_source", intruder="sensor"),
+    Scenario("a heartbeat in NMT state stopped (4)", (), "heartbeat_invalid",
+             intruder="heartbeat"),
 )
+INTRUDER_FRAMES = {"valve": 20}  # frames each intruder sends (default 1)
 # Faults that the bus cannot cause; each has its own test.
 NOT_INJECTED = {
     "controller_output_invalid": "tests/test_safety.py::test_nan_controller_output_faults",
@@ -119,16 +231,29 @@ class ScenarioResult:
 
 def run_scenario(config: Config, scenario: Scenario, reset: object | None = None,
                  channel: str | None = None) -> ScenarioResult:
+    """``reset`` is the run's reset request; a scenario with an intruder uses that slot for
+    it (the two do not go together)."""
     if scenario.safety:
         config = replace(config, safety=replace(config.safety, **scenario.safety))
+    period = config.period_s
+    inject_cycle = round(scenario.t_inject_s / period)
+    channel = channel or f"safety-{'-'.join(scenario.inject) or scenario.intruder}"
+    intruder = None
+    if scenario.intruder:
+        if reset is not None:
+            raise ValueError("a scenario with an intruder takes no reset request")
+        reset = intruder = Intruder(scenario.intruder, FrameMap(config.dbc_path), inject_cycle,
+                                    INTRUDER_FRAMES.get(scenario.intruder, 1),
+                                    bus=InProcessBus(channel=channel))
     options = runtime.RunOptions(
         case=scenario.case, controller="pid_rise", backend="virtual", lockstep=True,
         duration_s=scenario.duration_s, progress=False, announce=False, on_fault="hold",
-        inject=scenario.inject, reset=reset,
-        channel=channel or f"safety-{'-'.join(scenario.inject)}")
-    outcome = runtime.run(config, options)
-    period = config.period_s
-    inject_cycle = round(scenario.t_inject_s / period)
+        inject=scenario.inject, reset=reset, channel=channel)
+    try:
+        outcome = runtime.run(config, options)
+    finally:
+        if intruder is not None:
+            intruder.bus.shutdown()
     fault = outcome.faults[0] if outcome.faults else None
     bounds = {row["cause"]: row["detection_cycles"] for row in describe(config.safety, period)}
     bound = bounds.get(scenario.cause) if scenario.bounded else None
@@ -190,7 +315,8 @@ def markdown(config: Config, results: list[ScenarioResult]) -> str:
         "",
         "Generated by `ehs-rt safety-table --out docs/safety.md` (ehs_rt/apps/safety_table.py); "
         "`tests/test_safety.py` checks that this file is what the code gives. Every row "
-        "injects its fault through the simulated plant on the CAN bus (`--inject`, lockstep, "
+        "injects its fault through the simulated plant on the CAN bus (`--inject`), or "
+        "through a third node on it (`Intruder`, see \"Threat model\") (lockstep, "
         "case sine, controller pid_rise, fault at t = 1 s), with config/safety.yaml "
         f"({_config_line(config)})"
         + (f" and `{set_args_text(config.overrides).strip()}`." if config.overrides else "."),
@@ -217,7 +343,8 @@ def markdown(config: Config, results: list[ScenarioResult]) -> str:
         after = ("-" if r.detection_cycles is None
                  else f"{(r.detection_cycles - 1) * period_ms:g}")
         title = s.title + (f" ({s.note})" if s.note else "")
-        lines.append(f"| {title} | `{' '.join(s.inject)}` | `{got}` | {detected} | {bound} | "
+        how = f"`{' '.join(s.inject)}`" if s.inject else f"third node: {s.intruder}"
+        lines.append(f"| {title} | {how} | `{got}` | {detected} | {bound} | "
                      f"{after} | {reaction} |")
     lines += [
         "",
@@ -298,6 +425,66 @@ previous one: an existing `--run-dir DIR/telemetry.ehst` is refused (exit 2), an
 `--record FILE` makes the run record to a fresh name beside it (`frames.1.log`,
 `frames.2.log`, ...; said on stderr), so a unit restarted with the same `--record` keeps the
 crashed run's frames.
+
+## Threat model: who else is on the bus
+
+**What CAN cannot authenticate.** A classic CAN frame carries an ID, a DLC and up to 8 bytes;
+nothing in it says who sent it, and the bus arbitrates on the ID alone. Any node on the wire,
+and on Linux any local process (opening a CAN_RAW socket needs no capability), can send
+SYNC, the valve set-points or any sensor's frames, with counters that follow. The counters
+protect against loss, repetition and delay, not against a sender who reads them off the
+bus. ehs-rt therefore cannot *prevent* spoofing; it detects a second sender wherever one
+shows on the bus, and the deployment keeps other senders off it.
+
+**What ehs-rt detects, and how fast** (the rows "third node" above, measured on the
+in-process bus in lockstep; tests/test_two_process.py over udp_multicast and
+tests/test_socketcan_vm.py over vcan0 check the same within 10 cycles of the first foreign
+frame, with `tools/bus_intruder.py KIND --interface I --channel C` as the third node, which
+also checks a bench's own bus — never a machine in use):
+
+- *A frame on an ID the controller transmits* (SYNC, AXIS1/2_VALVE) that it did not send:
+  `foreign_transmitter`, naming the ID, in the cycle the frame is received (1 cycle: before
+  the next valve frame). The controller receives its own IDs too and matches each echo
+  against a short FIFO of the payloads it sent (`drivers/can_backend.py`; on socketcan
+  `receive_own_messages` and kernel filters for its own IDs; socketcan's `is_rx` cannot
+  tell a local user's frame from ours). A foreign frame seen before activation trips in the
+  first active cycle.
+- *A second sender on a sensor's ID* with the right counter: two frames with the counter of
+  one SYNC, in one window or the second queued from the window before, are
+  `duplicate_source` (1 cycle, at most 2 when the second frame comes after the window);
+  neither frame is used.
+- *A heartbeat that is not the device's normal one*: wrong DLC, or an NMT state other than
+  operational (5) once active (pre-operational, 127, is allowed before activation):
+  `heartbeat_invalid`, naming the device, the state and what was expected, in the cycle it
+  arrives.
+- *The amplifier's side*: the simulated amplifier takes only counter = last + 1, so a
+  hijacker that sends c + 1 right after each controller frame c has the controller's
+  frames rejected; `ehs-rt sim-node --stats-json` (and a virtual run's `sim_node` metrics)
+  count them per axis (`counter_rejected`) and the frames that repeat an accepted counter
+  with another payload (`foreign_writer`). Until the controller's fault stops it, a hijacker
+  of a valve ID does drive that valve: a real amplifier has no way to know better.
+
+What stays undetectable: a sender that replaces a device completely (the device silent or
+cut off, the impostor sending its frames with plausible values and counters) looks like the
+device; only the plausibility checks above (limits, following error, synchronization,
+frozen values) bound what it can make the controller do. Likewise a heartbeat ID carries no
+proof of its sender.
+
+**Deployment: keep other senders off the bus.**
+
+- *A bus of its own*: controller, amplifiers and sensors on one CAN segment with no gateway
+  or other node on it.
+- *The CAN interface in a network namespace only the service enters*: a process sees only
+  the network interfaces of its own namespace, and entering another (setns) needs
+  CAP_SYS_ADMIN, so no local user can open a socket on it. `systemd/can-netns/` has the
+  optional setup unit `ehs-can-netns.service` (creates `/run/netns/ehs-can`, moves the
+  interface there, sets its bitrate inside) and the drop-in `ehs-rt-can-netns.conf` for
+  `ehs-rt.service` (and `ehs-sim.service`): `NetworkNamespacePath=/run/netns/ehs-can`,
+  `Requires=`/`After=` the setup unit. `PrivateNetwork=yes` is no substitute: it gives the
+  service a namespace with loopback only, without the CAN interface. Root can still enter
+  the namespace; systemd-networkd no longer manages the interface (the setup unit does).
+- *udp_multicast* (tests, benches) runs only in a namespace whose one interface is loopback
+  (`tools/lo-netns`), which likewise no other process on the machine shares.
 
 ## Fault injection
 

@@ -66,6 +66,13 @@ CAUSES = (
     Cause(16, "loop_overruns", "cycles ending past the next deadline",
           "max_consecutive_overruns (runtime.yaml) in a row"),
     Cause(17, "internal_error", "an unhandled exception in the loop", "the cycle it happens"),
+    Cause(18, "foreign_transmitter", "a frame on an ID the controller transmits (SYNC, valve "
+          "set-points) that it did not send", "the cycle it is received (one received while "
+          "not active, before activation or in the fault state: the first active cycle)"),
+    Cause(19, "duplicate_source", "two frames of one sensor with the counter of one SYNC "
+          "(a second sender on its ID)", "the cycle the second one is received, or the next"),
+    Cause(20, "heartbeat_invalid", "a heartbeat with the wrong DLC or an NMT state other "
+          "than operational (5) once active", "the cycle it is received"),
     Cause(21, "babbling_bus", "frames received (any ID, echoes and error frames included) "
           "faster than babbling_margin times what the frame map expects; a read takes at most "
           "twice that many per cycle", "2 + 2 / (r - 1) cycles at r times the allowed rate"),
@@ -165,6 +172,10 @@ class SafetyMonitor:
         self._lost_count = [0] * signals.N_CONTROL
         self._lost_total = 0
         self._lost_mask = 0
+        # Not reset by arm(): a foreign transmitter seen while not active (at start-up, or
+        # in the fault state before a reset) trips the first active cycle: it is still one.
+        self._foreign_seen = 0
+        self._heartbeats_invalid_seen = 0
 
     # --- latch ------------------------------------------------------------------------------
     @property
@@ -202,6 +213,8 @@ class SafetyMonitor:
         self._lost_ring[:] = [0] * self._lost_cycles
         self._lost_count[:] = [0] * signals.N_CONTROL
         self._lost_total = 0
+        # Before activation a node may still be pre-operational or booting: counted from now.
+        self._heartbeats_invalid_seen = stats.heartbeats_invalid
 
     def watch_frame_rate(self, expected_per_cycle: float) -> int:
         """Watch the bus for babbling: ``expected_per_cycle`` frames per cycle are what the
@@ -304,6 +317,15 @@ class SafetyMonitor:
                        send_errors=stats.send_errors, receive_errors=stats.receive_errors)
         if self._bucket > 0.0:
             self._bucket = max(0.0, self._bucket - self._leak)
+        # Another sender on our IDs; heartbeats of the wrong form or state (two compares).
+        if stats.foreign_frames != self._foreign_seen:
+            frames = stats.foreign_frames - self._foreign_seen
+            self._foreign_seen = stats.foreign_frames
+            return self.trip(cycle, "foreign_transmitter", frame_id=hex(stats.last_foreign_id),
+                             frames=frames)
+        if stats.heartbeats_invalid != self._heartbeats_invalid_seen:
+            self._heartbeats_invalid_seen = stats.heartbeats_invalid
+            return self.trip(cycle, "heartbeat_invalid", **(stats.last_invalid_heartbeat or {}))
         # Heartbeats: the device's last one, or activation if none came yet. The oldest one
         # first (one call), the device only when it is too old.
         timeout = self.heartbeat_timeout_cycles
@@ -372,6 +394,8 @@ class SafetyMonitor:
                 return self.trip(cycle, "sensor_out_of_range", signal=name,
                                  value=float(m.rejected_value[i]))
             self._lost_mask |= 1 << i
+            if s == signals.DUPLICATE_SOURCE:
+                return self.trip(cycle, "duplicate_source", signal=name)
             self._invalid_run[i] += 1
             if s == signals.STALE:
                 self._stale_run[i] += 1
@@ -490,6 +514,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "value_frozen": min(c.frozen_pressure_cycles, c.frozen_force_cycles),
         "sensor_frames_lost": math.floor(c.max_frames_lost_fraction
                                          * monitor._lost_cycles) + 1,
+        "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
