@@ -1,6 +1,18 @@
 """ehs-rt: real-time synchronous control of a dual electro-hydraulic servo system."""
 
-from ehs_rt import jit_cache
+import signal
+import threading
+
+# SIGUSR1 is the operator's reset of a latched fault, and its default action ends the
+# process: sent while the command is still starting (``systemctl kill -s USR1`` does not wait
+# for READY=1) it would kill it. So it is ignored from the package's first line, before numba
+# loads (a quarter of a second), until ``ehs-rt run`` installs its handler. Only the default
+# is replaced: a host program's own handler, or one set in another thread's time, stays.
+if (threading.current_thread() is threading.main_thread()
+        and signal.getsignal(signal.SIGUSR1) is signal.SIG_DFL):
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+
+from ehs_rt import jit_cache  # after the signal: it loads numba
 
 # Before any kernel module is imported: their @njit(cache=True) decorators read it.
 NUMBA_CACHE_DIR = jit_cache.configure()

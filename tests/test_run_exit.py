@@ -4,23 +4,30 @@ A run that ended in a fault exits 3 even if stdout's reader went away or the met
 cannot be written (systemd restarts a unit on other codes, which would clear a latched
 fault); a run that ended well but could not write its results exits 1; a reader of stdout
 that goes away (`| head`) neither stops the run nor changes its status, and the log lines
-lost are counted. Every signal that ends a process by default (TERM, INT, HUP, QUIT) takes
-the stop path: safe command, flush.
+lost are counted, and the valves' last frames are the safe command; a reader that does not
+read stalls nothing. Every signal that ends a process by default (TERM, INT, HUP, QUIT) takes
+the stop path: safe command, flush; SIGUSR1 never kills, from the first line of the package.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import can
+import cantools
 import pytest
 
 from ehs_rt import runtime
 from ehs_rt.apps import run as run_app
 from ehs_rt.apps.cli import main
+from ehs_rt.config import load_config
 from ehs_rt.telemetry import read_telemetry
 
 FAULT = ("--inject", "drop:position1@0.5", "--on-fault", "exit")
@@ -73,12 +80,26 @@ def test_bad_outputs_and_durations_are_refused_before_the_bus_opens(tmp_path, ca
     assert "state" not in err  # nothing ran: no lifecycle event
 
 
+def _last_valve_volts(record: Path) -> dict[str, float]:
+    """The command of each valve's last frame in a recording (the DBC's scaling)."""
+    db = cantools.database.load_file(load_config().dbc_path)
+    last = {}
+    for msg in can.LogReader(str(record)):
+        message = db.get_message_by_frame_id(msg.arbitration_id)
+        if message.name.endswith("_VALVE"):
+            last[message.name] = message.decode(bytes(msg.data))["Command"]
+    return last
+
+
 @pytest.mark.parametrize("faulted", [False, True])
 def test_a_reader_that_goes_away_changes_nothing_but_stdout(tmp_path, faulted):
-    """`ehs-rt run ... | head -n 1`: the run's status, no traceback, metrics still written."""
+    """`ehs-rt run ... | head -n 1`: the run's status, no traceback, metrics still written,
+    the valves' last frames 0 V (the safe command) and the telemetry complete."""
     metrics = tmp_path / "m.json"
+    record = tmp_path / "frames.log"
     args = ["run", "--backend", "virtual", "--lockstep", "--duration", "2", "--quiet",
-            "--channel", f"pipe-{tmp_path.name}", "--metrics-json", str(metrics)]
+            "--channel", f"pipe-{tmp_path.name}", "--metrics-json", str(metrics),
+            "--record", str(record), "--run-dir", str(tmp_path / "run")]
     if faulted:
         args += FAULT
     proc = subprocess.Popen([sys.executable, "-m", "ehs_rt.apps.cli", *args],
@@ -88,7 +109,75 @@ def test_a_reader_that_goes_away_changes_nothing_but_stdout(tmp_path, faulted):
     assert proc.returncode == (runtime.EXIT_FAULT if faulted else runtime.EXIT_OK), err
     assert "Traceback" not in err and "Exception ignored" not in err
     assert "log line(s) could not be written" in err  # the lost lines are counted
-    assert (json.loads(metrics.read_text())["final_state"] == "fault") is faulted
+    data = json.loads(metrics.read_text())
+    assert (data["final_state"] == "fault") is faulted
+    assert _last_valve_volts(record) == {"AXIS1_VALVE": 0.0, "AXIS2_VALVE": 0.0}
+    assert len(read_telemetry(tmp_path / "run" / runtime.TELEMETRY_FILE)) == data["cycles"]
+
+
+def test_a_reader_that_never_reads_stalls_nothing(tmp_path):
+    """stdout's pipe is full from the start and nobody reads it: the loop runs its whole
+    duration all the same (logging goes through a bounded queue to a writer thread)."""
+    read_end, write_end = os.pipe()
+    fcntl.fcntl(write_end, 1031, 4096)  # F_SETPIPE_SZ: one page, quick to fill
+    os.set_blocking(write_end, False)
+    with pytest.raises(BlockingIOError):
+        while True:
+            os.write(write_end, b"x" * 512)
+    os.set_blocking(write_end, True)
+    cycles = 400
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        # lockstep: every cycle runs (a loaded machine skips none), so the rows are known.
+        [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
+         "--lockstep", "--duration", str(cycles / 200), "--channel", f"stuck-{tmp_path.name}",
+         "--run-dir", str(run_dir), "--metrics-json", str(tmp_path / "m.json")],
+        stdout=write_end, stderr=subprocess.PIPE)
+    os.close(write_end)
+    path = run_dir / runtime.TELEMETRY_FILE
+    give_up = time.monotonic() + 120  # a bound for a stuck run, not a timing check
+    try:
+        # Every row of the run reaches the telemetry while stdout takes nothing.
+        while not (path.exists() and len(read_telemetry(path)) == cycles):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < give_up, "the loop stalled behind stdout"
+            time.sleep(0.05)
+    finally:
+        with open(read_end, "rb") as r:  # now read: the summary, then the process ends
+            r.read()
+        _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == runtime.EXIT_OK, err
+    assert json.loads((tmp_path / "m.json").read_text())["cycles"] == cycles
+
+
+def _ignores_usr1(pid: int) -> bool:
+    """SIGUSR1 (signal 10) in the process's ignored set (/proc's SigIgn mask)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            return bool(int(line.split()[1], 16) & 1 << (signal.SIGUSR1 - 1))
+    return False
+
+
+def test_sigusr1_during_start_up_does_not_kill(tmp_path):
+    """From the package's first line on (before numba loads) a reset is ignored until run's
+    handler takes it: a stream of SIGUSR1 through start-up and the run leaves the run's
+    status, not death by signal."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
+         "--lockstep", "--duration", "1", "--channel", f"usr1-{tmp_path.name}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    give_up = time.monotonic() + 120
+    while not _ignores_usr1(proc.pid):  # the interpreter itself is still starting
+        assert proc.poll() is None and time.monotonic() < give_up
+        time.sleep(0.001)
+    sent = 0
+    while proc.poll() is None:
+        proc.send_signal(signal.SIGUSR1)
+        sent += 1
+        time.sleep(0.005)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == runtime.EXIT_OK, (sent, err)
+    assert sent > 10
 
 
 @pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT, signal.SIGINT, signal.SIGTERM])

@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     """``ehs-rt ARGS``: the exit status of the command, or 2 when it cannot start."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    log.configure()
+    # The command logs through the bounded queue: a log line never stalls or ends a loop.
+    log.configure(queued=True)
     try:
         return args.func(args)
     except ConfigError as exc:
@@ -62,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     except HardwareError as exc:
         print(f"ehs-rt: {exc}", file=sys.stderr)
         return 2
+    finally:
+        log.configure()  # the queued lines written first (or given up on), then direct again
 
 
 if __name__ == "__main__":

@@ -126,6 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     # whatever happens to stdout, the metrics file or the npz afterwards (systemd must not
     # restart a unit whose fault is latched).
     status = runtime.EXIT_FAULT if outcome.final_state == "fault" else runtime.EXIT_OK
+    log.drain()  # the run's last log lines before its summary (given up on if stdout is stuck)
     failed = [step for step in _outputs(args, config, outcome, stop.is_set())
               if not _guarded(step)]
     if log.dropped_lines():

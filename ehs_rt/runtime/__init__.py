@@ -198,12 +198,13 @@ def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterfac
                                  "hardware.yaml (1 Mbit/s for 1 kHz) or lower the rate")
     if options.announce:
         mode = "lockstep" if options.lockstep else "realtime"
-        print(f"backend {options.backend or hardware.backend} "
-              f"({backend.interface}:{backend.channel}), {mode}, "
-              f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
-              f"{options.controller}, gains {config.gains.name}; bus load "
-              f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
-              f"({load.bits_per_cycle} bits per cycle)", file=sys.stderr, flush=True)
+        log.write_text(sys.stderr,
+                       f"backend {options.backend or hardware.backend} "
+                       f"({backend.interface}:{backend.channel}), {mode}, "
+                       f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
+                       f"{options.controller}, gains {config.gains.name}; bus load "
+                       f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
+                       f"({load.bits_per_cycle} bits per cycle)\n")
     return load.percent
 
 
@@ -238,18 +239,20 @@ def run(config: Config, options: RunOptions) -> RunResult:
     scheduler = FixedRateScheduler(config.period_s, spin_s=loop_cfg.spin_s,
                                    max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
                                    log=_overrun_warning)
-    with contextlib.ExitStack() as stack:  # the teardown, last step first:
+    # The teardown, last step first. ExitStack runs every step even when one raises, so
+    # each is guarded by the next; the safe command goes first, before anything is logged.
+    with contextlib.ExitStack() as stack:
         cycle = _build_cycle(config, options, plan)
         backend = cycle.backend
         stack.callback(backend.shutdown)  # the bus closes after every file
         files = stack.enter_context(contextlib.ExitStack())  # recording, telemetry
-        stack.callback(backend.deactivate)  # the safe command before any file is closed
         stack.callback(cycle.notifier.close)
         stack.callback(lambda: cycle.stop(max(cycle.rows.count - 1, 0)))
         progress = stack.enter_context(contextlib.closing(Progress(
             math.inf if plan.until_stopped else plan.cycles * config.period_s, "run", "s",
-            enabled=options.progress, interval_s=0.25,
+            stream=log.QueuedText(sys.stderr), enabled=options.progress, interval_s=0.25,
             note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")))
+        stack.callback(backend.deactivate)  # the safe command, first of all
         try:
             load_percent = _announce(config, options, backend)
             cycle.rows.ring = _open_run_dir(files, config, options)
