@@ -81,3 +81,30 @@ def test_cli_bench_sim_full_case(tmp_path) -> None:
                  "--json", str(path)]) == 0
     figures = json.loads(path.read_text())
     assert figures["duration_s"] == 50.0 and figures["periods"] == 10_000
+
+
+def test_bench_soak_watches_the_command_from_outside(tmp_path, capsys) -> None:
+    """A short soak: every window reported with its ratios, descriptors and threads flat,
+    the trend not measured (shorter than the memory window), and the figures as JSON."""
+    out = tmp_path / "soak.json"
+    status = main(["bench", "--soak", "--soak-duration", "6", "--soak-window", "2",
+                   "--soak-json", str(out)])
+    text = capsys.readouterr().out
+    figures = json.loads(out.read_text())
+    assert status == 0, text
+    assert [(w["from_s"], w["to_s"]) for w in figures["windows"]] == [(0, 2), (2, 4), (4, 6)]
+    assert figures["cycles"] + sum(w["missed_cycles"] for w in figures["windows"]) == 1200
+    assert figures["windows"][figures["baseline_window"]]["rss_ratio"] == 1.0
+    assert figures["fd_growth"] == 0 and figures["thread_growth"] == 0
+    assert figures["goals"]["rss_growth_mb_per_h_after_window"]["met"] is None
+    assert "rss_growth_mb_per_h_after_window: not measured" in text
+    assert figures["final_state"] == "stopping"  # the duration ended it, not a fault
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--soak", "--sim"], "--soak runs alone"),
+    (["--soak", "--soak-window", "0"], "--soak-window must be positive"),
+])
+def test_bench_soak_refuses_bad_options(extra, message, capsys) -> None:
+    assert main(["bench", *extra]) == 2
+    assert message in capsys.readouterr().err

@@ -1,7 +1,8 @@
 """``ehs-rt bench``: the benchmarks, each against a baseline in the same run.
 
 ``--loop`` (:mod:`ehs_rt.apps.bench_loop`), then ``--bus`` (:mod:`ehs_rt.apps.bench_bus`),
-then ``--sim`` (:mod:`ehs_rt.apps.bench_sim`), stopping at the first that fails.
+then ``--sim`` (:mod:`ehs_rt.apps.bench_sim`), stopping at the first that fails. ``--soak``
+(:mod:`ehs_rt.apps.bench_soak`) runs alone: a long run of the command, watched from outside.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import sys
 from ehs_rt.apps.bench_bus import bench_bus
 from ehs_rt.apps.bench_loop import bench_loop
 from ehs_rt.apps.bench_sim import bench_sim
+from ehs_rt.apps.bench_soak import bench_soak
 from ehs_rt.apps.options import (
     add_config_args,
     add_loop_args,
@@ -22,8 +24,17 @@ from ehs_rt.apps.options import (
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.soak:
+        if args.sim or args.bus or args.loop:
+            print("--soak runs alone (a long run, watched from outside)", file=sys.stderr)
+            return 2
+        if not 0 < args.soak_window <= args.soak_duration:
+            print("--soak-window must be positive and at most --soak-duration",
+                  file=sys.stderr)
+            return 2
+        return bench_soak(args.soak_duration, args.soak_window, args.soak_json)
     if not (args.sim or args.bus or args.loop):
-        print("nothing to benchmark: give --sim, --bus and/or --loop", file=sys.stderr)
+        print("nothing to benchmark: give --sim, --bus, --loop or --soak", file=sys.stderr)
         return 2
     config = with_loop_flags(config_from_args(args), args)
     if args.loop:
@@ -61,5 +72,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=60.0, metavar="S",
                    help="--loop: seconds of each, baseline and runtime")
     p.add_argument("--bus-json", metavar="FILE", default=None, help="--bus figures as JSON")
+    p.add_argument("--soak", action="store_true",
+                   help="a long run of 'ehs-rt run --backend virtual' watched from outside: "
+                        "RSS, fds, threads and timing per window, ratios to the first one")
+    p.add_argument("--soak-duration", type=float, default=900.0, metavar="S",
+                   help="--soak: seconds of the run (default 900)")
+    p.add_argument("--soak-window", type=float, default=60.0, metavar="S",
+                   help="--soak: seconds per reported window (default 60)")
+    p.add_argument("--soak-json", metavar="FILE", default=None, help="--soak figures as JSON")
     add_loop_args(p)
     p.set_defaults(func=cmd_bench)

@@ -1,0 +1,179 @@
+"""``ehs-rt bench --soak``: the controller as a process for a long run, watched from outside.
+
+A leak or a slow drift shows only over minutes: resident memory that grows, file
+descriptors or threads that pile up, timing that degrades as the heap or a queue grows. The
+soak starts ``ehs-rt run --backend virtual`` (the real command, the simulated plant over the
+in-process bus) for ``--soak-duration`` seconds, samples its /proc entry every second (RSS,
+open fds, threads) and afterwards reads the run's telemetry (``--run-dir``) for the timing of
+every cycle. It reports, per window of ``--soak-window`` seconds, the memory and fd figures
+and the work and wake-up percentiles, each also as a ratio to the first window after warm-up
+(the baseline of the same run), and the RSS trend in MB/h from a straight-line fit. The
+machine is shared: absolute figures are what this run saw; the ratios and the trend are the
+result.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ehs_rt import runtime
+from ehs_rt.apps.bench_sim import machine_info
+from ehs_rt.loop.stats import summarize_us
+from ehs_rt.progress import Progress
+from ehs_rt.telemetry import read_telemetry
+
+SAMPLE_S = 1.0  # the /proc sampling interval
+
+# What a soak passes: flat memory and descriptors, no timing trend. The RSS growth bound is
+# what the in-memory window (runtime.MEMORY_WINDOW_S) allows before it is full plus margin;
+# the p99 bound is the noise between minutes on this shared machine.
+GOALS = {"rss_growth_mb_per_h_after_window": 20.0, "fd_growth": 0, "thread_growth": 0,
+         "work_p99_ratio_max": 2.0}
+
+
+def _proc_sample(pid: int) -> tuple[float, int, int] | None:
+    """RSS (MB), open fds and threads of a live process; None once it is gone."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+        fds = len(os.listdir(f"/proc/{pid}/fd"))
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return None
+    fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+    rss_mb = int(fields["VmRSS"].split()[0]) / 1024.0
+    return rss_mb, fds, int(fields["Threads"])
+
+
+def soak(duration_s: float, window_s: float, run_args: tuple[str, ...] = (),
+         progress: bool = True) -> dict:
+    """Run and watch; the figures as a dict (see the module's docstring)."""
+    with tempfile.TemporaryDirectory(prefix="ehs-soak-") as tmp:
+        run_dir = Path(tmp) / "run"
+        metrics_path = Path(tmp) / "metrics.json"
+        cmd = [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual",
+               "--quiet", "--duration", f"{duration_s:g}", "--channel", f"soak-{os.getpid()}",
+               "--run-dir", str(run_dir), "--metrics-json", str(metrics_path), *run_args]
+        started = time.monotonic()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True)
+        samples: list[tuple[float, float, int, int]] = []  # (s since start, rss, fds, threads)
+        bar = Progress(duration_s, "soak", "s", enabled=progress, interval_s=1.0)
+        while proc.poll() is None:
+            got = _proc_sample(proc.pid)
+            if got is not None:
+                t = time.monotonic() - started
+                samples.append((t, *got))
+                bar.update(min(t, duration_s))
+            time.sleep(SAMPLE_S)
+        bar.close()
+        err = proc.stderr.read()
+        if proc.returncode != runtime.EXIT_OK:
+            raise RuntimeError(f"the soaked run ended with status {proc.returncode}: "
+                               f"{err.strip()[-2000:]}")
+        metrics = json.loads(metrics_path.read_text())
+        tel = read_telemetry(run_dir / runtime.TELEMETRY_FILE)
+    return summarize(samples, tel, metrics, duration_s, window_s)
+
+
+def summarize(samples: list[tuple[float, float, int, int]], tel, metrics: dict,
+              duration_s: float, window_s: float) -> dict:
+    """Per-window figures, ratios to the first window after warm-up, and the trends."""
+    sample = np.array(samples, dtype=float).reshape(-1, 4)
+    # The process's age at its first cycle: the /proc samples before it are start-up.
+    first_cycle_s = float(metrics["timing"]["startup_to_first_cycle_s"])
+    time_s = tel["time_s"]
+    period_s = float(tel.meta["period_s"])
+    windows = []
+    n_windows = max(1, int(np.ceil(duration_s / window_s - 1e-9)))
+    for w in range(n_windows):
+        lo, hi = w * window_s, min((w + 1) * window_s, duration_s)
+        rows = (time_s >= lo) & (time_s < hi)
+        in_w = (sample[:, 0] >= first_cycle_s + lo) & (sample[:, 0] < first_cycle_s + hi)
+        if not rows.any() or not in_w.any():
+            continue
+        work = summarize_us(tel["work_s"][rows])
+        wake = summarize_us(tel["wake_latency_s"][rows])
+        t = time_s[rows]
+        # Cycles the scheduler skipped (after an overrun): gaps in the rows' times.
+        missed = int(np.round(np.diff(t) / period_s).astype(int).clip(1).sum()
+                     - (len(t) - 1)) if len(t) > 1 else 0
+        windows.append({"from_s": lo, "to_s": hi, "cycles": int(rows.sum()),
+                        "missed_cycles": missed,
+                        "rss_mb_mean": float(sample[in_w, 1].mean()),
+                        "rss_mb_max": float(sample[in_w, 1].max()),
+                        "fds_max": int(sample[in_w, 2].max()),
+                        "threads_max": int(sample[in_w, 3].max()),
+                        "work_us": work, "wake_latency_us": wake})
+    base = windows[1] if len(windows) > 2 else windows[0]  # the first is warm-up
+    for w in windows:
+        w["rss_ratio"] = w["rss_mb_mean"] / base["rss_mb_mean"]
+        w["work_p99_ratio"] = w["work_us"]["p99"] / base["work_us"]["p99"]
+        w["wake_p99_ratio"] = w["wake_latency_us"]["p99"] / base["wake_latency_us"]["p99"]
+    # The trend after the in-memory window has filled (before it, memory grows by design).
+    memory_window_s = runtime.MEMORY_WINDOW_S
+    late = sample[:, 0] >= first_cycle_s + memory_window_s + window_s
+    if late.sum() >= 10:
+        slope_mb_per_s = float(np.polyfit(sample[late, 0], sample[late, 1], 1)[0])
+        growth = slope_mb_per_s * 3600.0
+    else:
+        growth = float("nan")
+    active = sample[:, 0] >= first_cycle_s
+    figures = {
+        "duration_s": duration_s, "window_s": window_s, "cycles": len(tel),
+        "rate_hz": 1.0 / period_s, "memory_window_s": memory_window_s,
+        "windows": windows, "baseline_window": windows.index(base),
+        "rss_growth_mb_per_h_after_window": growth,
+        "fd_growth": int(sample[active, 2].max() - sample[active, 2][0]),
+        "thread_growth": int(sample[active, 3].max() - sample[active, 3][0]),
+        "work_p99_ratio_max": max(w["work_p99_ratio"] for w in windows),
+        "final_state": metrics["final_state"], "machine": machine_info(),
+    }
+    # A figure the run was too short for (the trend needs the memory window filled) is not
+    # measured: neither met nor failed.
+    figures["goals"] = {key: {"limit": limit, "value": figures[key],
+                              "met": None if figures[key] != figures[key]
+                              else bool(figures[key] <= limit)}
+                        for key, limit in GOALS.items()}
+    return figures
+
+
+def format_soak(f: dict) -> str:
+    """The per-window table and the verdict."""
+    lines = [f"soak: {f['duration_s']:g} s at {f['rate_hz']:g} Hz, {f['cycles']} cycles, "
+             f"windows of {f['window_s']:g} s (ratios to window {f['baseline_window'] + 1})",
+             f"{'window':>10} {'RSS MB':>8} {'ratio':>6} {'fds':>4} {'thr':>4} "
+             f"{'work p50':>9} {'p99':>7} {'ratio':>6} {'wake p99':>9} {'ratio':>6} "
+             f"{'missed':>6}"]
+    for w in f["windows"]:
+        lines.append(f"{w['from_s']:>4.0f}-{w['to_s']:<4.0f}s {w['rss_mb_mean']:>8.1f} "
+                     f"{w['rss_ratio']:>6.3f} {w['fds_max']:>4} {w['threads_max']:>4} "
+                     f"{w['work_us']['p50']:>9.1f} {w['work_us']['p99']:>7.1f} "
+                     f"{w['work_p99_ratio']:>6.2f} {w['wake_latency_us']['p99']:>9.1f} "
+                     f"{w['wake_p99_ratio']:>6.2f} {w['missed_cycles']:>6}")
+    for key, g in f["goals"].items():
+        if g["met"] is None:
+            lines.append(f"{key}: not measured (the run needs more than "
+                         f"{f['memory_window_s']:g} s + one window)")
+            continue
+        value = g["value"]
+        shown = f"{value:.2f}" if isinstance(value, float) else str(value)
+        lines.append(f"{key}: {shown} (goal <= {g['limit']:g}) "
+                     f"{'met' if g['met'] else 'NOT MET'}")
+    return "\n".join(lines)
+
+
+def bench_soak(duration_s: float, window_s: float, json_path: str | None = None,
+               run_args: tuple[str, ...] = ()) -> int:
+    """``ehs-rt bench --soak``: 0 when every goal measured is met, 1 otherwise."""
+    figures = soak(duration_s, window_s, run_args)
+    print(format_soak(figures))
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=1) + "\n")
+    return 0 if all(g["met"] is not False for g in figures["goals"].values()) else 1
