@@ -291,7 +291,7 @@ class CanBackend(hal.HardwareInterface):
         # SYNC and valve frames (udp_multicast delivers them; counted everywhere, so the
         # allowance errs high), the heartbeats at their DBC period.
         self.expected_frames_per_cycle = (
-            len(sensors) + len(self._tx_keys)
+            len(sensors) + len(self._tx_ext)
             + sum(period_s / c.cycle_time_s if c.cycle_time_s else 1.0
                   for c in (frame_map[n] for n in present)))
         # The most frames one read() takes; a safety monitor sets it from its allowance

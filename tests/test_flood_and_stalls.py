@@ -383,7 +383,7 @@ def test_the_new_safety_keys_are_refused_naming_the_key(key, value, message):
         load_config(overrides=[f"safety.{key}={value}"])
     [problem] = info.value.problems
     assert "safety.yaml" in problem and f"{key}: {message}" in problem, problem
-    assert main(["check-config", "--set", f"safety.{key}={value}"]) == 1
+    assert main(["check-config", "--set", f"safety.{key}={value}"]) == 2
 
 
 def test_a_stall_bound_of_the_valve_timeout_at_1_khz_is_accepted():

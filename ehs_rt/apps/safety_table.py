@@ -406,11 +406,19 @@ exception in the loop sends the safe command before the process ends, logs `inte
 and exits 4. The exit status is fixed from the final state before anything is written: a
 run that ended in a fault exits 3 even if its summary, `--metrics-json` or `--out` cannot be
 written (each failure is said on stderr); a run that ended well but could not write them
-exits 1. A log line that cannot be written (stdout's reader gone, `| head`; a full disk) is
-dropped and counted, never raised into the loop: the run goes on, and the count is printed
-on stderr at the end. The paths a run writes (`--metrics-json`, `--out`, `--record`,
-`--run-dir`) and `--duration` (0, or up to a week) are checked before the bus opens: a bad
-one is exit 2 naming it (`tests/test_run_exit.py`).
+exits 1. At the end the safe command goes out first, before anything is logged or closed,
+and each later step (progress line, stop state, recording, telemetry, bus) runs even if one
+before it raised. Logging can neither raise into the loop nor block it: the command renders
+each event in the loop's thread and puts it on a bounded queue (4096 lines) to one writer
+thread, the progress and setup lines too; a line that cannot be written (stdout's reader
+gone, `| head`; a reader that does not read; a full disk) is dropped and counted, a
+`log_lines_dropped` event follows once the stream takes lines again, and the count is printed
+on stderr at the end (`tests/test_run_exit.py`: the valves' last frames are 0 V behind
+`| head`, and a run whose stdout pipe is full from the start runs its whole duration).
+SIGUSR1 never kills: the package ignores it from its first line (30-40 ms after exec, before
+numba loads) until `run` installs its reset handler. The paths a run writes
+(`--metrics-json`, `--out`, `--record`, `--run-dir`) and `--duration` (0, or up to a week)
+are checked before the bus opens: a bad one is exit 2 naming it (`tests/test_run_exit.py`).
 
 Telemetry and recording losses are never silent: a telemetry row (`--run-dir`) or a recorded
 frame (`--record`) that cannot be written (ENOSPC, EIO; or the writer a whole ring behind) is
