@@ -8,6 +8,7 @@ from collections.abc import Callable
 import can
 
 from ehs_rt.drivers.can_backend import make_bus
+from ehs_rt.drivers.codec import VALVE_FRAMES, FrameMap
 from ehs_rt.telemetry import LossReport, describe_error
 
 # Frames the recorder's bus holds while the file is behind (an in-process bus: a socket's
@@ -99,3 +100,18 @@ class Recorder:
                 self.loss.lost_some(1, f"{describe_error(exc)} ({self.path}), at close")
         self.loss.final()
         self.bus.shutdown()
+
+
+def last_valve_commands(path: str, frame_map: FrameMap) -> dict[str, float]:
+    """The command of each valve's last frame in a recording, decoded with the frame map
+    (what the amplifiers were left with when the recording ended)."""
+    by_id = {frame_map[name].frame_id: name for name in VALVE_FRAMES}
+    last: dict[str, float] = {}
+    for msg in can.LogReader(path):
+        name = by_id.get(msg.arbitration_id)
+        if name is not None and not msg.is_error_frame:
+            codec = frame_map[name]
+            values = [0.0] * len(codec.signals)
+            codec.decode(bytes(msg.data), values)
+            last[name] = values[codec.signal("Command")]
+    return last

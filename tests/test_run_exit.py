@@ -20,14 +20,14 @@ import sys
 import time
 from pathlib import Path
 
-import can
-import cantools
 import pytest
 
 from ehs_rt import runtime
 from ehs_rt.apps import run as run_app
 from ehs_rt.apps.cli import main
 from ehs_rt.config import load_config
+from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.recorder import last_valve_commands
 from ehs_rt.telemetry import read_telemetry
 
 FAULT = ("--inject", "drop:position1@0.5", "--on-fault", "exit")
@@ -80,17 +80,6 @@ def test_bad_outputs_and_durations_are_refused_before_the_bus_opens(tmp_path, ca
     assert "state" not in err  # nothing ran: no lifecycle event
 
 
-def _last_valve_volts(record: Path) -> dict[str, float]:
-    """The command of each valve's last frame in a recording (the DBC's scaling)."""
-    db = cantools.database.load_file(load_config().dbc_path)
-    last = {}
-    for msg in can.LogReader(str(record)):
-        message = db.get_message_by_frame_id(msg.arbitration_id)
-        if message.name.endswith("_VALVE"):
-            last[message.name] = message.decode(bytes(msg.data))["Command"]
-    return last
-
-
 @pytest.mark.parametrize("faulted", [False, True])
 def test_a_reader_that_goes_away_changes_nothing_but_stdout(tmp_path, faulted):
     """`ehs-rt run ... | head -n 1`: the run's status, no traceback, metrics still written,
@@ -111,7 +100,9 @@ def test_a_reader_that_goes_away_changes_nothing_but_stdout(tmp_path, faulted):
     assert "log line(s) could not be written" in err  # the lost lines are counted
     data = json.loads(metrics.read_text())
     assert (data["final_state"] == "fault") is faulted
-    assert _last_valve_volts(record) == {"AXIS1_VALVE": 0.0, "AXIS2_VALVE": 0.0}
+    frame_map = FrameMap(load_config().dbc_path)
+    assert last_valve_commands(str(record), frame_map) == {"AXIS1_VALVE": 0.0,
+                                                           "AXIS2_VALVE": 0.0}
     assert len(read_telemetry(tmp_path / "run" / runtime.TELEMETRY_FILE)) == data["cycles"]
 
 
@@ -165,7 +156,10 @@ def test_sigusr1_during_start_up_does_not_kill(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
          "--lockstep", "--duration", "1", "--channel", f"usr1-{tmp_path.name}"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        # This process imported ehs_rt, which ignores SIGUSR1, and an ignored signal stays
+        # ignored across exec: the child starts from the default, as under systemd.
+        preexec_fn=lambda: signal.signal(signal.SIGUSR1, signal.SIG_DFL))
     give_up = time.monotonic() + 120
     while not _ignores_usr1(proc.pid):  # the interpreter itself is still starting
         assert proc.poll() is None and time.monotonic() < give_up
