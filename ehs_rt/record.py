@@ -71,8 +71,10 @@ class RunRecord:
                                  windows_s)
 
     def save_npz(self, path: str | Path) -> None:
-        """One array per telemetry column, plus what produced them."""
-        np.savez_compressed(
-            path, **{name: self.column(name) for name in TEL_COLUMNS},
-            case=self.case, controller=self.controller, gains=self.gains,
-            period_s=self.period_s)
+        """One array per telemetry column, plus what produced them, into exactly ``path``
+        (numpy given a name would add ``.npz`` to it: a file other than the one named)."""
+        with open(path, "wb") as f:
+            np.savez_compressed(
+                f, **{name: self.column(name) for name in TEL_COLUMNS},
+                case=self.case, controller=self.controller, gains=self.gains,
+                period_s=self.period_s)

@@ -42,8 +42,9 @@ def _run(tmp_path, *extra: str) -> int:
 FULL_DISK = "/dev/full"
 
 
-def test_a_fault_exits_3_even_when_the_disk_is_full(tmp_path, capsys):
-    assert _run(tmp_path, *FAULT, "--metrics-json", FULL_DISK) == runtime.EXIT_FAULT
+@pytest.mark.parametrize("flag", ["--metrics-json", "--out"])
+def test_a_fault_exits_3_even_when_the_disk_is_full(tmp_path, capsys, flag):
+    assert _run(tmp_path, *FAULT, flag, FULL_DISK) == runtime.EXIT_FAULT
     err = capsys.readouterr().err
     assert "ehs-rt: could not write: [Errno 28] No space left on device" in err
 
