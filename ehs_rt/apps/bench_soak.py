@@ -26,6 +26,7 @@ import numpy as np
 
 from ehs_rt import runtime
 from ehs_rt.apps.bench_sim import machine_info
+from ehs_rt.apps.run import format_fault
 from ehs_rt.loop.stats import summarize_us
 from ehs_rt.progress import Progress
 from ehs_rt.telemetry import read_telemetry
@@ -36,7 +37,7 @@ SAMPLE_S = 1.0  # the /proc sampling interval
 # what the in-memory window (runtime.MEMORY_WINDOW_S) allows before it is full plus margin;
 # the p99 bound is the noise between minutes on this shared machine.
 GOALS = {"rss_growth_mb_per_h_after_window": 20.0, "fd_growth": 0, "thread_growth": 0,
-         "work_p99_ratio_max": 2.0}
+         "work_p99_ratio_max": 2.0, "fault_count": 0}
 
 
 def _proc_sample(pid: int) -> tuple[float, int, int] | None:
@@ -74,7 +75,9 @@ def soak(duration_s: float, window_s: float, run_args: tuple[str, ...] = (),
             time.sleep(SAMPLE_S)
         bar.close()
         err = proc.stderr.read()
-        if proc.returncode != runtime.EXIT_OK:
+        # A fault (exit 3) is a finding of the soak, not the end of it: with on_fault: hold
+        # the run went on in the safe state, and its memory and descriptors still count.
+        if proc.returncode not in (runtime.EXIT_OK, runtime.EXIT_FAULT):
             raise RuntimeError(f"the soaked run ended with status {proc.returncode}: "
                                f"{err.strip()[-2000:]}")
         metrics = json.loads(metrics_path.read_text())
@@ -134,6 +137,7 @@ def summarize(samples: list[tuple[float, float, int, int]], tel, metrics: dict,
         "thread_growth": int(sample[active, 3].max() - sample[active, 3][0]),
         "work_p99_ratio_max": max(w["work_p99_ratio"] for w in windows),
         "final_state": metrics["final_state"], "machine": machine_info(),
+        "faults": metrics["faults"], "fault_count": len(metrics["faults"]),
     }
     # A figure the run was too short for (the trend needs the memory window filled) is not
     # measured: neither met nor failed.
@@ -157,6 +161,7 @@ def format_soak(f: dict) -> str:
                      f"{w['work_us']['p50']:>9.1f} {w['work_us']['p99']:>7.1f} "
                      f"{w['work_p99_ratio']:>6.2f} {w['wake_latency_us']['p99']:>9.1f} "
                      f"{w['wake_p99_ratio']:>6.2f} {w['missed_cycles']:>6}")
+    lines += [format_fault(fault) for fault in f["faults"]]
     for key, g in f["goals"].items():
         if g["met"] is None:
             lines.append(f"{key}: not measured (the run needs more than "

@@ -196,11 +196,14 @@ def _summary(args: argparse.Namespace, outcome: runtime.RunResult, metrics: dict
              f"{metrics['bus_load_percent']:.1f} %", format_window_table(metrics)]
     if not args.lockstep:
         lines.append(format_timing(metrics["timing"]))
-    for fault in outcome.faults:
-        lines.append(f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: "
-                     f"{fault['cause']} " + ", ".join(f"{k}={v}" for k, v in fault.items()
-                                                       if k not in ("time_s", "cause")))
+    lines += [format_fault(fault) for fault in outcome.faults]
     return "\n".join(lines)
+
+
+def format_fault(fault: dict) -> str:
+    """One fault of a run's metrics, as its summary shows it."""
+    return (f"FAULT at t = {fault.get('time_s', float('nan')):.3f} s: {fault['cause']} "
+            + ", ".join(f"{k}={v}" for k, v in fault.items() if k not in ("time_s", "cause")))
 
 
 def _guarded(step: Callable[[], None]) -> bool:
