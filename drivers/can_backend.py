@@ -49,11 +49,15 @@ from ehs_rt.drivers.codec import (
 from ehs_rt.drivers.inprocess import InProcessBus
 
 LOCKSTEP_TIMEOUT_S = 1.0  # lockstep waits this long for a peer in another process
-# Frames sent per ID whose echo may be outstanding: a late echo must still match, and on
-# socketcan an echo comes only once the frame is on the wire, so as many as the interface
-# can hold back (txqueuelen 10 by default: three frames a cycle, under four cycles) with
-# room to spare; an echo lost on the way ages out.
-ECHO_DEPTH = 8
+# Frames sent per ID whose echo may be outstanding: a late echo must still match. On
+# socketcan an echo comes only once the frame is on the wire (txqueuelen 10 by default), and
+# it waits in the socket's receive queue behind everything else until a read takes it: a
+# loop that has fallen behind (a loaded machine, the frame bound of a read) can owe a few
+# hundred. At a depth of 8 such a backlog pushed our own frames out of the FIFO, and their
+# late echoes counted as a foreign transmitter (seen over vcan0 in a slow VM: 883 "foreign"
+# frames on 0x202). 256 is a full turn of the 8-bit counters, so every payload in it is
+# distinct; an echo lost on the way ages out.
+ECHO_DEPTH = 256
 NMT_OPERATIONAL = 0x05
 NMT_PRE_OPERATIONAL = 0x7F
 

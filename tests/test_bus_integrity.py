@@ -163,6 +163,28 @@ def test_a_lost_echo_does_not_make_the_next_one_foreign(rig):
     assert r.backend.stats.foreign_frames == 0
 
 
+def test_a_backlog_of_late_echoes_is_still_ours(rig):
+    """A loop that fell behind: the echoes of 100 cycles' frames wait in the receive queue
+    and come all at once (seen over vcan0 in a slow VM, where a FIFO of 8 called them a
+    foreign transmitter)."""
+    r = rig(True)
+    r.cycle()
+    own_ids = set(r.backend._echo_queues)
+    held = []
+    for _ in range(100):
+        r.cycle()
+        queue = r.bus._queue
+        held += [msg for msg in queue if msg.arbitration_id in own_ids]
+        kept = [msg for msg in queue if msg.arbitration_id not in own_ids]
+        queue.clear()
+        queue.extend(kept)
+    assert len(held) >= 200
+    r.bus._queue.extend(held)
+    for _ in range(50):  # a read takes a bounded number of frames: the backlog takes cycles
+        r.cycle()
+    assert r.backend.stats.foreign_frames == 0
+
+
 def test_echo_depth_bounds_the_payloads_kept(rig):
     r = rig(True)
     r.bus.receive_own_messages = False  # the echoes stop coming: nothing grows
