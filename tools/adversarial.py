@@ -80,7 +80,10 @@ class Run:
             [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual",
              "--quiet", "--duration", f"{duration_s:g}", "--channel", f"adv-{os.getpid()}-{name}",
              "--record", str(self.record), "--run-dir", str(self.dir / "run"),
-             "--metrics-json", str(self.metrics), *extra],
+             "--metrics-json", str(self.metrics),
+             # The stop paths are under test, not the machine: a loaded host stalls a cycle
+             # past the 50 ms of max_stall_s now and then (cycle_stall has its own test).
+             "--set", "safety.max_stall_s=1.0", *extra],
             stdout=stdout, stderr=subprocess.PIPE, text=True, cwd=REPO,
             preexec_fn=_default_signals)
 
@@ -101,7 +104,10 @@ class Run:
         figures: dict = {}
         problems = []
         if status != expected:
-            problems.append(f"status {status}, expected {expected}: {err.strip()[-300:]}")
+            faults = (json.loads(self.metrics.read_text())["faults"] if self.metrics.is_file()
+                      else [])
+            problems.append(f"status {status}, expected {expected}, faults "
+                            f"{[f['cause'] for f in faults]}: {err.strip()[-300:]}")
         if self.record.exists():
             last = last_valve_commands(str(self.record), _frame_map())
             figures["last_valve_v"] = last
@@ -129,13 +135,17 @@ def _telemetry_started(run: Run) -> bool:
     return run.telemetry.exists() and read_telemetry(run.telemetry).chunks >= 1
 
 
-def stop_signal(tmp: Path, name: str, sig: signal.Signals, at_s: float) -> Outcome:
-    """``sig`` ``at_s`` after exec. Before run's handler it may end the process by signal:
-    then no valve frame may have been sent (the bus was not open yet). After it: the stop
-    path, exit 0, the safe command last, every row in the telemetry."""
+def stop_signal(tmp: Path, name: str, sig: signal.Signals, at_s: float | None) -> Outcome:
+    """``sig`` ``at_s`` after exec (None: once the loop runs, its first telemetry chunk
+    written). Before run's handler it may end the process by signal: then no valve frame may
+    have been sent (the bus was not open yet). After it: the stop path, exit 0, the safe
+    command last, every row in the telemetry."""
     run = Run(tmp, name)
-    while run.age_s() < at_s and run.proc.poll() is None:
+    while run.proc.poll() is None and run.age_s() < GIVE_UP_S:
+        if (run.age_s() >= at_s) if at_s is not None else _telemetry_started(run):
+            break
         time.sleep(0.002)
+    at_s = run.age_s()
     run.proc.send_signal(sig)
     status, err = run.wait()
     scenario = f"signal {sig.name}"
@@ -248,9 +258,9 @@ def scenario(name: str):
 def _signals(tmp: Path, rng: random.Random, runs: int, quick: bool) -> list[Outcome]:
     out = []
     for sig_name, sig in STOP_SIGNALS.items():
-        # Quick: once in the loop (3 s: start-up is over on a loaded machine too). Full: at
-        # random moments from 0.05 s (the interpreter starting) to 5 s (deep in the loop).
-        times = [3.0] if quick else [rng.uniform(0.05, 5.0) for _ in range(runs)]
+        # Quick: once the loop runs. Full: at random moments from 0.05 s (the interpreter
+        # starting) to 5 s (in the loop on an idle machine), and once the loop runs.
+        times = [None] if quick else [rng.uniform(0.05, 5.0) for _ in range(runs)] + [None]
         out += [stop_signal(tmp, f"{sig_name}-{i}", sig, t) for i, t in enumerate(times)]
     return out
 
