@@ -152,11 +152,13 @@ def _ignores_usr1(pid: int) -> bool:
 
 def test_sigusr1_during_start_up_does_not_kill(tmp_path):
     """From the package's first line on (before numba loads) a reset is ignored until run's
-    handler takes it: a stream of SIGUSR1 through start-up and the run leaves the run's
-    status, not death by signal."""
+    handler takes it, and the handler takes no lock: a storm of SIGUSR1 through start-up and
+    the loop, and the run ends with its own status, not by the signal or an internal
+    error."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "ehs_rt.apps.cli", "run", "--backend", "virtual", "--quiet",
-         "--lockstep", "--duration", "1", "--channel", f"usr1-{tmp_path.name}"],
+         "--duration", "2", "--channel", f"usr1-{tmp_path.name}",
+         "--set", "safety.max_stall_s=1.0"],  # a loaded host's stall is not under test
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         # This process imported ehs_rt, which ignores SIGUSR1, and an ignored signal stays
         # ignored across exec: the child starts from the default, as under systemd.
@@ -166,10 +168,10 @@ def test_sigusr1_during_start_up_does_not_kill(tmp_path):
         assert proc.poll() is None and time.monotonic() < give_up
         time.sleep(0.001)
     sent = 0
-    while proc.poll() is None:
+    while proc.poll() is None:  # a storm: with threading.Event, 2 runs in 10 died of it
         proc.send_signal(signal.SIGUSR1)
         sent += 1
-        time.sleep(0.005)
+        time.sleep(0.001)
     _out, err = proc.communicate(timeout=60)
     assert proc.returncode == runtime.EXIT_OK, (sent, err)
     assert sent > 10

@@ -9,7 +9,6 @@ import math
 import os
 import signal
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -114,8 +113,9 @@ def check_outputs(args: argparse.Namespace) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     check_outputs(args)
     config = with_loop_flags(with_rate(config_from_args(args), args.rate), args)
-    stop = threading.Event()
-    reset = threading.Event()
+    # Set from signal handlers: no lock (runtime.Flag says why not threading.Event).
+    stop = runtime.Flag()
+    reset = runtime.Flag()
 
     def on_signal(signum: int, _frame: object) -> None:
         # The loop sees it within one period, sends the safe command, flushes, exits.

@@ -67,6 +67,28 @@ class OutputError(ValueError):
     refusal naming the path (exit 2), not an internal error."""
 
 
+class Flag:
+    """A request for RunOptions.stop or .reset that a signal handler may set: one plain
+    attribute, no lock. threading.Event.set takes a lock; a handler that interrupts the
+    thread holding it (the loop in Event.clear) waits on it, the next signal of a storm runs
+    the handler again inside that wait, and so on until RecursionError (a SIGUSR1 every
+    5 ms ended 2 of 10 runs as internal errors)."""
+
+    __slots__ = ("_set",)
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def clear(self) -> None:
+        self._set = False
+
+    def is_set(self) -> bool:
+        return self._set
+
+
 class AtCycle:
     """A request for RunOptions.stop or .reset (anything with is_set() and clear()) that comes
     at cycle ``cycle`` of the run: the loop asks once per cycle, so it is deterministic in
@@ -97,8 +119,10 @@ class RunOptions:
     progress: bool = True
     announce: bool = True  # the one-line summary of the setup on stderr
     run_dir: str | None = None  # telemetry.ehst (ehs_rt.telemetry) goes here
-    stop: threading.Event | None = None  # set it (SIGTERM, SIGINT) to end the run cleanly
-    reset: threading.Event | None = None  # set it (SIGUSR1) to reset a latched fault
+    # Anything with is_set() and clear(): a Flag from a signal handler, a threading.Event
+    # from another thread, an AtCycle in a test.
+    stop: Flag | threading.Event | AtCycle | None = None  # set: end the run cleanly
+    reset: Flag | threading.Event | AtCycle | None = None  # set: reset a latched fault
     on_fault: str | None = None  # hold | exit (default: safety.yaml)
     inject: tuple[str, ...] = ()  # faults for the in-process plant, KIND:TARGET@TIME[:ARGS]
 
