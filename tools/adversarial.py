@@ -149,7 +149,9 @@ def stop_signal(tmp: Path, name: str, sig: signal.Signals, at_s: float | None) -
     run.proc.send_signal(sig)
     status, err = run.wait()
     scenario = f"signal {sig.name}"
-    if status == -sig:
+    # Before run's handler: the signal's default ends the process (SIGINT's, Python's own,
+    # raises KeyboardInterrupt wherever start-up is: status 1 and a traceback).
+    if status == -sig or (sig == signal.SIGINT and status == 1 and "KeyboardInterrupt" in err):
         sent = run.record.exists() and last_valve_commands(str(run.record), _frame_map())
         return Outcome(scenario, not sent, status,
                        "ended by the signal before the bus opened" if not sent
