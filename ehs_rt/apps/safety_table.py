@@ -494,6 +494,40 @@ proof of its sender.
 - *udp_multicast* (tests, benches) runs only in a namespace whose one interface is loopback
   (`tools/lo-netns`), which likewise no other process on the machine shares.
 
+## The adversarial harness: the process abused from outside
+
+`python tools/adversarial.py --runs 10 --seed 1` starts the real command (`ehs-rt run
+--backend virtual`, with `--record` and `--run-dir`) and abuses it: each terminating signal
+at a random moment from 0.05 s to 5 s after exec and once more in the loop, a SIGUSR1 every
+5 ms from the package's first line to the end, stdout's reader leaving after 0-6 lines or a
+stdout pipe full from the start and never read until the run's last row is in its telemetry,
+a run that ends in a fault with its `--metrics-json` on a full disk. After every run it
+checks the exit status, the valves' last frames in the recording (0 V, the safe command)
+and that the telemetry holds every cycle the run counted; `--quick` (one run a scenario) is
+`tests/test_adversarial.py` in the test suite. The full run of 2026-12-21 (84 runs, on the
+2-core machine with a qemu VM and other test runs beside it, so that start-up took several
+seconds and most random signals came before the bus opened):
+
+| scenario | runs | as required | exit statuses | what the runs showed |
+|---|---|---|---|---|
+| SIGTERM | 11 | 11 | -15, 0 | 9 ended by the signal before the bus opened (no valve frame sent); 2 in the loop: last valve frames 0 V, no telemetry row lost |
+| SIGINT | 11 | 11 | -2, 1, 0 | 9 before the bus opened (status 1: Python's KeyboardInterrupt during the imports); 2 in the loop: 0 V, no row lost |
+| SIGHUP | 11 | 11 | -1, 0 | 9 before the bus opened; 2 in the loop: 0 V, no row lost |
+| SIGQUIT | 11 | 11 | -3, 0 | 8 before the bus opened; 3 in the loop: 0 V, no row lost |
+| SIGUSR1 storm | 10 | 10 | 0 | 13,589 signals sent, none killed; ignored from 142-394 ms after exec on this loaded machine (30-43 ms on a quieter one) |
+| stdout's reader leaves | 10 | 10 | 0 | 0 V in 10 of 10, no row lost |
+| stdout never read | 10 | 10 | 0 | every run reached its last cycle with nobody reading; 0 V, no row lost |
+| fault, metrics on a full disk | 10 | 10 | 3 | 0 V in 10 of 10 |
+
+The harness found one defect, fixed before this run: the signal handlers set a
+`threading.Event`, whose `set()` takes a lock; a handler that interrupted the loop inside
+`Event.clear()` waited on that lock, the next SIGUSR1 ran the handler again inside the wait,
+and a storm nested them until RecursionError (6 of 10 storm runs exited 4, internal error).
+They now set a lock-free flag (`runtime.Flag`). Bus abuse (a third node, a flood, a wall-clock
+step) is tested where a test holds the bus: `tests/test_bus_integrity.py`,
+`tests/test_two_process.py` (udp_multicast in a loopback-only namespace),
+`tests/test_socketcan_vm.py` (vcan0 in the VM) and `tests/test_flood_and_stalls.py`.
+
 ## Fault injection
 
 `--inject KIND:TARGET@TIME[:ARGS]` on `ehs-rt run` (in-process plant) and `ehs-rt sim-node`,
