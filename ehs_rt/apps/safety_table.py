@@ -506,17 +506,19 @@ checks the exit status, the valves' last frames in the recording (0 V, the safe 
 and that the telemetry holds every cycle the run counted; `--quick` (one run a scenario) is
 `tests/test_adversarial.py` in the test suite. The full run of 2026-12-21 (84 runs, on the
 2-core machine with a qemu VM and other test runs beside it, so that start-up took several
-seconds and most random signals came before the bus opened):
+seconds and most random signals came before the bus opened; "before the bus opened": ended
+by the signal's default action, no valve frame sent; "0 V": the valves' last frames; on a
+quieter machine SIGUSR1 is ignored from 30-43 ms after exec):
 
 | scenario | runs | as required | exit statuses | what the runs showed |
 |---|---|---|---|---|
-| SIGTERM | 11 | 11 | -15, 0 | 9 ended by the signal before the bus opened (no valve frame sent); 2 in the loop: last valve frames 0 V, no telemetry row lost |
-| SIGINT | 11 | 11 | -2, 1, 0 | 9 before the bus opened (status 1: Python's KeyboardInterrupt during the imports); 2 in the loop: 0 V, no row lost |
+| SIGTERM | 11 | 11 | -15, 0 | 9 before the bus opened; 2 in the loop: 0 V, no row lost |
+| SIGINT | 11 | 11 | -2, 1, 0 | 9 before the bus opened (1: KeyboardInterrupt); 2 in the loop |
 | SIGHUP | 11 | 11 | -1, 0 | 9 before the bus opened; 2 in the loop: 0 V, no row lost |
 | SIGQUIT | 11 | 11 | -3, 0 | 8 before the bus opened; 3 in the loop: 0 V, no row lost |
-| SIGUSR1 storm | 10 | 10 | 0 | 13,589 signals sent, none killed; ignored from 142-394 ms after exec on this loaded machine (30-43 ms on a quieter one) |
+| SIGUSR1 storm | 10 | 10 | 0 | 13,589 sent, none killed; ignored 142-394 ms after exec |
 | stdout's reader leaves | 10 | 10 | 0 | 0 V in 10 of 10, no row lost |
-| stdout never read | 10 | 10 | 0 | every run reached its last cycle with nobody reading; 0 V, no row lost |
+| stdout never read | 10 | 10 | 0 | all reached their last cycle unread; 0 V, no row lost |
 | fault, metrics on a full disk | 10 | 10 | 3 | 0 V in 10 of 10 |
 
 The harness found one defect, fixed before this run: the signal handlers set a
