@@ -375,7 +375,8 @@ def test_a_udp_multicast_flood_is_babbling_bus_within_100_ms(flood_id):
     ("frames_lost_window_s", 0.001, "expected at least one period (0.005 s at runtime.yaml "
                                     "rate_hz 200), got 0.001"),
     ("max_frames_lost_fraction", 1.5, "expected a number in (0, 1]"),
-    ("frozen_pressure_cycles", 0, "expected an integer >= 1"),
+    ("frozen_pressure_cycles", 0, "expected an integer from 1 to 1000000"),
+    ("frames_lost_window_s", 1e308, "expected a number <= 60"),
     ("frozen_force_cycles", 2.5, "expected an integer"),
 ])
 def test_the_new_safety_keys_are_refused_naming_the_key(key, value, message):

@@ -292,24 +292,26 @@ class SafetyConfig:
     frozen_min_command_v: float = rule(
         "positive", "valve command magnitude that must move the rod within those cycles", 1.0)
     frozen_pressure_cycles: int = rule(
-        "int>=1", "cycles with its valve driven a chamber pressure may stay bit-identical "
+        COUNT_1, "cycles with its valve driven a chamber pressure may stay bit-identical "
                   "(cycles at rest pause the count; a slow steady motion holds a pressure "
                   "within one DBC step for a long time)", 600)
     frozen_force_cycles: int = rule(
-        "int>=1", "cycles with a valve driven the coupling force may stay bit-identical "
+        COUNT_1, "cycles with a valve driven the coupling force may stay bit-identical "
                   "(cycles at rest pause the count)", 100)
     max_frames_lost_fraction: float = rule(
         "fraction", "a sensor's frames missing, late or rejected in more than this share of the "
                     "last frames_lost_window_s fault, however they are spread", 0.5)
+    # A ring of one entry per cycle: a minute is 60,000 at 1 kHz (1e308 overflowed).
     frames_lost_window_s: float = rule(
-        "positive", "the window of max_frames_lost_fraction", 1.0)
+        "positive", "the window of max_frames_lost_fraction", 1.0, at_most=60.0)
     babbling_margin: float = rule(
         "positive", "frames received faster than this many times what the frame map expects "
                     "(sensor frames and our own echoed per period, heartbeats at their DBC "
-                    "period) are a babbling bus", 2.0)
+                    "period) are a babbling bus", 2.0, at_most=1000.0)
     max_stall_s: float = rule(
         "positive", "a cycle ending this long after its deadline faults (default: "
-                    "hardware.yaml sim_node.valve_timeout_s, the amplifiers' own timeout)", 0.05)
+                    "hardware.yaml sim_node.valve_timeout_s, the amplifiers' own timeout)", 0.05,
+        at_most=MAX_TIMEOUT_S)
     max_bus_errors_per_s: float = rule(
         "nonnegative", "error frames, send and receive errors: more than this many in a second "
                        "(leaky bucket) fault; bus-off faults at once", 10.0)
