@@ -2,6 +2,8 @@
 backend: virtual                 # virtual: in-process python-can bus; socketcan: real CAN / vcan
 channel: ehs0                    # virtual: any name; socketcan: the interface, e.g. vcan0, can0
 bitrate_bit_s: 500000            # of the real bus: used for the bus-load figure
+profile: ehs                     # ehs: the frame map of dbc_file; canopen: the CANopen nodes
+                                 # of canopen/profile.yaml (docs/canopen.md); --profile NAME
 dbc_file: ehs.dbc                # the frame map (docs/can.md), relative to this directory
 receive_window: 0.4              # wait at most 40 % of the period for the sensor frames
 safe_command_v: 0.0              # valve command of the safe state: spool centred

@@ -35,8 +35,14 @@ import yaml
 
 from ehs_rt.config.inject import InjectionError, parse_injection
 from ehs_rt.config.schema import (
+    EHS_PROFILE,
     MAX_DURATION_S,
     MAX_SUBSTEPS,
+    SYNC_OVERFLOW_MAX,
+    SYNC_OVERFLOW_MIN,
+    CanopenNodeConfig,
+    CanopenProfile,
+    CanopenSyncConfig,
     CaseConfig,
     Config,
     ConfigError,
@@ -47,6 +53,9 @@ from ehs_rt.config.schema import (
     HardwareConfig,
     InitialState,
     LoopConfig,
+    PdoConfig,
+    PdoEntry,
+    PdoSignalConfig,
     PidGains,
     PlantConfig,
     RuntimeConfig,
@@ -683,6 +692,206 @@ def _is_file(path: Path) -> bool:
         return False
 
 
+# --- a CANopen profile (config/NAME/profile.yaml) ----------------------------------------
+
+PROFILE_FILE = "profile.yaml"
+_PROFILE_KEYS = ("sync", "heartbeat_period_ms", "nodes", "frames")
+# CiA 301 data types the frame kernel reads (integers), by code: (bits, signed).
+_INTEGER_TYPES = {0x1: (1, False), 0x2: (8, True), 0x3: (16, True), 0x4: (32, True),
+                  0x5: (8, False), 0x6: (16, False), 0x7: (32, False), 0x10: (24, True),
+                  0x16: (24, False)}
+_DUMMY_INDICES = range(0x1, 0x8)  # a mapping entry of a data type's index: padding
+_PDO_NAME = re.compile(r"^(tpdo|rpdo)([1-9][0-9]{0,2})$")
+_COB_INVALID = 1 << 31  # COB-ID bit 31: the PDO (or SYNC) does not exist
+_COB_EXTENDED = 1 << 29
+
+
+def _read_eds(path: Path, node_id: int) -> Any:
+    """The object dictionary of an EDS or DCF, parsed by the canopen package."""
+    # Imported here: the canopen package takes 0.2 s to import, and only a CANopen profile
+    # needs it (every other command and test loads the ehs profile).
+    import canopen.objectdictionary
+    return canopen.objectdictionary.import_od(str(path), node_id)
+
+
+def _od_value(od: Any, index: int, subindex: int | None = None) -> Any:
+    """The default value of an object (or sub-index) of ``od``; None if it has none."""
+    if index not in od:
+        return None
+    obj = od[index]
+    if subindex is not None:
+        if not hasattr(obj, "subindices") or subindex not in obj:
+            return None
+        obj = obj[subindex]
+    elif hasattr(obj, "subindices"):
+        return None
+    return obj.default
+
+
+def _pdo_of(frame: PdoConfig, path: str, od: Any, eds: Path,
+            problems: _Problems) -> PdoConfig | None:
+    """The frame with its PDO's COB-ID, transmission type and mapped objects from ``od``."""
+    match = _PDO_NAME.match(frame.pdo)
+    if match is None:
+        problems.add(f"{path}.pdo", f"expected tpdoN or rpdoN (N from 1 to 512), got "
+                                    f"{_describe(frame.pdo)}")
+        return None
+    receive, number = match[1] == "rpdo", int(match[2])
+    comm = (0x1400 if receive else 0x1800) + number - 1
+    mapping = (0x1600 if receive else 0x1A00) + number - 1
+    cob_id = _od_value(od, comm, 1)
+    count = _od_value(od, mapping, 0)
+    if not isinstance(cob_id, int) or not isinstance(count, int):
+        problems.add(f"{path}.pdo", f"{eds} has no {frame.pdo} (objects 0x{comm:04X} "
+                                    f"sub-index 1 and 0x{mapping:04X} sub-index 0)")
+        return None
+    if cob_id & _COB_INVALID:
+        problems.add(f"{path}.pdo", f"{frame.pdo} of {eds} is not valid (0x{comm:04X} "
+                                    f"sub-index 1 = 0x{cob_id:08X}: bit 31 set)")
+        return None
+    ttype = frame.transmission_type
+    if ttype < 0:
+        ttype = _od_value(od, comm, 2)
+        ttype = ttype if isinstance(ttype, int) else 255
+    where = f"{path}.transmission_type"
+    if not receive and ttype != 1:
+        problems.add(where, f"expected 1 (synchronous, sent on every SYNC: the cycle takes one "
+                            f"frame per sensor per SYNC), got {ttype}")
+    elif receive and not (ttype <= 240 or ttype in (254, 255)):
+        problems.add(where, f"expected 0..240 (synchronous: actuated at the next SYNC) or "
+                            f"254, 255 (asynchronous: actuated on reception), got {ttype}")
+    entries = []
+    bits = 0
+    for k in range(1, count + 1):
+        value = _od_value(od, mapping, k)
+        if not isinstance(value, int):
+            problems.add(f"{path}.pdo", f"{eds}: 0x{mapping:04X} sub-index {k} has no value")
+            return None
+        index, sub, length = value >> 16, (value >> 8) & 0xFF, value & 0xFF
+        what = f"{eds}: {frame.pdo} maps 0x{index:04X} sub-index {sub}"
+        if index in _DUMMY_INDICES:
+            entries.append(PdoEntry(index, sub, length, False, "dummy"))
+            bits += length
+            continue
+        if index not in od or (sub and not hasattr(od[index], "subindices")):
+            problems.add(f"{path}.pdo", f"{what}, which its object dictionary lacks")
+            return None
+        var = od[index][sub] if hasattr(od[index], "subindices") else od[index]
+        kind = _INTEGER_TYPES.get(var.data_type)
+        if kind is None or kind[0] != length:
+            problems.add(f"{path}.pdo", f"{what} with {length} bits: expected an integer "
+                                        f"object of that size, got data type "
+                                        f"0x{var.data_type:04X}")
+            return None
+        entries.append(PdoEntry(index, sub, length, kind[1], var.name))
+        bits += length
+    if bits > 64:
+        problems.add(f"{path}.pdo", f"{eds}: {frame.pdo} maps {bits} bits; a PDO carries at "
+                                    "most 64")
+        return None
+    mapped = {(e.index, e.subindex) for e in entries}
+    for name, sig in frame.signals.items():
+        if (sig.index, sig.subindex) not in mapped:
+            problems.add(f"{path}.signals.{name}.index",
+                         f"expected an object that {frame.pdo} of {eds} maps "
+                         f"({', '.join(f'0x{i:04X}:{s}' for i, s in sorted(mapped))}), got "
+                         f"0x{sig.index:04X} sub-index {sig.subindex}")
+    if frame.counter_index:
+        counter = next((e for e in entries if (e.index, e.subindex)
+                        == (frame.counter_index, frame.counter_subindex)), None)
+        if counter is None or counter.length_bits != 8 or counter.signed:
+            problems.add(f"{path}.counter_index", f"expected a mapped UNSIGNED8 object of "
+                                                  f"{frame.pdo}, got 0x{frame.counter_index:04X}"
+                                                  f" sub-index {frame.counter_subindex}")
+    mask = 0x1FFFFFFF if cob_id & _COB_EXTENDED else 0x7FF
+    return dataclasses.replace(frame, receive=receive, number=number, cob_id=cob_id & mask,
+                               transmission_type=ttype, entries=tuple(entries))
+
+
+def load_profile(file: Path) -> CanopenProfile:
+    """A CANopen profile: its nodes' EDS files parsed (canopen package) for their identity
+    and the PDO layout of each of ehs-rt's frames."""
+    problems, data = _top_mapping(file)
+    _check_keys(data, _PROFILE_KEYS, "", problems)
+    sync = build_flat(CanopenSyncConfig, data.get("sync"), "sync", problems)
+    if sync is not None and not (sync.counter_overflow == 0 or SYNC_OVERFLOW_MIN
+                                 <= sync.counter_overflow <= SYNC_OVERFLOW_MAX):
+        problems.add("sync.counter_overflow",
+                     f"expected 0 (a SYNC without counter) or an overflow value from "
+                     f"{SYNC_OVERFLOW_MIN} to {SYNC_OVERFLOW_MAX} (CiA 301, object 0x1019), "
+                     f"got {sync.counter_overflow}")
+        sync = None
+    top = check_fields(CanopenProfile, {k: v for k, v in data.items()
+                                        if k == "heartbeat_period_ms"}, "", problems)
+    nodes: dict[str, CanopenNodeConfig] = {}
+    ods: dict[str, Any] = {}
+    raw_nodes = _mapping(data.get("nodes"), "nodes", problems) or {}
+    ids: dict[int, str] = {}
+    for name, raw in raw_nodes.items():
+        path = f"nodes.{name}"
+        node = build_flat(CanopenNodeConfig, raw, path, problems, name=str(name))
+        if node is None:
+            continue
+        if node.node_id in ids:
+            problems.add(f"{path}.node_id", f"expected a node ID of its own, got "
+                                            f"{node.node_id}, as nodes.{ids[node.node_id]}")
+            continue
+        ids[node.node_id] = str(name)
+        eds = file.parent / node.eds
+        if not _is_file(eds):
+            problems.add(f"{path}.eds", f"expected an EDS file, {eds} does not exist")
+            continue
+        try:
+            od = _read_eds(eds, node.node_id)
+        except Exception as exc:  # the canopen package raises several parser errors
+            problems.add(f"{path}.eds", f"{eds} is not a valid EDS file: {exc}")
+            continue
+        identity = [_od_value(od, 0x1018, k) for k in (1, 2, 3)]
+        device_type = _od_value(od, 0x1000)
+        if not isinstance(device_type, int) or not all(isinstance(v, int) for v in identity):
+            problems.add(f"{path}.eds", f"{eds}: expected the device type (0x1000) and the "
+                                        "identity (0x1018 sub-indices 1..3) with values")
+            continue
+        ods[str(name)] = od
+        nodes[str(name)] = dataclasses.replace(
+            node, eds_path=str(eds), device_type=device_type, vendor_id=identity[0],
+            product_code=identity[1], revision_number=identity[2])
+    frames: dict[str, PdoConfig] = {}
+    raw_frames = _mapping(data.get("frames"), "frames", problems) or {}
+    for name, raw in raw_frames.items():
+        path = f"frames.{name}"
+        raw = dict(raw) if isinstance(raw, dict) else raw
+        raw_signals = raw.pop("signals", None) if isinstance(raw, dict) else None
+        signals = {}
+        for sig_name, sig_raw in (_mapping(raw_signals, f"{path}.signals", problems)
+                                  or {}).items():
+            sig = build_flat(PdoSignalConfig, sig_raw, f"{path}.signals.{sig_name}", problems)
+            if sig is not None and not (sig.scale != 0 and sig.minimum < sig.maximum):
+                problems.add(f"{path}.signals.{sig_name}", "expected a scale other than 0 and "
+                                                          "minimum < maximum")
+            elif sig is not None:
+                signals[str(sig_name)] = sig
+        frame = build_flat(PdoConfig, raw, path, problems, signals=signals, name=str(name))
+        if frame is None:
+            continue
+        if frame.node not in raw_nodes:
+            problems.add(f"{path}.node", f"expected one of nodes ({', '.join(map(str, raw_nodes))})"
+                                         f", got {_describe(frame.node)}")
+            continue
+        if frame.node not in ods:
+            continue  # its node's problem is reported
+        node = nodes[frame.node]
+        frame = _pdo_of(dataclasses.replace(frame, node_id=node.node_id), path, ods[frame.node],
+                        Path(node.eds_path), problems)
+        if frame is not None:
+            frames[str(name)] = frame
+    if problems.items:
+        raise ConfigError(problems.items)
+    return CanopenProfile(heartbeat_period_ms=top["heartbeat_period_ms"], file=str(file),
+                          sync=sync, nodes=types.MappingProxyType(nodes),
+                          frames=types.MappingProxyType(frames))
+
+
 def load_hardware(file: Path, overrides: Sequence[Override] = ()) -> HardwareConfig:
     problems, data = _top_mapping(file, overrides)
     data = dict(data)
@@ -699,6 +908,16 @@ def load_hardware(file: Path, overrides: Sequence[Override] = ()) -> HardwareCon
     if hardware is not None and not _is_file(file.parent / hardware.dbc_file):
         problems.add("dbc_file", f"expected a DBC file, {file.parent / hardware.dbc_file} "
                                  "does not exist")
+    if hardware is not None and hardware.profile != EHS_PROFILE:
+        profile_file = file.parent / hardware.profile / PROFILE_FILE
+        if not _is_file(profile_file):
+            problems.add("profile", f"expected {EHS_PROFILE} or the name of a profile "
+                                    f"directory, {profile_file} does not exist")
+        else:
+            try:
+                hardware = dataclasses.replace(hardware, canopen=load_profile(profile_file))
+            except ConfigError as exc:
+                problems.items.extend(exc.problems)
     if problems.items:
         raise ConfigError(problems.items)
     return hardware
@@ -850,6 +1069,13 @@ def check_directory(directory: str | Path | None = None, *,
         load_config(base, overrides=overrides)
     except ConfigError as exc:
         problems.extend(exc.problems)
+    # Every profile of the directory, as every gain set (the one in use says its problems
+    # once: it was loaded above too).
+    for file in sorted(base.glob(f"*/{PROFILE_FILE}")):
+        try:
+            load_profile(file)
+        except ConfigError as exc:
+            problems.extend(p for p in exc.problems if p not in problems)
     gains_dir = base / "gains"
     try:  # Theorem 1's conditions depend on the plant (g3): each gain set on this one
         plant = load_plant(base / "plant.yaml", parse_overrides(overrides)["plant"])

@@ -246,6 +246,106 @@ class SimNodeConfig:
     inject: tuple[str, ...] = ()  # faults to inject, KIND:TARGET@TIME[:ARGS] (docs/safety.md)
 
 
+EHS_PROFILE = "ehs"  # hardware.yaml profile: the frame map of dbc_file (docs/can.md)
+# CiA 301, object 0x1019: a SYNC counter runs 1..N, N from 2 to 240 (0x1019 = 0: no counter).
+SYNC_OVERFLOW_MIN, SYNC_OVERFLOW_MAX = 2, 240
+
+
+@dataclass(frozen=True)
+class PdoSignalConfig:
+    """One of ehs-rt's signals in a PDO (profile.yaml frames.NAME.signals.SIGNAL): which mapped
+    object carries it, and its scaling to SI units."""
+
+    index: int = rule("int:1..65535", "object index of the mapped object, e.g. 0x6004")
+    scale: float = rule("finite", "SI units per raw digit: value = raw * scale + offset")
+    minimum: float = rule("finite", "lowest plausible SI value; below it the frame is rejected")
+    maximum: float = rule("finite", "highest plausible SI value")
+    unit: str = rule("str", "the SI unit (m, Pa, N, V)")
+    subindex: int = rule("int:0..255", "its sub-index", 0)
+    offset: float = rule("finite", "the SI value of raw 0 (a sensor's zero)", 0.0)
+
+
+@dataclass(frozen=True)
+class PdoEntry:
+    """One mapped object of a PDO, from its EDS: 0x1600/0x1A00 entry and the object's type."""
+
+    index: int
+    subindex: int
+    length_bits: int
+    signed: bool
+    name: str  # the object's ParameterName in the EDS
+
+
+@dataclass(frozen=True)
+class PdoConfig:
+    """One of ehs-rt's frames as a node's PDO (profile.yaml frames.NAME), with what its EDS
+    gives: COB-ID, transmission type, the mapped objects in frame order."""
+
+    node: str = rule("str", "the node (a key of nodes) that sends or receives it")
+    pdo: str = rule("str", "tpdoN (the node sends it) or rpdoN (the node receives it)")
+    transmission_type: int = rule(
+        "int:0..255", "overrides the EDS's (sub-index 2 of 0x1400/0x1800 + N - 1)", -1)
+    counter_index: int = rule(
+        "int:0..65535", "index of a mapped UNSIGNED8 object that counts frames (0: none)", 0)
+    counter_subindex: int = rule("int:0..255", "its sub-index", 0)
+    signals: Mapping[str, PdoSignalConfig] = field(default_factory=dict)
+    name: str = ""  # the frame (the key under frames)
+    node_id: int = 0
+    receive: bool = False  # an RPDO: the controller sends it
+    number: int = 0  # N of tpdoN / rpdoN
+    cob_id: int = 0
+    entries: tuple[PdoEntry, ...] = ()
+
+    @property
+    def communication_index(self) -> int:
+        return (0x1400 if self.receive else 0x1800) + self.number - 1
+
+    @property
+    def mapping_index(self) -> int:
+        return (0x1600 if self.receive else 0x1A00) + self.number - 1
+
+    @property
+    def synchronous(self) -> bool:
+        """CiA 301: types 0..240 act on SYNC (an RPDO's data is actuated at the next one)."""
+        return self.transmission_type <= 240
+
+
+@dataclass(frozen=True)
+class CanopenNodeConfig:
+    """A CANopen node of the profile (profile.yaml nodes.NAME), with its EDS's identity."""
+
+    node_id: int = rule("int:1..127", "the node ID")
+    eds: str = rule("str", "its EDS (or DCF) file, relative to the profile's directory")
+    name: str = ""
+    eds_path: str = ""
+    device_type: int = 0  # 0x1000: the profile number in the low 16 bits
+    vendor_id: int = 0  # 0x1018 sub-index 1
+    product_code: int = 0  # 0x1018 sub-index 2
+    revision_number: int = 0  # 0x1018 sub-index 3
+
+
+@dataclass(frozen=True)
+class CanopenSyncConfig:
+    """The controller's SYNC (profile.yaml sync)."""
+
+    counter_overflow: int = rule(
+        "int", "0x1019: the SYNC counter runs 1..this (2..240, CiA 301), or 0: no counter, "
+               "a SYNC of DLC 0")
+    cob_id: int = rule("int:1..2047", "COB-ID of the SYNC (0x1005)", 0x080)
+
+
+@dataclass(frozen=True)
+class CanopenProfile:
+    """A profile of CANopen nodes (config/NAME/profile.yaml): ehs-rt's frames are their PDOs."""
+
+    heartbeat_period_ms: int = rule("int:1..65535", "every node's producer heartbeat time "
+                                                    "(0x1017), ms")
+    file: str = ""
+    sync: CanopenSyncConfig | None = None
+    nodes: Mapping[str, CanopenNodeConfig] = field(default_factory=dict)
+    frames: Mapping[str, PdoConfig] = field(default_factory=dict)
+
+
 @dataclass(frozen=True)
 class HardwareConfig:
     """Which backend carries the frames, and how (config/hardware.yaml)."""
@@ -266,7 +366,11 @@ class HardwareConfig:
     allow_network: bool = rule(
         "bool", "udp_multicast outside a network namespace whose only interface is lo (its "
                 "frames then follow the default route off the machine)", False)
+    profile: str = rule(
+        "str", "ehs: the frame map of dbc_file; another NAME: the CANopen nodes of "
+               "NAME/profile.yaml in the config directory (docs/canopen.md)", EHS_PROFILE)
     sim_node: SimNodeConfig | None = None
+    canopen: CanopenProfile | None = None  # the profile's nodes, unless profile is ehs
 
 
 @dataclass(frozen=True)
