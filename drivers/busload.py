@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ehs_rt.drivers.codec import HEARTBEATS, SENSOR_FRAMES, VALVE_FRAMES, FrameCodec, FrameMap
+from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameCodec, FrameMap
 
 
 def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
@@ -40,7 +40,7 @@ def bus_load(frame_map: FrameMap, rate_hz: float, bitrate_bit_s: float) -> BusLo
     heartbeats of every node at their DBC period (GenMsgCycleTime), as a share of the
     bitrate."""
     per_cycle = sum(_bits(frame_map[n]) for n in ("SYNC", *SENSOR_FRAMES, *VALVE_FRAMES))
-    heartbeat = sum(_bits(frame_map[n]) / frame_map[n].cycle_time_s for n in HEARTBEATS
-                    if n in frame_map.by_name)
+    heartbeat = sum(_bits(frame_map[n]) / frame_map[n].cycle_time_s
+                    for n in frame_map.heartbeats)
     return BusLoad(bits_per_cycle=per_cycle, heartbeat_bits_per_s=heartbeat,
                    bits_per_s=per_cycle * rate_hz + heartbeat, bitrate_bit_s=bitrate_bit_s)

@@ -39,12 +39,12 @@ from ehs_rt.config.schema import Config, ConfigError, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
-    HEARTBEATS,
     SENSOR_FRAMES,
     SENSOR_SLOTS,
     VALVE_FRAMES,
     FrameMap,
     FrameMapError,
+    frame_map,
 )
 from ehs_rt.drivers.inprocess import InProcessBus
 
@@ -252,7 +252,7 @@ class CanBackend(hal.HardwareInterface):
         self._taken = 0  # accept_frames' last result
         self._rejects = np.zeros(len(fk.REJECT_CAUSES), dtype=np.int64)
         self._rejects_seen = [0] * len(fk.REJECT_CAUSES)
-        present = [n for n in HEARTBEATS if n in frame_map.by_name]
+        present = list(frame_map.heartbeats)
         self._heartbeat_ids = {frame_map[n].frame_id: j for j, n in enumerate(present)}
         self.heartbeat_names = tuple(present)
         self.heartbeat_cycle = [-1] * len(present)
@@ -262,13 +262,13 @@ class CanBackend(hal.HardwareInterface):
         self._sync_msg = can.Message(
             arbitration_id=self._sync.frame_id, is_extended_id=self._sync.is_extended,
             data=bytearray(self._sync.dlc))
-        # The DBC decides: SYNC with DLC 1 carries the counter, with DLC 0 nothing. Its 256
-        # payloads are encoded once.
+        # The frame map decides: a SYNC with data carries the counter (0..255, or CiA 301's
+        # 1..N of object 0x1019), with DLC 0 nothing. Its payloads are encoded once.
         self._sync_payloads = None
-        if "Counter" in self._sync.index:
+        if frame_map.sync_counts:
             values = [0.0] * len(self._sync.signals)
             self._sync_payloads = []
-            for count in range(256):
+            for count in frame_map.sync_counts:
                 values[self._sync.index["Counter"]] = count
                 payload = bytearray(self._sync.dlc)
                 self._sync.encode(values, payload)
@@ -308,7 +308,7 @@ class CanBackend(hal.HardwareInterface):
         problems = cls.config_problems(config, name, inject)
         if problems:
             raise ConfigError(problems)
-        return cls(config.hardware, FrameMap(config.dbc_path), config.period_s,
+        return cls(config.hardware, frame_map(config), config.period_s,
                    interface=name, channel=channel, lockstep=lockstep)
 
     @classmethod
@@ -318,7 +318,7 @@ class CanBackend(hal.HardwareInterface):
         outside a loopback-only namespace, and the base class's (injections)."""
         problems = super().config_problems(config, name, inject)
         try:
-            FrameMap(config.dbc_path)
+            frame_map(config)
         except FrameMapError as exc:
             problems.append(str(exc))
         network = network_problem(config, name)
@@ -359,7 +359,7 @@ class CanBackend(hal.HardwareInterface):
         m = self.measurements
         m.cycle = cycle
         if self._sync_payloads is not None:
-            self._sync_msg.data[:] = self._sync_payloads[cycle & 0xFF]
+            self._sync_msg.data[:] = self._sync_payloads[cycle % len(self._sync_payloads)]
         self._first_call = True
         self._batch_n = 0
         if self._recv is None:
@@ -368,6 +368,10 @@ class CanBackend(hal.HardwareInterface):
         # bounded time per cycle, and shows as one (the babbling-bus check).
         self._frames_left = self.max_frames_per_read
         clock = self.clock
+        if self.peer is not None:
+            # The in-process plant sends what it sends between two SYNCs (lockstep: a frame
+            # delayed past the last window): queued now, it is drained as late.
+            self._call_peer()
         self._drain_late(clock() + self.window_s)
         m.sync_time_s = clock()
         self._syncs += 1

@@ -19,8 +19,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cantools
+from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.conversion import BaseConversion
 
 from ehs_rt import signals
+from ehs_rt.config.schema import (
+    EHS_PROFILE,
+    SYNC_OVERFLOW_MAX,
+    SYNC_OVERFLOW_MIN,
+    CanopenProfile,
+    Config,
+    PdoConfig,
+)
 
 
 class FrameMapError(ValueError):
@@ -204,18 +214,24 @@ class FrameCodec:
         return _raw(s, value)[0] * s.scale + s.offset
 
 
-# The messages ehs-rt needs, by role, with the signals each must carry (in any order).
+# The messages ehs-rt needs, by role, with the signals each must carry (in any order). A
+# Counter signal is optional in each (a standard CANopen device sends none): with one, a
+# sensor's counter is locked to the SYNC count; without, a frame counts for the SYNC it
+# follows, inside the receive window (drivers/frame_kernel.py).
 REQUIRED = {
-    "SYNC": (),  # DLC 0, or DLC 1 with a Counter signal
-    "AXIS1_POSITION": ("Position", "Counter"),
-    "AXIS2_POSITION": ("Position", "Counter"),
-    "AXIS1_PRESSURE": ("PressureCap", "PressureRod", "Counter"),
-    "AXIS2_PRESSURE": ("PressureCap", "PressureRod", "Counter"),
-    "LOADCELL_FORCE": ("Force", "Counter"),
-    "AXIS1_VALVE": ("Command", "Counter"),
-    "AXIS2_VALVE": ("Command", "Counter"),
+    "SYNC": (),  # DLC 0, or with a Counter signal
+    "AXIS1_POSITION": ("Position",),
+    "AXIS2_POSITION": ("Position",),
+    "AXIS1_PRESSURE": ("PressureCap", "PressureRod"),
+    "AXIS2_PRESSURE": ("PressureCap", "PressureRod"),
+    "LOADCELL_FORCE": ("Force",),
+    "AXIS1_VALVE": ("Command",),
+    "AXIS2_VALVE": ("Command",),
 }
+# The ehs profile's heartbeats; any message named *_HEARTBEAT is one (FrameMap.heartbeats).
 HEARTBEATS = ("AXIS1_HEARTBEAT", "AXIS2_HEARTBEAT", "LOADCELL_HEARTBEAT")
+HEARTBEAT_SUFFIX = "_HEARTBEAT"
+CONTROLLER = "CONTROLLER"  # the node that sends SYNC and the valve frames
 SENSOR_FRAMES = ("AXIS1_POSITION", "AXIS2_POSITION", "AXIS1_PRESSURE", "AXIS2_PRESSURE",
                  "LOADCELL_FORCE")
 # Which Measurements slot (ehs_rt.signals) each signal of each sensor frame carries, in
@@ -259,6 +275,18 @@ def _check_sizes(path: Path, text: bytes) -> None:
                                 f"{MAX_FRAME_BYTES}-byte frame")
 
 
+def _sync_counts(codec: FrameCodec) -> tuple[int, ...]:
+    """The values a SYNC's Counter takes in turn: 1..N for a CiA 301 counter (object 0x1019,
+    its range [1|N] with N from 2 to 240), else 0..255; () for a SYNC without one."""
+    if "Counter" not in codec.index:
+        return ()
+    sig = codec.signals[codec.index["Counter"]]
+    if (sig.scale == 1.0 and sig.offset == 0.0 and sig.raw_min == 1
+            and SYNC_OVERFLOW_MIN <= sig.raw_max <= SYNC_OVERFLOW_MAX):
+        return tuple(range(1, sig.raw_max + 1))
+    return tuple(range(COUNTER_MODULUS))
+
+
 def _counter_problem(codec: FrameCodec | None) -> str:
     """What keeps a message's Counter from counting as the SYNC count does, or ''. The
     backend locks each sensor's counter to the SYNC count modulo 256 and sends the valve
@@ -271,28 +299,54 @@ def _counter_problem(codec: FrameCodec | None) -> str:
     if (sig.scale == 1.0 and sig.offset == 0.0 and sig.raw_min <= 0
             and sig.raw_max >= COUNTER_MODULUS - 1):
         return ""
+    if codec.name == "SYNC" and _sync_counts(codec)[0] == 1:
+        return ""
+    cia = (f", or a CiA 301 SYNC counter 1 to N (range [1, N], N from {SYNC_OVERFLOW_MIN} "
+           f"to {SYNC_OVERFLOW_MAX})" if codec.name == "SYNC" else "")
     return (f"message {codec.name} signal Counter: expected a counter that carries 0 to "
             f"{COUNTER_MODULUS - 1} as they are (scale 1, offset 0, at least 8 bits, its "
-            f"range [0, {COUNTER_MODULUS - 1}] or wider), got {sig.length_bits} bits"
+            f"range [0, {COUNTER_MODULUS - 1}] or wider){cia}, got {sig.length_bits} bits"
             f"{', signed' if sig.signed else ''}, scale {sig.scale:g}, offset {sig.offset:g}, "
             f"range [{sig.minimum:g}, {sig.maximum:g}]")
 
 
 class FrameMap:
-    """The whole frame map: every message of the DBC as a codec, by name and by ID."""
+    """The whole frame map: every message of the DBC as a codec, by name and by ID.
 
-    def __init__(self, dbc_path: str | Path = DEFAULT_DBC):
+    From a DBC file (the ehs profile), or from ``database`` (a profile's PDO mappings,
+    :func:`profile_database`; ``dbc_path`` then names its source in messages). ``synchronous``:
+    the valve frames an amplifier actuates at the next SYNC (CiA 301 RPDO types 0..240), not
+    on reception.
+    """
+
+    def __init__(self, dbc_path: str | Path = DEFAULT_DBC, *,
+                 database: cantools.database.can.Database | None = None,
+                 synchronous: frozenset[str] = frozenset()):
         self.path = Path(dbc_path)
-        try:
-            _check_sizes(self.path, self.path.read_bytes())
-            db = cantools.database.load_file(str(self.path), strict=True)
-        except FileNotFoundError:
-            raise FrameMapError(f"{self.path}: DBC file not found") from None
-        except FrameMapError:
-            raise
-        except Exception as exc:  # cantools raises several parser error types
-            raise FrameMapError(f"{self.path}: not a valid DBC file: {exc}") from None
+        self.synchronous = frozenset(synchronous)
+        if database is not None:
+            db = database
+        else:
+            try:
+                _check_sizes(self.path, self.path.read_bytes())
+                db = cantools.database.load_file(str(self.path), strict=True)
+            except FileNotFoundError:
+                raise FrameMapError(f"{self.path}: DBC file not found") from None
+            except FrameMapError:
+                raise
+            except Exception as exc:  # cantools raises several parser error types
+                raise FrameMapError(f"{self.path}: not a valid DBC file: {exc}") from None
         self.database = db
+        # Which device sends (sensor frames, heartbeats) or receives (valve frames) each
+        # message: the seam where a simulated node's NMT state decides what it sends.
+        self.node_of: dict[str, str] = {}
+        for message in db.messages:
+            senders = [n for n in message.senders if n != CONTROLLER]
+            receivers = [r for sig in message.signals for r in sig.receivers]
+            if senders:
+                self.node_of[message.name] = senders[0]
+            elif message.senders == [CONTROLLER] and message.name != "SYNC" and receivers:
+                self.node_of[message.name] = receivers[0]
         self.by_name: dict[str, FrameCodec] = {}
         self.by_id: dict[int, FrameCodec] = {}
         problems = []
@@ -331,7 +385,13 @@ class FrameMap:
         sync = self.by_name.get("SYNC")
         if sync is not None and sync.dlc and "Counter" not in sync.index:
             problems.append("message SYNC with data must carry a Counter signal")
-        for name in HEARTBEATS:
+        # The SYNC counter's values in turn (() without one): the backend sends them in order.
+        self.sync_counts = _sync_counts(sync) if sync is not None else ()
+        # HEARTBEATS first, in their order (the ehs profile's), then the others as defined.
+        named = [n for n in self.by_name if n.endswith(HEARTBEAT_SUFFIX)]
+        self.heartbeats = tuple(sorted(named, key=lambda n: (
+            HEARTBEATS.index(n) if n in HEARTBEATS else len(HEARTBEATS))))
+        for name in self.heartbeats:
             codec = self.by_name.get(name)
             if codec is not None and "State" not in codec.index:
                 problems.append(f"message {name} has no signal State")
@@ -349,3 +409,94 @@ class FrameMap:
 
     def ids(self) -> list[int]:
         return sorted(self.by_id)
+
+
+# --- a CANopen profile's frame map (hardware.yaml profile: NAME, config/NAME/profile.yaml) --
+
+NMT_STATES = {0: "boot_up", 4: "stopped", 5: "operational", 127: "pre_operational"}
+
+
+def _pdo_message(frame: PdoConfig, node: str) -> Message:
+    """One of ehs-rt's frames as its PDO: each mapped object a little-endian signal in
+    mapping order (CiA 301), scaled as the profile says; objects it names no signal for
+    keep their raw value under the object's own name."""
+    by_object = {(s.index, s.subindex): (name, s) for name, s in frame.signals.items()}
+    counter = (frame.counter_index, frame.counter_subindex) if frame.counter_index else None
+    receivers = [node] if frame.receive else [CONTROLLER]
+    sigs = []
+    start = 0
+    for entry in frame.entries:
+        key = (entry.index, entry.subindex)
+        if entry.name == "dummy":
+            start += entry.length_bits
+            continue
+        if key == counter:
+            name, scale, offset, lo, hi, unit = "Counter", 1.0, 0.0, 0, COUNTER_MODULUS - 1, ""
+        elif key in by_object:
+            name, cfg = by_object[key]
+            scale, offset, lo, hi, unit = (cfg.scale, cfg.offset, cfg.minimum, cfg.maximum,
+                                           cfg.unit)
+        else:
+            name, scale, offset, unit = f"Object{entry.index:04X}_{entry.subindex}", 1.0, 0.0, ""
+            lo = -(1 << (entry.length_bits - 1)) if entry.signed else 0
+            hi = (1 << (entry.length_bits - (1 if entry.signed else 0))) - 1
+        sigs.append(Signal(
+            name, start, entry.length_bits, "little_endian", entry.signed,
+            conversion=BaseConversion.factory(scale=scale, offset=offset),
+            minimum=lo, maximum=hi, unit=unit, receivers=receivers,
+            comment=f"0x{entry.index:04X} sub-index {entry.subindex}: {entry.name}"))
+        start += entry.length_bits
+    kind = "RPDO" if frame.receive else "TPDO"
+    actuation = ("actuated at the next SYNC" if frame.synchronous else "actuated on reception"
+                 ) if frame.receive else "sent on every SYNC"
+    return Message(frame.cob_id, frame.name, (start + 7) // 8, sigs,
+                   senders=[CONTROLLER if frame.receive else node],
+                   is_extended_frame=frame.cob_id > 0x7FF,
+                   comment=f"{kind}{frame.number} of node {frame.node_id} ({node}), "
+                           f"transmission type {frame.transmission_type}: {actuation}.")
+
+
+def profile_database(profile: CanopenProfile) -> Database:
+    """The frame map of a CANopen profile as a cantools database: SYNC (with the CiA 301
+    counter of 0x1019, or DLC 0), ehs-rt's frames as the nodes' PDOs, each node's heartbeat
+    (0x700 + node ID) at its producer time. ``ehs-rt dbc`` writes it as a DBC."""
+    overflow = profile.sync.counter_overflow
+    sync_signals = [Signal("Counter", 0, 8, "little_endian", False,
+                           conversion=BaseConversion.factory(scale=1, offset=0),
+                           minimum=1, maximum=overflow,
+                           receivers=list(profile.nodes),
+                           comment="CiA 301 SYNC counter: 1 .. 0x1019's overflow value, then 1")
+                    ] if overflow else []
+    messages = [Message(profile.sync.cob_id, "SYNC", 1 if overflow else 0, sync_signals,
+                        senders=[CONTROLLER],
+                        comment="SYNC, sent by the controller at the start of every period.")]
+    for frame in profile.frames.values():
+        messages.append(_pdo_message(frame, frame.node))
+    for name, node in profile.nodes.items():
+        state = Signal("State", 0, 8, "little_endian", False,
+                       conversion=BaseConversion.factory(scale=1, offset=0, choices=NMT_STATES),
+                       minimum=0, maximum=127, receivers=[CONTROLLER])
+        messages.append(Message(0x700 + node.node_id, f"{name.upper()}{HEARTBEAT_SUFFIX}", 1,
+                                [state], senders=[name], cycle_time=profile.heartbeat_period_ms,
+                                comment=f"NMT heartbeat of node {node.node_id} ({name}, "
+                                        f"{Path(node.eds_path).name})."))
+    nodes = [Node(CONTROLLER, comment="The ehs-rt controller: SYNC and the valve set-points.")]
+    nodes += [Node(name, comment=f"Node {node.node_id}: {Path(node.eds_path).name}")
+              for name, node in profile.nodes.items()]
+    return Database(messages=messages, nodes=nodes, version="ehs-rt 1", strict=True)
+
+
+def frame_map(config: Config) -> FrameMap:
+    """The frame map of the config's profile: the DBC of ``dbc_file`` (ehs), or the PDO
+    mappings of the profile's EDS files; the one way every command builds it."""
+    hardware = config.hardware
+    if hardware.profile == EHS_PROFILE or hardware.canopen is None:
+        return FrameMap(config.dbc_path)
+    profile = hardware.canopen
+    try:
+        database = profile_database(profile)
+    except Exception as exc:  # cantools checks the layout as it builds (overlapping signals)
+        raise FrameMapError(f"{profile.file}: cannot build the frame map: {exc}") from None
+    synchronous = frozenset(f.name for f in profile.frames.values()
+                            if f.receive and f.synchronous)
+    return FrameMap(profile.file, database=database, synchronous=synchronous)

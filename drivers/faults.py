@@ -31,7 +31,6 @@ from ehs_rt.config.inject import Injection
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
     CAN_ERR_PROT,
-    HEARTBEATS,
     FrameCodec,
     FrameMap,
     SignalCodec,
@@ -85,7 +84,7 @@ class FaultInjector:
     def __init__(self, injections: Sequence[Injection], frame_map: FrameMap,
                  frames: Sequence[SensorFrame], counters: list[int], stats: InjectorStats,
                  send: Callable[[can.Message], bool], rng: np.random.Generator,
-                 clock: Callable[[], float], lockstep: bool):
+                 clock: Callable[[], float], lockstep: bool, period_s: float = 0.0):
         self.injections = tuple(injections)
         self._frames = tuple(frames)
         self._counters = counters
@@ -94,8 +93,8 @@ class FaultInjector:
         self._rng = rng
         self._clock = clock
         self._lockstep = lockstep
-        self._heartbeat_names = {frame_map.heartbeat(n).frame_id: n for n in HEARTBEATS
-                                 if frame_map.heartbeat(n) is not None}
+        self._heartbeat_names = {frame_map.heartbeat(n).frame_id: n
+                                 for n in frame_map.heartbeats}
         codecs = {codec.name: codec for codec, _, _, _ in self._frames}
         for inj in self.injections:
             if inj.kind == "corrupt" and inj.mode == "range":
@@ -105,6 +104,11 @@ class FaultInjector:
                                      "its DBC range, so no out-of-range frame can be made")
         self._frozen: dict[tuple[int, int], tuple[list[float], int]] = {}  # (inj, frame)
         self._delayed: deque[tuple[float, can.Message]] = deque()  # (due, frame); lockstep: 0
+        # Lockstep: frames delayed by less than ``period_s``, sent before the next SYNC (after
+        # the receive window: the controller drains them as late); longer delays come with
+        # the next SYNC. A frame without a counter is told late only by when it comes.
+        self._period_s = period_s
+        self._before_sync: deque[can.Message] = deque()
         self._error_frames_sent: dict[int, int] = {}
         # Node time at the first SYNC (lockstep: 0; realtime: set by start()). Until then
         # no injection is active.
@@ -151,6 +155,11 @@ class FaultInjector:
                 self._count(inj)
                 return True
         return False
+
+    def send_before_sync(self) -> None:
+        """Lockstep: the frames due before the next SYNC (a delay shorter than a period)."""
+        while self._before_sync:
+            self._send(self._before_sync.popleft())
 
     def send_due(self, now_s: float | None) -> None:
         """Delayed frames due by clock time ``now_s`` (None, lockstep: all of them, at the
@@ -210,7 +219,8 @@ class FaultInjector:
                     for signal_idx, _slot in slots:
                         values[signal_idx] += inj.value * float(self._rng.standard_normal())
             stuck = [(i, inj) for i, inj in mine if inj.kind == "freeze" and inj.mode == "stop"]
-            values[counter_idx] = self._frozen[(stuck[0][0], j)][1] if stuck else counters[j]
+            if counter_idx >= 0:  # -1: a PDO without a counter
+                values[counter_idx] = self._frozen[(stuck[0][0], j)][1] if stuck else counters[j]
             counters[j] = (counters[j] + 1) & 0xFF
             msg = new_message(codec)
             if codec.encode(values, msg.data):
@@ -232,8 +242,10 @@ class FaultInjector:
                 self._count(inj)
             if not send:
                 continue
-            if delay_s > 0.0:
-                # Lockstep: after the receive window, i.e. at the next SYNC.
+            if delay_s > 0.0 and self._lockstep and delay_s < self._period_s:
+                self._before_sync.append(msg)  # after the receive window, before the next SYNC
+            elif delay_s > 0.0:
+                # Lockstep: a period or more: with the next SYNC.
                 self._delayed.append((now_s + delay_s if not self._lockstep else 0.0, msg))
             else:
                 self._send(msg)

@@ -7,6 +7,12 @@ piece of Python the cycle runs costs several µs the first time (docs/performanc
 buffer, and one call does what ``CanBackend`` documents: DLC, duplicate, counter (locked to
 the SYNC count), DBC range, and the measurement slots.
 
+A frame without a Counter signal (a standard CANopen device's PDO) counts for the SYNC it
+follows: it is taken only inside this SYNC's receive window, a frame queued from an earlier
+window is late (as with a counter), and a second one in the window withdraws the sensor for
+the cycle (LATE: one of the two answered an earlier SYNC, and nothing tells which). A stale
+device that repeats its values is then the frozen-value checks' to find (ehs_rt/safety).
+
 The tables come from ``drivers.codec.FrameCodec`` (:func:`frame_table`), so the DBC stays
 the one source of the layout, and the results are those of ``FrameCodec.decode`` /
 ``encode`` bit for bit (tests/test_fuzz.py checks both against it on random layouts and
@@ -39,6 +45,7 @@ N_COLUMNS = 8
 # frame's counter came this cycle (a second source on the ID).
 ST_LAST, ST_ARRIVED, ST_LATE, ST_OFFSET, ST_TAKEN, ST_TAKEN_SYNC, ST_SOURCES = range(7)
 N_ST = 7
+WITHDRAWN = 2  # ST_SOURCES of a counterless sensor with two frames in one window
 # Reject causes (``rej``, cumulative counts), in FrameStats.rejected_by_cause's words.
 # "duplicate": a second frame in the window with another SYNC's counter (a late one);
 # "duplicate_source": a second frame with the counter of the frame taken for that SYNC.
@@ -169,9 +176,10 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         j = frame[0] & 0x7F
         nsig = int(tab[j, 0, F_NSIG])
         dlc_ok = frame[1] != 0
+        counted = tab[j, 0, F_COUNTER] >= 0.0
         if frame[0] & DRAINED:
             rejected = REJECTED
-            if dlc_ok:
+            if dlc_ok and counted:
                 c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]),
                                     _frame_int(tab, j, frame)))
                 # Queued since the last window: the last SYNC's frame was taken, so a
@@ -190,6 +198,23 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
             _set_status(tab, j, status, signals.WRONG_DLC)
             continue
         v = _frame_int(tab, j, frame)
+        if not counted:
+            if st[j, ST_ARRIVED] or st[j, ST_SOURCES]:
+                rej[R_DUPLICATE] += 1
+                rejected = REJECTED
+                st[j, ST_SOURCES] = WITHDRAWN
+                continue
+            if _out_of_range(tab, j, v):
+                rej[R_RANGE] += 1
+                rejected = REJECTED
+                _set_status(tab, j, status, signals.OUT_OF_RANGE)
+                for i in range(nsig):
+                    slot = int(tab[j, 1 + i, S_SLOT])
+                    if slot >= 0:
+                        mf[_REJECTED, slot] = _value(tab, j, i, v)
+                continue
+            _take(tab, j, st, v, syncs & 0xFF, syncs, times_s[k], mf, mi, valid, status)
+            continue
         c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]), v))
         if st[j, ST_ARRIVED]:
             rejected = REJECTED
@@ -238,21 +263,12 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
                 if slot >= 0:
                     mf[_REJECTED, slot] = _value(tab, j, i, v)
             continue
-        st[j, ST_ARRIVED] = 1
-        st[j, ST_TAKEN] = c
-        st[j, ST_TAKEN_SYNC] = syncs
-        for i in range(nsig):
-            slot = int(tab[j, 1 + i, S_SLOT])
-            if slot >= 0:
-                mf[_VALUES, slot] = _value(tab, j, i, v)
-                mf[_RX, slot] = times_s[k]
-                mi[_COUNTER, slot] = c
-                valid[slot] = True
-                status[slot] = signals.OK
+        _take(tab, j, st, v, c, syncs, times_s[k], mf, mi, valid, status)
     taken = 0
     for j in range(n_sensors):
         if st[j, ST_SOURCES]:  # nothing more to wait for: none of its frames is used
             taken |= 1 << j
+            code = signals.LATE if st[j, ST_SOURCES] == WITHDRAWN else signals.DUPLICATE_SOURCE
             for i in range(int(tab[j, 0, F_NSIG])):
                 slot = int(tab[j, 1 + i, S_SLOT])
                 if slot >= 0:
@@ -260,7 +276,7 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
                     mf[_RX, slot] = np.nan
                     mi[_COUNTER, slot] = -1
                     valid[slot] = False
-                    status[slot] = signals.DUPLICATE_SOURCE
+                    status[slot] = code
         elif st[j, ST_ARRIVED]:
             taken |= 1 << j
         elif st[j, ST_LATE]:  # no frame this cycle, but the last one came after its window
@@ -273,6 +289,23 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
         if not valid[slot]:
             control_ok = 0
     return taken | control_ok | rejected
+
+
+@njit(cache=True)
+def _take(tab, j, st, v, c, syncs, time_s, mf, mi, valid, status) -> None:
+    """Frame j (its integer v, counter c) taken as this SYNC's: its values into the slots.
+    A frame without a counter is recorded with the SYNC count's low byte as its counter."""
+    st[j, ST_ARRIVED] = 1
+    st[j, ST_TAKEN] = c
+    st[j, ST_TAKEN_SYNC] = syncs
+    for i in range(int(tab[j, 0, F_NSIG])):
+        slot = int(tab[j, 1 + i, S_SLOT])
+        if slot >= 0:
+            mf[_VALUES, slot] = _value(tab, j, i, v)
+            mf[_RX, slot] = time_s
+            mi[_COUNTER, slot] = c
+            valid[slot] = True
+            status[slot] = signals.OK
 
 
 @njit(cache=True)
@@ -337,7 +370,8 @@ def encode_valves(tab, values, valve_v, counter, out0, out1) -> int:
     saturated = 0
     for j in range(2):
         values[j, int(tab[j, 0, F_COMMAND])] = valve_v[j]
-        values[j, int(tab[j, 0, F_COUNTER])] = counter
+        if tab[j, 0, F_COUNTER] >= 0.0:  # a CiA 408 set-point RPDO carries none
+            values[j, int(tab[j, 0, F_COUNTER])] = counter
         if encode(tab, j, values[j], out0 if j == 0 else out1):
             saturated += 1
     return saturated

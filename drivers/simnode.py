@@ -88,7 +88,6 @@ from ehs_rt import signals
 from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import PlantConfig, SimNodeConfig
 from ehs_rt.drivers.codec import (
-    HEARTBEATS,
     SENSOR_FRAMES,
     SENSOR_SLOTS,
     VALVE_FRAMES,
@@ -177,11 +176,12 @@ class SimNodeStats:
 class _Batch:
     """The sensor frames of one SYNC, waiting for their due time (realtime latency)."""
 
-    __slots__ = ("due_s", "messages")
+    __slots__ = ("due_s", "messages", "silent")
 
     def __init__(self, codecs: tuple[FrameCodec, ...]):
         self.due_s = 0.0
         self.messages = tuple(new_message(c) for c in codecs)
+        self.silent = [False] * len(codecs)  # its node is not OPERATIONAL: not sent
 
 
 class SimNode:
@@ -257,8 +257,21 @@ class SimNode:
                                                  - _TIME_EPS_S))
         self._valve_codecs = tuple(frame_map[name] for name in VALVE_FRAMES)
         self._valve_cmd_idx = tuple(c.signal("Command") for c in self._valve_codecs)
-        self._valve_cnt_idx = tuple(c.signal("Counter") for c in self._valve_codecs)
+        # -1: a set-point without a counter (a CiA 408 RPDO): any valid frame is taken.
+        self._valve_cnt_idx = tuple(c.index.get("Counter", -1) for c in self._valve_codecs)
         self._valve_values = tuple([0.0] * len(c.signals) for c in self._valve_codecs)
+        # A synchronous RPDO (CiA 301 transmission type 0..240) is actuated at the next SYNC,
+        # not on reception: the set-point waits here until then (NaN: none waiting).
+        self._sync_actuated = tuple(name in frame_map.synchronous for name in VALVE_FRAMES)
+        self._pending_v = [math.nan, math.nan]
+
+        # --- NMT seam: the devices behind each frame, and whether each is OPERATIONAL ------
+        # A node that is not sends no PDO and applies no set-point. All start operational
+        # here; an NMT / CiA 408 layer on top of the node switches them.
+        self.operational: dict[str, bool] = dict.fromkeys(frame_map.node_of.values(), True)
+        self._sensor_nodes = tuple(frame_map.node_of.get(name, "") for name in SENSOR_FRAMES)
+        self._valve_nodes = tuple(frame_map.node_of.get(name, "") for name in VALVE_FRAMES)
+        self.operational.update(dict.fromkeys(self._sensor_nodes + self._valve_nodes, True))
 
         # --- receive table: frame ID -> (extended?, axis or _SYNC_AXIS) ------------------------
         sync = frame_map["SYNC"]
@@ -277,7 +290,7 @@ class SimNode:
             values = [0.0] * len(codec.signals)
             frames.append((codec, values,
                            tuple((codec.signal(sig), slot) for sig, slot in slots),
-                           codec.signal("Counter")))
+                           codec.index.get("Counter", -1)))  # -1: the PDO has none
         self._sensor_codecs = tuple(codecs)
         self._sensor_frames = tuple(frames)
         self._sensor_counters = [0] * len(frames)
@@ -289,7 +302,7 @@ class SimNode:
 
         # --- heartbeats ----------------------------------------------------------------------
         heartbeats = []
-        for name in HEARTBEATS:
+        for name in frame_map.heartbeats:
             codec = frame_map.heartbeat(name)
             if codec is None:
                 continue  # a frame map without this node's heartbeat: the node stays silent
@@ -305,8 +318,7 @@ class SimNode:
         self._heartbeats = tuple(heartbeats)
         # The DBC's GenMsgCycleTime is the devices' heartbeat period; the sim config may
         # override it (tests, a faster simulation).
-        dbc_periods = [frame_map.heartbeat(n).cycle_time_s for n in HEARTBEATS
-                       if frame_map.heartbeat(n) is not None]
+        dbc_periods = [frame_map.heartbeat(n).cycle_time_s for n in frame_map.heartbeats]
         period_s_hb = sim.heartbeat_period_s or (min(dbc_periods) if dbc_periods else None)
         self._hb_period_s = float(period_s_hb) if period_s_hb else float("inf")
         self._hb_next = 0  # index k of the next heartbeat, due at k * heartbeat_period_s
@@ -316,7 +328,7 @@ class SimNode:
         injections = tuple(parse_injection(spec) for spec in sim.inject)
         self._faults = (FaultInjector(injections, frame_map, self._sensor_frames,
                                       self._sensor_counters, self.stats, self._send,
-                                      self._rng, clock, self.lockstep)
+                                      self._rng, clock, self.lockstep, self.period_s)
                         if injections else None)
 
         # --- time --------------------------------------------------------------------------
@@ -408,6 +420,7 @@ class SimNode:
                 # The same call, with the same t and dt, as the offline loop for period k-1.
                 pm.rk4_advance(self._p, self._x, self._u_v, (k - 1) * self.period_s,
                                self.period_s, self._substeps, self._work)
+            self._actuate_pending()
             self._time_s = k * self.period_s
             self._sync_count = k + 1
             self._sample_and_send(None)
@@ -415,13 +428,26 @@ class SimNode:
         else:
             now_s = self._clock()
             self._advance_realtime(now_s)
+            self._actuate_pending()
             if self._sync_count == 0 and faults is not None:
                 faults.start(self._time_s)
             self._sync_count += 1
             latency_s = self.sim.latency_s
             self._sample_and_send(now_s + latency_s if latency_s > 0 else None)
 
+    def _actuate_pending(self) -> None:
+        """At a SYNC: the set-points of synchronous RPDOs received since the last one."""
+        for axis in (0, 1):
+            value = self._pending_v[axis]
+            if value == value:
+                self._u_v[axis] = value
+                self._failsafe[axis] = False
+                self._pending_v[axis] = math.nan
+
     def _on_valve(self, axis: int, msg: can.Message) -> None:
+        if not self.operational[self._valve_nodes[axis]]:
+            self.stats.ignored += 1  # not OPERATIONAL: a node processes no PDO
+            return
         codec = self._valve_codecs[axis]
         if msg.dlc != codec.dlc or len(msg.data) != codec.dlc:
             self.stats.reject("dlc")
@@ -430,9 +456,11 @@ class SimNode:
         if codec.decode(msg.data, values):
             self.stats.reject("range")
             return
-        counter = int(values[self._valve_cnt_idx[axis]])
+        counter_idx = self._valve_cnt_idx[axis]
+        counter = int(values[counter_idx]) if counter_idx >= 0 else -2
         last = self._last_counter[axis]
-        if counter == last or (not self._failsafe[axis] and counter != (last + 1) & 0xFF):
+        if counter_idx >= 0 and (counter == last or (not self._failsafe[axis]
+                                                      and counter != (last + 1) & 0xFF)):
             self.stats.reject("counter")
             self.stats.counter_rejected[axis] += 1
             if counter == last and msg.data != self._last_payload[axis]:
@@ -448,8 +476,11 @@ class SimNode:
             self._rx_time_s[axis] = now_s
         self._last_counter[axis] = counter
         self._last_payload[axis][:] = msg.data
-        self._u_v[axis] = values[self._valve_cmd_idx[axis]]
-        self._failsafe[axis] = False
+        if self._sync_actuated[axis]:
+            self._pending_v[axis] = values[self._valve_cmd_idx[axis]]
+        else:
+            self._u_v[axis] = values[self._valve_cmd_idx[axis]]
+            self._failsafe[axis] = False
         self.stats.valve_accepted[axis] += 1
         self.stats.last_valve_frame_s[axis] = (self._rx_time_s[axis] if self.lockstep
                                                else self._rx_time_s[axis] - self._t0_s)
@@ -509,10 +540,15 @@ class SimNode:
         else:
             batch = _Batch(self._sensor_codecs)
         counters = self._sensor_counters
+        operational, nodes = self.operational, self._sensor_nodes
         for j, (codec, values, slots, counter_idx) in enumerate(self._sensor_frames):
+            batch.silent[j] = not operational[nodes[j]]
+            if batch.silent[j]:
+                continue
             for signal_idx, slot in slots:
                 values[signal_idx] = float(s[slot])
-            values[counter_idx] = counters[j]
+            if counter_idx >= 0:
+                values[counter_idx] = counters[j]
             # Counted per frame produced, so a frame the bus refused shows as a gap.
             counters[j] = (counters[j] + 1) & 0xFF
             if codec.encode(values, batch.messages[j].data):
@@ -524,8 +560,9 @@ class SimNode:
             self._pending.append(batch)
 
     def _send_batch(self, batch: _Batch) -> None:
-        for msg in batch.messages:
-            self._send(msg)
+        for msg, silent in zip(batch.messages, batch.silent, strict=True):
+            if not silent:
+                self._send(msg)
 
     def _send(self, msg: can.Message) -> bool:
         try:
@@ -584,6 +621,11 @@ class SimNode:
         sending whatever falls due meanwhile; the number of frames handled."""
         deadline_s = time.monotonic() + max(0.0, timeout_s)
         handled = 0
+        if self.lockstep and self._faults is not None:
+            # Lockstep polls come after the controller's SYNC, after its valve frames and
+            # before its next SYNC: a frame due before the next SYNC goes out at the first.
+            with self._lock:
+                self._faults.send_before_sync()
         while True:
             wake_s = self._service()
             remaining_s = deadline_s - time.monotonic()

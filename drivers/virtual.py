@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
-from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.codec import frame_map as load_frame_map
 from ehs_rt.drivers.simnode import LOCKSTEP, REALTIME, SimNode
 from ehs_rt.plant.stability import substeps_problem
 
@@ -52,7 +52,7 @@ class VirtualBackend(CanBackend):
         problems = cls.config_problems(config, name, inject)
         if problems:
             raise ConfigError(problems)
-        frame_map = FrameMap(config.dbc_path)
+        frame_map = load_frame_map(config)
         sim_cfg = replace(hardware.sim_node, timing=LOCKSTEP if lockstep else REALTIME,
                           inject=hardware.sim_node.inject + tuple(inject))
         sim_node = SimNode(make_bus(INPROCESS, channel), frame_map, config.plant, sim_cfg,

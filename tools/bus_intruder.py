@@ -23,7 +23,7 @@ import can
 
 from ehs_rt.apps.safety_table import Intruder
 from ehs_rt.config import load_config
-from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.codec import frame_map
 
 
 def main() -> int:
@@ -38,7 +38,7 @@ def main() -> int:
     p.add_argument("--out", default=None, help="what it did, as JSON")
     args = p.parse_args()
     bus = can.Bus(interface=args.interface, channel=args.channel)
-    intruder = Intruder(args.kind, FrameMap(load_config(args.config).dbc_path), args.start,
+    intruder = Intruder(args.kind, frame_map(load_config(args.config)), args.start,
                         args.frames, bus=bus)
     print("listening", flush=True)
     give_up = time.monotonic() + args.limit_s

@@ -29,7 +29,7 @@ from ehs_rt.config import load_config
 from ehs_rt.control.controllers import Controller
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.can_backend import sensor_table
-from ehs_rt.drivers.codec import SENSOR_FRAMES, FrameMap
+from ehs_rt.drivers.codec import SENSOR_FRAMES, FrameMap, frame_map
 
 MODES = ("back to back", "after a 5 ms sleep", "after a 5 ms spin")
 
@@ -54,7 +54,7 @@ def main() -> int:
     controller = Controller("pid_rise", config.gains, config.plant.cylinders)
     controller.warm_up()
     meas = np.zeros(7)
-    codecs, frames = _frames(FrameMap(config.dbc_path))
+    codecs, frames = _frames(frame_map(config))
     outs = [[0.0] * len(c.signals) for c in codecs]
     table = sensor_table(codecs)
     state = fk.new_state(len(codecs))

@@ -46,12 +46,12 @@ from ehs_rt.config import Config, ConfigError, load_config
 from ehs_rt.drivers.busload import bus_load, frame_bits_worst_case
 from ehs_rt.drivers.can_backend import make_bus, open_advice
 from ehs_rt.drivers.codec import (
-    HEARTBEATS,
     SENSOR_FRAMES,
     VALVE_FRAMES,
     FrameCodec,
     FrameMap,
     FrameMapError,
+    frame_map,
 )
 from ehs_rt.hal import HardwareError
 
@@ -115,13 +115,13 @@ class MonitorState:
         self.sync_period_s = sync_period_s
         self.source = source
         expected = set(SENSOR_FRAMES) | set(VALVE_FRAMES)
-        order = ["SYNC", *SENSOR_FRAMES, *VALVE_FRAMES, *HEARTBEATS]
+        order = ["SYNC", *SENSOR_FRAMES, *VALVE_FRAMES, *frame_map.heartbeats]
         order += sorted(n for n in frame_map.by_name if n not in order)
         self.messages = {name: MessageStats(frame_map[name], name in expected)
                          for name in order if name in frame_map.by_name}
         self._by_id = {s.codec.frame_id: s for s in self.messages.values()}
         self._slot = {name: j for j, name in enumerate(self.messages)}
-        self.heartbeats = tuple(n for n in HEARTBEATS if n in self.messages)
+        self.heartbeats = tuple(n for n in frame_map.heartbeats if n in self.messages)
         self._choices = {n: frame_map.database.get_message_by_name(n)
                          .get_signal_by_name("State").choices or {} for n in self.heartbeats}
         self.sync_id = frame_map["SYNC"].frame_id
@@ -524,7 +524,8 @@ def open_listen_only(interface: str, channel: str) -> can.BusABC:
 
 def new_state(args: argparse.Namespace, config: Config, source: str) -> MonitorState:
     """The state for the command line's DBC and clock and the config's bitrate and rate."""
-    return MonitorState(FrameMap(args.dbc or config.dbc_path), config.hardware.bitrate_bit_s,
+    frames = FrameMap(args.dbc) if args.dbc else frame_map(config)
+    return MonitorState(frames, config.hardware.bitrate_bit_s,
                         window_s=args.window,
                         sync_period_s=config.period_s if args.sync_clock else None,
                         rate_hz=config.runtime.rate_hz, source=source)

@@ -27,7 +27,7 @@ from ehs_rt import runtime
 from ehs_rt.apps.options import add_config_args, config_from_args, set_args_text
 from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import Config
-from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.codec import FrameMap, frame_map
 from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.record import TEL
 from ehs_rt.safety import describe
@@ -242,7 +242,7 @@ def run_scenario(config: Config, scenario: Scenario, reset: object | None = None
     if scenario.intruder:
         if reset is not None:
             raise ValueError("a scenario with an intruder takes no reset request")
-        reset = intruder = Intruder(scenario.intruder, FrameMap(config.dbc_path), inject_cycle,
+        reset = intruder = Intruder(scenario.intruder, frame_map(config), inject_cycle,
                                     INTRUDER_FRAMES.get(scenario.intruder, 1),
                                     bus=InProcessBus(channel=channel))
     options = runtime.RunOptions(

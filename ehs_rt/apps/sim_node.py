@@ -15,7 +15,7 @@ from ehs_rt.apps.options import add_inject_arg, add_set_arg
 from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.drivers.can_backend import network_problem, open_bus
-from ehs_rt.drivers.codec import FrameMap
+from ehs_rt.drivers.codec import frame_map as load_frame_map
 from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.plant.stability import substeps_for
 from ehs_rt.runtime import write_metrics
@@ -31,7 +31,7 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     channel = channel or hardware.channel
     sim_cfg = replace(hardware.sim_node, timing=timing or hardware.sim_node.timing,
                       inject=hardware.sim_node.inject + tuple(inject))
-    frame_map = FrameMap(config.dbc_path)
+    frame_map = load_frame_map(config)
     # Before the bus opens: too few RK4 substeps for the plant is a ConfigError (exit 2).
     substeps_for(config.plant, config.period_s, file=Path(config.directory) / "plant.yaml")
     problems = injection_problems(config, inject, duration_s)

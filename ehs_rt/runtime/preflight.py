@@ -22,7 +22,7 @@ from ehs_rt.config.inject import (
 )
 from ehs_rt.config.schema import Config
 from ehs_rt.drivers import backend_class
-from ehs_rt.drivers.codec import FrameMap, FrameMapError
+from ehs_rt.drivers.codec import FrameMap, FrameMapError, frame_map
 from ehs_rt.hal import HardwareError
 
 
@@ -46,15 +46,15 @@ def injection_problems(config: Config, inject: Sequence[str] = (),
     of ``duration_s`` (None: unknown; 0: until stopped), each naming where it was given (run
     and check-config through :func:`preflight_problems`, and sim-node)."""
     try:
-        frame_map = FrameMap(config.dbc_path)
+        frames = frame_map(config)
     except FrameMapError:
-        frame_map = None  # the backend reports it
+        frames = None  # the backend reports it
     hardware_file = Path(config.directory) / "hardware.yaml"
     specs = [(f"{hardware_file}: sim_node.inject[{j}]", spec) for j, spec in
              enumerate(config.hardware.sim_node.inject if config.hardware.sim_node else ())]
     specs += [(f"--inject {spec}", spec) for spec in inject]
     return [f"{where}: {problem}" for where, spec in specs
-            for problem in _injection_problems(config, spec, frame_map, duration_s)]
+            for problem in _injection_problems(config, spec, frames, duration_s)]
 
 
 def _loop_problems(config: Config) -> list[str]:

@@ -26,8 +26,14 @@ import numpy as np
 from numba import njit
 
 from ehs_rt import signals
-from ehs_rt.config.schema import Config, SimNodeConfig
-from ehs_rt.drivers.codec import SENSOR_FRAMES, SENSOR_SLOTS, FrameMap, FrameMapError
+from ehs_rt.config.schema import EHS_PROFILE, Config, SimNodeConfig
+from ehs_rt.drivers.codec import (
+    SENSOR_FRAMES,
+    SENSOR_SLOTS,
+    FrameMap,
+    FrameMapError,
+    frame_map,
+)
 
 IDEAL = "ideal"
 FRAME_MAP = "frame_map"
@@ -83,8 +89,11 @@ def sensor_table(config: Config, sensors: str) -> np.ndarray:
         return table
     if config.hardware is None:
         raise ValueError("sensors='frame_map' needs hardware.yaml (the DBC and the sim node)")
-    stat = os.stat(config.dbc_path)
-    table[:NOISE_STD] = _scaling_of(config.dbc_path, stat.st_mtime_ns, stat.st_size)
+    if config.hardware.profile == EHS_PROFILE:
+        stat = os.stat(config.dbc_path)
+        table[:NOISE_STD] = _scaling_of(config.dbc_path, stat.st_mtime_ns, stat.st_size)
+    else:  # a profile's map, from the EDS files parsed with the config
+        table[:NOISE_STD] = scaling(frame_map(config))
     table[NOISE_STD] = noise_std(config.hardware.sim_node)
     return table
 
