@@ -7,6 +7,10 @@ in-process simulated plant on the virtual bus, at the same rate), so that both s
 machine, and reports both distributions and the ratio of their wake-up p99. It also starts
 the runtime twice as a fresh process, with an empty and then with a warm numba cache, for the
 start-up time to the first cycle and the peak resident memory.
+
+With another profile than ``ehs`` (``--profile canopen``) each block runs the runtime with the
+``ehs`` profile too, the rest of the config the same, and the report gives the per-cycle work
+of the profile over the ``ehs`` profile's, measured in the same run (goal: within 10 %).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 from ehs_rt import runtime
 from ehs_rt.apps.bench_sim import machine_info
 from ehs_rt.apps.options import set_args
-from ehs_rt.config.schema import Config
+from ehs_rt.config.schema import EHS_PROFILE, Config
 from ehs_rt.loop.scheduler import FixedRateScheduler
 from ehs_rt.loop.stats import summarize_us
 
@@ -38,6 +42,8 @@ GOALS = {
     "startup_warm_s": 3.0,
     "peak_rss_warm_mb": 220.0,
 }
+# Another profile's per-cycle work over the ehs profile's, in the same run (issue 15).
+PROFILE_GOALS = {"work_p50_over_ehs": 1.10}
 
 
 def baseline_loop(period_s: float, duration_s: float) -> np.ndarray:
@@ -88,14 +94,22 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, block_s: float
     block_s = duration_s / blocks
     print(f"bench --loop: {rate_hz:g} Hz, {blocks} block(s) of {block_s:g} s each for the bare "
           f"baseline and for the runtime, alternating ...", flush=True)
+    # The ehs profile beside another one, in the same blocks: the profile's cost per cycle.
+    reference = (replace(config, hardware=replace(config.hardware, profile=EHS_PROFILE,
+                                                  canopen=None))
+                 if config.hardware.profile != EHS_PROFILE else None)
     base_latency = []
     runs = []
+    reference_runs = []
     for b in range(blocks):
         base_latency.append(baseline_loop(period, block_s))
-        options = runtime.RunOptions(case="sine", controller="pid_rise", backend="virtual",
-                                     channel=f"bench-loop-{os.getpid()}-{b}", lockstep=False,
-                                     duration_s=block_s, progress=False)
-        runs.append(runtime.run(config, options))
+        for cfg, out, tag in ((config, runs, ""), (reference, reference_runs, "-ehs")):
+            if cfg is None:
+                continue
+            options = runtime.RunOptions(case="sine", controller="pid_rise", backend="virtual",
+                                         channel=f"bench-loop-{os.getpid()}-{b}{tag}",
+                                         lockstep=False, duration_s=block_s, progress=False)
+            out.append(runtime.run(cfg, options))
         print(f"  block {b + 1}/{blocks} done", flush=True)
     base = np.concatenate(base_latency)
     logs = [r.timing_log for r in runs]
@@ -131,6 +145,21 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, block_s: float
         channel=f"bench-loop-{os.getpid()}-lockstep", lockstep=True, duration_s=block_s,
         progress=False))
     figures["lockstep_work_us"] = summarize_us(warm.timing_log.column(4))
+    if reference is not None:
+        ref_work = summarize_us(np.concatenate([r.timing_log.column(4)
+                                                for r in reference_runs]))
+        ref_warm = runtime.run(reference, runtime.RunOptions(
+            case="sine", controller="pid_rise", backend="virtual",
+            channel=f"bench-loop-{os.getpid()}-lockstep-ehs", lockstep=True,
+            duration_s=block_s, progress=False))
+        ref_lockstep = summarize_us(ref_warm.timing_log.column(4))
+        figures["profile"] = {
+            "name": config.hardware.profile, "reference": EHS_PROFILE,
+            "reference_work_us": ref_work, "reference_lockstep_work_us": ref_lockstep,
+            "work_over_reference": {q: figures["runtime"]["work_us"][q] / ref_work[q]
+                                    for q in ("p50", "p99")},
+            "lockstep_work_over_reference": {q: figures["lockstep_work_us"][q]
+                                             / ref_lockstep[q] for q in ("p50", "p99")}}
     if startup:
         print("  start-up: a fresh process with an empty numba cache, then a warm one ...",
               flush=True)
@@ -155,6 +184,9 @@ def _goals(f: dict) -> dict:
         "work_p99_us": (rt["work_us"]["p99"], GOALS["work_p99_us"]),
         "overruns_own_work": (rt["overruns_own_work"], 0),
     }
+    if "profile" in f:
+        goals["work_p50_over_ehs"] = (f["profile"]["work_over_reference"]["p50"],
+                                      PROFILE_GOALS["work_p50_over_ehs"])
     if "startup" in f:
         goals["startup_warm_s"] = (f["startup"]["warm"]["startup_to_first_cycle_s"],
                                    GOALS["startup_warm_s"])
@@ -179,6 +211,14 @@ def _print(f: dict) -> None:
     print(f"wake-up p99 runtime / baseline: {f['wake_p99_ratio']:.2f}; overruns "
           f"{rt['overruns']} (own work {rt['overruns_own_work']}), missed cycles "
           f"{rt['missed_cycles']}, faults {len(rt['faults'])}")
+    if "profile" in f:
+        pr = f["profile"]
+        print(row(f"{pr['reference']} profile work", pr["reference_work_us"]))
+        print(row(f"{pr['reference']} back to back", pr["reference_lockstep_work_us"]))
+        print(f"work of profile {pr['name']} / {pr['reference']}: p50 "
+              f"{pr['work_over_reference']['p50']:.3f}, p99 {pr['work_over_reference']['p99']:.3f}"
+              f"; back to back p50 {pr['lockstep_work_over_reference']['p50']:.3f}, p99 "
+              f"{pr['lockstep_work_over_reference']['p99']:.3f}")
     if "startup" in f:
         for kind in ("cold", "warm"):
             s = f["startup"][kind]

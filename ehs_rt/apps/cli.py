@@ -15,6 +15,7 @@ from ehs_rt import log
 from ehs_rt.apps import (
     bench,
     check_config,
+    dbc,
     evaluate,
     monitor,
     plot,
@@ -30,7 +31,7 @@ from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
 APPS = (plot, monitor, check_config, simulate, run, sim_node, reproduce, tune, evaluate,
-        safety_table, bench)
+        safety_table, bench, dbc)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,14 +19,29 @@ from ehs_rt.config.inject import InjectionError, parse_injection
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR, MAX_RATE_HZ, MIN_RATE_HZ
 
 
+class _ProfileAction(argparse.Action):
+    """``--profile NAME``: ``--set hardware.profile=NAME``, in its place among the --set."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        overrides = list(getattr(namespace, "overrides", None) or [])
+        overrides.append(f"hardware.profile={values}")
+        namespace.overrides = overrides
+
+
 def add_set_arg(p: argparse.ArgumentParser) -> None:
     """``--set FILE.key.path=VALUE``, any number of times, into ``args.overrides`` (for
-    load_config's ``overrides``); :func:`add_config_args` includes it."""
+    load_config's ``overrides``), and ``--profile NAME``, one of them; :func:`add_config_args`
+    includes both."""
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="FILE.key.path=VALUE",
                    help=f"set a config value as if written in FILE.yaml ({', '.join(CONFIG_FILES)}"
                         "; gains: the gain set in use), VALUE in YAML, e.g. "
                         "runtime.rate_hz=1000; several allowed, the last of a key wins")
+    p.add_argument("--profile", action=_ProfileAction, metavar="NAME",
+                   help="the devices' profile: ehs (the DBC's frame map) or a directory of "
+                        "the config, e.g. canopen (docs/canopen.md); as --set "
+                        "hardware.profile=NAME")
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
