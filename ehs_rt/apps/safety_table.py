@@ -395,6 +395,12 @@ _PROSE = """## Reaction and reset
   `max_missing_cycles` cycles in a row holds the loop: no controller step and no valve frame,
   so the amplifiers keep their last set-point (and go fail-safe by themselves after their
   communication timeout, `sim_node.valve_timeout_s`).
+- **Devices without counters** (standard CANopen devices, the `canopen` profile,
+  docs/canopen.md): a frame counts for the SYNC it follows, inside the receive window; one
+  drained from an earlier window is late, two in one window are both withheld (late). Missing
+  and late frames keep their faults and bounds above; a device stuck on its values, which a
+  counter shows as `sensor_stale`, is found by the frozen-value checks within theirs
+  (tests/test_canopen_profile.py runs these scenarios against the counterless devices).
 
 ## States
 

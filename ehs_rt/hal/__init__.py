@@ -147,7 +147,7 @@ class HardwareInterface(ABC):
         self.stats = FrameStats()
         self.measurements = Measurements()
         self.commands = Commands()
-        # Per device heartbeat (drivers.codec.HEARTBEATS order): the cycle of the last one
+        # Per device heartbeat (the frame map's heartbeats, in order): the cycle of the last one
         # received, -1 before the first. Empty when the frame map has no heartbeats.
         self.heartbeat_cycle: list[int] = []
         # Frames a backend with a bus expects to take off it per cycle (0: none to watch), and
