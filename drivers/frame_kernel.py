@@ -204,56 +204,47 @@ def accept_frames(tab, st, rej, frames, times_s, n, first, syncs, active, mf, mi
                 rejected = REJECTED
                 st[j, ST_SOURCES] = WITHDRAWN
                 continue
-            if _out_of_range(tab, j, v):
-                rej[R_RANGE] += 1
-                rejected = REJECTED
-                _set_status(tab, j, status, signals.OUT_OF_RANGE)
-                for i in range(nsig):
-                    slot = int(tab[j, 1 + i, S_SLOT])
-                    if slot >= 0:
-                        mf[_REJECTED, slot] = _value(tab, j, i, v)
-                continue
-            _take(tab, j, st, v, syncs & 0xFF, syncs, times_s[k], mf, mi, valid, status)
-            continue
-        c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]), v))
-        if st[j, ST_ARRIVED]:
-            rejected = REJECTED
-            if c == st[j, ST_TAKEN]:
-                rej[R_SOURCE] += 1
-                st[j, ST_SOURCES] = 1
-            else:
-                rej[R_DUPLICATE] += 1
-            continue
-        last = st[j, ST_LAST]
-        st[j, ST_LAST] = c
-        offset = st[j, ST_OFFSET]
-        expected = (syncs + offset) & 0xFF
-        if offset < 0:
-            st[j, ST_OFFSET] = (c - syncs) & 0xFF  # the first frame: learn the offset
-        elif c == expected:
-            pass
-        elif c == last:
-            rej[R_REPEAT] += 1
-            rejected = REJECTED
-            _set_status(tab, j, status, signals.STALE)
-            continue
-        elif not active:
-            st[j, ST_OFFSET] = (c - syncs) & 0xFF
-        elif 0 < ((expected - c) & 0xFF) < 128:
-            # Behind: sampled on an earlier SYNC; the offset stays, so a sensor that stays
-            # behind stays rejected.
-            rej[R_LATE] += 1
-            rejected = REJECTED
-            st[j, ST_LATE] = 1
-            _set_status(tab, j, status, signals.LATE)
-            continue
+            c = syncs & 0xFF  # recorded as its counter: the SYNC it counts for
         else:
-            # Ahead: frames were lost; this one is taken from the next cycle on.
-            rej[R_JUMP] += 1
-            rejected = REJECTED
-            st[j, ST_OFFSET] = (c - syncs) & 0xFF
-            _set_status(tab, j, status, signals.COUNTER_JUMP)
-            continue
+            c = _counter(_value(tab, j, int(tab[j, 0, F_COUNTER]), v))
+            if st[j, ST_ARRIVED]:
+                rejected = REJECTED
+                if c == st[j, ST_TAKEN]:
+                    rej[R_SOURCE] += 1
+                    st[j, ST_SOURCES] = 1
+                else:
+                    rej[R_DUPLICATE] += 1
+                continue
+            last = st[j, ST_LAST]
+            st[j, ST_LAST] = c
+            offset = st[j, ST_OFFSET]
+            expected = (syncs + offset) & 0xFF
+            if offset < 0:
+                st[j, ST_OFFSET] = (c - syncs) & 0xFF  # the first frame: learn the offset
+            elif c == expected:
+                pass
+            elif c == last:
+                rej[R_REPEAT] += 1
+                rejected = REJECTED
+                _set_status(tab, j, status, signals.STALE)
+                continue
+            elif not active:
+                st[j, ST_OFFSET] = (c - syncs) & 0xFF
+            elif 0 < ((expected - c) & 0xFF) < 128:
+                # Behind: sampled on an earlier SYNC; the offset stays, so a sensor that stays
+                # behind stays rejected.
+                rej[R_LATE] += 1
+                rejected = REJECTED
+                st[j, ST_LATE] = 1
+                _set_status(tab, j, status, signals.LATE)
+                continue
+            else:
+                # Ahead: frames were lost; this one is taken from the next cycle on.
+                rej[R_JUMP] += 1
+                rejected = REJECTED
+                st[j, ST_OFFSET] = (c - syncs) & 0xFF
+                _set_status(tab, j, status, signals.COUNTER_JUMP)
+                continue
         if _out_of_range(tab, j, v):
             rej[R_RANGE] += 1
             rejected = REJECTED
