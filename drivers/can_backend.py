@@ -201,14 +201,17 @@ class CanBackend(hal.HardwareInterface):
 
     ``peer`` is called after each SYNC and after the valve frames: the in-process simulated
     plant in lockstep mode services its bus there, so a lockstep run is deterministic and
-    needs no threads. ``bus`` may be given ready-made (tests, a recorder chain); otherwise
+    needs no threads. ``before_sync``, if given, is called before each SYNC goes out: the
+    plant sends there what comes between two SYNCs (a frame delayed past the window).
+    ``bus`` may be given ready-made (tests, a recorder chain); otherwise
     it is opened on configure() from ``interface`` and ``channel``.
     """
 
     def __init__(self, hardware: HardwareConfig, frame_map: FrameMap, period_s: float,
                  interface: str | None = None, channel: str | None = None,
                  bus: can.BusABC | None = None, peer: Callable[[], object] | None = None,
-                 lockstep: bool = False, clock: Callable[[], float] = time.monotonic):
+                 lockstep: bool = False, clock: Callable[[], float] = time.monotonic,
+                 before_sync: Callable[[], object] | None = None):
         super().__init__()
         self.hardware = hardware
         self.frame_map = frame_map
@@ -218,6 +221,7 @@ class CanBackend(hal.HardwareInterface):
         self.bus = bus
         self._own_bus = bus is None
         self.peer = peer
+        self.before_sync = before_sync
         self.lockstep = lockstep
         self.clock = clock
         # socketcan: timeout None means do not wait; a full queue must not stall the loop.
@@ -368,10 +372,9 @@ class CanBackend(hal.HardwareInterface):
         # bounded time per cycle, and shows as one (the babbling-bus check).
         self._frames_left = self.max_frames_per_read
         clock = self.clock
-        if self.peer is not None:
-            # The in-process plant sends what it sends between two SYNCs (lockstep: a frame
-            # delayed past the last window): queued now, it is drained as late.
-            self._call_peer()
+        if self.before_sync is not None:
+            # Queued now, a frame the plant sends between two SYNCs is drained as late.
+            self._call_peer(self.before_sync)
         self._drain_late(clock() + self.window_s)
         m.sync_time_s = clock()
         self._syncs += 1
@@ -570,12 +573,12 @@ class CanBackend(hal.HardwareInterface):
         if self.peer is not None:
             self._call_peer()
 
-    def _call_peer(self) -> None:
+    def _call_peer(self, hook: Callable[[], object] | None = None) -> None:
         # The in-process simulated plant works inside our calls: timed apart, so that the
         # controller's own work can be told from the simulated hardware's.
         t0 = time.perf_counter()
         c0 = time.thread_time()
-        self.peer()
+        (hook or self.peer)()
         self.peer_time_s += time.perf_counter() - t0
         self.peer_cpu_s += time.thread_time() - c0
 

@@ -164,6 +164,8 @@ class FaultInjector:
     def send_due(self, now_s: float | None) -> None:
         """Delayed frames due by clock time ``now_s`` (None, lockstep: all of them, at the
         next SYNC)."""
+        if now_s is None:
+            self.send_before_sync()  # the SYNC came before anyone asked for them
         delayed = self._delayed
         while delayed and (now_s is None or delayed[0][0] <= now_s + _TIME_EPS_S):
             self._send(delayed.popleft()[1])

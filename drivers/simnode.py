@@ -615,17 +615,20 @@ class SimNode:
                 wake_s = min(wake_s, faults.next_due_s - now_s)
             return wake_s
 
+    def before_sync(self) -> None:
+        """Lockstep: what is due between the last receive window and the next SYNC (an
+        injected delay shorter than a period), for a caller that knows when that is (the
+        in-process backend); without the call it comes with the next SYNC."""
+        if self.lockstep and self._faults is not None:
+            with self._lock:
+                self._faults.send_before_sync()
+
     # --- loops ------------------------------------------------------------------------------
     def poll(self, timeout_s: float) -> int:
         """Handle every frame that arrives within timeout_s (0: only those already queued),
         sending whatever falls due meanwhile; the number of frames handled."""
         deadline_s = time.monotonic() + max(0.0, timeout_s)
         handled = 0
-        if self.lockstep and self._faults is not None:
-            # Lockstep polls come after the controller's SYNC, after its valve frames and
-            # before its next SYNC: a frame due before the next SYNC goes out at the first.
-            with self._lock:
-                self._faults.send_before_sync()
         while True:
             wake_s = self._service()
             remaining_s = deadline_s - time.monotonic()

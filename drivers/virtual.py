@@ -58,7 +58,8 @@ class VirtualBackend(CanBackend):
         sim_node = SimNode(make_bus(INPROCESS, channel), frame_map, config.plant, sim_cfg,
                            config.period_s)
         return cls(hardware, frame_map, config.period_s, interface=INPROCESS, channel=channel,
-                   peer=lambda: sim_node.poll(0.0), lockstep=lockstep, sim_node=sim_node)
+                   peer=lambda: sim_node.poll(0.0), lockstep=lockstep, sim_node=sim_node,
+                   before_sync=sim_node.before_sync)
 
     def on_shutdown(self) -> None:
         super().on_shutdown()

@@ -873,8 +873,13 @@ def _nodes(tree, path=()):
 
 
 PATHS = {name: [p for p, _ in _nodes(tree)] for name, tree in BASE.items()}
+# Mappings whose keys are names the file gives (a case; a profile's nodes, frames, signals,
+# which the frame map checks), not keys of a schema.
+NAMED = {("cases.yaml", ()), ("canopen/profile.yaml", ("nodes",)),
+         ("canopen/profile.yaml", ("frames",))}
 MAPPINGS = {name: [p for p, node in _nodes(tree) if isinstance(node, dict)
-                   and not (name == "cases.yaml" and p == ())]  # top level: any case name
+                   and (name, p) not in NAMED
+                   and not (name == "canopen/profile.yaml" and p[-1:] == ("signals",))]
             for name, tree in BASE.items()}
 
 # Strings stay short (at most 12 characters, < 255 bytes): a dbc_file name longer than a file
