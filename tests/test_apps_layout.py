@@ -16,7 +16,7 @@ APPS = PACKAGE / "apps"
 # Every subcommand of ehs-rt before the apps wing (the wing keeps each one), and those added
 # since.
 SUBCOMMANDS = {"plot", "monitor", "check-config", "simulate", "run", "sim-node", "reproduce",
-               "tune", "safety-table", "bench", "evaluate"}
+               "tune", "safety-table", "bench", "evaluate", "devices"}
 
 
 def module_name(path: Path) -> str:

@@ -17,8 +17,10 @@ from pathlib import Path
 
 import can
 import pytest
+import yaml
 
 from ehs_rt import hal
+from ehs_rt.apps import cli
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import NodeSpec, bring_up, shut_down
 from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
@@ -440,3 +442,91 @@ def test_controller_heartbeat_producer_due_each_period_and_skips_after_a_stall()
     assert producer.due(5.05) is None and producer.due(5.1) is not None
     producer.state = cp.NMT_PRE_OPERATIONAL
     assert bytes(producer.due(5.2).data) == b"\x7f"
+
+
+# --- ehs-rt devices -------------------------------------------------------------------------
+def _profile(tmp_path: Path, specs: list[NodeSpec]) -> Path:
+    file = tmp_path / "profile.yaml"
+    file.write_text(yaml.safe_dump({"nodes": {
+        s.name: {"node_id": s.node_id, "eds": s.eds_path} for s in specs}}))
+    return file
+
+
+def _devices(rig: Rig, capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
+    capsys.readouterr()
+    code = cli.main(["devices", "--interface", "inprocess", "--channel", rig.channel,
+                     "--timeout", "0.1", "--listen", "0.2", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _table(out: str) -> dict[int, list[str]]:
+    rows = {}
+    for line in out.splitlines()[1:]:
+        cells = [c for c in line.split("  ") if c.strip()]
+        if cells and cells[0].strip().isdigit():
+            rows[int(cells[0])] = [c.strip() for c in cells[1:]]
+    return rows
+
+
+def test_devices_lists_every_node_with_type_identity_and_nmt_state(rig, capsys):
+    rig.bring_up()
+    shut_down(rig.bus, rig.specs, controller_node_id=CONTROLLER_ID)  # heartbeats go on
+    code, out, _ = _devices(rig, capsys)
+    assert code == 0
+    assert out.splitlines()[0].split() == ["node", "device", "type", "profile", "vendor",
+                                           "product", "NMT", "state"]
+    rows = _table(out)
+    assert sorted(rows) == [10, 11, 20, 21, 30, 31, 32]
+    assert rows[10] == ["0x00000198", "CiA 408 fluid power", "0x00000EE5", "0x00000408",
+                        "PRE-OPERATIONAL"]
+    assert rows[21] == ["0x00020196", "CiA 406 encoder", "0x00000EE5", "0x00000406",
+                        "PRE-OPERATIONAL"]
+    assert rows[32][:2] == ["0x00000194", "CiA 404 measuring device"]
+
+
+def test_devices_without_heartbeats_and_with_an_aborted_read(rig, capsys):
+    rig[20].inject("sdo_abort", index=0x1000)
+    code, out, _ = _devices(rig, capsys)  # at power-on: 0x1017 = 0, no heartbeat
+    rows = _table(out)
+    assert code == 0 and len(rows) == 7
+    assert rows[20] == ["-", "SDO aborted", "0x00000EE5", "0x00000406", "no heartbeat"]
+    assert rows[30][-1] == "no heartbeat"
+
+
+def test_devices_check_agrees_with_the_profile(rig, capsys, tmp_path):
+    code, out, err = _devices(rig, capsys, "--check", "--nodes",
+                              str(_profile(tmp_path, rig.specs)))
+    assert code == 0, err
+    assert out.splitlines()[-1] == "ok: the 7 nodes of the profile"
+
+
+def test_devices_check_names_each_difference(rig, capsys, tmp_path):
+    rig[21].inject("no_boot")
+    rig[30].inject("wrong_device_type", value=0x00000191)
+    profile = _profile(tmp_path, rig.specs[:6])  # the load cell, 32, is not in it
+    code, _, err = _devices(rig, capsys, "--check", "--nodes", str(profile))
+    assert code == 1
+    assert err.splitlines() == [
+        "node 21 (position2): expected 0x00020196 (CiA 406 encoder), no answer",
+        "node 30 (pressure1): device type 0x00000191 (CiA 401 I/O), expected 0x00000194 "
+        "(CiA 404 measuring device)",
+        "node 32: on the bus but not in the profile (device type 0x00000194)",
+        "3 difference(s) from the profile"]
+
+
+def test_devices_check_without_a_profile_says_where_it_looked(capsys, tmp_path):
+    code = cli.main(["devices", "--interface", "inprocess", "--channel", "nowhere",
+                     "--check", "--config", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"--check: no profile {tmp_path / 'canopen' / 'profile.yaml'}" in err
+
+
+def test_devices_profile_with_a_bad_node_is_named(capsys, tmp_path):
+    file = tmp_path / "nodes.yaml"
+    file.write_text("nodes:\n  valve1: {node_id: 200, eds: valve408.eds}\n")
+    code = cli.main(["devices", "--interface", "inprocess", "--channel", "nowhere",
+                     "--check", "--nodes", str(file)])
+    assert code == 2
+    assert f"{file}: nodes.valve1.node_id: expected an integer 1..127" in capsys.readouterr().err

@@ -15,6 +15,7 @@ from ehs_rt import log
 from ehs_rt.apps import (
     bench,
     check_config,
+    devices,
     evaluate,
     monitor,
     plot,
@@ -29,8 +30,8 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, monitor, check_config, simulate, run, sim_node, reproduce, tune, evaluate,
-        safety_table, bench)
+APPS = (plot, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
+        evaluate, safety_table, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
