@@ -27,10 +27,11 @@ with a notifier thread on the bus while they run, and only then: none of it is i
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -95,6 +96,18 @@ class BringUpReport:
     identity: dict[int, dict[str, int]] = field(default_factory=dict)  # node -> 0x1018
     device_type: dict[int, int] = field(default_factory=dict)
     statusword: dict[int, int] = field(default_factory=dict)  # valves: the last one read
+
+
+@contextlib.contextmanager
+def _sdo_errors(transfer: str) -> Iterator[None]:
+    """An SDO transfer's failure as a HardwareError; ``transfer`` names the node, the
+    object and the value."""
+    try:
+        yield
+    except SdoAbortedError as exc:
+        raise hal.HardwareError(f"{transfer} aborted: {exc}") from exc
+    except SdoCommunicationError as exc:
+        raise hal.HardwareError(f"{transfer}: {exc}") from exc
 
 
 def _obj(index: int, subindex: int) -> str:
@@ -216,15 +229,8 @@ class _Session:
     # --- SDO --------------------------------------------------------------------------------
     def upload(self, spec: NodeSpec, index: int, subindex: int, what: str) -> int:
         self.beat()
-        sdo = self.remote[spec.node_id].sdo
-        try:
-            data = sdo.upload(index, subindex)
-        except SdoAbortedError as exc:
-            raise hal.HardwareError(f"{spec.label}: SDO read of {_obj(index, subindex)} "
-                                    f"({what}) aborted: {exc}") from exc
-        except SdoCommunicationError as exc:
-            raise hal.HardwareError(f"{spec.label}: SDO read of {_obj(index, subindex)} "
-                                    f"({what}): {exc}") from exc
+        with _sdo_errors(f"{spec.label}: SDO read of {_obj(index, subindex)} ({what})"):
+            data = self.remote[spec.node_id].sdo.upload(index, subindex)
         return int.from_bytes(data[:4], "little")
 
     def download(self, spec: NodeSpec, index: int, subindex: int, value: int,
@@ -243,14 +249,9 @@ class _Session:
                                     f"{_obj(index, subindex)} ({entry.name})") from exc
         label = what or entry.name
         self.beat()
-        try:
+        with _sdo_errors(f"{spec.label}: SDO write of {_obj(index, subindex)} ({label}) "
+                         f"= 0x{value:X}"):
             self.remote[spec.node_id].sdo.download(index, subindex, data)
-        except SdoAbortedError as exc:
-            raise hal.HardwareError(f"{spec.label}: SDO write of {_obj(index, subindex)} "
-                                    f"({label}) = 0x{value:X} aborted: {exc}") from exc
-        except SdoCommunicationError as exc:
-            raise hal.HardwareError(f"{spec.label}: SDO write of {_obj(index, subindex)} "
-                                    f"({label}) = 0x{value:X}: {exc}") from exc
         self.step("sdo_write", spec, object=_obj(index, subindex), name=label,
                   value=f"0x{value:X}")
 

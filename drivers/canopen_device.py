@@ -56,8 +56,8 @@ INJECT_KINDS = ("no_boot", "wrong_device_type", "sdo_abort", "emcy", "pre_operat
                 "stuck_disabled")
 SDO_ABORT_DEFAULT = 0x08000020  # "data cannot be transferred or stored to the application"
 COMM_OBJECTS = range(0x1000, 0x2000)
-_FAULT_STATES = (cp.DSM_FAULT_DISABLED, cp.DSM_FAULT_HOLD, cp.DSM_FAULT_REACTION,
-                 cp.DSM_NOT_READY)
+# FAULT_REACTION is passed at once (the reaction is the fail-safe spool): never stayed in.
+_FAULT_STATES = (cp.DSM_FAULT_DISABLED, cp.DSM_FAULT_HOLD, cp.DSM_NOT_READY)
 
 
 def _level(controlword: int) -> int:
