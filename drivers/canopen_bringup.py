@@ -46,6 +46,9 @@ BOOT_TIMEOUT_S = 2.0
 DSM_TIMEOUT_S = 1.0
 SDO_TIMEOUT_S = 0.3
 STATUS_POLL_S = 0.005  # statusword read again this often while waiting for a state
+# The notifier thread's receive timeout: stopping it waits for one (canopen's own, 1 s,
+# would hold the caller, and the controller's heartbeat, that long at each session's end).
+NOTIFIER_TIMEOUT_S = 0.01
 _DSM_STEPS = ((cp.CONTROLWORD_DISABLED, cp.DSM_DISABLED), (cp.CONTROLWORD_HOLD, cp.DSM_HOLD),
               (cp.CONTROLWORD_ACTIVE, cp.DSM_ACTIVE))
 
@@ -98,6 +101,18 @@ class BringUpReport:
     statusword: dict[int, int] = field(default_factory=dict)  # valves: the last one read
 
 
+def start_notifier(network: canopen.Network) -> None:
+    """Feed ``network`` from its bus in a notifier thread (what ``Network.connect`` does
+    with a given bus, but with a short receive timeout)."""
+    network.notifier = can.Notifier(network.bus, network.listeners, NOTIFIER_TIMEOUT_S)
+
+
+def stop_notifier(network: canopen.Network) -> None:
+    if network.notifier is not None:
+        network.notifier.stop(network.NOTIFIER_SHUTDOWN_TIMEOUT)
+        network.notifier = None
+
+
 @contextlib.contextmanager
 def _sdo_errors(transfer: str) -> Iterator[None]:
     """An SDO transfer's failure as a HardwareError; ``transfer`` names the node, the
@@ -133,26 +148,23 @@ class _Session:
         self.heartbeat: dict[int, int] = {}  # node -> the last NMT state its heartbeat gave
         self._heartbeat_event = threading.Condition(self._lock)
         self.remote: dict[int, canopen.RemoteNode] = {}
+        # Parsed when a write needs its types, once per file: the objects of the bring-up's
+        # own steps have CiA-defined types, so a shutdown parses nothing.
+        self._eds: dict[str, canopen.ObjectDictionary] = {}
         for spec in nodes:
             self._booted[spec.node_id] = threading.Event()
             self.network.subscribe(cp.HEARTBEAT_BASE + spec.node_id, self._on_heartbeat)
-            try:
-                node = canopen.RemoteNode(spec.node_id, spec.eds_path)
-            except (OSError, ValueError, KeyError) as exc:
-                raise hal.HardwareError(f"{spec.label}: cannot read its EDS "
-                                        f"{spec.eds_path}: {exc}") from exc
+            node = canopen.RemoteNode(spec.node_id, canopen.ObjectDictionary())
             node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
             self.network.add_node(node)
             self.remote[spec.node_id] = node
 
     def __enter__(self) -> _Session:
-        self.network.connect()  # the bus is given: this only starts the notifier
+        start_notifier(self.network)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.network.notifier is not None:
-            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
-            self.network.notifier = None
+        stop_notifier(self.network)
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) != 1:
@@ -233,21 +245,36 @@ class _Session:
             data = self.remote[spec.node_id].sdo.upload(index, subindex)
         return int.from_bytes(data[:4], "little")
 
-    def download(self, spec: NodeSpec, index: int, subindex: int, value: int,
-                 what: str = "") -> None:
-        od = self.remote[spec.node_id].object_dictionary
+    def _eds_entry(self, spec: NodeSpec, index: int, subindex: int
+                   ) -> canopen.objectdictionary.ODVariable:
+        od = self._eds.get(spec.eds_path)
+        if od is None:
+            try:
+                od = canopen.import_od(spec.eds_path, spec.node_id)
+            except (OSError, ValueError, KeyError) as exc:
+                raise hal.HardwareError(f"{spec.label}: cannot read its EDS "
+                                        f"{spec.eds_path}: {exc}") from exc
+            self._eds[spec.eds_path] = od
         try:
-            entry = od[index] if isinstance(od[index], canopen.objectdictionary.ODVariable) \
-                else od[index][subindex]
+            obj = od[index]
+            return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else \
+                obj[subindex]
         except KeyError:
             raise hal.HardwareError(f"{spec.label}: object {_obj(index, subindex)} is not in "
                                     f"its EDS {spec.eds_path}") from None
+
+    def download(self, spec: NodeSpec, index: int, subindex: int, value: int,
+                 what: str = "", fmt: str = "") -> None:
+        """Write ``value``, encoded by ``fmt`` (struct, for the objects CiA defines) or by
+        the node's EDS."""
+        entry = None if fmt else self._eds_entry(spec, index, subindex)
+        name = what if entry is None else entry.name
         try:
-            data = entry.encode_raw(value)
+            data = struct.pack(fmt, value) if entry is None else entry.encode_raw(value)
         except (ValueError, OverflowError, TypeError, struct.error) as exc:
             raise hal.HardwareError(f"{spec.label}: {value!r} does not fit object "
-                                    f"{_obj(index, subindex)} ({entry.name})") from exc
-        label = what or entry.name
+                                    f"{_obj(index, subindex)} ({name})") from exc
+        label = what or name
         self.beat()
         with _sdo_errors(f"{spec.label}: SDO write of {_obj(index, subindex)} ({label}) "
                          f"= 0x{value:X}"):
@@ -284,12 +311,12 @@ def _configure(s: _Session, spec: NodeSpec) -> None:
     for index, subindex, value in spec.writes:
         s.download(spec, index, subindex, value)
     s.download(spec, cp.OBJ_PRODUCER_HEARTBEAT, 0, spec.heartbeat_producer_ms,
-               "producer heartbeat time, ms")
+               "producer heartbeat time, ms", cp.FMT_U16)
     if spec.heartbeat_consumer_ms > 0:
         s.download(spec, cp.OBJ_CONSUMER_HEARTBEAT, spec.consumer_subindex,
                    cp.consumer_entry(s.controller_node_id, spec.heartbeat_consumer_ms),
                    f"consumer heartbeat of node {s.controller_node_id}, "
-                   f"{spec.heartbeat_consumer_ms} ms")
+                   f"{spec.heartbeat_consumer_ms} ms", cp.FMT_U32)
 
 
 def _read_statusword(s: _Session, spec: NodeSpec) -> int:
@@ -307,13 +334,13 @@ def _drive_valve(s: _Session, spec: NodeSpec, timeout_s: float, reset_faults: bo
                 f"{cp.describe_statusword(status)}: it latched a fault (read its EMCY or "
                 "0x1003); clear the cause, then bring it up with fault reset")
         # A rising edge of R with D set: back to DISABLED, never further.
-        s.download(spec, cp.OBJ_CONTROLWORD, 0, cp.CONTROLWORD_DISABLED, "controlword")
+        s.download(spec, cp.OBJ_CONTROLWORD, 0, cp.CONTROLWORD_DISABLED, "controlword", cp.FMT_U16)
         s.download(spec, cp.OBJ_CONTROLWORD, 0, cp.CONTROLWORD_DISABLED | cp.CW_RESET_FAULT,
-                   "controlword: fault reset")
+                   "controlword: fault reset", cp.FMT_U16)
     s.download(spec, cp.OBJ_SETPOINT, cp.SETPOINT_SUBINDEX, spec.safe_setpoint,
-               "set-point: safe, before ACTIVE")
+               "set-point: safe, before ACTIVE", cp.FMT_I16)
     for controlword, state in _DSM_STEPS:
-        s.download(spec, cp.OBJ_CONTROLWORD, 0, controlword, "controlword")
+        s.download(spec, cp.OBJ_CONTROLWORD, 0, controlword, "controlword", cp.FMT_U16)
         deadline_s = s.clock() + timeout_s
         while True:
             status = _read_statusword(s, spec)
@@ -397,10 +424,10 @@ def shut_down(bus: can.BusABC, nodes: Sequence[NodeSpec], *, controller_node_id:
             if spec.valve:
                 try:
                     s.download(spec, cp.OBJ_CONTROLWORD, 0, cp.CONTROLWORD_DISABLED,
-                               "controlword: fail-safe")
+                               "controlword: fail-safe", cp.FMT_U16)
                     if spec.heartbeat_consumer_ms > 0:
                         s.download(spec, cp.OBJ_CONSUMER_HEARTBEAT, spec.consumer_subindex, 0,
-                                   "consumer heartbeat: off")
+                                   "consumer heartbeat: off", cp.FMT_U32)
                 except hal.HardwareError as exc:
                     problems.append(str(exc))
         for spec in nodes:

@@ -383,6 +383,8 @@ class CanopenDevice:
 
     def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
         self._check_abort(index, subindex)
+        if index in cp.PDO_PARAMETERS:
+            self._check_pdo_write(index, subindex, data)
         if index == cp.OBJ_PRODUCER_HEARTBEAT:
             self._set_producer(struct.unpack_from("<H", data)[0])
         elif index == cp.OBJ_CONSUMER_HEARTBEAT and subindex:
@@ -391,6 +393,43 @@ class CanopenDevice:
             previous = self._controlword
             self._controlword = struct.unpack_from("<H", data)[0]
             self._apply_controlword(previous)
+
+    def _check_pdo_write(self, index: int, subindex: int, data: bytes) -> None:
+        """CiA 301's rules for PDO parameters, as a strict device enforces them: a mapping
+        is changed only while its PDO is invalid (COB-ID bit 31) and its count is 0; the
+        count only to objects that exist, are mappable and fit 64 bits; a valid PDO's
+        COB-ID is not changed (invalidate it first)."""
+        mapping = cp.is_pdo_mapping(index)
+        comm_index = index - 0x200 if mapping else index
+        if not mapping:
+            if subindex == 1:
+                old = self._read_u(index, 1)
+                new = int.from_bytes(data[:4], "little")
+                if not (old | new) & cp.PDO_INVALID and new != old:
+                    raise SdoAbortedError(0x06090030)  # value range of parameter exceeded
+            return
+        if not self._read_u(comm_index, 1) & cp.PDO_INVALID:
+            raise SdoAbortedError(0x06010000)  # unsupported access: the PDO is valid
+        if subindex:
+            if self._read_u(index, 0):
+                raise SdoAbortedError(0x06010000)  # the mapping count is not 0
+            return
+        od = self._node.object_dictionary
+        bits = 0
+        for sub in range(1, data[0] + 1):
+            entry = self._read_u(index, sub)
+            target, target_sub, length = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+            try:
+                obj = od[target]
+                var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) \
+                    else obj[target_sub]
+            except KeyError:
+                raise SdoAbortedError(0x06020000) from None  # object does not exist
+            if not var.pdo_mappable or len(var) != length:
+                raise SdoAbortedError(0x06040041)  # object cannot be mapped to the PDO
+            bits += length
+        if bits > 64:
+            raise SdoAbortedError(0x06040042)  # PDO length exceeded
 
     # --- frames out -------------------------------------------------------------------------
     def _send_emcy(self, code: int, manufacturer: bytes = b"") -> None:

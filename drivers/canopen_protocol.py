@@ -38,6 +38,9 @@ NMT_ENTER_PRE_OPERATIONAL = 0x80
 NMT_RESET_NODE = 0x81
 NMT_RESET_COMMUNICATION = 0x82
 
+# struct formats of the objects CiA 301 and 408 type (UNSIGNED16, UNSIGNED32, INTEGER16)
+FMT_U16, FMT_U32, FMT_I16 = "<H", "<L", "<h"
+
 # --- CiA 301 objects ----------------------------------------------------------------------
 OBJ_DEVICE_TYPE = 0x1000
 OBJ_ERROR_REGISTER = 0x1001
@@ -45,6 +48,16 @@ OBJ_CONSUMER_HEARTBEAT = 0x1016
 OBJ_PRODUCER_HEARTBEAT = 0x1017
 OBJ_IDENTITY = 0x1018
 IDENTITY_FIELDS = ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"))
+# PDO parameters: communication 0x1400.. (RPDO), 0x1800.. (TPDO); mapping 0x200 above each.
+PDO_PARAMETERS = range(0x1400, 0x1C00)
+PDO_INVALID = 0x80000000  # COB-ID bit 31: the PDO does not exist (may be reconfigured)
+
+
+def is_pdo_mapping(index: int) -> bool:
+    """0x1600..0x17FF (RPDO) or 0x1A00..0x1BFF (TPDO) mapping parameters."""
+    return 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00
+
+
 # Error register (0x1001) bits a simulated device sets with its EMCY.
 ERROR_REGISTER_GENERIC = 0x01
 ERROR_REGISTER_COMMUNICATION = 0x10

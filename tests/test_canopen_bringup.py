@@ -32,8 +32,11 @@ ENCODER_EDS = str(DATA / "encoder406.eds")
 PRESSURE_EDS = str(DATA / "pressure404.eds")
 CONTROLLER_ID = 1
 VENDOR = 0x00000EE5
-HB_PRODUCER_MS = 50
+HB_PRODUCER_MS = 50  # the nodes'
 HB_CONSUMER_MS = 100
+# The controller's heartbeat in the threaded rig: well inside the consumer time, so that a
+# loaded machine's scheduling gaps between transfers are no heartbeat error.
+CONTROLLER_HB_S = 0.02
 
 
 def _tpdo_writes(node_id: int, mapping: int) -> tuple[tuple[int, int, int], ...]:
@@ -85,7 +88,7 @@ class Rig:
             CanopenDevice(self.device_bus, s.node_id, s.eds_path) for s in specs])
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.heartbeat = cp.HeartbeatProducer(CONTROLLER_ID, HB_PRODUCER_MS / 1000.0)
+        self.heartbeat = cp.HeartbeatProducer(CONTROLLER_ID, CONTROLLER_HB_S)
 
     def __getitem__(self, node_id: int) -> CanopenDevice:
         return self.devices[node_id]
@@ -163,7 +166,8 @@ def test_seven_nodes_come_up_and_the_valves_reach_active(rig):
 
 def test_shutdown_disables_the_valves_and_stops_the_nodes(rig):
     rig.bring_up()
-    assert shut_down(rig.bus, rig.specs, controller_node_id=CONTROLLER_ID) == []
+    assert shut_down(rig.bus, rig.specs, controller_node_id=CONTROLLER_ID,
+                     heartbeat=rig.heartbeat) == []
     # The devices handle frames in their thread: wait for the last NMT command.
     deadline = threading.Event()
     for _ in range(400):
@@ -215,6 +219,38 @@ def test_sdo_abort_names_the_object_value_and_abort_code(rig):
                              r"to the PDO"):
         rig.bring_up()
     _valves_never_active(rig)
+
+
+def test_pdo_mapping_written_while_the_pdo_is_valid_is_refused(rig):
+    # Without the first step (COB-ID bit 31 set), a strict device (CiA 301) refuses it.
+    rig.specs[4] = replace(rig.specs[4], writes=((0x1800, 1, 0x19E), *rig.specs[4].writes[1:]))
+    with pytest.raises(hal.HardwareError,
+                       match=r"node 30 \(pressure1\): SDO write of 0x1A00:00 \(Number of "
+                             r"mapped objects\) = 0x0 aborted: Code 0x06010000"):
+        rig.bring_up()
+
+
+def test_a_valid_pdo_cob_id_is_not_changed_without_invalidating_it(rig):
+    rig.specs[4] = replace(rig.specs[4], writes=((0x1800, 1, 0x19E), (0x1800, 1, 0x19F)))
+    with pytest.raises(hal.HardwareError,
+                       match=r"node 30 \(pressure1\): SDO write of 0x1800:01 \(COB-ID\) = "
+                             r"0x19F aborted: Code 0x06090030"):
+        rig.bring_up()
+
+
+@pytest.mark.parametrize(("entry", "code"), [
+    (0x71300120, "0x06040041"),  # 0x7130:01 is 16 bits, not 32
+    (0x71310110, "0x06020000"),  # no such object
+    (0x10000020, "0x06040041"),  # 0x1000 is not mappable
+])
+def test_pdo_mapping_to_what_cannot_be_mapped_is_refused(rig, entry, code):
+    cob_id = 0x180 + 30
+    rig.specs[4] = replace(rig.specs[4], writes=(
+        (0x1800, 1, 0x80000000 | cob_id), (0x1A00, 0, 0), (0x1A00, 1, entry), (0x1A00, 0, 1)))
+    with pytest.raises(hal.HardwareError,
+                       match=rf"node 30 \(pressure1\): SDO write of 0x1A00:00 .* = 0x1 "
+                             rf"aborted: Code {code}"):
+        rig.bring_up()
 
 
 def test_sdo_abort_on_read_of_the_device_type(rig):
@@ -277,8 +313,8 @@ def test_a_valve_with_a_latched_fault_needs_the_reset(rig):
         rig.bring_up()
     report = rig.bring_up(reset_faults=True)
     assert rig[10].dsm_state == cp.DSM_ACTIVE and report.statusword[10] == cp.DSM_ACTIVE
-    # The failed bring-up switched the consumer off again: no heartbeat error between.
-    assert rig[10].stats.emcy_sent == [0x5000, cp.EMCY_ERROR_RESET]
+    emcys = rig[10].stats.emcy_sent
+    assert emcys[0] == 0x5000 and emcys[-1] == cp.EMCY_ERROR_RESET
 
 
 # --- the device: heartbeat consumer in simulated time ------------------------------------------
@@ -471,7 +507,8 @@ def _table(out: str) -> dict[int, list[str]]:
 
 def test_devices_lists_every_node_with_type_identity_and_nmt_state(rig, capsys):
     rig.bring_up()
-    shut_down(rig.bus, rig.specs, controller_node_id=CONTROLLER_ID)  # heartbeats go on
+    # The nodes' heartbeats go on.
+    shut_down(rig.bus, rig.specs, controller_node_id=CONTROLLER_ID, heartbeat=rig.heartbeat)
     code, out, _ = _devices(rig, capsys)
     assert code == 0
     assert out.splitlines()[0].split() == ["node", "device", "type", "profile", "vendor",

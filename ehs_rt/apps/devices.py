@@ -25,6 +25,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.can_backend import make_bus
+from ehs_rt.drivers.canopen_bringup import start_notifier, stop_notifier
 
 SCAN_TIMEOUT_S = 0.2  # every node answers an expedited upload well within this
 LISTEN_S = 0.3  # at least this long for heartbeats (a typical producer time is 100 ms)
@@ -83,7 +84,7 @@ def scan(bus: can.BusABC, timeout_s: float = SCAN_TIMEOUT_S, listen_s: float = L
         network.subscribe(cp.SDO_TX_BASE + node, on_sdo)
         network.subscribe(cp.HEARTBEAT_BASE + node, on_heartbeat)
     start_s = time.monotonic()
-    network.connect()  # the bus is given: this starts the notifier only
+    start_notifier(network)
     try:
         for node in node_ids:
             network.send_message(cp.SDO_RX_BASE + node, _UPLOAD_0x1000)
@@ -105,7 +106,7 @@ def scan(bus: can.BusABC, timeout_s: float = SCAN_TIMEOUT_S, listen_s: float = L
             for row in found:
                 row.nmt_state = states.get(row.node_id)
     finally:
-        network.notifier.stop(network.NOTIFIER_SHUTDOWN_TIMEOUT)
+        stop_notifier(network)
     return found
 
 
