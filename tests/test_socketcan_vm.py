@@ -27,6 +27,9 @@ Scenarios, each with a fresh sim node (its plant starts from the initial state):
 * **third node**: tools/bus_intruder.py on vcan0 hijacks valve 1 or sends a second
   position 1 source: a latched ``foreign_transmitter`` / ``duplicate_source`` within 10
   cycles of its first frame (the same scenarios as tests/test_two_process.py's).
+* **CANopen**: the seven simulated nodes of tests/test_canopen_bringup.py on one socket, the
+  controller's bring-up on another (NMT, SDO, the valves to ACTIVE), its shutdown, and
+  ``ehs-rt devices --check`` over vcan0.
 
 Python under TCG is many times slower than on the host: the runs are short, the time limits
 only stop a broken run, and no time is asserted (docs/architecture.md); ``pytest -rP``
@@ -48,13 +51,20 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
+import can
 import pytest
+from test_canopen_bringup import CONTROLLER_ID, seven_nodes
 
+from ehs_rt.apps import cli
+from ehs_rt.drivers import canopen_protocol as cp
+from ehs_rt.drivers.canopen_bringup import bring_up, shut_down
+from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
 from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameMap
 
 REPO = Path(__file__).resolve().parents[1]
@@ -741,3 +751,46 @@ def test_socketcan_subset_passes_in_the_vm():
     assert counts.get("xfailed", 0) == xfailed, summary[-1]
     for bad in ("failed", "skipped", "error", "errors", "xpassed"):
         assert counts.get(bad, 0) == 0, summary[-1]
+
+
+# --- CANopen bring-up over vcan0 (drivers/canopen_bringup.py, drivers/canopen_device.py) -----
+@socketcan
+def test_canopen_bring_up_and_devices_scan_over_vcan0(vcan0, capsys, tmp_path):
+    """The seven simulated nodes of tests/test_canopen_bringup.py on their own socket, the
+    controller's bring-up on another: the same bring-up as on the in-process bus, through
+    the kernel; then ``ehs-rt devices --check`` sees them. The time-outs are generous: Python
+    is slow under TCG, and no time is asserted."""
+    specs = seven_nodes()
+    device_bus = can.Bus(interface="socketcan", channel=vcan0)
+    bus = can.Bus(interface="socketcan", channel=vcan0)
+    devices = DeviceSet(device_bus, [CanopenDevice(device_bus, s.node_id, s.eds_path)
+                                     for s in specs])
+    stop = threading.Event()
+    thread = threading.Thread(target=devices.run, args=(stop, 0.005), daemon=True)
+    thread.start()
+    heartbeat = cp.HeartbeatProducer(CONTROLLER_ID, 0.02)
+    try:
+        report = bring_up(bus, specs, controller_node_id=CONTROLLER_ID, heartbeat=heartbeat,
+                          boot_timeout_s=60.0, dsm_timeout_s=60.0, sdo_timeout_s=10.0)
+        print(f"bring-up over {vcan0}: {report.duration_s:.2f} s, {len(report.steps)} steps")
+        for spec in specs:
+            assert devices[spec.node_id].operational
+            if spec.valve:
+                assert devices[spec.node_id].dsm_state == cp.DSM_ACTIVE
+        assert shut_down(bus, specs, controller_node_id=CONTROLLER_ID, heartbeat=heartbeat,
+                         sdo_timeout_s=10.0) == []
+        nodes = tmp_path / "nodes.yaml"
+        nodes.write_text("nodes:\n" + "".join(
+            f"  {s.name}: {{node_id: {s.node_id}, eds: {s.eds_path}}}\n" for s in specs))
+        capsys.readouterr()
+        code = cli.main(["devices", "--interface", "socketcan", "--channel", vcan0,
+                         "--timeout", "5", "--listen", "5", "--check", "--nodes", str(nodes)])
+        out, err = capsys.readouterr()
+        print(out)
+        assert code == 0, err
+        assert out.splitlines()[-1] == f"ok: the {len(specs)} nodes of the profile"
+    finally:
+        stop.set()
+        thread.join(30)
+        bus.shutdown()
+        device_bus.shutdown()
