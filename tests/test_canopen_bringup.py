@@ -21,6 +21,7 @@ import yaml
 
 from ehs_rt import hal
 from ehs_rt.apps import cli
+from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import NodeSpec, bring_up, shut_down
 from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
@@ -552,12 +553,20 @@ def test_devices_check_names_each_difference(rig, capsys, tmp_path):
         "3 difference(s) from the profile"]
 
 
-def test_devices_check_without_a_profile_says_where_it_looked(capsys, tmp_path):
+def test_devices_check_without_a_profile_says_where_it_looked(capsys):
     code = cli.main(["devices", "--interface", "inprocess", "--channel", "nowhere",
-                     "--check", "--config", str(tmp_path)])
+                     "--check", "--profile", "nosuch"])
     assert code == 2
     err = capsys.readouterr().err
-    assert f"--check: no profile {tmp_path / 'canopen' / 'profile.yaml'}" in err
+    assert f"--check: no profile {DEFAULT_CONFIG_DIR / 'nosuch' / 'profile.yaml'}" in err
+
+
+def test_devices_channel_from_the_config_and_set(rig, capsys):
+    # hardware.yaml's channel, overridden as every command's config is: the rig's.
+    capsys.readouterr()
+    code = cli.main(["devices", "--interface", "inprocess", "--timeout", "0.1", "--listen",
+                     "0.1", "--set", f"hardware.channel={rig.channel}"])
+    assert code == 0 and len(_table(capsys.readouterr().out)) == 7
 
 
 def test_devices_profile_with_a_bad_node_is_named(capsys, tmp_path):

@@ -350,7 +350,7 @@ def test_check_directory_sets_gains_in_the_default_set_only(cfg: Path) -> None:
 # Each subcommand that loads config, with what else it needs to parse.
 COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune": [],
             "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
-            "plot": ["run-dir"], "evaluate": []}
+            "plot": ["run-dir"], "evaluate": [], "devices": []}
 
 
 def test_every_command_that_loads_config_takes_set() -> None:

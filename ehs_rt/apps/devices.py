@@ -22,7 +22,8 @@ import canopen
 import yaml
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
+from ehs_rt.apps.options import add_set_arg
+from ehs_rt.config import load_config
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.can_backend import make_bus
 from ehs_rt.drivers.canopen_bringup import start_notifier, stop_notifier
@@ -191,15 +192,17 @@ def compare(found: list[FoundNode], expected: list[ExpectedNode]) -> list[str]:
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
+    config = load_config(args.config, overrides=args.overrides)
+    channel = args.channel or config.hardware.channel
     expected = None
     if args.check:
         file = (Path(args.nodes) if args.nodes else
-                Path(args.config or DEFAULT_CONFIG_DIR) / args.profile / PROFILE_FILE)
+                Path(config.directory) / args.profile / PROFILE_FILE)
         if not file.is_file():
             raise ValueError(f"--check: no profile {file}: give the expected nodes with "
                              "--nodes FILE (nodes: NAME: {node_id: N, eds: FILE})")
         expected = load_expected(file)
-    bus = make_bus(args.interface, args.channel)
+    bus = make_bus(args.interface, channel)
     try:
         found = scan(bus, timeout_s=args.timeout, listen_s=args.listen)
     finally:
@@ -222,13 +225,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("devices", help="scan the CANopen nodes on a bus by SDO; "
                                               "--check compares them with the profile")
     p.add_argument("--interface", default="socketcan", help="python-can interface")
-    p.add_argument("--channel", default="vcan0", help="CAN channel")
+    p.add_argument("--channel", default=None,
+                   help="CAN channel (default: config/hardware.yaml channel)")
     p.add_argument("--check", action="store_true",
                    help="compare with the profile's nodes; exit 1 on a difference")
     p.add_argument("--profile", default="canopen",
                    help="the profile whose nodes --check expects: config/NAME/profile.yaml")
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory (default: the package's config/)")
+    add_set_arg(p)
     p.add_argument("--nodes", metavar="FILE", default=None,
                    help="the expected nodes from this YAML instead (nodes: NAME: "
                         "{node_id: N, eds: FILE})")
