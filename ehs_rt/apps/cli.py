@@ -16,6 +16,7 @@ from ehs_rt.apps import (
     bench,
     check_config,
     dbc,
+    devices,
     evaluate,
     monitor,
     plot,
@@ -30,8 +31,8 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, monitor, check_config, simulate, run, sim_node, reproduce, tune, evaluate,
-        safety_table, bench, dbc)
+APPS = (plot, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
+        evaluate, safety_table, bench, dbc)
 
 
 def build_parser() -> argparse.ArgumentParser:
