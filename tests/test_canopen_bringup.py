@@ -21,7 +21,6 @@ import yaml
 
 from ehs_rt import hal
 from ehs_rt.apps import cli
-from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import NodeSpec, bring_up, shut_down
 from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
@@ -553,12 +552,12 @@ def test_devices_check_names_each_difference(rig, capsys, tmp_path):
         "3 difference(s) from the profile"]
 
 
-def test_devices_check_without_a_profile_says_where_it_looked(capsys):
+def test_devices_check_on_the_ehs_profile_asks_for_a_canopen_one(capsys):
     code = cli.main(["devices", "--interface", "inprocess", "--channel", "nowhere",
-                     "--check", "--profile", "nosuch"])
+                     "--check"])
     assert code == 2
     err = capsys.readouterr().err
-    assert f"--check: no profile {DEFAULT_CONFIG_DIR / 'nosuch' / 'profile.yaml'}" in err
+    assert "--check: the ehs profile has no CANopen nodes; give --profile canopen" in err
 
 
 def test_devices_channel_from_the_config_and_set(rig, capsys):

@@ -196,8 +196,11 @@ def cmd_devices(args: argparse.Namespace) -> int:
     channel = args.channel or config.hardware.channel
     expected = None
     if args.check:
+        if not args.nodes and config.hardware.profile == "ehs":
+            raise ValueError("--check: the ehs profile has no CANopen nodes; give --profile "
+                             "canopen (or --nodes FILE)")
         file = (Path(args.nodes) if args.nodes else
-                Path(config.directory) / args.profile / PROFILE_FILE)
+                Path(config.directory) / config.hardware.profile / PROFILE_FILE)
         if not file.is_file():
             raise ValueError(f"--check: no profile {file}: give the expected nodes with "
                              "--nodes FILE (nodes: NAME: {node_id: N, eds: FILE})")
@@ -229,8 +232,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="CAN channel (default: config/hardware.yaml channel)")
     p.add_argument("--check", action="store_true",
                    help="compare with the profile's nodes; exit 1 on a difference")
-    p.add_argument("--profile", default="canopen",
-                   help="the profile whose nodes --check expects: config/NAME/profile.yaml")
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory (default: the package's config/)")
     add_set_arg(p)
