@@ -48,6 +48,8 @@ def _proc_sample(pid: int) -> tuple[float, int, int] | None:
     except (FileNotFoundError, ProcessLookupError, PermissionError):
         return None
     fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+    if "VmRSS" not in fields:  # exited, not yet reaped (a zombie has no memory)
+        return None
     rss_mb = int(fields["VmRSS"].split()[0]) / 1024.0
     return rss_mb, fds, int(fields["Threads"])
 
