@@ -2,7 +2,7 @@
 
 :func:`bring_up` takes a python-can bus and the nodes (:class:`NodeSpec`) and does, in
 order, each step logged and each failure a :class:`ehs_rt.hal.HardwareError` that names the
-node, the object and what was expected (docs/canopen-bringup.md):
+node, the object and what was expected (docs/canopen.md):
 
 1. NMT reset communication of every node, and its boot-up message (0x700 + id, 0x00)
    within ``boot_timeout_s``;
