@@ -37,6 +37,7 @@ import numpy as np
 from ehs_rt import hal
 from ehs_rt.config.schema import Config, ConfigError, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
+from ehs_rt.drivers.canopen_protocol import EMCY_BASE, decode_emcy
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
     SENSOR_FRAMES,
@@ -262,6 +263,11 @@ class CanBackend(hal.HardwareInterface):
         self._rejects_seen = [0] * len(fk.REJECT_CAUSES)
         present = list(frame_map.heartbeats)
         self._heartbeat_ids = {frame_map[n].frame_id: j for j, n in enumerate(present)}
+        # A CANopen profile's nodes send EMCY (0x080 + node ID) when they detect an error of
+        # their own: the device's name by COB-ID, each one a fault (SafetyMonitor).
+        canopen = hardware.canopen
+        self._emcy_ids = ({EMCY_BASE + node.node_id: name for name, node in canopen.nodes.items()}
+                          if canopen is not None else {})
         self.heartbeat_names = tuple(present)
         self.heartbeat_cycle = [-1] * len(present)
         self._heartbeat_codecs = tuple(frame_map[n] for n in present)
@@ -347,6 +353,7 @@ class CanBackend(hal.HardwareInterface):
             frames = [(i, self._sensor_ext[j]) for i, j in self._sensor_of.items()]
             frames += [(i, self.frame_map.by_id[i].is_extended) for i in self._heartbeat_ids]
             frames += list(self._tx_ext.items())  # ours, to see a foreign sender on them
+            frames += [(i, False) for i in self._emcy_ids]
             self.bus = open_bus(self.interface, self.channel, frames)
         self._recv = None  # bound to the bus on the first read
         self._echoes = receives_own(self.bus)
@@ -514,6 +521,10 @@ class CanBackend(hal.HardwareInterface):
                 self._foreign(msg)
             return
         self.stats.received += 1
+        device = self._emcy_ids.get(msg.arbitration_id)
+        if device is not None and not msg.is_extended_id:
+            self._emcy(device, msg)
+            return
         known = self.frame_map.by_id.get(msg.arbitration_id)
         if known is None or known.is_extended != msg.is_extended_id:
             self.stats.reject("unknown_id")
@@ -522,6 +533,19 @@ class CanBackend(hal.HardwareInterface):
         # A remote frame on a heartbeat ID is a node-guarding request, not a heartbeat.
         if node is not None and not msg.is_remote_frame:
             self._heartbeat(node, msg)
+
+    def _emcy(self, device: str, msg: can.Message) -> None:
+        """An EMCY of one of the profile's nodes: counted, and the last one kept for the
+        fault it is (an 8-byte frame; anything else on the ID is rejected)."""
+        decoded = decode_emcy(msg)
+        if decoded is None:
+            self.stats.reject("emcy_invalid")
+            return
+        node, code, meaning = decoded
+        self.stats.emcy += 1
+        self.stats.last_emcy = {"device": device, "node_id": node,
+                                "error_code": f"0x{code:04X}", "meaning": meaning,
+                                "error_register": f"0x{msg.data[2]:02X}"}
 
     @staticmethod
     def _own_echo(echoes: deque, msg: can.Message) -> bool:

@@ -21,13 +21,16 @@ from ehs_rt.config import ConfigError, load_config
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.can_backend import CanBackend, sensor_table
+from ehs_rt.drivers.canopen_protocol import emcy_frame
 from ehs_rt.drivers.codec import (
     SENSOR_FRAMES,
     VALVE_FRAMES,
     FrameMap,
     frame_map,
 )
+from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.drivers.simnode import SimNode
+from ehs_rt.safety import CAUSE, SafetyMonitor
 
 CANOPEN = ["hardware.profile=canopen"]
 
@@ -385,3 +388,41 @@ def test_profile_is_a_set_of_hardware_profile_wherever_set_is_taken():
         assert args.overrides == ["runtime.rate_hz=300", "hardware.profile=canopen"], command
     # The default list is never changed in place.
     assert cli.build_parser().parse_args(["run"]).overrides == []
+
+
+def test_an_emcy_of_a_profile_node_is_a_latched_fault_naming_it(co_config, co_map,
+                                                                request):
+    """A node's EMCY (0x080 + node ID): counted with its device, code and CiA 301 meaning,
+    and the fault `emcy` in the cycle it arrives, the monitor latched; an EMCY of a node the
+    profile does not have is an unknown ID, as before."""
+    channel = f"emcy-{request.node.name}"
+    node_bus, bus, third = (InProcessBus(channel=channel) for _ in range(3))
+    sim = replace(co_config.hardware.sim_node, timing="lockstep")
+    node = SimNode(node_bus, co_map, co_config.plant, sim, co_config.period_s)
+    backend = CanBackend(co_config.hardware, co_map, co_config.period_s, bus=bus,
+                         peer=lambda: node.poll(0.0), lockstep=True)
+    monitor = SafetyMonitor(co_config.safety, co_config.period_s, backend.heartbeat_names)
+    valve = co_config.hardware.canopen.nodes["valve2"]
+    try:
+        backend.configure()
+        backend.activate()
+        codes = []
+        for k in range(6):
+            if k == 2:
+                third.send(emcy_frame(127, 0x1000, 0x01))  # no such node: unknown
+            if k == 4:
+                third.send(emcy_frame(valve.node_id, 0x2310, 0x03))
+            m = backend.read(k, k * co_config.period_s)
+            codes.append(monitor.check_frames(k, m, backend.heartbeat_cycle, backend.stats))
+            backend.write(backend.commands)
+        assert backend.stats.rejected_by_cause.get("unknown_id", 0) >= 1
+        assert backend.stats.emcy == 1
+        assert codes[:4] == [0, 0, 0, 0] and codes[4] == CAUSE["emcy"].code
+        assert monitor.fault == {**monitor.fault, "cause": "emcy", "device": "valve2",
+                                 "node_id": valve.node_id, "error_code": "0x2310",
+                                 "error_register": "0x03"}
+        assert "current" in monitor.fault["meaning"].lower()
+    finally:
+        backend.shutdown()
+        for b in (node_bus, bus, third):
+            b.shutdown()

@@ -208,6 +208,8 @@ NOT_INJECTED = {
     "cycle_stall": "tests/test_flood_and_stalls.py::test_a_single_200_ms_stall_is_cycle_stall",
     "sensor_frames_lost": "tests/test_safety_units.py::test_frames_lost_often_but_never_4_in_a_"
                           "row_fault_as_sensor_frames_lost",
+    "emcy": "tests/test_canopen_profile.py::test_an_emcy_of_a_profile_node_is_a_latched_fault_"
+            "naming_it",
 }
 
 

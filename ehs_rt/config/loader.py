@@ -792,7 +792,9 @@ def _pdo_of(frame: PdoConfig, path: str, od: Any, eds: Path,
     mapped = {(e.index, e.subindex) for e in entries}
     for name, sig in frame.signals.items():
         if (sig.index, sig.subindex) not in mapped:
-            problems.add(f"{path}.signals.{name}.index",
+            # Named by both keys: either may be the one that is wrong (or missing: the
+            # sub-index defaults to 0).
+            problems.add(f"{path}.signals.{name}.index/subindex",
                          f"expected an object that {frame.pdo} of {eds} maps "
                          f"({', '.join(f'0x{i:04X}:{s}' for i, s in sorted(mapped))}), got "
                          f"0x{sig.index:04X} sub-index {sig.subindex}")

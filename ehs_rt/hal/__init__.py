@@ -121,6 +121,10 @@ class FrameStats:
     # allow (see CanBackend), and what the last one was: device, state, dlc, expected.
     heartbeats_invalid: int = 0
     last_invalid_heartbeat: dict | None = None
+    # EMCY frames of a CANopen profile's nodes, and the last one: device, node, error code
+    # and its CiA 301 meaning.
+    emcy: int = 0
+    last_emcy: dict | None = None
 
     def reject(self, cause: str, count: int = 1) -> None:
         self.rejected += count
@@ -136,7 +140,8 @@ class FrameStats:
                 "last_foreign_id": (hex(self.last_foreign_id) if self.last_foreign_id >= 0
                                     else None),
                 "heartbeats_invalid": self.heartbeats_invalid,
-                "last_invalid_heartbeat": self.last_invalid_heartbeat}
+                "last_invalid_heartbeat": self.last_invalid_heartbeat,
+                "emcy": self.emcy, "last_emcy": self.last_emcy}
 
 
 class HardwareInterface(ABC):

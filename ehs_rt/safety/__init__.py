@@ -90,6 +90,9 @@ CAUSES = (
     Cause(25, "telemetry_lost", "with telemetry_required: a telemetry row or recorded frame "
           "could not be written (full disk, the writer a whole ring behind)",
           "the cycle after the writer's pass (flush interval 0.25 s)"),
+    Cause(28, "emcy", "an EMCY of a CANopen profile's node (the device found an error of its "
+          "own: the fault names it, its error code and the code's CiA 301 meaning)",
+          "the cycle it is received"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_BY_CODE = {c.code: c.name for c in CAUSES}
@@ -176,6 +179,8 @@ class SafetyMonitor:
         # in the fault state before a reset) trips the first active cycle: it is still one.
         self._foreign_seen = 0
         self._heartbeats_invalid_seen = 0
+        # Not reset by arm(): an EMCY before activation is a device's error all the same.
+        self._emcy_seen = 0
 
     # --- latch ------------------------------------------------------------------------------
     @property
@@ -326,6 +331,9 @@ class SafetyMonitor:
         if stats.heartbeats_invalid != self._heartbeats_invalid_seen:
             self._heartbeats_invalid_seen = stats.heartbeats_invalid
             return self.trip(cycle, "heartbeat_invalid", **(stats.last_invalid_heartbeat or {}))
+        if stats.emcy != self._emcy_seen:
+            self._emcy_seen = stats.emcy
+            return self.trip(cycle, "emcy", **(stats.last_emcy or {}))
         # Heartbeats: the device's last one, or activation if none came yet. The oldest one
         # first (one call), the device only when it is too old.
         timeout = self.heartbeat_timeout_cycles
@@ -514,7 +522,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "value_frozen": min(c.frozen_pressure_cycles, c.frozen_force_cycles),
         "sensor_frames_lost": math.floor(c.max_frames_lost_fraction
                                          * monitor._lost_cycles) + 1,
-        "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1,
+        "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1, "emcy": 1,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
