@@ -117,6 +117,19 @@ def receives_own(bus: can.BusABC) -> bool:
     return bool(getattr(bus, "receive_own_messages", False))  # python-can's virtual bus
 
 
+# python-can interfaces without a CAN controller: any process on udp_multicast's group can
+# send an error frame, and it says nothing about a bus state.
+CONTROLLERLESS_INTERFACES = ("udp_multicast",)
+
+
+def has_can_controller(bus: can.BusABC) -> bool:
+    """Whether the error frames on ``bus`` come from a CAN controller (hardware, or the
+    simulated plant's on an in-process or virtual bus)."""
+    module = type(bus).__module__
+    return not any(module.startswith(f"can.interfaces.{name}")
+                   for name in CONTROLLERLESS_INTERFACES)
+
+
 def open_advice(interface: str, channel: str, exc: OSError) -> str:
     what = f"cannot open {interface} channel {channel!r}: {exc.strerror or exc}"
     if exc.errno == errno.EAFNOSUPPORT:
@@ -299,6 +312,7 @@ class CanBackend(hal.HardwareInterface):
         self._tx_ext = {c.frame_id: c.is_extended for c in (self._sync, *valves)}
         self._echo_queues = {i: deque(maxlen=ECHO_DEPTH) for i in self._tx_ext}
         self._echoes = False  # the bus hands back what we send (set on configure)
+        self._controller = True  # error frames report a CAN controller's state (configure)
         self.sent_saturated = 0
         self._syncs = 0  # SYNCs sent
         # What a healthy bus brings per cycle: one frame per sensor, the echoes of our own
@@ -357,6 +371,7 @@ class CanBackend(hal.HardwareInterface):
             self.bus = open_bus(self.interface, self.channel, frames)
         self._recv = None  # bound to the bus on the first read
         self._echoes = receives_own(self.bus)
+        self._controller = has_can_controller(self.bus)
 
     def on_shutdown(self) -> None:
         if self.bus is not None and self._own_bus:
@@ -400,6 +415,7 @@ class CanBackend(hal.HardwareInterface):
                                             self._recv)
         deadline = m.sync_time_s + (LOCKSTEP_TIMEOUT_S if self.lockstep else self.window_s)
         received = 0
+        failed = False  # a receive error in this read
         left = self._frames_left
         while pending and left:
             if no_wait:
@@ -414,9 +430,17 @@ class CanBackend(hal.HardwareInterface):
             try:
                 msg = recv(wait, deadline)
             except (can.CanError, OSError) as exc:
+                # One datagram python-can cannot unpack (udp_multicast), one failed read:
+                # counted with the bus errors, and the read goes on, so the sensor frames
+                # behind it are still taken this cycle. A second in one read (a socket
+                # that keeps failing) ends it.
                 self.stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
-                break
+                if failed:
+                    break
+                failed = True
+                left -= 1
+                continue
             if msg is None:
                 break
             left -= 1
@@ -485,13 +509,18 @@ class CanBackend(hal.HardwareInterface):
         are late, counted as such, and never taken for this cycle's measurements. They
         count against the read's bound of frames, and take at most a window's time."""
         recv, stats, clock = self._recv, self.stats, self.clock
+        failed = False
         while self._frames_left and clock() <= deadline_s:
             try:
                 msg = recv(0.0, deadline_s)
             except (can.CanError, OSError) as exc:
                 stats.receive_errors += 1
                 self._fault("receive_error", detail=str(exc))
-                return
+                if failed:
+                    return
+                failed = True  # as in read(): the drain goes on after one
+                self._frames_left -= 1
+                continue
             if msg is None:
                 return
             self._frames_left -= 1
@@ -508,6 +537,13 @@ class CanBackend(hal.HardwareInterface):
         echoed frames, heartbeats, unknown IDs."""
         if msg.is_error_frame:
             self.stats.error_frames += 1
+            if not self._controller:
+                # Sent by a process, not a controller: counted with the bus errors (a flood
+                # of them is the fault bus_errors), never a bus-off whatever its class bits.
+                self._fault("error_frame", error_class=hex(msg.arbitration_id),
+                            detail=f"sent by a process: {self.interface} has no CAN "
+                                   "controller, so it is no bus state")
+                return
             if msg.arbitration_id & CAN_ERR_BUSOFF:
                 self.stats.bus_off += 1
                 cause = "bus_off"

@@ -646,15 +646,21 @@ class SimNode:
         """Poll until stop_event is set (the body of a thread or of a sim-node process).
         A bus that fails under it (the interface set down: ENETDOWN) is counted in
         ``stats.receive_errors`` and ridden out, as a device on a real bus would."""
+        failing = False  # the last poll raised too
         while not stop_event.is_set():
             try:
                 self.poll(poll_s)
+                failing = False
             except (can.CanOperationError, OSError) as exc:
                 if stop_event.is_set():
                     return  # the bus was shut down under us as part of stopping
                 self.stats.receive_errors += 1
                 self.last_bus_error = str(exc)
-                stop_event.wait(poll_s)  # not a busy loop while the interface is down
+                # One bad datagram (udp_multicast) costs no time: the next SYNC is answered
+                # as usual. An interface that keeps failing is not polled in a busy loop.
+                if failing:
+                    stop_event.wait(poll_s)
+                failing = True
 
     def start_thread(self) -> threading.Thread:
         """Run the node in a daemon thread (in-process realtime mode); stop() ends it."""

@@ -362,3 +362,48 @@ def test_the_drop_in_joins_the_namespace_the_setup_unit_makes():
     # The run-directory pruning the drop-in puts back is the unit's own line.
     prune = [line for line in conf.splitlines() if line.startswith("ExecStartPre=-")]
     assert prune and prune[0] in (ROOT / "systemd" / "ehs-rt.service").read_text().splitlines()
+
+
+class _FailsOnce(InProcessBus):
+    """An in-process bus whose ``fail_in``-th read from now raises, once, as python-can's
+    udp_multicast does for a datagram it cannot unpack."""
+
+    fail_in = 0
+
+    def _recv_internal(self, timeout):
+        if self.fail_in:
+            self.fail_in -= 1
+            if not self.fail_in:
+                raise can.CanOperationError("could not unpack received message")
+        return super()._recv_internal(timeout)
+
+
+def test_one_receive_error_costs_no_sensor_frame(config, frame_map):
+    channel = "bus-integrity-fails-once"
+    node_bus = InProcessBus(channel=channel)
+    sim = replace(config.hardware.sim_node, timing="lockstep")
+    node = SimNode(node_bus, frame_map, config.plant, sim, config.period_s)
+    bus = _FailsOnce(channel=channel)
+    backend = CanBackend(config.hardware, frame_map, config.period_s, bus=bus,
+                         peer=lambda: node.poll(0.0), lockstep=True)
+    try:
+        backend.configure()
+        backend.activate()
+        valid = []
+        for k in range(20):
+            if k == 10:
+                # The 1st read drains the queue before the SYNC (empty); the 2nd is the
+                # first of the cycle's sensor frames.
+                bus.fail_in = 2
+            m = backend.read(k, k * config.period_s)
+            backend.write(backend.commands)
+            valid.append(list(m.valid))
+        # The cycle with the error takes every sensor frame, as the cycles around it.
+        assert valid[10] == valid[9] == valid[11] and sum(valid[10]) >= 7, valid[9:12]
+        assert backend.stats.receive_errors == 1
+        assert backend.stats.missing == 0
+        assert [e["cause"] for e in backend.faults()] == ["receive_error"]
+    finally:
+        backend.shutdown()
+        node_bus.shutdown()
+        bus.shutdown()

@@ -515,3 +515,88 @@ def test_a_third_node_with_a_stopped_heartbeat_is_a_latched_heartbeat_invalid(lo
     print(f"controller: invalid heartbeats {out.metrics['frames_detail']['heartbeats_invalid']}")
     assert out.metrics["frames_detail"]["heartbeats_invalid"] >= 1
     _check_intrusion_latched(out, "heartbeat_invalid", device="AXIS1_HEARTBEAT", state=4)
+
+
+# --- spoofed error frames and malformed datagrams (issue 14, findings item 14) ----------------
+
+SPOOFER = """
+import json, os, socket, sys
+import can
+group, sync_id, start = sys.argv[1], int(sys.argv[2], 0), int(sys.argv[3])
+port = json.loads(os.environ["CAN_CONFIG"])["port"]
+bus = can.Bus(interface="udp_multicast", channel=group, receive_own_messages=False)
+print("listening", flush=True)
+syncs = 0
+try:
+    while syncs < start:
+        msg = bus.recv(0.05)
+        if msg is not None and msg.arbitration_id == sync_id and not msg.is_error_frame:
+            syncs += 1
+    # An error frame with the bus-off class bit, as a SocketCAN controller would report it.
+    bus.send(can.Message(arbitration_id=0x40, is_error_frame=True, is_extended_id=False,
+                         dlc=8, data=bytes(8)))
+    # A datagram on the group that python-can cannot unpack.
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+    raw.sendto(b"\\xc1 not a CAN frame", (group, port))
+    raw.close()
+finally:
+    bus.shutdown()
+print("sent", flush=True)
+"""
+
+
+def test_on_udp_multicast_a_spoofed_bus_off_or_a_malformed_datagram_latches_nothing(
+        lo_netns_ok, frame_map, tmp_path):
+    """udp_multicast has no CAN controller: an error frame on it was sent by some process,
+    so its bus-off bit is no bus state (counted with the bus errors, whose limit a flood
+    trips); a datagram python-can cannot unpack is one receive error, and the read goes on.
+    Neither latches a fault."""
+    group, port = "239.74.163.26", 43126
+    with Scenario(tmp_path, port) as scenario:
+        start = scenario.start
+        sim = start("sim", [*CLI, "sim-node", "--interface", "udp_multicast", "--channel",
+                            group, "--timing", "realtime",
+                            "--stats-json", str(tmp_path / "stats.json")])
+        _wait_for_line(tmp_path / "sim.err", "sim node on", sim)
+        spoofer = start("spoofer", [sys.executable, "-c", SPOOFER, group,
+                                    hex(frame_map["SYNC"].frame_id), str(INTRUDER_START_SYNCS)])
+        _wait_for_line(tmp_path / "spoofer.out", "listening", spoofer)
+        controller = start("controller", [
+            *CLI, "run", "--backend", "udp_multicast", "--channel", group, "--quiet",
+            "--duration", "0", "--metrics-json", str(tmp_path / "metrics.json")])
+        assert spoofer.wait(START_LIMIT_S + 60) == 0, (tmp_path / "spoofer.err").read_text()
+        time.sleep(0.5)  # the controller runs on past both
+        assert controller.poll() is None, (tmp_path / "controller.err").read_text()
+        controller.send_signal(signal.SIGTERM)
+        controller_rc = controller.wait(EXIT_LIMIT_S)
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(EXIT_LIMIT_S) == 0, (tmp_path / "sim.err").read_text()
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    frames = metrics["frames_detail"]
+    events = {e["cause"]: e for e in metrics["bus_events"]}
+    print(f"controller: error_frames {frames['error_frames']}, bus_off {frames['bus_off']}, "
+          f"receive_errors {frames['receive_errors']}; faults {metrics['faults']}")
+    assert frames["error_frames"] == 1 and frames["bus_off"] == 0
+    assert "has no CAN controller" in events["error_frame"]["detail"]
+    assert events["error_frame"]["error_class"] == "0x40"
+    assert frames["receive_errors"] == 1 and "receive_error" in events
+    # The sim node takes the same datagram: one receive error, and no pause for it.
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert stats["receive_errors"] == 1 and stats["error_frames"] == 1, stats
+    causes = {f["cause"] for f in metrics["faults"]}
+    assert causes <= MACHINE_CAUSED | {"cycle_stall"}, metrics["faults"]
+    if causes:
+        print(f"a machine-caused fault latched: {metrics['faults']}")
+    else:
+        assert controller_rc == 0, (tmp_path / "controller.err").read_text()
+
+
+def test_sim_node_refuses_a_bus_off_injection_on_udp_multicast(lo_netns_ok, tmp_path):
+    with Scenario(tmp_path, 43127) as scenario:
+        sim = scenario.start("sim", [*CLI, "sim-node", "--interface", "udp_multicast",
+                                     "--channel", "239.74.163.27", "--inject", "busoff:bus@1"])
+        rc = sim.wait(START_LIMIT_S)
+    err = (tmp_path / "sim.err").read_text()
+    assert rc == 2, err
+    assert "busoff:bus@1: udp_multicast has no CAN controller" in err

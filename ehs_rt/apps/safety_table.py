@@ -479,6 +479,14 @@ also checks a bench's own bus — never a machine in use):
   count them per axis (`counter_rejected`) and the frames that repeat an accepted counter
   with another payload (`foreign_writer`). Until the controller's fault stops it, a hijacker
   of a valve ID does drive that valve: a real amplifier has no way to know better.
+- *Error frames and garbage on udp_multicast*: that bus has no CAN controller, so an error
+  frame on it was sent by some process and reports no bus state. It counts with the bus
+  errors (`bus_errors` when they come faster than `max_bus_errors_per_s`) and never as
+  `bus_off`, whatever its class bits; `sim-node` refuses a `busoff` injection there. A
+  datagram python-can cannot unpack is one receive error, and the read goes on, so the
+  sensor frames behind it are taken in their cycle (the controller's and the sim node's).
+  One of each latches nothing (`tests/test_two_process.py`); on socketcan an error frame
+  comes from the kernel's CAN controller and a bus-off is `bus_off` at once.
 
 What stays undetectable: a sender that replaces a device completely (the device silent or
 cut off, the impostor sending its frames with plausible values and counters) looks like the

@@ -14,7 +14,7 @@ from ehs_rt import log
 from ehs_rt.apps.options import add_inject_arg, add_set_arg
 from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config, ConfigError
-from ehs_rt.drivers.can_backend import network_problem, open_bus
+from ehs_rt.drivers.can_backend import CONTROLLERLESS_INTERFACES, network_problem, open_bus
 from ehs_rt.drivers.codec import frame_map as load_frame_map
 from ehs_rt.drivers.simnode import SimNode
 from ehs_rt.plant.stability import substeps_for
@@ -38,6 +38,11 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     network = network_problem(config, interface)
     if network:
         problems.append(network)
+    if interface in CONTROLLERLESS_INTERFACES:
+        # The controller takes an error frame there as another process's, never as bus-off.
+        problems += [f"{spec}: {interface} has no CAN controller, so no bus-off to simulate "
+                     "(error_frames still count as bus errors)"
+                     for spec in sim_cfg.inject if spec.partition(":")[0] == "busoff"]
     if problems:
         raise ConfigError(problems)
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
