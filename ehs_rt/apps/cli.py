@@ -18,6 +18,7 @@ from ehs_rt.apps import (
     dbc,
     devices,
     evaluate,
+    identify,
     monitor,
     plot,
     reproduce,
@@ -32,7 +33,7 @@ from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
 APPS = (plot, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
-        evaluate, safety_table, bench, dbc)
+        identify, evaluate, safety_table, bench, dbc)
 
 
 def build_parser() -> argparse.ArgumentParser:
