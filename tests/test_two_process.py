@@ -429,35 +429,42 @@ class Intrusion:
     controller_err: str
 
 
-def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
-    """Sim node, an intruder of ``kind`` and the controller in one fresh namespace; the
-    controller is stopped (SIGTERM) once the intruder has sent its frames."""
+def run_third_node(work: Path, group: str, port: int, third: list[str]) -> Intrusion:
+    """Sim node, a third process (``third``, which prints "listening" once its bus is open,
+    then acts and exits) and the controller in one fresh namespace; the controller is
+    stopped (SIGTERM) once the third process has exited."""
     with Scenario(work, port) as scenario:
         start = scenario.start
         sim = start("sim", [*CLI, "sim-node", "--interface", "udp_multicast", "--channel",
                             group, "--timing", "realtime",
                             "--stats-json", str(work / "stats.json")])
         _wait_for_line(work / "sim.err", "sim node on", sim)
-        intruder = start("intruder", [
-            sys.executable, str(INTRUDER), kind, "--interface", "udp_multicast", "--channel",
-            group, "--start", str(INTRUDER_START_SYNCS), "--frames", str(INTRUDER_FRAMES),
-            "--limit-s", str(START_LIMIT_S + 60), "--out", str(work / "intruder.json")])
-        _wait_for_line(work / "intruder.out", "listening", intruder)
+        node = start("third", third)
+        _wait_for_line(work / "third.out", "listening", node)
         controller = start("controller", [
             *CLI, "run", "--backend", "udp_multicast", "--channel", group, "--quiet",
             "--duration", "0", "--metrics-json", str(work / "metrics.json")])
-        assert intruder.wait(START_LIMIT_S + 90) == 0, (work / "intruder.err").read_text()
+        assert node.wait(START_LIMIT_S + 90) == 0, (work / "third.err").read_text()
         time.sleep(0.2)  # the controller handles the last frames
         assert controller.poll() is None, (work / "controller.err").read_text()
         controller.send_signal(signal.SIGTERM)
         controller_rc = controller.wait(EXIT_LIMIT_S)
         sim.send_signal(signal.SIGTERM)
         assert sim.wait(EXIT_LIMIT_S) == 0, (work / "sim.err").read_text()
+    intruder = work / "intruder.json"
     return Intrusion(controller_rc=controller_rc,
                      metrics=json.loads((work / "metrics.json").read_text()),
                      stats=json.loads((work / "stats.json").read_text()),
-                     intruder=json.loads((work / "intruder.json").read_text()),
+                     intruder=json.loads(intruder.read_text()) if intruder.exists() else {},
                      controller_err=(work / "controller.err").read_text())
+
+
+def run_intrusion(work: Path, group: str, port: int, kind: str) -> Intrusion:
+    """run_third_node with tools/bus_intruder.py KIND as the third node."""
+    return run_third_node(work, group, port, [
+        sys.executable, str(INTRUDER), kind, "--interface", "udp_multicast", "--channel",
+        group, "--start", str(INTRUDER_START_SYNCS), "--frames", str(INTRUDER_FRAMES),
+        "--limit-s", str(START_LIMIT_S + 60), "--out", str(work / "intruder.json")])
 
 
 def _check_intrusion_latched(out: Intrusion, cause: str, **named: object) -> None:
@@ -552,27 +559,10 @@ def test_on_udp_multicast_a_spoofed_bus_off_or_a_malformed_datagram_latches_noth
     so its bus-off bit is no bus state (counted with the bus errors, whose limit a flood
     trips); a datagram python-can cannot unpack is one receive error, and the read goes on.
     Neither latches a fault."""
-    group, port = "239.74.163.26", 43126
-    with Scenario(tmp_path, port) as scenario:
-        start = scenario.start
-        sim = start("sim", [*CLI, "sim-node", "--interface", "udp_multicast", "--channel",
-                            group, "--timing", "realtime",
-                            "--stats-json", str(tmp_path / "stats.json")])
-        _wait_for_line(tmp_path / "sim.err", "sim node on", sim)
-        spoofer = start("spoofer", [sys.executable, "-c", SPOOFER, group,
-                                    hex(frame_map["SYNC"].frame_id), str(INTRUDER_START_SYNCS)])
-        _wait_for_line(tmp_path / "spoofer.out", "listening", spoofer)
-        controller = start("controller", [
-            *CLI, "run", "--backend", "udp_multicast", "--channel", group, "--quiet",
-            "--duration", "0", "--metrics-json", str(tmp_path / "metrics.json")])
-        assert spoofer.wait(START_LIMIT_S + 60) == 0, (tmp_path / "spoofer.err").read_text()
-        time.sleep(0.5)  # the controller runs on past both
-        assert controller.poll() is None, (tmp_path / "controller.err").read_text()
-        controller.send_signal(signal.SIGTERM)
-        controller_rc = controller.wait(EXIT_LIMIT_S)
-        sim.send_signal(signal.SIGTERM)
-        assert sim.wait(EXIT_LIMIT_S) == 0, (tmp_path / "sim.err").read_text()
-    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    out = run_third_node(tmp_path, "239.74.163.26", 43126, [
+        sys.executable, "-c", SPOOFER, "239.74.163.26", hex(frame_map["SYNC"].frame_id),
+        str(INTRUDER_START_SYNCS)])
+    metrics, controller_rc = out.metrics, out.controller_rc
     frames = metrics["frames_detail"]
     events = {e["cause"]: e for e in metrics["bus_events"]}
     print(f"controller: error_frames {frames['error_frames']}, bus_off {frames['bus_off']}, "
@@ -582,14 +572,13 @@ def test_on_udp_multicast_a_spoofed_bus_off_or_a_malformed_datagram_latches_noth
     assert events["error_frame"]["error_class"] == "0x40"
     assert frames["receive_errors"] == 1 and "receive_error" in events
     # The sim node takes the same datagram: one receive error, and no pause for it.
-    stats = json.loads((tmp_path / "stats.json").read_text())
-    assert stats["receive_errors"] == 1 and stats["error_frames"] == 1, stats
+    assert out.stats["receive_errors"] == 1 and out.stats["error_frames"] == 1, out.stats
     causes = {f["cause"] for f in metrics["faults"]}
     assert causes <= MACHINE_CAUSED | {"cycle_stall"}, metrics["faults"]
     if causes:
         print(f"a machine-caused fault latched: {metrics['faults']}")
     else:
-        assert controller_rc == 0, (tmp_path / "controller.err").read_text()
+        assert controller_rc == 0, out.controller_err
 
 
 def test_sim_node_refuses_a_bus_off_injection_on_udp_multicast(lo_netns_ok, tmp_path):
