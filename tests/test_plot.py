@@ -144,7 +144,8 @@ def test_the_summary_page(config, faulted, figures):
     metrics = sync_and_tracking(run.time_s, run["reference_m"], run["position1_m"],
                                 run["position2_m"], config.runtime.windows_s)
     ((window, value),) = metrics["sync_error_max_m"].items()  # a 2 s run: the 0-10 window
-    assert window == "0-10" and f"{value:.3e}" in body
+    # In mm, as the panels beside it (the metres of the run's summary were hard to compare).
+    assert window == "0-10" and f"{value * 1e3:.4f}" in body and "max |y1-y2| / mm" in body
     assert "FAULT at t = 1.015 s: sensor_missing (code 1)" in body
     assert "work" in body and "p99" in body
     titles = {ax.get_title() for ax in fig.axes}
@@ -254,3 +255,68 @@ def test_the_fault_state_telemetry_has_the_positions_still_measured(faulted):
     after = data["time_s"] > fault["time_s"]
     # Position 2 frames keep coming after position 1's stop: the plant is still measured.
     assert np.isfinite(data["position2_m"][after]).all()
+
+
+@pytest.mark.parametrize(("file_format", "magic"), [("svg", b"<?xml"), ("pdf", b"%PDF")])
+def test_vector_formats(faulted, tmp_path, capsys, file_format, magic):
+    _outcome, run_dir = faulted
+    assert cli.main(["plot", str(run_dir), "--out", str(tmp_path), "--format",
+                     file_format]) == 0
+    printed = capsys.readouterr().out.split()
+    assert printed == [str(tmp_path / f"run-{name}.{file_format}") for name in plot.FIGURES]
+    for path in printed:
+        with open(path, "rb") as f:
+            assert f.read(len(magic)) == magic
+
+
+def _limit(ax, label: str) -> tuple[list[float], list[str]]:
+    """The values a limit is drawn at on ``ax``, and its off-the-scale notes."""
+    drawn = sorted(ln.get_ydata()[0] for ln in ax.lines if ln.get_gid() == f"limit:{label}")
+    notes = [t.get_text() for t in ax.texts
+             if t.get_gid() == "limit-note" and t.get_text().startswith(f"{label} at ")]
+    return drawn, notes
+
+
+def test_the_limits_are_drawn_where_they_concern_a_panel(config, faulted):
+    _outcome, run_dir = faulted
+    run = plot.load_run(run_dir)
+    limits = plot.Limits.from_config(config)
+    figs = plot.build_figures(run, config.runtime.windows_s, limits)
+    try:
+        def values(name: str, label: str) -> set[float]:
+            """Drawn or named off the scale: every value once."""
+            drawn, notes = _limit(figs[name].axes[0], label)
+            named = {float(v) for note in notes
+                     for v in note.split(" at ")[1].split(" (")[0].split(", ")}
+            assert not set(drawn) & named
+            return set(drawn) | named
+
+        assert values("commands", "valve limit ±V") == {-10.0, 10.0}
+        assert values("commands", "uf3_limit_v") == {-5.0, 5.0}
+        assert values("positions", "soft stroke limit") == {config.safety.soft_stroke_min_m,
+                                                            config.safety.soft_stroke_max_m}
+        assert values("pressures", "pressure_max_pa") == {6.5}
+        assert values("pressures", "supply P_s") == {7.0}
+        # The 2 s run's sync error is a fraction of sync_error_max_m's 5 mm: named in a
+        # corner, not drawn (the curve would be a flat line at that scale).
+        assert _limit(figs["sync"].axes[0], "sync_error_max_m") == (
+            [], ["sync_error_max_m at -5, 5 (off the scale)"])
+        assert figs["sync"].axes[0].get_ylim()[1] < 5.0
+        # Notes on one axes are stacked, not drawn over each other.
+        heights = [t.get_position()[1] for ax in figs["summary"].axes for t in ax.texts
+                   if t.get_gid() == "limit-note"]
+        for ax in figs["summary"].axes:
+            ys = [t.get_position()[1] for t in ax.texts if t.get_gid() == "limit-note"]
+            assert len(ys) == len(set(ys))
+        assert heights
+    finally:
+        for fig in figs.values():
+            plt.close(fig)
+    # Without limits (the default of build_figures), no limit line at all.
+    bare = plot.build_figures(run, config.runtime.windows_s)
+    try:
+        assert not any(ln.get_gid() for fig in bare.values() for ax in fig.axes
+                       for ln in ax.lines)
+    finally:
+        for fig in bare.values():
+            plt.close(fig)

@@ -88,13 +88,19 @@ def path_label(path: str | Path) -> str:
         return str(resolved)
 
 
-def format_window_table(metrics: dict[str, dict[str, float]]) -> str:
-    """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres."""
+def format_window_table(metrics: dict[str, dict[str, float]], in_mm: bool = False) -> str:
+    """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres (or in mm,
+    beside figures drawn in mm)."""
     sync = metrics["sync_error_max_m"]
     track = metrics["tracking_error_max_m"]
-    lines = [f"{'window':>10}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
-    for label in sync:
-        lines.append(f"{label + ' s':>10}  {sync[label]:>16.3e}  {track[label]:>14.3e}")
+    if not in_mm:
+        lines = [f"{'window':>10}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
+        lines += [f"{label + ' s':>10}  {sync[label]:>16.3e}  {track[label]:>14.3e}"
+                  for label in sync]
+    else:
+        lines = [f"{'window':>10}  {'max |y1-y2| / mm':>16}  {'max |r-y| / mm':>14}"]
+        lines += [f"{label + ' s':>10}  {sync[label] * 1e3:>16.4f}  {track[label] * 1e3:>14.3f}"
+                  for label in sync]
     return "\n".join(lines)
 
 

@@ -3,7 +3,7 @@
 RUN is a run directory (``ehs-rt run --run-dir DIR``), its ``telemetry.ehst`` file, or the
 ``.npz`` of ``ehs-rt run/simulate --out`` (the TEL columns only: no states, faults or timing).
 The figures are built first as matplotlib Figures (:func:`build_figures`, so tests look at
-their axes and lines) and then written as PNGs (:func:`save_figures`):
+their axes and lines) and then written as PNG, SVG or PDF files (:func:`save_figures`):
 
 ``run-positions``  reference and both positions       ``run-tracking``  r - y1, r - y2
 ``run-sync``       y1 - y2                            ``run-force``     internal force
@@ -13,7 +13,10 @@ their axes and lines) and then written as PNGs (:func:`save_figures`):
                    cycles, max |y1 - y2| per window, timing p50 / p99, faults)
 
 Every time plot shades the runtime's states (configured / active / fault / stopping) and
-marks each fault with a vertical line at its cycle, labelled with the cause.
+marks each fault with a vertical line at its cycle, labelled with the cause, and draws the
+config's limits that concern it (:class:`Limits`: valve ±limit and u_F3's, the pressure
+limit and the supply, the synchronization limit, the soft stroke); a limit far off the
+curves is named in a corner instead of squeezing them.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import numpy as np
 from ehs_rt import telemetry as tm
 from ehs_rt.apps.options import add_set_arg, format_window_table
 from ehs_rt.config import ConfigError, load_config
+from ehs_rt.config.schema import Config
 from ehs_rt.loop.stats import summarize_us
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.record import TEL_COLUMNS
@@ -46,6 +50,7 @@ if TYPE_CHECKING:  # matplotlib is the 'figures' extra: imported where figures a
 FIGURES = ("positions", "tracking", "sync", "force", "commands", "pressures", "timing",
            "summary")
 FILE_PREFIX = "run-"
+FORMATS = ("png", "svg", "pdf")
 STATE_COLORS = {"configured": "gold", "active": "tab:green", "fault": "tab:red",
                 "stopping": "tab:gray"}
 STATE_ALPHA = {"active": 0.06}  # the normal state: barely tinted; the others 0.15
@@ -91,6 +96,49 @@ class RunData:
     @property
     def time_s(self) -> np.ndarray:
         return self.columns["time_s"]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The lines a panel draws beside its curves: what the config allows (docs/safety.md,
+    plant.yaml's valve limit and supply, the gains' u_F3 limit)."""
+
+    valve_limit_v: tuple[float, float]  # per cylinder, ±
+    uf3_limit_v: float
+    supply_pressure_pa: float
+    pressure_max_pa: float
+    sync_error_max_m: float
+    soft_stroke_m: tuple[float, float]
+    source: str  # which config they come from, for the legend
+
+    @classmethod
+    def from_config(cls, config: Config) -> Limits:
+        c1, c2 = config.plant.cylinders
+        safety = config.safety
+        return cls((c1.valve_limit_v, c2.valve_limit_v), config.gains.force_adjust.uf3_limit_v,
+                   max(c1.supply_pressure_pa, c2.supply_pressure_pa), safety.pressure_max_pa,
+                   safety.sync_error_max_m,
+                   (safety.soft_stroke_min_m, safety.soft_stroke_max_m), str(config.directory))
+
+
+LIMIT_STYLE = {"color": "tab:red", "lw": 0.8, "ls": ":", "alpha": 0.8}
+
+
+def _limit_lines(ax: Axes, values: list[float], label: str, style: dict | None = None) -> None:
+    """Horizontal lines at ``values`` (one legend entry), without widening the y range more
+    than a margin beyond the curves: a limit far off the data is named, not drawn."""
+    lo, hi = ax.get_ylim()
+    span = hi - lo
+    shown = [v for v in values if lo - 0.5 * span <= v <= hi + 0.5 * span]
+    for j, v in enumerate(shown):
+        ax.axhline(v, label=label if j == 0 else "_nolegend_", gid=f"limit:{label}",
+                   **(style or LIMIT_STYLE))
+    if len(shown) < len(values):
+        far = ", ".join(f"{v:g}" for v in values if v not in shown)
+        notes = [t for t in ax.texts if t.get_gid() == "limit-note"]  # stacked, not overlaid
+        ax.text(0.99, 0.02 + 0.06 * len(notes), f"{label} at {far} (off the scale)",
+                transform=ax.transAxes, fontsize=7, ha="right", va="bottom",
+                color=LIMIT_STYLE["color"], gid="limit-note")
 
 
 # --- loading ------------------------------------------------------------------------------
@@ -264,16 +312,18 @@ def _decorate(ax: Axes, run: RunData, faults: list[FaultMark],
         ax.legend(loc="best", fontsize=7)
 
 
-def panel_positions(ax: Axes, run: RunData) -> None:
+def panel_positions(ax: Axes, run: RunData, limits: Limits | None = None) -> None:
     t = run.time_s
     ax.plot(t, run["reference_m"], color="k", lw=1.0, label="reference r")
     ax.plot(t, run["position1_m"], lw=1.0, label="y1", **AXIS_STYLE[0])
     ax.plot(t, run["position2_m"], lw=1.0, label="y2", **AXIS_STYLE[1])
+    if limits is not None:
+        _limit_lines(ax, list(limits.soft_stroke_m), "soft stroke limit")
     ax.set_ylabel("position / m")
     ax.set_title("reference and positions")
 
 
-def panel_tracking(ax: Axes, run: RunData) -> None:
+def panel_tracking(ax: Axes, run: RunData, limits: Limits | None = None) -> None:
     t, r = run.time_s, run["reference_m"]
     ax.plot(t, (r - run["position1_m"]) * 1e3, lw=1.0, label="r - y1", **AXIS_STYLE[0])
     ax.plot(t, (r - run["position2_m"]) * 1e3, lw=1.0, label="r - y2", **AXIS_STYLE[1])
@@ -281,27 +331,38 @@ def panel_tracking(ax: Axes, run: RunData) -> None:
     ax.set_title("tracking errors")
 
 
-def panel_sync(ax: Axes, run: RunData) -> None:
+def panel_sync(ax: Axes, run: RunData, limits: Limits | None = None) -> None:
     ax.plot(run.time_s, (run["position1_m"] - run["position2_m"]) * 1e3, color="tab:purple",
             lw=1.0, label="y1 - y2")
+    if limits is not None:
+        mm = limits.sync_error_max_m * 1e3
+        _limit_lines(ax, [-mm, mm], "sync_error_max_m")
     ax.set_ylabel("y1 - y2 / mm")
     ax.set_title("synchronization error")
 
 
-def panel_force(ax: Axes, run: RunData) -> None:
+def panel_force(ax: Axes, run: RunData, limits: Limits | None = None) -> None:
     ax.plot(run.time_s, run["internal_force_n"], color="tab:brown", lw=1.0,
             label="internal force")
     ax.set_ylabel("internal force / N")
     ax.set_title("internal force (load cell)")
 
 
-def panel_commands(ax: Axes, run: RunData) -> None:
+def panel_commands(ax: Axes, run: RunData, limits: Limits | None = None) -> None:
     t = run.time_s
     ax.plot(t, run["command1_v"], lw=1.0, label="u1 (valve 1)", **AXIS_STYLE[0])
     ax.plot(t, run["command2_v"], lw=1.0, label="u2 (valve 2)", **AXIS_STYLE[1])
-    if np.isfinite(run["force_adjust_v"]).any() and np.nanmax(np.abs(run["force_adjust_v"])):
+    force_adjust = (np.isfinite(run["force_adjust_v"]).any()
+                    and bool(np.nanmax(np.abs(run["force_adjust_v"]))))
+    if force_adjust:
         ax.plot(t, run["force_adjust_v"], color="tab:green", lw=0.8,
                 label="u_F (force adjustment)")
+    if limits is not None:
+        valve = sorted({v for lim in limits.valve_limit_v for v in (-lim, lim)})
+        _limit_lines(ax, valve, "valve limit ±V")
+        if force_adjust:
+            _limit_lines(ax, [-limits.uf3_limit_v, limits.uf3_limit_v], "uf3_limit_v",
+                         {**LIMIT_STYLE, "color": "tab:green", "ls": "-."})
     ax.set_ylabel("valve command / V")
     ax.set_title("valve commands")
 
@@ -314,9 +375,13 @@ PRESSURES = (("p1_cyl1_pa", "cyl. 1 cap P1", {"color": "tab:blue", "lw": 2.2, "a
              ("p2_cyl2_pa", "cyl. 2 rod P2", {"color": "tab:green", "lw": 1.0, "ls": "--"}))
 
 
-def panel_pressures(ax: Axes, run: RunData) -> None:
+def panel_pressures(ax: Axes, run: RunData, limits: Limits | None = None) -> None:
     for column, label, style in PRESSURES:
         ax.plot(run.time_s, run[column] / 1e6, label=label, **style)
+    if limits is not None:
+        _limit_lines(ax, [limits.pressure_max_pa / 1e6], "pressure_max_pa")
+        _limit_lines(ax, [limits.supply_pressure_pa / 1e6], "supply P_s",
+                     {**LIMIT_STYLE, "color": "0.3", "ls": "--"})
     ax.set_ylabel("chamber pressure / MPa")
     ax.set_title("chamber pressures")
 
@@ -395,7 +460,7 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
             for c, n in zip(codes, counts, strict=True)))
     metrics = sync_and_tracking(t, run["reference_m"], run["position1_m"], run["position2_m"],
                                 windows_s)
-    lines += ["", format_window_table(metrics)]
+    lines += ["", format_window_table(metrics, in_mm=True)]
     if run.has("work_s"):
         lines += ["", f"{'timing / us':>16} {'p50':>9} {'p99':>9} {'max':>9}"]
         for column, label, _ in TIMING_HISTOGRAMS:
@@ -411,9 +476,10 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
     return "\n".join(lines)
 
 
-def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
-                  ) -> dict[str, Figure]:
-    """Every figure of the run, by name (FIGURES; no timing figure for an .npz)."""
+def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...],
+                  limits: Limits | None = None) -> dict[str, Figure]:
+    """Every figure of the run, by name (FIGURES; no timing figure for an .npz), each time
+    panel with the ``limits`` that concern it."""
     # matplotlib is the optional 'figures' extra: imported when figures are built.
     import matplotlib.pyplot as plt
 
@@ -425,7 +491,7 @@ def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
     out: dict[str, Figure] = {}
     for name, panel in TIME_PANELS.items():
         fig, ax = plt.subplots(figsize=(7, 3.5))
-        panel(ax, run)
+        panel(ax, run, limits)
         ax.set_title(f"{title}: {ax.get_title()}")
         _decorate(ax, run, faults, spans)
         out[name] = fig
@@ -441,7 +507,7 @@ def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
     for j, name in enumerate(("positions", "sync", "tracking", "force", "commands",
                               "pressures")):
         ax = fig.add_subplot(grid[j // 2, j % 2])
-        TIME_PANELS[name](ax, run)
+        TIME_PANELS[name](ax, run, limits)
         _decorate(ax, run, faults, spans, legend=j < 2 or name == "commands")
     if has_timing:
         panel_timing(fig.add_subplot(grid[3, 0]), run, TIMING_HISTOGRAMS)
@@ -457,15 +523,16 @@ def build_figures(run: RunData, windows_s: tuple[tuple[float, float], ...]
     return out
 
 
-def save_figures(figures: dict[str, Figure], out_dir: str | Path) -> list[Path]:
-    """Write each figure as out_dir/run-NAME.png (closing it); the paths written."""
+def save_figures(figures: dict[str, Figure], out_dir: str | Path,
+                 file_format: str = "png") -> list[Path]:
+    """Write each figure as out_dir/run-NAME.FORMAT (closing it); the paths written."""
     from ehs_rt.apps.figures import save_figure  # matplotlib: the optional 'figures' extra
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names: list[str] = []
     for name, fig in figures.items():
-        save_figure(fig, out, f"{FILE_PREFIX}{name}.png", names)
+        save_figure(fig, out, f"{FILE_PREFIX}{name}.{file_format}", names)
     return [out / n for n in names]
 
 
@@ -478,7 +545,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(f"ehs-rt plot: {exc}", file=sys.stderr)
         return 2
     try:
-        windows = load_config(args.config, overrides=args.overrides).runtime.windows_s
+        config = load_config(args.config, overrides=args.overrides)
     except ConfigError as exc:
         print("\n".join(exc.problems), file=sys.stderr)
         return 2
@@ -490,7 +557,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     for note in run.notes:
         print(f"ehs-rt plot: {run.source}: {note}", file=sys.stderr)
     out_dir = Path(args.out) if args.out else run.source.parent
-    for path in save_figures(build_figures(run, windows), out_dir):
+    limits = None if args.no_limits else Limits.from_config(config)
+    figures = build_figures(run, config.runtime.windows_s, limits)
+    for path in save_figures(figures, out_dir, args.format):
         print(path)
     return 0
 
@@ -507,6 +576,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR", default=None,
                    help="where the PNGs go (default: beside the telemetry file)")
     p.add_argument("--config", metavar="DIR", default=None,
-                   help="config directory for the evaluation windows (default: built-in)")
+                   help="config directory for the evaluation windows and the limits drawn "
+                        "(default: built-in)")
+    p.add_argument("--format", choices=FORMATS, default="png",
+                   help="file format of the figures (default: png; svg and pdf are vector)")
+    p.add_argument("--no-limits", action="store_true",
+                   help="draw no limit lines (valve, u_F3, pressure, supply, sync, stroke)")
     add_set_arg(p)
     p.set_defaults(func=cmd_plot)
