@@ -108,3 +108,14 @@ def test_the_report_names_no_absolute_path_of_this_machine(tmp_path):
     assert config_label(DEFAULT_CONFIG_DIR) == "config/"
     assert config_label(tmp_path) == str(tmp_path.resolve())  # elsewhere: as it is
     assert str(ROOT) not in (DOCS / "reproduce" / "report.md").read_text()
+
+
+def test_reproduce_figures_as_svg(tmp_path):
+    reproduce(load_config(), tmp_path, paper_gains=False, file_format="svg")
+    report = (tmp_path / "report.md").read_text()
+    for case in ("sine", "square"):
+        for kind in ("command", "tracking_errors", "sync_errors", "sync_errors_zoom"):
+            name = f"{case}_{kind}.svg"
+            assert (tmp_path / name).read_bytes()[:5] == b"<?xml"
+            assert f"![{name}]({name})" in report
+    assert not list(tmp_path.glob("*.png"))

@@ -51,7 +51,7 @@ def _error_plot(ax: plt.Axes, runs: dict[str, RunRecord], which: str,
 
 
 def _tracking_figure(case: str, runs: dict[str, RunRecord], out_dir: Path,
-                     names: list[str]) -> None:
+                     names: list[str], file_format: str) -> None:
     """The tracking errors, and below them each controller's mean tracking error minus C1's:
     the three curves above coincide to a fraction of a millimetre, so the lower panel is
     where the difference shows (C1 is its zero line)."""
@@ -75,12 +75,14 @@ def _tracking_figure(case: str, runs: dict[str, RunRecord], out_dir: Path,
     bottom.set_ylabel("mean r - y minus C1's / mm")
     bottom.grid(True, alpha=0.3)
     bottom.legend(loc="upper right", fontsize=8)
-    save_figure(fig, out_dir, f"{case}_tracking_errors.png", names)
+    save_figure(fig, out_dir, f"{case}_tracking_errors.{file_format}", names)
 
 
-def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> list[str]:
+def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path,
+                       file_format: str = "png") -> list[str]:
     """Write per case: the command (Figs. 3/6), tracking errors, synchronization errors
-    (Figs. 4/7) and the 45-50 s zoom (Figs. 5/8). Returns the file names written."""
+    (Figs. 4/7) and the 45-50 s zoom (Figs. 5/8), as ``file_format`` (png, svg, pdf).
+    Returns the file names written."""
     names: list[str] = []
     for case, by_controller in runs.items():
         first = next(iter(by_controller.values()))
@@ -90,9 +92,9 @@ def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> 
         ax.set_ylabel("desired position / m")
         ax.set_title(f"{case}: position command")
         ax.grid(True, alpha=0.3)
-        save_figure(fig, out_dir, f"{case}_command.png", names)
+        save_figure(fig, out_dir, f"{case}_command.{file_format}", names)
 
-        _tracking_figure(case, by_controller, out_dir, names)
+        _tracking_figure(case, by_controller, out_dir, names, file_format)
         for which, zoom, ylabel, title, name in (
                 ("sync", None, "y1 - y2 / mm", "synchronization errors", "sync_errors"),
                 ("sync", ZOOM_S, "y1 - y2 / mm",
@@ -101,5 +103,5 @@ def comparison_figures(runs: dict[str, dict[str, RunRecord]], out_dir: Path) -> 
             _error_plot(ax, by_controller, which, zoom)
             ax.set_ylabel(ylabel)
             ax.set_title(f"{case}: {title}")
-            save_figure(fig, out_dir, f"{case}_{name}.png", names)
+            save_figure(fig, out_dir, f"{case}_{name}.{file_format}", names)
     return names

@@ -156,8 +156,9 @@ def write_report(path: Path, config: Config, table: dict, paper_gains_table: dic
 
 
 def reproduce(config: Config, out_dir: Path, figures: bool = True,
-              paper_gains: bool = True) -> dict:
-    """Run the comparison, write results.json, report.md and figures into out_dir."""
+              paper_gains: bool = True, file_format: str = "png") -> dict:
+    """Run the comparison, write results.json, report.md and figures (as ``file_format``)
+    into out_dir."""
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"reproducing with gain set '{config.gains.name}' into {out_dir}", flush=True)
     table, runs = run_comparison(config)
@@ -179,7 +180,7 @@ def reproduce(config: Config, out_dir: Path, figures: bool = True,
         except ImportError as exc:
             print(f"figures skipped: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
         else:
-            names = fig.comparison_figures(runs, out_dir)
+            names = fig.comparison_figures(runs, out_dir, file_format)
     write_report(out_dir / "report.md", config, table, paper_table, names, paper_like_table,
                  ablation.markdown(config))
     _print_summary(table)
@@ -209,7 +210,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if args.robustness:
         return robustness.run_from_args(config, args)
-    reproduce(config, Path(args.out), figures=not args.no_figures)
+    reproduce(config, Path(args.out), figures=not args.no_figures, file_format=args.format)
     return 0
 
 
@@ -219,6 +220,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               help="Tables II-III and Figs. 3-8: both cases, three controllers")
     add_config_args(p)
     p.add_argument("--out", metavar="DIR", default="out/reproduce")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                   help="file format of the figures (default: png; svg and pdf are vector)")
     robustness.add_arguments(p)
     p.set_defaults(func=cmd_reproduce)
