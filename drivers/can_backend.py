@@ -23,21 +23,26 @@ operational or pre-operational (127) before; any other is ``stats.heartbeats_inv
 from __future__ import annotations
 
 import array
+import contextlib
 import errno
 import math
 import socket
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
 import numpy as np
 
-from ehs_rt import hal
+from ehs_rt import hal, log
 from ehs_rt.config.schema import Config, ConfigError, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
-from ehs_rt.drivers.canopen_protocol import EMCY_BASE, decode_emcy
+from ehs_rt.drivers.canopen_protocol import (
+    EMCY_BASE,
+    HeartbeatProducer,
+    decode_emcy,
+)
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
     SENSOR_FRAMES,
@@ -210,6 +215,13 @@ class CanBackend(hal.HardwareInterface):
     plant sends there what comes between two SYNCs (a frame delayed past the window).
     ``bus`` may be given ready-made (tests, a recorder chain); otherwise
     it is opened on configure() from ``interface`` and ``channel``.
+
+    With a CANopen profile (``hardware.canopen``) and a bus of its own, configure() first
+    brings the profile's nodes up (:func:`ehs_rt.drivers.canopen_bringup.bring_up`, on a
+    socket of its own without filters, closed after; docs/canopen.md): NMT, SDO checks and
+    writes, NMT start, each valve's controlword to ACTIVE. The controller's heartbeat then
+    goes out from every read() when due (one preallocated frame); deactivate() or
+    shutdown() puts the valves back to DISABLED and the nodes to PRE-OPERATIONAL.
     """
 
     def __init__(self, hardware: HardwareConfig, frame_map: FrameMap, period_s: float,
@@ -268,6 +280,19 @@ class CanBackend(hal.HardwareInterface):
         canopen = hardware.canopen
         self._emcy_ids = ({EMCY_BASE + node.node_id: name for name, node in canopen.nodes.items()}
                           if canopen is not None else {})
+        # The bring-up of the profile's nodes (a given bus is a test's or a recorder chain's:
+        # whoever gave it brings the nodes up), and the controller's own heartbeat.
+        self.canopen_profile = canopen is not None
+        controller = canopen.controller if canopen is not None else None
+        self.canopen_nodes = canopen is not None and controller is not None and bus is None
+        self.canopen_report = None  # canopen_bringup.BringUpReport, once brought up
+        self._canopen_specs: list = []
+        self._canopen_down = True  # nothing to shut down before a bring-up
+        self.controller_node_id = controller.node_id if controller is not None else 0
+        self.controller_heartbeat = (HeartbeatProducer(controller.node_id,
+                                                       controller.heartbeat_period_ms / 1e3)
+                                     if controller is not None else None)
+        self._hb_origin_s = 0.0  # lockstep: the heartbeat's time at cycle 0
         self.heartbeat_names = tuple(present)
         self.heartbeat_cycle = [-1] * len(present)
         self._heartbeat_codecs = tuple(frame_map[n] for n in present)
@@ -348,7 +373,75 @@ class CanBackend(hal.HardwareInterface):
                          outs[1])
 
     # --- lifecycle hooks ------------------------------------------------------------------
+    @contextlib.contextmanager
+    def peer_served(self) -> Iterator[None]:
+        """While a bring-up or shutdown waits for the nodes' answers (a backend with an
+        in-process plant serves it meanwhile)."""
+        yield
+
+    def _canopen_bus(self) -> can.BusABC:
+        """A socket of the bring-up's own on the channel: every ID, no filters."""
+        try:
+            return make_bus(self.interface, self.channel)
+        except OSError as exc:
+            raise hal.HardwareError(open_advice(self.interface, self.channel, exc)) from exc
+        except (can.CanError, ImportError, ValueError) as exc:
+            raise hal.HardwareError(f"cannot open CAN bus {self.interface}:{self.channel}: "
+                                    f"{exc}") from exc
+
+    def _bring_up(self) -> None:
+        # Imported here: the canopen package takes 0.2 s to import, and only a CANopen
+        # profile's run needs it.
+        from ehs_rt.drivers.canopen_bringup import bring_up, node_specs
+        self._canopen_specs = node_specs(self.hardware.canopen, self.hardware.safe_command_v)
+        bus = self._canopen_bus()
+        try:
+            with self.peer_served():
+                self._canopen_down = False  # a failed bring-up shut its nodes down itself
+                self.canopen_report = bring_up(
+                    bus, self._canopen_specs, controller_node_id=self.controller_node_id,
+                    heartbeat=self.controller_heartbeat, clock=self.clock)
+        except hal.HardwareError:
+            self._canopen_down = True
+            raise
+        finally:
+            bus.shutdown()
+        self._hb_origin_s = self.clock()
+
+    def _shut_down_nodes(self) -> None:
+        """Valves DISABLED, nodes PRE-OPERATIONAL (once, best effort: a problem is logged)."""
+        if self._canopen_down or not self.canopen_nodes:
+            return
+        self._canopen_down = True
+        from ehs_rt.drivers.canopen_bringup import shut_down  # as in _bring_up
+        if self.controller_heartbeat is not None:
+            self.controller_heartbeat.state = NMT_PRE_OPERATIONAL
+        try:
+            bus = self._canopen_bus()
+        except hal.HardwareError as exc:
+            log.get().warning("canopen_shutdown_failed", error=str(exc))
+            return
+        try:
+            with self.peer_served():
+                problems = shut_down(bus, self._canopen_specs,
+                                     controller_node_id=self.controller_node_id,
+                                     heartbeat=self.controller_heartbeat, clock=self.clock)
+        finally:
+            bus.shutdown()
+        for problem in problems:
+            log.get().warning("canopen_shutdown_problem", problem=problem)
+
+    def on_activate(self) -> None:
+        if self.controller_heartbeat is not None:
+            self.controller_heartbeat.state = NMT_OPERATIONAL
+
+    def on_deactivate(self) -> None:
+        self._shut_down_nodes()
+
     def on_configure(self) -> None:
+        if self.canopen_nodes:
+            # Before the loop's socket opens: nothing of the bring-up waits in its queue.
+            self._bring_up()
         if self.bus is None:
             frames = [(i, self._sensor_ext[j]) for i, j in self._sensor_of.items()]
             frames += [(i, self.frame_map.by_id[i].is_extended) for i in self._heartbeat_ids]
@@ -359,6 +452,7 @@ class CanBackend(hal.HardwareInterface):
         self._echoes = receives_own(self.bus)
 
     def on_shutdown(self) -> None:
+        self._shut_down_nodes()
         if self.bus is not None and self._own_bus:
             self.bus.shutdown()
         self.bus = None
@@ -387,6 +481,13 @@ class CanBackend(hal.HardwareInterface):
             # Queued now, a frame the plant sends between two SYNCs is drained as late.
             self._call_peer(self.before_sync)
         self._drain_late(clock() + self.window_s)
+        heartbeat = self.controller_heartbeat
+        if heartbeat is not None:
+            # Lockstep: in simulated time, as the simulated devices' consumers count it.
+            msg = heartbeat.due(self._hb_origin_s + cycle * self.period_s if self.lockstep
+                                else clock())
+            if msg is not None:
+                self._send_untracked(msg)
         m.sync_time_s = clock()
         self._syncs += 1
         self._send(self._sync_msg)
@@ -618,6 +719,16 @@ class CanBackend(hal.HardwareInterface):
             self.stats.sent += 1
             if self._echoes:  # the payload as sent: msg.data is rewritten next cycle
                 self._echo_queues[msg.arbitration_id].append(bytes(msg.data))
+        except (can.CanError, OSError) as exc:
+            self.stats.send_errors += 1
+            self._fault("send_error", frame=hex(msg.arbitration_id), detail=str(exc))
+
+    def _send_untracked(self, msg: can.Message) -> None:
+        """A frame whose echo nobody matches (the controller's heartbeat: not on our
+        filters, nor in the frame map as ours)."""
+        try:
+            self.bus.send(msg, timeout=self._send_timeout)
+            self.stats.sent += 1
         except (can.CanError, OSError) as exc:
             self.stats.send_errors += 1
             self._fault("send_error", frame=hex(msg.arbitration_id), detail=str(exc))

@@ -40,6 +40,7 @@ import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from ehs_rt import hal, log
+from ehs_rt.config.schema import CanopenProfile, PdoConfig
 from ehs_rt.drivers import canopen_protocol as cp
 
 BOOT_TIMEOUT_S = 2.0
@@ -99,6 +100,62 @@ class BringUpReport:
     identity: dict[int, dict[str, int]] = field(default_factory=dict)  # node -> 0x1018
     device_type: dict[int, int] = field(default_factory=dict)
     statusword: dict[int, int] = field(default_factory=dict)  # valves: the last one read
+
+
+OBJ_SYNC_COB_ID = 0x1005
+OBJ_SYNC_OVERFLOW = 0x1019
+
+
+def pdo_writes(frame: PdoConfig) -> tuple[tuple[int, int, int], ...]:
+    """One PDO's communication and mapping parameters as CiA 301 orders their writes:
+    disable it (COB-ID bit 31), clear the mapping count, map the objects, set the count,
+    the transmission type, enable it."""
+    comm, mapping = frame.communication_index, frame.mapping_index
+    writes = [(comm, 1, cp.PDO_INVALID | frame.cob_id), (mapping, 0, 0)]
+    writes += [(mapping, k, e.index << 16 | e.subindex << 8 | e.length_bits)
+               for k, e in enumerate(frame.entries, 1)]
+    writes += [(mapping, 0, len(frame.entries)), (comm, 2, frame.transmission_type),
+               (comm, 1, frame.cob_id)]
+    return tuple(writes)
+
+
+def node_specs(profile: CanopenProfile, safe_command_v: float) -> list[NodeSpec]:
+    """The bring-up of a profile's nodes (config/NAME/profile.yaml, its EDS files): each
+    node checked for the device type and identity its EDS gives, its PDOs written as the
+    profile maps them, the SYNC objects its EDS has (0x1005, 0x1019) set to the profile's
+    SYNC, the heartbeat producer time, and for a CiA 408 valve the consumer of the
+    controller's heartbeat and ``safe_command_v`` as its safe set-point (in the raw unit
+    of its RPDO's Command signal)."""
+    controller = profile.controller
+    ods: dict[str, canopen.ObjectDictionary] = {}
+    specs = []
+    for name, node in profile.nodes.items():
+        od = ods.get(node.eds_path)
+        if od is None:
+            od = ods[node.eds_path] = canopen.import_od(node.eds_path, node.node_id)
+        writes: list[tuple[int, int, int]] = []
+        sync = profile.sync
+        if sync is not None and OBJ_SYNC_COB_ID in od:
+            writes.append((OBJ_SYNC_COB_ID, 0, sync.cob_id))
+        if sync is not None and OBJ_SYNC_OVERFLOW in od:
+            writes.append((OBJ_SYNC_OVERFLOW, 0, sync.counter_overflow))
+        frames = [f for f in profile.frames.values() if f.node == name]
+        for frame in frames:
+            writes += pdo_writes(frame)
+        valve = cp.profile_of(node.device_type) == 408
+        safe_raw = 0
+        for frame in frames:
+            command = frame.signals.get("Command")
+            if frame.receive and command is not None:
+                safe_raw = round((safe_command_v - command.offset) / command.scale)
+        specs.append(NodeSpec(
+            node.node_id, node.eds_path, node.device_type, name=name,
+            vendor_id=node.vendor_id, product_code=node.product_code,
+            writes=tuple(writes), heartbeat_producer_ms=profile.heartbeat_period_ms,
+            heartbeat_consumer_ms=(controller.valve_consumer_ms
+                                   if valve and controller is not None else 0),
+            valve=valve, safe_setpoint=safe_raw))
+    return specs
 
 
 def start_notifier(network: canopen.Network) -> None:

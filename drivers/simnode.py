@@ -86,7 +86,7 @@ import numpy as np
 
 from ehs_rt import signals
 from ehs_rt.config.inject import parse_injection
-from ehs_rt.config.schema import PlantConfig, SimNodeConfig
+from ehs_rt.config.schema import CanopenProfile, PlantConfig, SimNodeConfig
 from ehs_rt.drivers.codec import (
     SENSOR_FRAMES,
     SENSOR_SLOTS,
@@ -106,6 +106,9 @@ NMT_OPERATIONAL = 5
 # Why an amplifier rejects a valve frame (not the controller's reasons to reject a sensor
 # frame: those are frame_kernel.REJECT_CAUSES).
 VALVE_REJECT_CAUSES = ("dlc", "range", "counter")
+# Lockstep: the devices of a CANopen profile follow the clock once no SYNC came for this long
+# (a bring-up); a lockstep loop's SYNCs come far faster, and a gap this long is a stall.
+DEVICE_IDLE_S = 0.5
 # Float slack when comparing times built from different products (k * T vs j * heartbeat).
 _TIME_EPS_S = 1e-9
 
@@ -194,13 +197,22 @@ class SimNode:
     in tests). ``send_timeout_s`` is passed to ``bus.send``: 0 never blocks (a full queue
     counts a send error instead).
 
+    ``canopen`` (a CANopen profile's nodes) serves each node as a CANopen device
+    (:class:`ehs_rt.drivers.canopen_device.CanopenDevice`, its EDS's object dictionary):
+    NMT, SDO, boot-up, heartbeats and the CiA 408 state machine. The nodes then boot
+    PRE-OPERATIONAL (valves DISABLED) as real ones do: a node sends its PDOs only once
+    NMT OPERATIONAL, a valve applies set-points only while ACTIVE (else its fail-safe
+    spool, ``failsafe_command_v``); the devices' heartbeats replace the node's own.
+    Without it every node is operational from the start, as before.
+
     Frames are handled by one thread at a time (``poll``/``run``, or ``handle`` by hand);
     the accessors may be read from any thread and give consistent copies.
     """
 
     def __init__(self, bus: can.BusABC, frame_map: FrameMap, plant: PlantConfig,
                  sim: SimNodeConfig, period_s: float, clock: Callable[[], float] = time.monotonic,
-                 plant_vec: np.ndarray | None = None, *, send_timeout_s: float = 0.0):
+                 plant_vec: np.ndarray | None = None, *, send_timeout_s: float = 0.0,
+                 canopen: CanopenProfile | None = None):
         if not (period_s > 0 and math.isfinite(period_s)):
             raise ValueError(f"period_s must be a finite number > 0, got {period_s!r}")
         if sim.timing not in (LOCKSTEP, REALTIME):
@@ -272,6 +284,23 @@ class SimNode:
         self._sensor_nodes = tuple(frame_map.node_of.get(name, "") for name in SENSOR_FRAMES)
         self._valve_nodes = tuple(frame_map.node_of.get(name, "") for name in VALVE_FRAMES)
         self.operational.update(dict.fromkeys(self._sensor_nodes + self._valve_nodes, True))
+        # The CANopen devices, when the nodes are a profile's (their NMT and CiA 408 states
+        # set ``operational`` and whether a valve applies its set-point).
+        self.devices = None  # canopen_device.DeviceSet
+        self._device_of: dict = {}  # node name -> canopen_device.CanopenDevice
+        self._valve_applies = [True, True]
+        # Lockstep: the clock at the last SYNC (as if one came DEVICE_IDLE_S before now), and
+        # the clock time the devices saw pass while no SYNC came.
+        self._last_sync_clock_s = self._clock() - DEVICE_IDLE_S
+        self._device_base_s = 0.0
+        if canopen is not None:
+            # Imported here: the canopen package takes 0.2 s to import, and only a CANopen
+            # profile's plant needs it (every other run and test simulates the ehs one).
+            from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
+            self._device_of = {name: CanopenDevice(bus, node.node_id, node.eds_path)
+                               for name, node in canopen.nodes.items()}
+            self.devices = DeviceSet(bus, self._device_of.values(), clock=self._device_now)
+            self._refresh_devices()
 
         # --- receive table: frame ID -> (extended?, axis or _SYNC_AXIS) ------------------------
         sync = frame_map["SYNC"]
@@ -315,7 +344,8 @@ class SimNode:
             values[state_idx] = NMT_OPERATIONAL
             codec.encode(values, msg.data)
             heartbeats.append(msg)
-        self._heartbeats = tuple(heartbeats)
+        # A profile's devices send their own heartbeats, with their NMT state.
+        self._heartbeats = tuple(heartbeats) if self.devices is None else ()
         # The DBC's GenMsgCycleTime is the devices' heartbeat period; the sim config may
         # override it (tests, a faster simulation).
         dbc_periods = [frame_map.heartbeat(n).cycle_time_s for n in frame_map.heartbeats]
@@ -338,6 +368,36 @@ class SimNode:
         # to which the plant has been integrated.
         self._t0_s = self._clock() if not self.lockstep else 0.0
         self._integrated_to_s = self._t0_s
+
+    def _device_now(self) -> float:
+        """The devices' time: the clock in realtime. In lockstep, simulated time while SYNCs
+        come (the heartbeats and the consumer of the controller's follow them), and the
+        clock while none has come for DEVICE_IDLE_S (a bring-up, before the first SYNC or
+        between two controllers' runs, waits on the wall clock)."""
+        if not self.lockstep:
+            return self._clock()
+        idle_s = self._clock() - self._last_sync_clock_s - DEVICE_IDLE_S
+        return self._device_base_s + self._time_s + (idle_s if idle_s > 0.0 else 0.0)
+
+    def _refresh_devices(self) -> None:
+        """The devices' NMT and CiA 408 states into ``operational`` and the valves' inputs:
+        a valve that stopped applying set-points goes to its fail-safe spool now."""
+        operational = self.operational
+        for name, device in self._device_of.items():
+            operational[name] = device.operational
+        for axis in (0, 1):
+            device = self._device_of.get(self._valve_nodes[axis])
+            applies = device is None or device.applies_setpoint
+            if self._valve_applies[axis] and not applies:
+                self._pending_v[axis] = math.nan
+                if not self._failsafe[axis]:
+                    self._engage_failsafe(axis)
+            self._valve_applies[axis] = applies
+
+    def _poll_devices(self) -> None:
+        if self.devices is not None:
+            self.devices.poll(self._device_now())
+            self._refresh_devices()
 
     def _warm_up(self) -> None:
         # Load (or compile) the numba kernels now rather than on the first SYNC.
@@ -396,6 +456,11 @@ class SimNode:
                 return
             entry = self._rx_table.get(msg.arbitration_id)
             if entry is None or msg.is_remote_frame or msg.is_extended_id != entry[0]:
+                if self.devices is not None and not msg.is_extended_id:
+                    # NMT, SDO, the controller's heartbeat: each device takes its own.
+                    self.devices.handle(msg, self._device_now())
+                    self._refresh_devices()
+                    return
                 self.stats.ignored += 1
                 return
             if entry[1] == _SYNC_AXIS:
@@ -405,6 +470,12 @@ class SimNode:
 
     def _on_sync(self) -> None:
         self.stats.syncs += 1
+        if self.lockstep and self.devices is not None:
+            now_s = self._clock()
+            idle_s = now_s - self._last_sync_clock_s - DEVICE_IDLE_S
+            if idle_s > 0.0:
+                self._device_base_s += idle_s  # the devices' time stays monotonic
+            self._last_sync_clock_s = now_s
         faults = self._faults
         if faults is not None and self.lockstep:
             faults.send_due(None)  # lockstep: a delayed frame comes with the next SYNC
@@ -425,6 +496,7 @@ class SimNode:
             self._sync_count = k + 1
             self._sample_and_send(None)
             self._service_heartbeats(self._time_s)
+            self._poll_devices()
         else:
             now_s = self._clock()
             self._advance_realtime(now_s)
@@ -445,8 +517,10 @@ class SimNode:
                 self._pending_v[axis] = math.nan
 
     def _on_valve(self, axis: int, msg: can.Message) -> None:
-        if not self.operational[self._valve_nodes[axis]]:
-            self.stats.ignored += 1  # not OPERATIONAL: a node processes no PDO
+        if not (self.operational[self._valve_nodes[axis]] and self._valve_applies[axis]):
+            # Not OPERATIONAL: a node processes no PDO; not ACTIVE: a CiA 408 valve holds
+            # its fail-safe spool whatever the set-point.
+            self.stats.ignored += 1
             return
         codec = self._valve_codecs[axis]
         if msg.dlc != codec.dlc or len(msg.data) != codec.dlc:
@@ -594,9 +668,11 @@ class SimNode:
         """Due latency sends, heartbeats, realtime integration; the clock seconds until
         something is due next (inf: nothing until a frame arrives)."""
         with self._lock:
+            self._poll_devices()
             if self.lockstep:
                 self._service_heartbeats(self._time_s)
-                return math.inf
+                # Devices with a heartbeat to produce are polled again within its period.
+                return math.inf if self.devices is None else 0.01
             now_s = self._clock()
             self._advance_realtime(now_s)
             pending = self._pending

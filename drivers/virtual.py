@@ -10,6 +10,8 @@ monotonic time; in lockstep it advances one period per SYNC.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -56,10 +58,23 @@ class VirtualBackend(CanBackend):
         sim_cfg = replace(hardware.sim_node, timing=LOCKSTEP if lockstep else REALTIME,
                           inject=hardware.sim_node.inject + tuple(inject))
         sim_node = SimNode(make_bus(INPROCESS, channel), frame_map, config.plant, sim_cfg,
-                           config.period_s)
+                           config.period_s, canopen=hardware.canopen)
         return cls(hardware, frame_map, config.period_s, interface=INPROCESS, channel=channel,
                    peer=lambda: sim_node.poll(0.0), lockstep=lockstep, sim_node=sim_node,
                    before_sync=sim_node.before_sync)
+
+    @contextlib.contextmanager
+    def peer_served(self) -> Iterator[None]:
+        """The simulated plant in a thread of its own while a CANopen bring-up or shutdown
+        waits for its answers (in the cycle it is serviced inside our calls instead)."""
+        if self.sim_node is None:
+            yield
+            return
+        self.sim_node.start_thread()
+        try:
+            yield
+        finally:
+            self.sim_node.stop()
 
     def on_shutdown(self) -> None:
         super().on_shutdown()

@@ -9,6 +9,15 @@ sync:
   cob_id: 0x080
   counter_overflow: 240
 
+# The controller as a CANopen node: its heartbeat (0x700 + node_id) every heartbeat_period_ms,
+# watched by each valve amplifier's consumer (0x1016) for valve_consumer_ms: longer than two
+# or three of its periods, so that one late heartbeat of a loaded controller is no fault,
+# while a killed controller puts the valves fail-safe on their own within it.
+controller:
+  node_id: 100
+  heartbeat_period_ms: 50
+  valve_consumer_ms: 150
+
 # Every node's producer heartbeat time (0x1017), ms: the controller watches each heartbeat.
 heartbeat_period_ms: 100
 

@@ -24,13 +24,13 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from ehs_rt.apps.options import add_set_arg
 from ehs_rt.config import load_config
+from ehs_rt.config.schema import CanopenProfile
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.can_backend import make_bus
 from ehs_rt.drivers.canopen_bringup import start_notifier, stop_notifier
 
 SCAN_TIMEOUT_S = 0.2  # every node answers an expedited upload well within this
 LISTEN_S = 0.3  # at least this long for heartbeats (a typical producer time is 100 ms)
-PROFILE_FILE = "profile.yaml"
 _UPLOAD_0x1000 = bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])
 _SDO_UPLOAD_RESPONSE = 0x40
 _SDO_ABORT = 0x80
@@ -132,6 +132,13 @@ def format_table(found: list[FoundNode]) -> str:
     return "\n".join(lines)
 
 
+def expected_nodes(profile: CanopenProfile) -> list[ExpectedNode]:
+    """The nodes of the config's profile (loaded and checked with the config: each EDS's
+    device type and identity)."""
+    return [ExpectedNode(name, node.node_id, node.device_type, node.vendor_id,
+                         node.product_code) for name, node in profile.nodes.items()]
+
+
 def load_expected(file: Path) -> list[ExpectedNode]:
     """The nodes of a profile YAML (``nodes: NAME: {node_id: N, eds: FILE}``, the EDS
     relative to the file): device type and identity from each EDS's 0x1000 and 0x1018.
@@ -199,12 +206,14 @@ def cmd_devices(args: argparse.Namespace) -> int:
         if not args.nodes and config.hardware.profile == "ehs":
             raise ValueError("--check: the ehs profile has no CANopen nodes; give --profile "
                              "canopen (or --nodes FILE)")
-        file = (Path(args.nodes) if args.nodes else
-                Path(config.directory) / config.hardware.profile / PROFILE_FILE)
-        if not file.is_file():
-            raise ValueError(f"--check: no profile {file}: give the expected nodes with "
-                             "--nodes FILE (nodes: NAME: {node_id: N, eds: FILE})")
-        expected = load_expected(file)
+        if args.nodes:
+            file = Path(args.nodes)
+            if not file.is_file():
+                raise ValueError(f"--check: no file {file}: give the expected nodes with "
+                                 "--nodes FILE (nodes: NAME: {node_id: N, eds: FILE})")
+            expected = load_expected(file)
+        else:
+            expected = expected_nodes(config.hardware.canopen)
     bus = make_bus(args.interface, channel)
     try:
         found = scan(bus, timeout_s=args.timeout, listen_s=args.listen)

@@ -14,6 +14,7 @@ from ehs_rt import log
 from ehs_rt.apps.options import add_inject_arg, add_set_arg
 from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config, ConfigError
+from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.can_backend import network_problem, open_bus
 from ehs_rt.drivers.codec import frame_map as load_frame_map
 from ehs_rt.drivers.simnode import SimNode
@@ -42,8 +43,15 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
         raise ConfigError(problems)
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
+    canopen = hardware.canopen
+    if canopen is not None:
+        # The nodes as CANopen devices: NMT, their SDO requests, the controller's heartbeat.
+        listen.append((cp.NMT_COB_ID, False))
+        listen += [(cp.SDO_RX_BASE + node.node_id, False) for node in canopen.nodes.values()]
+        if canopen.controller is not None:
+            listen.append((cp.HEARTBEAT_BASE + canopen.controller.node_id, False))
     bus = open_bus(interface, channel, listen)
-    node = SimNode(bus, frame_map, config.plant, sim_cfg, config.period_s)
+    node = SimNode(bus, frame_map, config.plant, sim_cfg, config.period_s, canopen=canopen)
     logger = log.get()
 
     def on_failsafe(axis: int, time_s: float, last_frame_s: float) -> None:

@@ -40,6 +40,7 @@ from ehs_rt.config.schema import (
     MAX_SUBSTEPS,
     SYNC_OVERFLOW_MAX,
     SYNC_OVERFLOW_MIN,
+    CanopenControllerConfig,
     CanopenNodeConfig,
     CanopenProfile,
     CanopenSyncConfig,
@@ -695,7 +696,7 @@ def _is_file(path: Path) -> bool:
 # --- a CANopen profile (config/NAME/profile.yaml) ----------------------------------------
 
 PROFILE_FILE = "profile.yaml"
-_PROFILE_KEYS = ("sync", "heartbeat_period_ms", "nodes", "frames")
+_PROFILE_KEYS = ("sync", "controller", "heartbeat_period_ms", "nodes", "frames")
 # CiA 301 data types the frame kernel reads (integers), by code: (bits, signed).
 _INTEGER_TYPES = {0x1: (1, False), 0x2: (8, True), 0x3: (16, True), 0x4: (32, True),
                   0x5: (8, False), 0x6: (16, False), 0x7: (32, False), 0x10: (24, True),
@@ -823,6 +824,8 @@ def load_profile(file: Path) -> CanopenProfile:
                      f"{SYNC_OVERFLOW_MIN} to {SYNC_OVERFLOW_MAX} (CiA 301, object 0x1019), "
                      f"got {sync.counter_overflow}")
         sync = None
+    controller = build_flat(CanopenControllerConfig, data.get("controller"), "controller",
+                            problems)
     top = check_fields(CanopenProfile, {k: v for k, v in data.items()
                                         if k == "heartbeat_period_ms"}, "", problems)
     nodes: dict[str, CanopenNodeConfig] = {}
@@ -837,6 +840,11 @@ def load_profile(file: Path) -> CanopenProfile:
         if node.node_id in ids:
             problems.add(f"{path}.node_id", f"expected a node ID of its own, got "
                                             f"{node.node_id}, as nodes.{ids[node.node_id]}")
+            continue
+        if controller is not None and node.node_id == controller.node_id:
+            problems.add(f"{path}.node_id", f"expected a node ID of its own, got "
+                                            f"{node.node_id}, the controller's (controller."
+                                            "node_id)")
             continue
         ids[node.node_id] = str(name)
         eds = file.parent / node.eds
@@ -890,7 +898,8 @@ def load_profile(file: Path) -> CanopenProfile:
     if problems.items:
         raise ConfigError(problems.items)
     return CanopenProfile(heartbeat_period_ms=top["heartbeat_period_ms"], file=str(file),
-                          sync=sync, nodes=types.MappingProxyType(nodes),
+                          sync=sync, controller=controller,
+                          nodes=types.MappingProxyType(nodes),
                           frames=types.MappingProxyType(frames))
 
 

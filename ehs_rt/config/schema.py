@@ -335,6 +335,19 @@ class CanopenSyncConfig:
 
 
 @dataclass(frozen=True)
+class CanopenControllerConfig:
+    """The controller as a CANopen node (profile.yaml controller): its node ID and heartbeat,
+    and how long each valve's consumer waits for it."""
+
+    node_id: int = rule("int:1..127", "the controller's node ID (its heartbeat is 0x700 + it)")
+    heartbeat_period_ms: int = rule("int:1..65535", "the controller's heartbeat period, ms")
+    valve_consumer_ms: int = rule(
+        "int:0..65535", "each valve's consumer heartbeat time of the controller (0x1016), ms: "
+                        "a valve goes fail-safe on its own when the controller's heartbeat "
+                        "stops this long (0: not watched)")
+
+
+@dataclass(frozen=True)
 class CanopenProfile:
     """A profile of CANopen nodes (config/NAME/profile.yaml): ehs-rt's frames are their PDOs."""
 
@@ -342,6 +355,7 @@ class CanopenProfile:
                                                     "(0x1017), ms")
     file: str = ""
     sync: CanopenSyncConfig | None = None
+    controller: CanopenControllerConfig | None = None
     nodes: Mapping[str, CanopenNodeConfig] = field(default_factory=dict)
     frames: Mapping[str, PdoConfig] = field(default_factory=dict)
 

@@ -1,0 +1,266 @@
+"""The canopen profile wired into the run: the simulated plant serves its nodes as CANopen
+devices (drivers/simnode.py with drivers/canopen_device.py), and the CAN backend brings them
+up before the loop, sends the controller's heartbeat every cycle and shuts them down after
+(drivers/can_backend.py with drivers/canopen_bringup.py). docs/canopen.md.
+
+No test asserts a wall-clock duration; the realtime ones use a generous max_stall_s.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import pytest
+
+from ehs_rt import runtime
+from ehs_rt.config import load_config
+from ehs_rt.drivers import canopen_protocol as cp
+from ehs_rt.drivers.canopen_bringup import bring_up, node_specs, shut_down
+from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, frame_map
+from ehs_rt.drivers.inprocess import InProcessBus
+from ehs_rt.drivers.simnode import SimNode
+
+CANOPEN = ["hardware.profile=canopen"]
+REPO = Path(__file__).resolve().parents[1]
+LO_NETNS = REPO / "tools" / "lo-netns"
+
+
+@pytest.fixture(scope="module")
+def co_config():
+    return load_config(overrides=CANOPEN)
+
+
+@pytest.fixture(scope="module")
+def co_map(co_config):
+    return frame_map(co_config)
+
+
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(0.0)) is not None:
+        out.append(msg)
+    return out
+
+
+def _valve_frame(co_map, name: str, command_v: float) -> can.Message:
+    codec = co_map[name]
+    out = bytearray(codec.dlc)
+    codec.encode([command_v], out)
+    return can.Message(arbitration_id=codec.frame_id, data=out, is_extended_id=False)
+
+
+def _sync(co_map) -> can.Message:
+    return can.Message(arbitration_id=co_map["SYNC"].frame_id, data=b"\x01",
+                       is_extended_id=False)
+
+
+# --- the simulated plant as CANopen devices -------------------------------------------------
+def test_simulated_nodes_boot_pre_operational_and_act_only_once_brought_up(co_config, co_map):
+    channel = "co-sim-boot"
+    node_bus, ctl = InProcessBus(channel), InProcessBus(channel)
+    sim = replace(co_config.hardware.sim_node, timing="lockstep")
+    node = SimNode(node_bus, co_map, co_config.plant, sim, co_config.period_s,
+                   canopen=co_config.hardware.canopen)
+    failsafe_v = sim.failsafe_command_v
+    profile = co_config.hardware.canopen
+    sensors = {co_map[n].frame_id for n in SENSOR_FRAMES}
+    try:
+        node.poll(0.0)
+        boot = {m.arbitration_id: bytes(m.data) for m in _drain(ctl)}
+        assert boot == {cp.HEARTBEAT_BASE + n.node_id: b"\x00" for n in profile.nodes.values()}
+        assert not any(node.operational.values())
+        # PRE-OPERATIONAL: no PDO on a SYNC, no set-point taken.
+        node.handle(_sync(co_map))
+        node.handle(_valve_frame(co_map, "AXIS1_VALVE", 2.0))
+        assert not {m.arbitration_id for m in _drain(ctl)} & sensors
+        assert node.valve_input_v[0] == failsafe_v and node.failsafe_active[0]
+
+        specs = node_specs(profile, co_config.hardware.safe_command_v)
+        heartbeat = cp.HeartbeatProducer(profile.controller.node_id, 0.02)
+        node.start_thread()
+        try:
+            report = bring_up(ctl, specs, controller_node_id=profile.controller.node_id,
+                              heartbeat=heartbeat)
+        finally:
+            node.stop()
+        assert set(report.statusword.values()) == {cp.DSM_ACTIVE}
+        assert all(node.operational.values())
+        _drain(ctl)
+        node.handle(_sync(co_map))
+        assert {m.arbitration_id for m in _drain(ctl)} >= sensors
+        node.handle(_valve_frame(co_map, "AXIS1_VALVE", 2.0))
+        assert node.valve_input_v[0] == pytest.approx(2.0, abs=1e-3)
+
+        node.start_thread()
+        try:
+            assert shut_down(ctl, specs, controller_node_id=profile.controller.node_id) == []
+        finally:
+            node.stop()
+        # DISABLED: the fail-safe spool at once, and PRE-OPERATIONAL: no PDO any more.
+        assert node.valve_input_v[0] == failsafe_v and node.failsafe_active[0]
+        assert node.stats.failsafe_engagements[0] == 1
+        _drain(ctl)
+        node.handle(_sync(co_map))
+        assert not {m.arbitration_id for m in _drain(ctl)} & sensors
+    finally:
+        node_bus.shutdown()
+        ctl.shutdown()
+
+
+def test_the_ehs_plant_keeps_every_node_operational_from_the_start(config):
+    fm = frame_map(config)
+    channel = "ehs-sim-nmt"
+    node_bus, ctl = InProcessBus(channel), InProcessBus(channel)
+    sim = replace(config.hardware.sim_node, timing="lockstep")
+    node = SimNode(node_bus, fm, config.plant, sim, config.period_s)
+    try:
+        assert node.devices is None and all(node.operational.values())
+        node.handle(can.Message(arbitration_id=fm["SYNC"].frame_id,
+                                data=bytearray(fm["SYNC"].dlc), is_extended_id=False))
+        ids = {m.arbitration_id for m in _drain(ctl)}
+        assert {fm[n].frame_id for n in SENSOR_FRAMES} <= ids
+    finally:
+        node_bus.shutdown()
+        ctl.shutdown()
+
+
+def test_the_node_specs_come_from_the_profile(co_config):
+    profile = co_config.hardware.canopen
+    specs = {s.name: s for s in node_specs(profile, 0.0)}
+    assert set(specs) == set(profile.nodes)
+    for name, node in profile.nodes.items():
+        spec = specs[name]
+        assert (spec.node_id, spec.device_type, spec.vendor_id, spec.product_code) == (
+            node.node_id, node.device_type, node.vendor_id, node.product_code)
+        assert spec.heartbeat_producer_ms == profile.heartbeat_period_ms
+    valve = specs["valve1"]
+    assert valve.valve and valve.heartbeat_consumer_ms == profile.controller.valve_consumer_ms
+    frame = profile.frames["AXIS1_VALVE"]
+    assert valve.writes[-6:] == (
+        (0x1400, 1, 0x80000000 | frame.cob_id), (0x1600, 0, 0), (0x1600, 1, 0x63000110),
+        (0x1600, 0, 1), (0x1400, 2, 255), (0x1400, 1, frame.cob_id))
+    assert not specs["position1"].valve and specs["position1"].heartbeat_consumer_ms == 0
+    # The safe command in the RPDO's raw unit: 10 V / 16384 per digit.
+    assert node_specs(profile, 1.0)[0].safe_setpoint == round(1.0 / 6.103515625e-4)
+
+
+# --- ehs-rt run with the canopen profile ----------------------------------------------------
+def _run(config, channel: str, tmp_path: Path, *, lockstep: bool = True,
+         duration_s: float = 2.0, inject: tuple[str, ...] = ()) -> tuple[runtime.RunResult,
+                                                                         list[can.Message]]:
+    record = tmp_path / f"{channel}.log"
+    opts = runtime.RunOptions(case="sine", controller="pid_rise", backend="virtual",
+                              channel=channel, lockstep=lockstep, duration_s=duration_s,
+                              record_path=str(record), progress=False, announce=False,
+                              inject=inject)
+    out = runtime.run(config, opts)
+    return out, list(can.LogReader(str(record)))
+
+
+def _sdo_write(msg: can.Message, node_id: int, index: int, value: int) -> bool:
+    """An SDO expedited download request of ``value`` to ``index`` sub 0 of ``node_id``."""
+    return (msg.arbitration_id == cp.SDO_RX_BASE + node_id and msg.data[0] & 0xE0 == 0x20
+            and int.from_bytes(msg.data[1:3], "little") == index and msg.data[3] == 0
+            and int.from_bytes(msg.data[4:6], "little") == value)
+
+
+def _last_active(frames: list[can.Message], valves: list[int]) -> int:
+    """The index of the frame that confirmed the last valve's ACTIVE statusword."""
+    last = -1
+    for node_id in valves:
+        answers = [j for j, m in enumerate(frames)
+                   if m.arbitration_id == cp.SDO_TX_BASE + node_id and m.data[0] == 0x4B
+                   and int.from_bytes(m.data[1:3], "little") == cp.OBJ_STATUSWORD
+                   and cp.dsm_state(int.from_bytes(m.data[4:6], "little")) == cp.DSM_ACTIVE]
+        assert answers, f"node {node_id}: no statusword reading ACTIVE in the recording"
+        last = max(last, answers[0])
+    return last
+
+
+def test_run_brings_the_nodes_up_runs_and_takes_them_down_all_in_the_recording(
+        co_config, co_map, tmp_path):
+    out, frames = _run(co_config, "co-run", tmp_path)
+    assert out.final_state != "fault" and not out.faults
+    assert out.cycles == round(2.0 / co_config.period_s)
+    profile = co_config.hardware.canopen
+    valves = [n.node_id for n in profile.nodes.values() if cp.profile_of(n.device_type) == 408]
+    ids = [m.arbitration_id for m in frames]
+    # Only the power-on boot-ups before the NMT reset communication; then the boot-ups
+    # again, SDO, NMT start, the controlwords.
+    first = ids.index(cp.NMT_COB_ID)
+    assert {bytes(m.data) for m in frames[:first]} <= {b"\x00"}
+    assert frames[first].data[0] == cp.NMT_RESET_COMMUNICATION
+    assert any(m.arbitration_id == cp.NMT_COB_ID and m.data[0] == cp.NMT_START
+               for m in frames)
+    for node_id in valves:
+        for cw in (cp.CONTROLWORD_DISABLED, cp.CONTROLWORD_HOLD, cp.CONTROLWORD_ACTIVE):
+            assert any(_sdo_write(m, node_id, cp.OBJ_CONTROLWORD, cw) for m in frames)
+    # No valve frame before every valve is ACTIVE; SYNC only after.
+    active_at = _last_active(frames, valves)
+    valve_ids = {co_map[n].frame_id for n in VALVE_FRAMES}
+    assert not valve_ids & set(ids[:active_at])
+    assert co_map["SYNC"].frame_id not in ids[:active_at]
+    # The controller's heartbeat in the loop: every 50 ms of simulated time (lockstep).
+    hb_id = cp.HEARTBEAT_BASE + profile.controller.node_id
+    loop_hb = [m for m in frames[active_at:] if m.arbitration_id == hb_id]
+    period_s = profile.controller.heartbeat_period_ms / 1e3
+    assert abs(len(loop_hb) - 2.0 / period_s) <= 2
+    assert loop_hb[1].data[0] == cp.NMT_OPERATIONAL
+    # Shut down after the loop: each valve DISABLED, every node PRE-OPERATIONAL.
+    last_sync = max(j for j, i in enumerate(ids) if i == co_map["SYNC"].frame_id)
+    tail = frames[last_sync:]
+    for node_id in valves:
+        assert any(_sdo_write(m, node_id, cp.OBJ_CONTROLWORD, cp.CONTROLWORD_DISABLED)
+                   for m in tail)
+    assert any(m.arbitration_id == cp.NMT_COB_ID
+               and m.data[0] == cp.NMT_ENTER_PRE_OPERATIONAL for m in tail)
+    # The amplifiers applied every set-point of the loop and never went fail-safe in it.
+    sim = out.sim_node
+    assert sim["valve_accepted"][0] >= out.cycles - 1
+    assert sim["failsafe_engagements"] == [1, 1]  # the shutdown's DISABLED, each
+    assert min(sim["failsafe_time_s"]) >= (out.cycles - 1) * co_config.period_s
+
+
+def test_run_realtime_with_the_canopen_profile(tmp_path):
+    config = load_config(overrides=[*CANOPEN, "safety.max_stall_s=1.0"])
+    out, frames = _run(config, "co-run-rt", tmp_path, lockstep=False, duration_s=1.0)
+    assert out.final_state != "fault", out.faults
+    assert out.sim_node["valve_accepted"][0] > 0
+    hb_id = cp.HEARTBEAT_BASE + config.hardware.canopen.controller.node_id
+    assert sum(m.arbitration_id == hb_id for m in frames) >= 1.0 / 0.05 - 2
+
+
+def _lo_netns_works() -> bool:
+    if not os.access(LO_NETNS, os.X_OK):
+        return False
+    probe = subprocess.run([str(LO_NETNS), "true"], capture_output=True, timeout=30)
+    return probe.returncode == 0
+
+
+def test_two_processes_over_udp_multicast_bring_up_and_run(tmp_path):
+    if not _lo_netns_works():
+        pytest.skip("no loopback-only network namespace here (tools/lo-netns)")
+    cli = [sys.executable, "-m", "ehs_rt.apps.cli"]
+    group = "239.0.0.7"
+    script = (f"{' '.join(cli)} sim-node --interface udp_multicast --channel {group} "
+              f"--timing realtime --profile canopen --duration 30 2>{tmp_path}/sim.err & "
+              f"sleep 2; {' '.join(cli)} run --backend udp_multicast --channel {group} "
+              f"--profile canopen --duration 2 --quiet --set safety.max_stall_s=1.0 "
+              f"--metrics-json {tmp_path}/m.json >{tmp_path}/run.out 2>{tmp_path}/run.err; "
+              "rc=$?; kill %1; wait; exit $rc")
+    env = {**os.environ, "CAN_CONFIG": '{"port": 43219}'}
+    t0 = time.monotonic()
+    proc = subprocess.run([str(LO_NETNS), "sh", "-c", script], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    run_out = (tmp_path / "run.out").read_text()
+    assert proc.returncode == 0, (time.monotonic() - t0, run_out[-2000:],
+                                  (tmp_path / "run.err").read_text()[-2000:])
+    assert '"canopen_done"' in run_out
+    assert "FAULT" not in run_out
+
