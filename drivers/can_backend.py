@@ -40,6 +40,8 @@ from ehs_rt.config.schema import Config, ConfigError, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.canopen_protocol import (
     EMCY_BASE,
+    HEARTBEAT_BASE,
+    NMT_STATE_NAMES,
     HeartbeatProducer,
     decode_emcy,
 )
@@ -683,6 +685,16 @@ class CanBackend(hal.HardwareInterface):
                 state = int(values[codec.index["State"]])
         if state == NMT_OPERATIONAL or (state == NMT_PRE_OPERATIONAL and not active):
             self.heartbeat_cycle[node] = self.measurements.cycle
+            return
+        if self.canopen_profile and active and state in NMT_STATE_NAMES:
+            # A CANopen node that left OPERATIONAL (sends no PDO, a valve acts on none).
+            self.heartbeat_cycle[node] = self.measurements.cycle
+            self.stats.nodes_not_operational += 1
+            name = self.heartbeat_names[node]
+            self.stats.last_node_not_operational = {
+                "device": self.frame_map.node_of.get(name, name),
+                "node_id": msg.arbitration_id - HEARTBEAT_BASE,
+                "state": NMT_STATE_NAMES[state], "expected": "OPERATIONAL (0x05)"}
             return
         self.stats.heartbeats_invalid += 1
         self.stats.last_invalid_heartbeat = {

@@ -146,6 +146,9 @@ class CanopenDevice:
         self._device_type_override: int | None = None
         self._aborts: dict[tuple[int, int], int] = {}
         self._stuck_disabled = False
+        # An injected SDO abort is for the client's transfers, not the device's own reads
+        # of its dictionary (a reset reloading 0x1017 from it).
+        self._serving_sdo = False
         # Called as on_failsafe(device, reason) when a valve goes to its fail-safe spool.
         self.on_failsafe: Callable[[CanopenDevice, str], None] | None = None
         self._load_comm_params()
@@ -241,7 +244,11 @@ class CanopenDevice:
         elif cob_id == cp.SDO_RX_BASE + self.node_id:
             if self._booted and self.nmt_state != cp.NMT_STOPPED and len(msg.data) == 8:
                 self.stats.sdo_requests += 1
-                self._node.sdo.on_request(cob_id, msg.data, msg.timestamp)
+                self._serving_sdo = True
+                try:
+                    self._node.sdo.on_request(cob_id, msg.data, msg.timestamp)
+                finally:
+                    self._serving_sdo = False
         elif cp.HEARTBEAT_BASE < cob_id <= cp.HEARTBEAT_BASE + cp.MAX_NODE_ID:
             entry = self._consumers.get(cob_id - cp.HEARTBEAT_BASE)
             if entry is not None and len(msg.data) == 1:
@@ -368,7 +375,7 @@ class CanopenDevice:
     # --- object dictionary hooks (called by canopen's SDO server) ---------------------------
     def _check_abort(self, index: int, subindex: int) -> None:
         code = self._aborts.get((index, subindex))
-        if code is not None:
+        if code is not None and self._serving_sdo:
             raise SdoAbortedError(code)
 
     def _on_read(self, index: int, subindex: int, od: object) -> int | None:

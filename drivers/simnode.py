@@ -85,7 +85,7 @@ import can
 import numpy as np
 
 from ehs_rt import signals
-from ehs_rt.config.inject import parse_injection
+from ehs_rt.config.inject import BRING_UP_KINDS, Injection, parse_injection
 from ehs_rt.config.schema import CanopenProfile, PlantConfig, SimNodeConfig
 from ehs_rt.drivers.codec import (
     SENSOR_FRAMES,
@@ -356,6 +356,16 @@ class SimNode:
         # --- fault injection (ehs_rt.config.inject) -------------------------------------------
         # None without injections: each hook on the hot path is then one `is None` test.
         injections = tuple(parse_injection(spec) for spec in sim.inject)
+        # A CANopen device's faults are the device's own (the bring-up's now, at power-on;
+        # the others when their time comes, at a SYNC); the rest are the frames'.
+        node_faults = sorted((i for i in injections if i.node_fault), key=lambda i: i.time_s)
+        injections = tuple(i for i in injections if not i.node_fault)
+        if node_faults and self.devices is None:
+            raise ValueError(f"--inject {node_faults[0].spec}: a CANopen device's fault, and "
+                             "this plant's nodes are no CANopen devices (--profile canopen)")
+        for fault in [f for f in node_faults if f.kind in BRING_UP_KINDS]:
+            self._inject_device(fault)
+        self._node_faults = [f for f in node_faults if f.kind not in BRING_UP_KINDS]
         self._faults = (FaultInjector(injections, frame_map, self._sensor_frames,
                                       self._sensor_counters, self.stats, self._send,
                                       self._rng, clock, self.lockstep, self.period_s)
@@ -393,6 +403,25 @@ class SimNode:
                 if not self._failsafe[axis]:
                     self._engage_failsafe(axis)
             self._valve_applies[axis] = applies
+
+    def _inject_device(self, fault: Injection) -> None:
+        device = self._device_of.get(fault.target)
+        if device is None:
+            raise ValueError(f"--inject {fault.spec}: no node {fault.target!r} in the profile "
+                             f"({', '.join(self._device_of)})")
+        value = None if fault.value != fault.value else int(fault.value)
+        if fault.kind == "sdo_abort":
+            device.inject("sdo_abort", index=value, subindex=fault.subindex, value=fault.code)
+        else:
+            device.inject(fault.kind, value=value)
+        self.stats.injected[fault.spec] = self.stats.injected.get(fault.spec, 0) + 1
+
+    def _device_faults_due(self) -> None:
+        """At a SYNC: the devices' timed faults (emcy, pre_operational) whose time came."""
+        faults = self._node_faults
+        while faults and faults[0].time_s <= self._time_s + _TIME_EPS_S:
+            self._inject_device(faults.pop(0))
+            self._refresh_devices()
 
     def _poll_devices(self) -> None:
         if self.devices is not None:
@@ -494,12 +523,16 @@ class SimNode:
             self._actuate_pending()
             self._time_s = k * self.period_s
             self._sync_count = k + 1
+            if self._node_faults:
+                self._device_faults_due()
             self._sample_and_send(None)
             self._service_heartbeats(self._time_s)
             self._poll_devices()
         else:
             now_s = self._clock()
             self._advance_realtime(now_s)
+            if self._node_faults:
+                self._device_faults_due()
             self._actuate_pending()
             if self._sync_count == 0 and faults is not None:
                 faults.start(self._time_s)

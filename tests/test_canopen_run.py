@@ -19,6 +19,7 @@ import can
 import pytest
 
 from ehs_rt import runtime
+from ehs_rt.apps import cli
 from ehs_rt.config import load_config
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import bring_up, node_specs, shut_down
@@ -244,16 +245,19 @@ def _lo_netns_works() -> bool:
 
 
 def test_two_processes_over_udp_multicast_bring_up_and_run(tmp_path):
+    """Controller and sim node as two processes, in lockstep (a loaded machine makes a
+    realtime start's first frames late: that is tests/test_two_process.py's subject, this
+    one's is the bring-up over a python-can bus and the loop after it)."""
     if not _lo_netns_works():
         pytest.skip("no loopback-only network namespace here (tools/lo-netns)")
     cli = [sys.executable, "-m", "ehs_rt.apps.cli"]
     group = "239.0.0.7"
     script = (f"{' '.join(cli)} sim-node --interface udp_multicast --channel {group} "
-              f"--timing realtime --profile canopen --duration 30 2>{tmp_path}/sim.err & "
+              f"--timing lockstep --profile canopen --duration 60 2>{tmp_path}/sim.err & "
               f"sleep 2; {' '.join(cli)} run --backend udp_multicast --channel {group} "
-              f"--profile canopen --duration 2 --quiet --set safety.max_stall_s=1.0 "
+              f"--profile canopen --duration 2 --lockstep --quiet "
               f"--metrics-json {tmp_path}/m.json >{tmp_path}/run.out 2>{tmp_path}/run.err; "
-              "rc=$?; kill %1; wait; exit $rc")
+              "rc=$?; kill $! 2>/dev/null; wait; exit $rc")
     env = {**os.environ, "CAN_CONFIG": '{"port": 43219}'}
     t0 = time.monotonic()
     proc = subprocess.run([str(LO_NETNS), "sh", "-c", script], env=env, cwd=REPO,
@@ -263,4 +267,121 @@ def test_two_processes_over_udp_multicast_bring_up_and_run(tmp_path):
                                   (tmp_path / "run.err").read_text()[-2000:])
     assert '"canopen_done"' in run_out
     assert "FAULT" not in run_out
+    assert "400 cycles" in run_out
 
+
+# --- the devices' injected faults ------------------------------------------------------------
+def _cli_run(capsys, tmp_path: Path, channel: str, *extra: str) -> tuple[int, str, str,
+                                                                          list[can.Message]]:
+    record = tmp_path / f"{channel}.log"
+    rc = cli.main(["run", "--backend", "virtual", "--lockstep", "--profile", "canopen",
+                   "--duration", "2", "--quiet", "--channel", channel, "--record",
+                   str(record), *extra])
+    out, err = capsys.readouterr()
+    frames = list(can.LogReader(str(record))) if record.exists() else []
+    return rc, out, err, frames
+
+
+def _valve_frames(co_map, frames: list[can.Message]) -> list[can.Message]:
+    ids = {co_map[n].frame_id for n in VALVE_FRAMES}
+    return [m for m in frames if m.arbitration_id in ids]
+
+
+@pytest.mark.parametrize(("inject", "message"), [
+    ("no_boot:position2@0", "node 4 (position2): no boot-up message (0x704 with 0x00) within "
+                            "2 s of NMT reset communication"),
+    ("wrong_device_type:pressure1@0:0x00020196",
+     "node 5 (pressure1): object 0x1000 (device type) is 0x00020196 (CiA 406 encoder), "
+     "expected 0x00020194 (CiA 404 measuring device)"),
+    ("sdo_abort:valve2@0:0x1017", "node 2 (valve2): SDO write of 0x1017:00 (producer "
+                                  "heartbeat time, ms) = 0x64 aborted: Code 0x08000020"),
+    ("sdo_abort:position1@0:0x1A00,sub=1,code=0x06040041",
+     "node 3 (position1): SDO write of 0x1A00:01 (Mapped object 1) = 0x60040020 aborted: "
+     "Code 0x06040041"),
+    ("stuck_disabled:valve2@0", "node 2 (valve2): statusword 0x6041 shows DISABLED "
+                                "(statusword 0x0009) 1 s after controlword 0x6040 = 0x0003, "
+                                "expected HOLD"),
+])
+def test_a_failed_bring_up_is_exit_2_naming_the_node_and_no_valve_ever_moves(
+        capsys, tmp_path, co_map, inject, message):
+    channel = "co-fail-" + inject.split(":")[0]
+    rc, _out, err, frames = _cli_run(capsys, tmp_path, channel, "--inject", inject)
+    assert rc == 2, err
+    assert message in err
+    # The loop never started: no SYNC, no valve frame (not even a safe one) was sent.
+    assert frames, "the recording holds the bring-up"
+    assert co_map["SYNC"].frame_id not in {m.arbitration_id for m in frames}
+    assert _valve_frames(co_map, frames) == []
+    if inject.startswith("stuck_disabled"):
+        # valve1 was ACTIVE before valve2 failed: back to DISABLED before the error.
+        assert any(_sdo_write(m, 1, cp.OBJ_CONTROLWORD, cp.CONTROLWORD_DISABLED)
+                   for m in frames[_last_active(frames, [1]):])
+
+
+def _fault_time_s(out: str) -> float:
+    line = next(x for x in out.splitlines() if x.startswith("FAULT at t = "))
+    return float(line.split("=")[1].split()[0])
+
+
+def test_an_injected_emcy_is_the_latched_fault_emcy_exit_3(capsys, tmp_path, co_map):
+    rc, out, err, frames = _cli_run(capsys, tmp_path, "co-emcy", "--inject",
+                                    "emcy:valve1@1.0:0x5000")
+    assert rc == 3, err
+    assert "emcy" in out and "device=valve1" in out and "error_code=0x5000" in out
+    assert "meaning=device hardware" in out
+    assert _fault_time_s(out) == pytest.approx(1.0, abs=0.006)
+    assert any(m.arbitration_id == cp.EMCY_BASE + 1 for m in frames)
+
+
+@pytest.mark.parametrize("node", ["valve1", "position1"])
+def test_a_node_dropping_out_of_operational_mid_run_is_a_latched_fault(capsys, tmp_path,
+                                                                       co_config, co_map,
+                                                                       node):
+    rc, out, err, frames = _cli_run(capsys, tmp_path, f"co-preop-{node}", "--inject",
+                                    f"pre_operational:{node}@1.0")
+    assert rc == 3, err
+    period_s = co_config.period_s
+    if node == "valve1":
+        # Its RPDOs go unused (the valve at its fail-safe spool); its next heartbeat says so.
+        assert "node_not_operational" in out and f"device={node}" in out
+        assert "state=PRE-OPERATIONAL" in out
+        hb_s = co_config.hardware.canopen.heartbeat_period_ms / 1e3
+        assert 1.0 <= _fault_time_s(out) <= 1.0 + hb_s + period_s
+    else:
+        # A sensor's PDOs stop at once: missing frames or its heartbeat, whichever first.
+        fault = next(x for x in out.splitlines() if x.startswith("FAULT"))
+        assert ("node_not_operational" in fault and f"device={node}" in fault) or (
+            "sensor_missing" in fault)
+        bound_s = (co_config.safety.max_missing_cycles + 1) * period_s
+        assert 1.0 <= _fault_time_s(out) <= 1.0 + bound_s + 1e-9
+    # From the fault on, only the safe command goes to the valves (raw 0: 0 V).
+    fault_cycle = round(_fault_time_s(out) / period_s)
+    syncs = [j for j, m in enumerate(frames) if m.arbitration_id == co_map["SYNC"].frame_id]
+    after = frames[syncs[fault_cycle + 1]:]
+    assert {bytes(m.data) for m in _valve_frames(co_map, after)} == {b"\x00\x00"}
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--inject", "pre_operational:valve9@1.0"],
+     "expected a node of the canopen profile (valve1, valve2, position1"),
+    (["--inject", "no_boot:valve1@1.0"], "no_boot acts at the bring-up, before the loop's "
+                                         "time 0: give @0, got @1"),
+    (["--inject", "stuck_disabled:position1@0"], "stuck_disabled is a CiA 408 valve's fault"),
+    (["--inject", "emcy:valve1@1.0"], "emcy needs an argument"),
+    (["--inject", "emcy:valve1@1.0:0x10000"], "expected the EMCY error code"),
+])
+def test_device_faults_that_cannot_act_are_refused_before_the_run(capsys, args, message):
+    try:
+        rc = cli.main(["run", "--backend", "virtual", "--lockstep", "--profile", "canopen",
+                       "--duration", "2", "--quiet", *args])
+    except SystemExit as exc:  # argparse refuses what does not parse
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err, err
+
+
+def test_a_device_fault_needs_a_canopen_profile(capsys):
+    rc = cli.main(["run", "--backend", "virtual", "--lockstep", "--duration", "2", "--quiet",
+                   "--inject", "pre_operational:valve1@1.0"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the ehs profile has no CANopen nodes" in err, err

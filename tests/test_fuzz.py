@@ -1150,7 +1150,12 @@ def test_an_injection_spec_parses_or_says_what_is_expected(spec):
         assert str(exc).strip()
         return
     assert injection.kind in _inject.KINDS
-    assert injection.target in _inject.KINDS[injection.kind][0]
+    if injection.kind in getattr(_inject, "NODE_KINDS", ()):
+        # A CANopen device's fault: a node of the profile, checked against it by the
+        # preflight (ehs_rt.runtime.preflight), not known to the parser.
+        assert injection.target.isidentifier()
+    else:
+        assert injection.target in _inject.KINDS[injection.kind][0]
     assert math.isfinite(injection.time_s) and injection.time_s >= 0
     assert injection.duration_s > 0
     assert math.isnan(injection.value) or math.isfinite(injection.value)

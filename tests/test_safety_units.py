@@ -755,6 +755,14 @@ EXAMPLES = {
     "silence:all@2.0": ("silence", "all", 2.0, INF, NAN, "", ""),
     "busoff:bus@2.0": ("busoff", "bus", 2.0, INF, NAN, "", ""),
     "error_frames:bus@2.0:50": ("error_frames", "bus", 2.0, INF, 50.0, "", ""),
+    # A CANopen profile's devices (the node checked against the profile by the preflight).
+    "no_boot:position2@0": ("no_boot", "position2", 0.0, INF, NAN, "", ""),
+    "wrong_device_type:pressure1@0:0x00020196": ("wrong_device_type", "pressure1", 0.0, INF,
+                                                 float(0x00020196), "", ""),
+    "sdo_abort:valve2@0:0x1017": ("sdo_abort", "valve2", 0.0, INF, float(0x1017), "", ""),
+    "stuck_disabled:valve1@0": ("stuck_disabled", "valve1", 0.0, INF, NAN, "", ""),
+    "emcy:valve1@1.0:0x5000": ("emcy", "valve1", 1.0, INF, float(0x5000), "", ""),
+    "pre_operational:valve1@1.0": ("pre_operational", "valve1", 1.0, INF, NAN, "", ""),
 }
 # Named in the docstring but not written out whole, and the defaults.
 MORE = {
@@ -763,7 +771,16 @@ MORE = {
     "error_frames:bus@2.0": ("error_frames", "bus", 2.0, INF, 100.0, "", ""),
     " bias:position2@0:-0.01,for=1.5 ": ("bias", "position2", 0.0, 1.5, -0.01, "",
                                          "AXIS2_POSITION"),
+    "sdo_abort:valve2@0:0x1600,sub=1,code=0x06040041": ("sdo_abort", "valve2", 0.0, INF,
+                                                        float(0x1600), "", ""),
 }
+
+
+def test_sdo_abort_takes_the_sub_index_and_the_abort_code():
+    inj = parse_injection("sdo_abort:valve2@0:0x1600,sub=1,code=0x06040041")
+    assert (inj.subindex, inj.code, inj.node_fault) == (1, 0x06040041, True)
+    default = parse_injection("sdo_abort:valve2@0:0x1017")
+    assert (default.subindex, default.code) == (0, 0x08000020)
 
 
 def _same(a: float, b: float) -> bool:
@@ -831,6 +848,14 @@ BAD = [
     ("drop", "expected KIND:TARGET@TIME[:ARGS], e.g. drop:position1@2.0"),
     ("drop:position1", "expected KIND:TARGET@TIME[:ARGS]"),
     ("drop@1.0", "expected KIND:TARGET@TIME[:ARGS]"),
+    ("no_boot:0x3@0", "no_boot takes a node of the CANopen profile as its target"),
+    ("emcy:valve1@1.0", "emcy needs an argument: the EMCY error code"),
+    ("emcy:valve1@1.0:0", "expected the EMCY error code 0x0001..0xFFFF"),
+    ("emcy:valve1@1.0:high", "as an integer (0x... for hex), got 'high'"),
+    ("pre_operational:valve1@1.0:for=1", "unknown argument 'for' (known: none: a device's "
+                                         "fault lasts)"),
+    ("sdo_abort:valve1@0:0x1017,sub=300", "sub= must be 0..255, got 300"),
+    ("no_boot:valve1@0:1", "unexpected argument '1'"),
 ]
 
 

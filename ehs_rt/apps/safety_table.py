@@ -210,6 +210,8 @@ NOT_INJECTED = {
                           "row_fault_as_sensor_frames_lost",
     "emcy": "tests/test_canopen_profile.py::test_an_emcy_of_a_profile_node_is_a_latched_fault_"
             "naming_it",
+    "node_not_operational": "tests/test_canopen_run.py::test_a_node_dropping_out_of_"
+                            "operational_mid_run_is_a_latched_fault",
 }
 
 
@@ -547,6 +549,14 @@ after S seconds. Kinds: `drop`, `freeze` (`counter=run|stop`), `bias`, `noise`, 
 `position2`, `pressure1`, `pressure2`, `force`, `heartbeat1..3`, `all`, `bus` (see
 ehs_rt/config/inject.py). On socketcan the sim node's `busoff` and `error_frames` are error
 frames it sends; a real bus-off comes from the CAN controller's driver.
+
+A CANopen profile's simulated devices (`--profile canopen`, docs/canopen.md) take a node of
+the profile as TARGET: `no_boot`, `wrong_device_type` (the 0x1000 it reports), `sdo_abort`
+(an object index; `sub=N`, `code=0x...`) and `stuck_disabled` (a valve that never leaves
+DISABLED) act at the bring-up, at `@0`, and fail it: exit 2 naming the node, the object and
+what was expected, before any SYNC or valve frame; `emcy` (an error code) and
+`pre_operational` act at TIME: the latched faults `emcy` and `node_not_operational`, exit 3
+(tests/test_canopen_run.py).
 """.splitlines()
 
 

@@ -18,6 +18,18 @@ one, and ``for=S`` to end the fault after S seconds (default: it lasts). Example
     busoff:bus@2.0                   a bus-off error frame (as the CAN controller reports it)
     error_frames:bus@2.0:50          50 error frames a second
 
+A CANopen profile's devices (docs/canopen.md; TARGET a node of the profile, checked against
+the config by ehs_rt.runtime.preflight) have faults of their own. Those of the bring-up act
+from power-on and take TIME 0; the others act at TIME and last::
+
+    no_boot:position2@0              the node never boots (silent: no boot-up, no SDO answer)
+    wrong_device_type:pressure1@0:0x00020196   its 0x1000 reads this device type
+    sdo_abort:valve2@0:0x1017        an SDO access to 0x1017 is aborted (,sub=N: the sub-index,
+                                     default 0; code=0x...: the abort code, default 0x08000020)
+    stuck_disabled:valve1@0          the valve never leaves DISABLED (its enable input off)
+    emcy:valve1@1.0:0x5000           an EMCY with this error code at 1 s (a valve faults too)
+    pre_operational:valve1@1.0       the node drops to NMT PRE-OPERATIONAL at 1 s
+
 A delay is at most 1 s, an error-frame rate at most what the bus carries (bitrate / 17).
 ``ehs-rt run`` and ``check-config`` refuse an injection that cannot act (ehs_rt.runtime
 .preflight): one given to a backend without a simulated plant in the process, one that
@@ -56,6 +68,20 @@ KINDS: dict[str, tuple[tuple[str, ...], str | None]] = {
     "busoff": (("bus",), None),
     "error_frames": (("bus",), "error frames per second"),
 }
+# The CANopen devices' kinds: the target is a node of the profile (not known here: the
+# preflight checks it); what the positional argument is (None: none).
+NODE_KINDS: dict[str, str | None] = {
+    "no_boot": None,
+    "wrong_device_type": "the device type (0x1000) the node reports, e.g. 0x00020196",
+    "sdo_abort": "the object index whose SDO access is aborted, e.g. 0x1017",
+    "stuck_disabled": None,
+    "emcy": "the EMCY error code 0x0001..0xFFFF, e.g. 0x5000",
+    "pre_operational": None,
+}
+# Those that act at the bring-up, before the loop's time 0.
+BRING_UP_KINDS = ("no_boot", "wrong_device_type", "sdo_abort", "stuck_disabled")
+KINDS.update({kind: ((), what) for kind, what in NODE_KINDS.items()})
+SDO_ABORT_CODE = 0x08000020  # "data cannot be transferred or stored to the application"
 CORRUPT_MODES = ("dlc", "range")
 # The shortest error frame is 17 bits (a 6-bit flag, an 8-bit delimiter, 3 bits of
 # intermission): no bus carries more than its bit rate / 17 of them a second, 58,823 at
@@ -84,10 +110,20 @@ class Injection:
     value: float = math.nan  # bias, noise, delay, error-frame rate
     mode: str = ""  # corrupt: dlc | range; freeze: run | stop (the counter)
     spec: str = ""
+    subindex: int = 0  # sdo_abort: the object's sub-index
+    code: int = 0  # sdo_abort: the abort code
+
+    @property
+    def node_fault(self) -> bool:
+        """A CANopen device's fault (the target is a node of the profile)."""
+        return self.kind in NODE_KINDS
 
     @property
     def frame(self) -> str:
-        """The frame-map message this injection acts on ('' for all / bus)."""
+        """The frame-map message this injection acts on ('' for all / bus, and for a
+        CANopen device's fault: it acts on the device)."""
+        if self.kind in NODE_KINDS:
+            return ""
         return SENSOR_TARGETS.get(self.target) or HEARTBEAT_TARGETS.get(self.target, "")
 
     def active(self, t_s: float) -> bool:
@@ -104,6 +140,57 @@ def _number(text: str, what: str, spec: str) -> float:
     return value
 
 
+def _integer(text: str, what: str, spec: str) -> int:
+    try:
+        return int(text, 0)
+    except ValueError:
+        raise InjectionError(f"{spec!r}: expected {what} as an integer (0x... for hex), got "
+                             f"{text!r}") from None
+
+
+def _parse_node_fault(text: str, kind: str, target: str, rest: str) -> Injection:
+    """``KIND:NODE@TIME[:ARGS]`` of a CANopen device's fault."""
+    if not target.isidentifier():
+        raise InjectionError(f"{text!r}: {kind} takes a node of the CANopen profile as its "
+                             f"target (e.g. valve1), got {target!r}")
+    time_text, _, args_text = rest.partition(":")
+    time_s = _number(time_text, "the start time in s", text)
+    if time_s < 0:
+        raise InjectionError(f"{text!r}: the start time must be >= 0 s, got {time_s:g}")
+    positional = NODE_KINDS[kind]
+    given = None
+    subindex, code = 0, SDO_ABORT_CODE
+    for arg in filter(None, (a.strip() for a in args_text.split(","))):
+        key, eq, val = arg.partition("=")
+        if eq and kind == "sdo_abort" and key == "sub":
+            subindex = _integer(val, "the sub-index", text)
+            if not 0 <= subindex <= 0xFF:
+                raise InjectionError(f"{text!r}: sub= must be 0..255, got {subindex}")
+        elif eq and kind == "sdo_abort" and key == "code":
+            code = _integer(val, "the abort code", text)
+            if not 0 < code <= 0xFFFFFFFF:
+                raise InjectionError(f"{text!r}: code= must be a 32-bit abort code, got "
+                                     f"{val!r}")
+        elif eq:
+            known = "sub, code" if kind == "sdo_abort" else "none: a device's fault lasts"
+            raise InjectionError(f"{text!r}: unknown argument {key!r} (known: {known})")
+        elif positional is None or given is not None:
+            raise InjectionError(f"{text!r}: unexpected argument {arg!r}")
+        else:
+            given = arg
+    if positional is not None and given is None:
+        raise InjectionError(f"{text!r}: {kind} needs an argument: {positional}")
+    value = math.nan
+    if given is not None:
+        number = _integer(given, positional or "", text)
+        limit = 0xFFFF if kind in ("emcy", "sdo_abort") else 0xFFFFFFFF
+        if not 0 < number <= limit:
+            raise InjectionError(f"{text!r}: expected {positional}, got {given!r}")
+        value = float(number)
+    return Injection(kind=kind, target=target, time_s=time_s, value=value, spec=text,
+                     subindex=subindex, code=code)
+
+
 def parse_injection(spec: object) -> Injection:
     """One ``KIND:TARGET@TIME[:ARGS]`` spec; InjectionError says what is wrong."""
     if not isinstance(spec, str) or not spec.strip():
@@ -117,6 +204,8 @@ def parse_injection(spec: object) -> Injection:
         raise InjectionError(f"{text!r}: unknown kind {kind!r} (known: {', '.join(KINDS)})")
     targets, positional = KINDS[kind]
     target, _, rest = rest.partition("@")
+    if kind in NODE_KINDS:
+        return _parse_node_fault(text, kind, target, rest)
     if target not in targets:
         raise InjectionError(f"{text!r}: {kind} takes a target among {', '.join(targets)}, "
                              f"got {target!r}")

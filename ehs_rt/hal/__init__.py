@@ -125,6 +125,9 @@ class FrameStats:
     # and its CiA 301 meaning.
     emcy: int = 0
     last_emcy: dict | None = None
+    # A CANopen node whose heartbeat shows it left OPERATIONAL while the loop is active.
+    nodes_not_operational: int = 0
+    last_node_not_operational: dict | None = None
 
     def reject(self, cause: str, count: int = 1) -> None:
         self.rejected += count
@@ -141,7 +144,9 @@ class FrameStats:
                                     else None),
                 "heartbeats_invalid": self.heartbeats_invalid,
                 "last_invalid_heartbeat": self.last_invalid_heartbeat,
-                "emcy": self.emcy, "last_emcy": self.last_emcy}
+                "emcy": self.emcy, "last_emcy": self.last_emcy,
+                "nodes_not_operational": self.nodes_not_operational,
+                "last_node_not_operational": self.last_node_not_operational}
 
 
 class HardwareInterface(ABC):

@@ -15,7 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ehs_rt.config.inject import (
+    BRING_UP_KINDS,
     HEARTBEAT_TARGETS,
+    Injection,
     InjectionError,
     max_error_frames_per_s,
     parse_injection,
@@ -66,6 +68,26 @@ def _loop_problems(config: Config) -> list[str]:
             "would spin through every period)"]
 
 
+def _node_fault_problems(config: Config, inj: Injection) -> list[str]:
+    """A CANopen device's fault: a node of the profile, at time 0 for the bring-up's."""
+    profile = config.hardware.canopen
+    if profile is None:
+        return [f"{inj.kind} is a CANopen device's fault: the {config.hardware.profile} "
+                "profile has no CANopen nodes (--profile canopen)"]
+    node = profile.nodes.get(inj.target)
+    if node is None:
+        return [f"expected a node of the {config.hardware.profile} profile "
+                f"({', '.join(profile.nodes)}), got {inj.target!r}"]
+    problems = []
+    if inj.kind in BRING_UP_KINDS and inj.time_s != 0:
+        problems.append(f"{inj.kind} acts at the bring-up, before the loop's time 0: give "
+                        f"@0, got @{inj.time_s:g}")
+    if inj.kind == "stuck_disabled" and (node.device_type & 0xFFFF) != 408:
+        problems.append(f"stuck_disabled is a CiA 408 valve's fault; {inj.target} has device "
+                        f"type 0x{node.device_type:08X}")
+    return problems
+
+
 def _injection_problems(config: Config, spec: str, frame_map: FrameMap | None,
                         duration_s: float | None) -> list[str]:
     """Why an injection (already parsed once, at load or by argparse) cannot act in this
@@ -90,6 +112,8 @@ def _injection_problems(config: Config, spec: str, frame_map: FrameMap | None,
             problems.append(f"{inj.value:g} error frames per second is more than a bus at "
                             f"hardware.yaml bitrate_bit_s {config.hardware.bitrate_bit_s:g} "
                             f"carries ({math.floor(limit)})")
+    if inj.node_fault:
+        problems += _node_fault_problems(config, inj)
     if (frame_map is not None and inj.target in HEARTBEAT_TARGETS
             and inj.frame not in frame_map.by_name):
         problems.append(f"the frame map has no message {inj.frame}: it never fires")

@@ -93,6 +93,10 @@ CAUSES = (
     Cause(28, "emcy", "an EMCY of a CANopen profile's node (the device found an error of its "
           "own: the fault names it, its error code and the code's CiA 301 meaning)",
           "the cycle it is received"),
+    Cause(29, "node_not_operational", "a heartbeat of a CANopen profile's node in another NMT "
+          "state than OPERATIONAL once active (it dropped out: it sends no PDO, a valve acts "
+          "on none; the fault names the node and its state)",
+          "the cycle its heartbeat is received (within its heartbeat period)"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_BY_CODE = {c.code: c.name for c in CAUSES}
@@ -181,6 +185,8 @@ class SafetyMonitor:
         self._heartbeats_invalid_seen = 0
         # Not reset by arm(): an EMCY before activation is a device's error all the same.
         self._emcy_seen = 0
+        # Counted by the backend only while active: any new one is a node that dropped out.
+        self._nodes_not_operational_seen = 0
 
     # --- latch ------------------------------------------------------------------------------
     @property
@@ -334,6 +340,10 @@ class SafetyMonitor:
         if stats.emcy != self._emcy_seen:
             self._emcy_seen = stats.emcy
             return self.trip(cycle, "emcy", **(stats.last_emcy or {}))
+        if stats.nodes_not_operational != self._nodes_not_operational_seen:
+            self._nodes_not_operational_seen = stats.nodes_not_operational
+            return self.trip(cycle, "node_not_operational",
+                             **(stats.last_node_not_operational or {}))
         # Heartbeats: the device's last one, or activation if none came yet. The oldest one
         # first (one call), the device only when it is too old.
         timeout = self.heartbeat_timeout_cycles
@@ -523,6 +533,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "sensor_frames_lost": math.floor(c.max_frames_lost_fraction
                                          * monitor._lost_cycles) + 1,
         "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1, "emcy": 1,
+        "node_not_operational": 1,
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
