@@ -35,16 +35,6 @@ from ehs_rt.safety import CAUSE, SafetyMonitor
 CANOPEN = ["hardware.profile=canopen"]
 
 
-@pytest.fixture(scope="module")
-def co_config():
-    return load_config(overrides=CANOPEN)
-
-
-@pytest.fixture(scope="module")
-def co_map(co_config):
-    return frame_map(co_config)
-
-
 def _config_dir(tmp_path: Path, edit) -> Path:
     """A copy of the package's config with canopen/profile.yaml's text edited."""
     directory = tmp_path / "config"

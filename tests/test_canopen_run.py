@@ -9,6 +9,8 @@ No test asserts a wall-clock duration; the realtime ones use a generous max_stal
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -17,10 +19,12 @@ from pathlib import Path
 
 import can
 import pytest
+import yaml
 
 from ehs_rt import runtime
 from ehs_rt.apps import cli
 from ehs_rt.config import load_config
+from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import bring_up, node_specs, shut_down
 from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, frame_map
@@ -30,16 +34,6 @@ from ehs_rt.drivers.simnode import SimNode
 CANOPEN = ["hardware.profile=canopen"]
 REPO = Path(__file__).resolve().parents[1]
 LO_NETNS = REPO / "tools" / "lo-netns"
-
-
-@pytest.fixture(scope="module")
-def co_config():
-    return load_config(overrides=CANOPEN)
-
-
-@pytest.fixture(scope="module")
-def co_map(co_config):
-    return frame_map(co_config)
 
 
 def _drain(bus: can.BusABC) -> list[can.Message]:
@@ -385,3 +379,50 @@ def test_a_device_fault_needs_a_canopen_profile(capsys):
                    "--inject", "pre_operational:valve1@1.0"])
     err = capsys.readouterr().err
     assert rc == 2 and "the ehs profile has no CANopen nodes" in err, err
+
+
+# --- docs/canopen.md's worked examples --------------------------------------------------------
+def _doc_examples() -> dict[str, dict]:
+    text = (REPO / "docs" / "canopen.md").read_text()
+    blocks = re.findall(r"<!-- example: (\w+) -->\n```yaml\n(.*?)```", text, flags=re.DOTALL)
+    return {name: yaml.safe_load(body)[name] for name, body in blocks}
+
+
+def test_the_worked_examples_of_docs_canopen_are_accepted(tmp_path, capsys):
+    examples = _doc_examples()
+    assert set(examples) == {"AXIS1_POSITION", "AXIS1_PRESSURE", "AXIS1_VALVE"}
+    directory = tmp_path / "config"
+    shutil.copytree(DEFAULT_CONFIG_DIR, directory)
+    profile_file = directory / "canopen" / "profile.yaml"
+    profile = yaml.safe_load(profile_file.read_text())
+    profile["frames"].update(examples)
+    profile_file.write_text(yaml.safe_dump(profile))
+    assert cli.main(["check-config", str(directory), "--profile", "canopen"]) == 0
+    assert capsys.readouterr().out.strip().endswith("ok")
+    fm = frame_map(load_config(directory, overrides=CANOPEN))
+
+    def decode(name: str, *raw: int) -> tuple[int, list[float]]:
+        codec = fm[name]
+        data = bytearray(codec.dlc)
+        at = 0
+        for value, signal in zip(raw, codec.signals, strict=True):
+            size = signal.length_bits // 8
+            data[at:at + size] = value.to_bytes(size, "little", signed=True)
+            at += size
+        out = [0.0] * len(codec.signals)
+        return codec.decode(data, out), out
+
+    # The encoder: 12 500 um is the rod's zero, 1 um per digit.
+    assert decode("AXIS1_POSITION", 12500) == (0, [pytest.approx(0.0, abs=1e-12)])
+    assert decode("AXIS1_POSITION", 512500)[1] == [pytest.approx(0.5)]
+    # The 4-20 mA transducer: 4 mA is 0 bar, 20 mA 400 bar, a broken wire out of range.
+    assert decode("AXIS1_PRESSURE", 4000, 20000) == (0, [pytest.approx(0.0),
+                                                         pytest.approx(4.0e7)])
+    assert decode("AXIS1_PRESSURE", 0, 12000)[0] != 0
+    # The valve: +-10 V is +-0x4000.
+    codec = fm["AXIS1_VALVE"]
+    out = bytearray(codec.dlc)
+    codec.encode([10.0], out)
+    assert int.from_bytes(out[:2], "little", signed=True) == 0x4000
+    codec.encode([-5.0], out)
+    assert int.from_bytes(out[:2], "little", signed=True) == -0x2000

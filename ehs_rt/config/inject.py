@@ -148,15 +148,21 @@ def _integer(text: str, what: str, spec: str) -> int:
                              f"{text!r}") from None
 
 
+def _start(rest: str, text: str) -> tuple[float, str]:
+    """``TIME[:ARGS]``: the start time (>= 0 s) and the arguments' text."""
+    time_text, _, args_text = rest.partition(":")
+    time_s = _number(time_text, "the start time in s", text)
+    if time_s < 0:
+        raise InjectionError(f"{text!r}: the start time must be >= 0 s, got {time_s:g}")
+    return time_s, args_text
+
+
 def _parse_node_fault(text: str, kind: str, target: str, rest: str) -> Injection:
     """``KIND:NODE@TIME[:ARGS]`` of a CANopen device's fault."""
     if not target.isidentifier():
         raise InjectionError(f"{text!r}: {kind} takes a node of the CANopen profile as its "
                              f"target (e.g. valve1), got {target!r}")
-    time_text, _, args_text = rest.partition(":")
-    time_s = _number(time_text, "the start time in s", text)
-    if time_s < 0:
-        raise InjectionError(f"{text!r}: the start time must be >= 0 s, got {time_s:g}")
+    time_s, args_text = _start(rest, text)
     positional = NODE_KINDS[kind]
     given = None
     subindex, code = 0, SDO_ABORT_CODE
@@ -209,10 +215,7 @@ def parse_injection(spec: object) -> Injection:
     if target not in targets:
         raise InjectionError(f"{text!r}: {kind} takes a target among {', '.join(targets)}, "
                              f"got {target!r}")
-    time_text, _, args_text = rest.partition(":")
-    time_s = _number(time_text, "the start time in s", text)
-    if time_s < 0:
-        raise InjectionError(f"{text!r}: the start time must be >= 0 s, got {time_s:g}")
+    time_s, args_text = _start(rest, text)
     duration_s = math.inf
     value = math.nan
     mode = "run" if kind == "freeze" else ""
