@@ -43,6 +43,11 @@ class WindowMax:
         self._tail_t = t_last
         self.count += time_s.size
 
+    @property
+    def end_s(self) -> float:
+        """The time of the latest sample (NaN before any)."""
+        return self._tail_t
+
     def result(self) -> dict[str, float]:
         out: dict[str, float] = {}
         if self.count == 0:
@@ -84,6 +89,12 @@ class SyncTracking:
         self.sync.update(time_s, np.abs(position1_m - position2_m))
         self.tracking.update(time_s, np.maximum(np.abs(reference_m - position1_m),
                                                 np.abs(reference_m - position2_m)))
+
+    @property
+    def end_s(self) -> float:
+        """The time of the run's latest row (NaN before any): a window that ends later holds
+        only the part up to it."""
+        return self.sync.end_s
 
     def result(self) -> dict[str, dict[str, float]]:
         return {"sync_error_max_m": self.sync.result(),

@@ -138,8 +138,9 @@ def test_simulate_exit_code_and_stdout(tmp_path: Path,
     assert code == 0
     out = capsys.readouterr().out
     assert "case sine, controller pid, gains default, 400 periods of 5 ms" in out
-    assert "0-10 s" in out
-    assert "10-30 s" not in out
+    # The run ends inside the first window: labelled with the part of it that ran.
+    assert "0-2 s (of 0-10)" in out
+    assert "10-30" not in out
     assert f"telemetry written to {tmp_path / 'X.npz'}" in out
 
 

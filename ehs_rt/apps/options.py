@@ -88,14 +88,30 @@ def path_label(path: str | Path) -> str:
         return str(resolved)
 
 
-def format_window_table(metrics: dict[str, dict[str, float]]) -> str:
-    """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres."""
+def format_window_table(metrics: dict[str, dict[str, float]], end_s: float | None = None
+                        ) -> str:
+    """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres. A window
+    that ends after the run's last row (at ``end_s``) is labelled with the span it holds,
+    e.g. ``0-2 s (of 0-10)``: its maximum is not that of the whole window."""
     sync = metrics["sync_error_max_m"]
     track = metrics["tracking_error_max_m"]
-    lines = [f"{'window':>10}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
-    for label in sync:
-        lines.append(f"{label + ' s':>10}  {sync[label]:>16.3e}  {track[label]:>14.3e}")
+    labels = {label: _window_span(label, end_s) for label in sync}
+    width = max([10, *map(len, labels.values())])
+    lines = [f"{'window':>{width}}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
+    for label, shown in labels.items():
+        lines.append(f"{shown:>{width}}  {sync[label]:>16.3e}  {track[label]:>14.3e}")
     return "\n".join(lines)
+
+
+def _window_span(label: str, end_s: float | None) -> str:
+    """``label`` ("START-END", metrics.window_label) as the table shows it: "START-END s", or
+    "START-end_s s (of START-END)" when the run ended inside the window."""
+    start, _, end = label.partition("-")
+    try:
+        cut = end_s is not None and end_s < float(end)
+    except ValueError:
+        cut = False
+    return f"{start}-{end_s:.3g} s (of {label})" if cut else f"{label} s"
 
 
 def with_rate(config: Config, rate_hz: float | None) -> Config:

@@ -19,7 +19,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     sensors = f", sensors {args.sensors}" if args.sensors != IDEAL else ""
     print(f"case {args.case}, controller {args.controller}, gains {config.gains.name}, "
           f"{result.telemetry.shape[0]} periods of {config.period_s * 1e3:g} ms{sensors}")
-    print(format_window_table(metrics))
+    time_s = result.column("time_s")
+    print(format_window_table(metrics, end_s=float(time_s[-1]) if time_s.size else None))
     if args.out:
         result.save_npz(args.out)
         print(f"telemetry written to {args.out}")
@@ -33,8 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("simulate",
                               help="one case with one controller, offline, as fast as it runs")
     add_config_args(p)
-    p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
-    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
+    p.add_argument("--case", default="sine",
+                   help="a case of cases.yaml, e.g. sine, square (default: sine)")
+    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise",
+                   help="pid (C1), pid_prop (C2) or pid_rise (the paper's; default)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds (default: the case's duration)")
     p.add_argument("--sensors", choices=SENSORS, default=IDEAL,
