@@ -9,6 +9,13 @@ writer thread writes the lines out. A full queue drops the line, and every line 
 not be written (queue full, broken pipe, full disk) is counted: ``dropped_lines()``, and a
 ``log_lines_dropped`` event once the stream takes lines again. ``write_text`` puts other text
 (the progress line, the run's setup on stderr) on the same queue, in order with the log.
+
+Under systemd, stdout and stderr are the journal's stream socket, whose device and inode
+``JOURNAL_STREAM`` names (systemd.exec(5)). Written there, every line starts with its
+sd-daemon(3) priority, ``<3>`` for an error (a fault) to ``<7>`` for debug, which journald
+strips and stores as the line's PRIORITY: ``journalctl -p err`` shows the faults, and
+``journalctl -o cat`` gives the JSON lines as they were. A stream that is not the journal (a
+terminal, a pipe, a file, also with JOURNAL_STREAM inherited) gets no prefix.
 """
 
 from __future__ import annotations
@@ -21,12 +28,18 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 import structlog
 
 MAX_QUEUED_LINES = 4096  # about 1 MB of JSON lines: minutes of a warning a second
 DRAIN_TIMEOUT_S = 2.0  # a command's last wait for its lines; a reader that never reads loses them
+
+# sd-daemon(3) priorities, by structlog's method names (syslog levels: 3 err ... 7 debug).
+ERR, WARNING, NOTICE, INFO, DEBUG = 3, 4, 5, 6, 7
+PRIORITIES = {"critical": 2, "fatal": 2, "error": ERR, "exception": ERR, "failure": ERR,
+              "warning": WARNING, "warn": WARNING, "info": INFO, "msg": INFO, "debug": DEBUG}
 
 _dropped = [0]  # log lines (and text chunks) that could not be written, since the start
 _broken: set[int] = set()  # fileno of streams whose pipe broke: written no more
@@ -44,6 +57,51 @@ def _key(stream: TextIO) -> int:
         return stream.fileno()
     except (OSError, ValueError, AttributeError):  # in-memory streams (tests): by identity
         return id(stream)
+
+
+_journal: dict[int, bool] = {}  # fileno -> is the journal's stream (asked once per stream)
+
+
+def is_journal(stream: TextIO) -> bool:
+    """Whether ``stream`` is journald's stream socket: ``JOURNAL_STREAM`` ("DEV:INODE") names
+    exactly it (a pipe or a file the service's process was redirected to does not match)."""
+    try:
+        key = stream.fileno()
+    except (OSError, ValueError, AttributeError):
+        return False  # an in-memory stream
+    known = _journal.get(key)
+    if known is None:
+        known = False
+        with contextlib.suppress(OSError, ValueError):
+            dev, ino = (int(part) for part in os.environ.get("JOURNAL_STREAM", "").split(":"))
+            st = os.fstat(key)
+            known = (st.st_dev, st.st_ino) == (dev, ino)
+        _journal[key] = known
+    return known
+
+
+def reset_journal() -> None:
+    """Forget which streams are the journal (after JOURNAL_STREAM or a file descriptor was
+    changed: tests)."""
+    _journal.clear()
+
+
+def with_priority(stream: TextIO, text: str, priority: int) -> str:
+    """``text`` with ``<priority>`` before each of its lines when ``stream`` is the journal;
+    as it is otherwise."""
+    if not text or not is_journal(stream):
+        return text
+    prefix = f"<{priority}>"
+    return "\n".join(prefix + line if line else line for line in text.split("\n"))
+
+
+def say(text: str, priority: int = INFO, stream: TextIO | None = None) -> None:
+    """``print(text, file=stream)`` (default: sys.stderr as it is now), with the priority of
+    every line when the stream is the journal. Raises as print does: for output whose
+    failure the caller counts (a command's summary)."""
+    stream = stream if stream is not None else sys.stderr
+    stream.write(with_priority(stream, text + "\n", priority))
+    stream.flush()
 
 
 def _write(stream: TextIO, text: str) -> bool:
@@ -98,9 +156,10 @@ class _Writer:
     def _report(self, stream: TextIO) -> None:
         lost, self.reported = _dropped[0] - self.reported, _dropped[0]
         now = datetime.datetime.now(datetime.UTC).isoformat()
-        _write(stream, json_module.dumps({"lost": lost, "lost_total": _dropped[0],
-                                          "event": "log_lines_dropped", "level": "warning",
-                                          "timestamp": now}) + "\n")
+        line = json_module.dumps({"lost": lost, "lost_total": _dropped[0],
+                                  "event": "log_lines_dropped", "level": "warning",
+                                  "timestamp": now}) + "\n"
+        _write(stream, with_priority(stream, line, WARNING))
 
     def drain(self, timeout_s: float) -> bool:
         """Wait until every queued line is written (True) or ``timeout_s`` has passed."""
@@ -125,19 +184,30 @@ class _SafeLogger:
     def __init__(self, stream: TextIO | None):
         self._stream = stream
 
-    def msg(self, message: str) -> None:
+    def _line(self, message: str, priority: int) -> None:
         stream = self._stream if self._stream is not None else sys.stdout
+        if is_journal(stream):
+            message = f"<{priority}>{message}"
         if _queued[0]:
             _writer.put(stream, message + "\n", True)
         else:
             _write(stream, message + "\n")
 
-    debug = info = warning = warn = error = critical = exception = fatal = failure = msg
+    def msg(self, message: str) -> None:
+        self._line(message, INFO)
+
+    def __getattr__(self, name: str) -> Callable[[str], None]:
+        # structlog calls the method of the event's level: debug, info, warning, error, ...
+        priority = PRIORITIES.get(name)
+        if priority is None:
+            raise AttributeError(name)
+        return lambda message: self._line(message, priority)
 
 
-def write_text(stream: TextIO, text: str) -> None:
+def write_text(stream: TextIO, text: str, priority: int = INFO) -> None:
     """Text that is not a log event (the progress line, the setup line), in order with the
-    log: queued when the log is, never raising."""
+    log: queued when the log is, never raising; each line with ``priority`` in the journal."""
+    text = with_priority(stream, text, priority)
     if _queued[0]:
         _writer.put(stream, text, False)
     else:

@@ -449,7 +449,7 @@ def test_install_sh_end_to_end(tmp_path):
     run = _run([ehs_rt, "run", "--config", config, "--backend", "virtual", "--lockstep",
                 "--duration", "0.5", "--quiet"], timeout=600, env=env, cwd=tmp_path)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert "100 cycles" in run.stdout
+    assert "100 cycles" in run.stderr  # the summary (stdout: the log events)
 
     result = _run(["sh", INSTALL, "--uninstall", "--prefix", prefix], timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr

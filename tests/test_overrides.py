@@ -392,8 +392,8 @@ def test_run_runs_the_overridden_config(tmp_path: Path,
     assert cli.main(["run", "--backend", "virtual", "--lockstep", "--quiet", "--duration",
                      "0.2", "--channel", f"set-overrides-{os.getpid()}", "--set",
                      "runtime.rate_hz=100", "--metrics-json", str(metrics)]) == 0
-    out = capsys.readouterr().out.splitlines()  # the log's lines, then the summary
-    assert any(line.startswith("20 cycles;") for line in out)  # 0.2 s at 100 Hz, not 200
+    err = capsys.readouterr().err.splitlines()  # the summary is on stderr
+    assert any(line.startswith("20 cycles;") for line in err)  # 0.2 s at 100 Hz, not 200
 
 
 def test_check_config_checks_the_overridden_config(capsys: pytest.CaptureFixture[str]) -> None:

@@ -143,7 +143,7 @@ def test_record_never_overwrites_and_run_dir_refuses_a_previous_run(request, tmp
     fresh = tmp_path / "frames.1.log"
     assert fresh.stat().st_size > 0
     out = capsys.readouterr()
-    assert f"recording to {fresh}" in out.err and f"frames recorded to {fresh}" in out.out
+    assert f"recording to {fresh}" in out.err and f"frames recorded to {fresh}" in out.err
     assert main([*args, "--record", str(frames)]) == runtime.EXIT_OK
     assert (tmp_path / "frames.2.log").stat().st_size > 0
     run_dir = tmp_path / "run"

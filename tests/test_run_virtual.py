@@ -170,8 +170,8 @@ def test_cli_run_writes_metrics_and_exit_code(tmp_path):
          "--duration", "2", "--case", "square", "--quiet", "--metrics-json", str(metrics)],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "max |y1-y2|" in proc.stdout
-    assert "bus load" in proc.stderr
+    assert "max |y1-y2|" in proc.stderr and "bus load" in proc.stderr
+    assert all(line.startswith("{") for line in proc.stdout.splitlines())  # the log only
     data = json.loads(metrics.read_text())
     assert data["cycles"] == 400
 

@@ -234,7 +234,7 @@ def test_docs_safety_md_is_what_the_code_gives(config, results):
 
 
 def test_safety_table_command_fails_when_a_scenario_is_not_as_specified(config, tmp_path,
-                                                                         monkeypatch):
+                                                                         monkeypatch, capsys):
     from ehs_rt.apps import safety_table
 
     # A limit so loose that the sync-error scenario finds nothing: the command must say so.
@@ -244,6 +244,9 @@ def test_safety_table_command_fails_when_a_scenario_is_not_as_specified(config, 
     assert safety_table.safety_table(loose, tmp_path / "s.md") == 1
     assert "| `none` |" in (tmp_path / "s.md").read_text()
     assert safety_table.safety_table(config, tmp_path / "s.md") == 0
+    # Its progress off a terminal: whole lines, no carriage return (ehs_rt/progress.py).
+    err = capsys.readouterr().err
+    assert "safety-table: [" in err and "\r" not in err
 
 
 def test_hal_recover_leaves_the_error_state_with_the_safe_command(config):

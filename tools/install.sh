@@ -366,7 +366,7 @@ Next:
   edit $CONFIG_DIR/ehs-rt.env (CAN interface, real-time flags) and $CONFIG_DIR/hardware.yaml
   bring the CAN interface up: systemd-networkd (--networkd), or $PREFIX/bin/setup-can.sh can0 500000
   systemctl enable --now ehs-rt                     start it, now and at every boot
-  journalctl -u ehs-rt -f -o cat | jq               its log (JSON lines)
+  journalctl -u ehs-rt -f -o cat | jq -R 'fromjson?'   its log (JSON lines)
   systemctl kill -s USR1 --kill-whom=main ehs-rt    reset a latched safety fault
   systemctl status ehs-rt                           state; exit 3 = ended in a fault (not restarted)
   $PREFIX/bin/setup-can.sh --help, $SHARE/systemd/README.md

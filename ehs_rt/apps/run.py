@@ -80,8 +80,8 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.record is not None:
         chosen = fresh_path(Path(args.record))
         if str(chosen) != args.record:
-            print(f"ehs-rt: --record {args.record} exists (a previous run's frames): "
-                  f"recording to {chosen}", file=sys.stderr)
+            log.say(f"ehs-rt: --record {args.record} exists (a previous run's frames): "
+                    f"recording to {chosen}", log.NOTICE)
             args.record = str(chosen)
     for flag, path in (("--metrics-json", args.metrics_json), ("--out", args.out),
                        ("--record", args.record)):
@@ -129,7 +129,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = runtime.RunOptions(case=args.case, controller=args.controller,
                                  backend=args.backend, channel=args.channel,
                                  lockstep=args.lockstep, duration_s=args.duration,
-                                 record_path=args.record, progress=not args.quiet,
+                                 record_path=args.record,
+                                 progress=not args.quiet and _is_tty(sys.stderr),
                                  run_dir=args.run_dir, stop=stop, reset=reset,
                                  on_fault=args.on_fault, inject=tuple(args.inject))
     try:
@@ -139,8 +140,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         # rate): main() prints the problem or the advice, exit 2.
         raise
     except Exception as exc:  # in the loop, the runtime sent the safe command first
-        print(f"ehs-rt: internal error: {exc!r} (the internal_error log event has the "
-              "traceback)", file=sys.stderr)
+        log.say(f"ehs-rt: internal error: {exc!r} (the internal_error log event has the "
+                "traceback)", log.ERR)
         return runtime.EXIT_INTERNAL
     finally:
         for sig, handler in previous.items():
@@ -149,13 +150,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     # whatever happens to stdout, the metrics file or the npz afterwards (systemd must not
     # restart a unit whose fault is latched).
     status = runtime.EXIT_FAULT if outcome.final_state == "fault" else runtime.EXIT_OK
-    log.drain()  # the run's last log lines before its summary (given up on if stdout is stuck)
+    log.drain()  # the run's last log lines before its summary (given up on if a stream is stuck)
     failed = [step for step in _outputs(args, config, outcome, stop.is_set())
               if not _guarded(step)]
     if log.dropped_lines():
-        _guarded(lambda: print(f"ehs-rt: {log.dropped_lines()} log line(s) could not be "
-                               "written (stdout's reader gone or its disk full)",
-                               file=sys.stderr))
+        _guarded(lambda: log.say(f"ehs-rt: {log.dropped_lines()} log line(s) could not be "
+                                 "written (stdout's reader gone or its disk full)",
+                                 log.WARNING))
     if failed and status == runtime.EXIT_OK:
         return EXIT_OUTPUT_FAILED
     return status
@@ -163,29 +164,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _outputs(args: argparse.Namespace, config: Config, outcome: runtime.RunResult,
              stopped: bool) -> list[Callable[[], None]]:
-    """What a finished run writes, each step on its own: stderr notes, the summary on
-    stdout, the metrics JSON, the npz, where the files went."""
+    """What a finished run writes, each step on its own: the summary and the notes on
+    stderr (stdout carries the log events only), the metrics JSON, the npz."""
     metrics = outcome.metrics(config.runtime.windows_s)
     steps: list[Callable[[], None]] = []
     if stopped:
-        steps.append(lambda: print("stopped by signal: safe command sent, telemetry flushed",
-                                   file=sys.stderr))
-    steps.append(lambda: print(_summary(args, outcome, metrics)))
+        steps.append(lambda: log.say("stopped by signal: safe command sent, telemetry "
+                                     "flushed", log.NOTICE))
+    steps.append(lambda: log.say(_summary(args, outcome, metrics)))
     if args.metrics_json:
         steps.append(lambda: runtime.write_metrics(args.metrics_json, metrics))
     if args.out:
         steps.append(lambda: outcome.result.save_npz(args.out))
         kept = outcome.result.telemetry.shape[0]
         if kept < outcome.cycles:
-            steps.append(lambda: print(
+            steps.append(lambda: log.say(
                 f"--out {args.out}: the last {kept} of {outcome.cycles} cycles (memory keeps "
                 f"{runtime.MEMORY_WINDOW_S:g} s; --run-dir's telemetry.ehst has every cycle)",
-                file=sys.stderr))
+                log.NOTICE))
     if args.record:
-        steps.append(lambda: print(f"frames recorded to {args.record}"))
+        steps.append(lambda: log.say(f"frames recorded to {args.record}"))
     if args.run_dir:
-        steps.append(lambda: print("telemetry written to "
-                                   f"{Path(args.run_dir) / runtime.TELEMETRY_FILE}"))
+        steps.append(lambda: log.say("telemetry written to "
+                                     f"{Path(args.run_dir) / runtime.TELEMETRY_FILE}"))
     return steps
 
 
@@ -193,7 +194,8 @@ def _summary(args: argparse.Namespace, outcome: runtime.RunResult, metrics: dict
     lines = [f"{outcome.cycles} cycles; frames sent {metrics['frames']['sent']}, received "
              f"{metrics['frames']['received']}, missing {metrics['frames']['missing']}, "
              f"rejected {metrics['frames']['rejected']}; bus load "
-             f"{metrics['bus_load_percent']:.1f} %", format_window_table(metrics)]
+             f"{metrics['bus_load_percent']:.1f} %",
+             format_window_table(metrics, end_s=outcome.sync_tracking.end_s)]
     if not args.lockstep:
         lines.append(format_timing(metrics["timing"]))
     lines += [format_fault(fault) for fault in outcome.faults]
@@ -208,16 +210,26 @@ def format_fault(fault: dict) -> str:
 
 def _guarded(step: Callable[[], None]) -> bool:
     """Run one output step; False if it failed (said on stderr, if stderr still works). A
-    reader of stdout that went away (`| head -n 2`) chose to stop reading: not a failure."""
+    reader of stderr that went away (`2>&1 | head -n 2`) chose to stop reading: not a
+    failure."""
     try:
         step()
         return True
     except BrokenPipeError:
-        log.discard(sys.stdout)
+        log.discard(sys.stderr)
         return True
     except OSError as exc:
         with contextlib.suppress(OSError):
-            print(f"ehs-rt: could not write: {exc}", file=sys.stderr)
+            log.say(f"ehs-rt: could not write: {exc}", log.ERR)
+        return False
+
+
+def _is_tty(stream: object) -> bool:
+    """Whether ``stream`` is a terminal (the progress line is drawn on one only: in a pipe,
+    a file or the journal it would be noise, and its redraws carriage returns)."""
+    try:
+        return stream.isatty()
+    except (AttributeError, OSError, ValueError):
         return False
 
 
@@ -229,8 +241,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=backend_names(), default=None,
                    help="hardware backend (default: config/hardware.yaml)")
     p.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: config)")
-    p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
-    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
+    p.add_argument("--case", default="sine",
+                   help="a case of cases.yaml, e.g. sine, square (default: sine)")
+    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise",
+                   help="pid (C1), pid_prop (C2) or pid_rise (the paper's; default)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="seconds (default: the case's duration; 0: until stopped)")
     p.add_argument("--lockstep", action="store_true",
@@ -242,10 +256,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", metavar="FILE", default=None,
                    help="record every frame (.log candump, .asc or .blf by suffix); an "
                         "existing FILE is kept: the frames go to FILE's stem.1.suffix, ...")
-    p.add_argument("--metrics-json", metavar="FILE", default=None)
+    p.add_argument("--metrics-json", metavar="FILE", default=None,
+                   help="write the run's figures as JSON: per-window errors, frames, timing, "
+                        "faults")
     p.add_argument("--out", metavar="FILE.npz", default=None,
                    help="write the telemetry (of a run longer than 300 s: its last 300 s)")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress line (drawn only when stderr is a terminal)")
     p.add_argument("--run-dir", metavar="DIR", default=None,
                    help="write every cycle's telemetry and timing to DIR/telemetry.ehst "
                         "(crash-tolerant; read with ehs_rt.telemetry.read_telemetry)")

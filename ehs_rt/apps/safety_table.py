@@ -29,6 +29,7 @@ from ehs_rt.config.inject import parse_injection
 from ehs_rt.config.schema import Config
 from ehs_rt.drivers.codec import FrameMap, frame_map
 from ehs_rt.drivers.inprocess import InProcessBus
+from ehs_rt.progress import Progress
 from ehs_rt.record import TEL
 from ehs_rt.safety import describe
 
@@ -552,13 +553,16 @@ frames it sends; a real bus-off comes from the CAN controller's driver.
 
 def run_all(config: Config, progress: bool = True) -> list[ScenarioResult]:
     results = []
-    for j, scenario in enumerate(SCENARIOS, 1):
-        if progress:
-            print(f"\r  scenario {j}/{len(SCENARIOS)}: {scenario.title:<45}", end="",
-                  file=sys.stderr, flush=True)
+    title = [""]
+    # On stderr: redrawn in place on a terminal, a line per tenth in a pipe or a file.
+    bar = Progress(len(SCENARIOS), "safety-table", "scenarios", enabled=progress,
+                   note=lambda: title[0])
+    for j, scenario in enumerate(SCENARIOS):
+        title[0] = scenario.title
+        bar.update(j)
         results.append(run_scenario(config, scenario))
-    if progress:
-        print(file=sys.stderr)
+    bar.update(len(SCENARIOS))
+    bar.close()
     return results
 
 
