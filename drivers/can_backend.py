@@ -71,10 +71,12 @@ def sensor_table(codecs: list) -> np.ndarray:
     return fk.frame_table(codecs, slots)
 
 
-def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> can.BusABC:
+def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]], *,
+             bitrate_bit_s: float | None = None) -> can.BusABC:
     """Open a python-can bus that receives exactly ``frames`` ((ID, extended) pairs; kernel
     filters on socketcan, where its own frames on them come back too: the echoes CanBackend
-    matches); on failure, a HardwareError that says what to do."""
+    matches); on failure, a HardwareError that says what to do (with the configured
+    ``bitrate_bit_s`` in the command that brings an interface up)."""
     filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
                for i, ext in frames]
     if interface == INPROCESS:
@@ -86,7 +88,8 @@ def open_bus(interface: str, channel: str, frames: list[tuple[int, bool]]) -> ca
                            receive_own_messages=True)
         return can.Bus(interface=interface, channel=channel, receive_own_messages=False)
     except OSError as exc:
-        raise hal.HardwareError(open_advice(interface, channel, exc)) from exc
+        raise hal.HardwareError(open_advice(interface, channel, exc,
+                                            bitrate_bit_s=bitrate_bit_s)) from exc
     except (can.CanError, ImportError, ValueError) as exc:
         raise hal.HardwareError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 
@@ -117,21 +120,32 @@ def receives_own(bus: can.BusABC) -> bool:
     return bool(getattr(bus, "receive_own_messages", False))  # python-can's virtual bus
 
 
-def open_advice(interface: str, channel: str, exc: OSError) -> str:
+def open_advice(interface: str, channel: str, exc: OSError, *,
+                bitrate_bit_s: float | None = None,
+                without_can: str = "run without CAN hardware: --backend virtual") -> str:
+    """What to do about a bus that did not open: ``bitrate_bit_s`` is the configured one
+    (hardware.yaml), ``without_can`` the command's own way to go on without a CAN bus."""
     what = f"cannot open {interface} channel {channel!r}: {exc.strerror or exc}"
     if exc.errno == errno.EAFNOSUPPORT:
         return (f"{what}. This kernel has no SocketCAN support (AF_CAN). Load it with "
-                "'modprobe can-raw' (and 'modprobe vcan' for a virtual interface), or run "
-                "without CAN hardware: --backend virtual.")
+                f"'modprobe can-raw' (and 'modprobe vcan' for a virtual interface), or "
+                f"{without_can}.")
     if exc.errno in (errno.ENODEV, errno.ENXIO):
+        bitrate = (f"{bitrate_bit_s:.0f}" if bitrate_bit_s is not None
+                   else "BITRATE (hardware.yaml's bitrate_bit_s)")
         return (f"{what}. No such interface. For a virtual one: 'ip link add dev {channel} "
                 f"type vcan && ip link set up {channel}'; for a real one: 'ip link set "
-                f"{channel} type can bitrate 500000 && ip link set up {channel}' "
+                f"{channel} type can bitrate {bitrate} && ip link set up {channel}' "
                 "(or tools/setup-can.sh).")
     if exc.errno == errno.ENETDOWN:
         return f"{what}. The interface is down: 'ip link set up {channel}'."
     if exc.errno in (errno.EPERM, errno.EACCES):
-        return f"{what}. Not permitted: run with CAP_NET_RAW or as a member of the CAN group."
+        # A CAN_RAW socket needs no capability (net/can/af_can.c): a refusal comes from a
+        # sandbox or a security module, not from a missing CAP_NET_RAW.
+        return (f"{what}. Not permitted, although a CAN_RAW socket needs no capability: "
+                "something denies it, e.g. a sandbox (systemd RestrictAddressFamilies= "
+                "without AF_CAN, a SystemCallFilter=, a container's seccomp profile) or a "
+                "security module (SELinux, AppArmor).")
     return what
 
 
@@ -354,7 +368,8 @@ class CanBackend(hal.HardwareInterface):
             frames += [(i, self.frame_map.by_id[i].is_extended) for i in self._heartbeat_ids]
             frames += list(self._tx_ext.items())  # ours, to see a foreign sender on them
             frames += [(i, False) for i in self._emcy_ids]
-            self.bus = open_bus(self.interface, self.channel, frames)
+            self.bus = open_bus(self.interface, self.channel, frames,
+                                bitrate_bit_s=self.hardware.bitrate_bit_s)
         self._recv = None  # bound to the bus on the first read
         self._echoes = receives_own(self.bus)
 

@@ -612,17 +612,53 @@ def test_a_socketcan_backend_fails_on_configure_with_the_advice(config, frame_ma
     (errno.EAFNOSUPPORT, ("no SocketCAN support", "modprobe can-raw", "modprobe vcan",
                           "--backend virtual")),
     (errno.ENODEV, ("No such interface", "ip link add dev can7 type vcan",
-                    "ip link set up can7", "bitrate 500000")),
-    (errno.ENXIO, ("No such interface", "ip link add dev can7 type vcan")),
+                    "ip link set up can7", "type can bitrate 250000 &&")),
+    (errno.ENXIO, ("No such interface", "ip link add dev can7 type vcan", "bitrate 250000")),
     (errno.ENETDOWN, ("interface is down", "ip link set up can7")),
-    (errno.EPERM, ("Not permitted", "CAP_NET_RAW")),
-    (errno.EACCES, ("Not permitted", "CAP_NET_RAW")),
+    (errno.EPERM, ("Not permitted", "needs no capability", "RestrictAddressFamilies")),
+    (errno.EACCES, ("Not permitted", "needs no capability", "seccomp")),
 ])
 def test_advice_for_each_errno(code, hints):
-    message = open_advice("socketcan", "can7", OSError(code, "some strerror"))
+    message = open_advice("socketcan", "can7", OSError(code, "some strerror"),
+                          bitrate_bit_s=250000)
     assert message.startswith("cannot open socketcan channel 'can7': some strerror")
     for hint in hints:
         assert hint in message
+    # A CAN_RAW socket needs no capability (docs/deploy.md): the advice must not send the
+    # operator after one; the bitrate is the configured one, never a constant.
+    assert "CAP_NET_RAW" not in message and "500000" not in message
+
+
+def test_advice_without_a_configured_bitrate_names_the_setting():
+    message = open_advice("socketcan", "can7", OSError(errno.ENODEV, "No such device"))
+    assert "bitrate BITRATE (hardware.yaml's bitrate_bit_s)" in message
+
+
+def test_open_bus_advice_carries_the_configured_bitrate(monkeypatch, config, frame_map):
+    def no_device(**kw):
+        raise OSError(errno.ENODEV, "No such device")
+
+    monkeypatch.setattr(can, "Bus", no_device)
+    with pytest.raises(HardwareError, match="type can bitrate 125000 &&"):
+        open_bus("socketcan", "can7", [], bitrate_bit_s=125000)
+    hardware = replace(config.hardware, backend="socketcan", bitrate_bit_s=250000)
+    backend = backend_class("socketcan")(hardware, frame_map, PERIOD_S)
+    with pytest.raises(HardwareError, match="type can bitrate 250000 &&"):
+        backend.configure()
+    backend.shutdown()
+
+
+def test_the_monitor_advice_names_its_own_options(capsys):
+    """The monitor takes no --backend: without CAN its way on is a recording (this kernel has
+    no AF_CAN, where one has it can0 is absent or down: the advice is the monitor's either
+    way)."""
+    from ehs_rt.apps.cli import main
+
+    assert main(["monitor", "--interface", "socketcan", "--channel", "ehs-absent0",
+                 "--once"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot open socketcan channel 'ehs-absent0'" in err
+    assert "--backend" not in err
 
 
 def test_socketcan_filters_pass_29_bit_sensor_ids(monkeypatch, channel):

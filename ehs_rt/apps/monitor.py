@@ -515,7 +515,8 @@ def open_listen_only(interface: str, channel: str) -> can.BusABC:
     try:
         return make_bus(interface, channel)
     except OSError as exc:
-        raise HardwareError(open_advice(interface, channel, exc)) from exc
+        raise HardwareError(open_advice(interface, channel, exc,
+                                        without_can="watch a recording: --replay FILE")) from exc
     except (can.CanError, ImportError, ValueError, TypeError) as exc:
         raise HardwareError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 
