@@ -51,6 +51,11 @@ def test_sim_node_runs_and_stops_by_itself():
     assert proc.returncode == 0, proc.stderr
     assert "sim node on virtual:cli-sim-node, lockstep" in proc.stderr
     assert "sim node stopped after" in proc.stderr
+    # Its counters in words, not a dataclass's repr; its stdout is the log only.
+    stopped = next(line for line in proc.stderr.splitlines() if "sim node stopped" in line)
+    assert "SimNodeStats(" not in stopped and "[" not in stopped and "{" not in stopped
+    assert "SYNCs; frames received 0, sent" in stopped and "fail-safe engagements" in stopped
+    assert all(line.startswith("{") for line in proc.stdout.splitlines())
 
 
 @pytest.mark.skipif(_kernel_has_can(), reason="this kernel has SocketCAN: the error path "

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 import time
 from dataclasses import replace
@@ -16,7 +15,7 @@ from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.drivers.can_backend import network_problem, open_bus
 from ehs_rt.drivers.codec import frame_map as load_frame_map
-from ehs_rt.drivers.simnode import SimNode
+from ehs_rt.drivers.simnode import SimNode, SimNodeStats
 from ehs_rt.plant.stability import substeps_for
 from ehs_rt.runtime import write_metrics
 from ehs_rt.runtime.preflight import injection_problems
@@ -42,7 +41,7 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
         raise ConfigError(problems)
     listen = [(frame_map[n].frame_id, frame_map[n].is_extended)
               for n in ("SYNC", "AXIS1_VALVE", "AXIS2_VALVE")]
-    bus = open_bus(interface, channel, listen)
+    bus = open_bus(interface, channel, listen, bitrate_bit_s=hardware.bitrate_bit_s)
     node = SimNode(bus, frame_map, config.plant, sim_cfg, config.period_s)
     logger = log.get()
 
@@ -64,9 +63,8 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
         timer = threading.Timer(duration_s, stop.set)
         timer.daemon = True  # a SIGTERM before the duration must not wait for it
         timer.start()
-    print(f"sim node on {interface}:{channel}, {sim_cfg.timing}, period "
-          f"{config.period_s * 1e3:g} ms, valve timeout {sim_cfg.valve_timeout_s:g} s",
-          file=sys.stderr, flush=True)
+    log.say(f"sim node on {interface}:{channel}, {sim_cfg.timing}, period "
+            f"{config.period_s * 1e3:g} ms, valve timeout {sim_cfg.valve_timeout_s:g} s")
     start = time.monotonic()
     try:
         node.run(stop)
@@ -74,11 +72,33 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
         if timer is not None:
             timer.cancel()
         bus.shutdown()
-    print(f"sim node stopped after {time.monotonic() - start:.1f} s: {node.stats}",
-          file=sys.stderr)
+    log.say(f"sim node stopped after {time.monotonic() - start:.1f} s: "
+            f"{format_stats(node.stats)}")
     if stats_json:
         write_metrics(stats_json, node.stats.as_dict())  # strict JSON: NaN as null
     return 0
+
+
+def format_stats(stats: SimNodeStats) -> str:
+    """The node's counters in a line (--stats-json has every one of them)."""
+    def pair(values: list) -> str:
+        return "/".join(str(v) for v in values)
+
+    text = (f"{stats.syncs} SYNCs; frames received {stats.frames_received}, sent "
+            f"{stats.frames_sent} (heartbeats {stats.heartbeats_sent}), send errors "
+            f"{stats.send_errors}, receive errors {stats.receive_errors}; valve frames "
+            f"accepted {pair(stats.valve_accepted)} (axis 1/2), rejected {stats.rejected}")
+    causes = {k: v for k, v in stats.rejected_by_cause.items() if v}
+    if causes:
+        text += " (" + ", ".join(f"{k} {v}" for k, v in causes.items()) + ")"
+    text += f"; fail-safe engagements {pair(stats.failsafe_engagements)}"
+    extra = {"foreign writer": sum(stats.foreign_writer), "error frames": stats.error_frames,
+             "saturated sensor frames": stats.sensor_saturations,
+             "latency drops": stats.latency_dropped}
+    text += "".join(f", {k} {v}" for k, v in extra.items() if v)
+    if stats.injected:
+        text += "; injected: " + ", ".join(f"{k} {v}" for k, v in stats.injected.items())
+    return text
 
 
 def cmd_sim_node(args: argparse.Namespace) -> int:
@@ -91,10 +111,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """``sim-node`` on the ``ehs-rt`` subcommands."""
     p = subparsers.add_parser("sim-node", help="the simulated plant as CAN devices, in this "
                                                "process (HIL: the controller runs elsewhere)")
-    p.add_argument("--config", metavar="DIR", default=None)
+    p.add_argument("--config", metavar="DIR", default=None,
+                   help="config directory (default: the package's config/)")
     # The plant is simulated here: a controller run with --set plant.* needs the same --set.
     add_set_arg(p)
-    p.add_argument("--interface", default="socketcan", help="python-can interface")
+    p.add_argument("--interface", default="socketcan",
+                   help="python-can interface (default: socketcan)")
     p.add_argument("--channel", default=None, help="CAN channel (default: config)")
     p.add_argument("--timing", choices=["lockstep", "realtime"], default=None,
                    help="default: config/hardware.yaml sim_node.timing")
