@@ -13,6 +13,7 @@ encoding saturates them and flags the signal, decoding flags them for rejection.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 from dataclasses import dataclass
@@ -31,6 +32,13 @@ from ehs_rt.config.schema import (
     Config,
     PdoConfig,
 )
+
+# cantools warns through the logging module ("Overwriting message ... identical masked frame
+# ids") while it parses a DBC, and with no handler configured Python prints that on stderr
+# (twice, in check-config). The frame map reports the same defect as a problem of its own
+# ("messages A and B share the number ..."): this handler keeps the library's line out of
+# the commands' output; a program that configures logging still gets it through its own.
+logging.getLogger("cantools").addHandler(logging.NullHandler())
 
 
 class FrameMapError(ValueError):

@@ -100,7 +100,7 @@ def test_check_config_invalid_yaml(tmp_path: Path, capsys: pytest.CaptureFixture
     target = tmp_path / "config"
     shutil.copytree(DEFAULT_CONFIG_DIR, target)
     (target / "cases.yaml").write_text("sine: {trajectory: [\n")
-    assert main(["check-config", str(target)]) != 0
+    assert main(["check-config", str(target)]) == 2
     assert f"{target / 'cases.yaml'}: not valid YAML" in capsys.readouterr().err
 
 
@@ -109,7 +109,7 @@ def test_check_config_exit_codes_of_the_real_process(broken: Path) -> None:
     assert ok.returncode == 0, ok.stderr
     assert ok.stdout.strip() == "ok"
     bad = run_cli("check-config", str(broken))
-    assert bad.returncode != 0
+    assert bad.returncode == 2  # as run's refusal of the same config
     assert bad.stdout == ""
     assert "Traceback" not in bad.stderr
     for problem in check_directory(broken):
@@ -239,3 +239,61 @@ def test_simulate_with_missing_gains_file(tmp_path: Path,
     missing = tmp_path / "none.yaml"
     assert main(["simulate", "--gains", str(missing), "--duration", "1"]) != 0
     assert f"{missing}: file not found" in capsys.readouterr().err
+
+
+def test_run_and_check_config_refuse_a_bad_config_with_the_same_status(broken: Path) -> None:
+    checked = run_cli("check-config", str(broken))
+    ran = run_cli("run", "--config", str(broken), "--backend", "virtual", "--lockstep",
+                  "--duration", "0.1", "--quiet")
+    assert checked.returncode == ran.returncode == 2, (checked.stderr, ran.stderr)
+
+
+def test_check_config_shows_no_library_warning_for_a_dbc_defect(tmp_path: Path) -> None:
+    """Two messages on one ID: the frame map's own problem, without cantools' "Overwriting
+    message" lines (its logging warning, printed by Python when nothing handles it)."""
+    target = tmp_path / "config"
+    shutil.copytree(DEFAULT_CONFIG_DIR, target)
+    dbc = target / "ehs.dbc"
+    text = dbc.read_text()
+    assert "BO_ 386 AXIS2_POSITION" in text
+    dbc.write_text(text.replace("BO_ 386 AXIS2_POSITION", "BO_ 385 AXIS2_POSITION"))
+    result = run_cli("check-config", str(target))
+    assert result.returncode == 2
+    assert "messages AXIS1_POSITION and AXIS2_POSITION share the number 0x181" in result.stderr
+    assert "Overwriting" not in result.stderr + result.stdout
+
+
+def test_version() -> None:
+    result = run_cli("--version")
+    assert result.returncode == 0
+    project = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    version = next(line.split('"')[1] for line in project.read_text().splitlines()
+                   if line.startswith("version = "))
+    assert result.stdout.strip() == f"ehs-rt {version}"
+
+
+def _options(parser, name: str = "ehs-rt"):
+    """(command, its parser, action) of every option of ``parser`` and its subcommands."""
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub_name, sub in action.choices.items():
+                yield from _options(sub, sub_name)
+        elif action.option_strings and not isinstance(action, (argparse._HelpAction,
+                                                                argparse._VersionAction)):
+            yield name, parser, action
+
+
+def test_every_option_has_help_and_shows_its_default() -> None:
+    from ehs_rt.apps.cli import build_parser
+
+    checked = 0
+    for command, parser, action in _options(build_parser()):
+        option = f"ehs-rt {command} {action.option_strings[0]}"
+        assert action.help, f"{option}: no help text"
+        if action.default not in (None, False, []):
+            shown = parser._get_formatter()._expand_help(action)
+            assert "default" in shown, f"{option}: {shown}"
+            checked += 1
+    assert checked >= 15

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ehs_rt import log
+from ehs_rt import __version__, log
 from ehs_rt.apps import (
     bench,
     check_config,
@@ -35,13 +35,36 @@ APPS = (plot, monitor, devices, check_config, simulate, run, sim_node, reproduce
         evaluate, safety_table, bench, dbc)
 
 
+class DefaultsFormatter(argparse.HelpFormatter):
+    """Every option's default in its help ("(default: X)"), unless the help already says
+    it, or there is none to tell (None, off, an empty list)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (not action.option_strings or default in (None, False, [], argparse.SUPPRESS)
+                or "default" in text or "%(default)" in text):
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
+class Parser(argparse.ArgumentParser):
+    """The parser of ``ehs-rt`` and of each subcommand: options shown with their defaults."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``ehs-rt`` parser with every app's subcommands."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="ehs-rt",
         description="Synchronous control of a dual electro-hydraulic servo system "
                     "(PID + RISE internal-force adjustment).")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
+                        help="print the version of ehs-rt and exit")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for app in APPS:
         app.register(sub)
     return parser

@@ -218,7 +218,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("reproduce",
                               help="Tables II-III and Figs. 3-8: both cases, three controllers")
     add_config_args(p)
-    p.add_argument("--out", metavar="DIR", default="out/reproduce")
+    p.add_argument("--out", metavar="DIR", default="out/reproduce",
+                   help="directory of results.json, report.md and the figures")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     robustness.add_arguments(p)
     p.set_defaults(func=cmd_reproduce)

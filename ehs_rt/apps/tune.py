@@ -601,10 +601,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      "set for --gains")
     add_config_args(p)
     p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
-    p.add_argument("--controller", choices=sorted(DEFAULT_PARAMS), default="pid_rise")
+    p.add_argument("--controller", choices=sorted(DEFAULT_PARAMS), default="pid_rise",
+                   help="the controller whose gains are swept")
     p.add_argument("--samples", type=int, default=1000, metavar="N", help="gain sets to draw")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws")
-    p.add_argument("--out", metavar="DIR", default="out/tune")
+    p.add_argument("--out", metavar="DIR", default="out/tune",
+                   help="directory of the sweep's results, figures and gains YAML")
     add_executor_args(p, "chunks")
     p.add_argument("--params", default=None, metavar="LIST",
                    help="gains to vary, comma-separated (default for pid_rise: "
