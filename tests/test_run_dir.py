@@ -152,3 +152,27 @@ def test_record_never_overwrites_and_run_dir_refuses_a_previous_run(request, tmp
     assert main([*args, "--run-dir", str(run_dir)]) == runtime.EXIT_USAGE
     assert f"{run_dir / runtime.TELEMETRY_FILE} exists" in capsys.readouterr().err
     assert (run_dir / runtime.TELEMETRY_FILE).read_bytes() == before
+
+
+def test_the_curves_go_on_through_a_fault_as_docs_operator_says(request, tmp_path):
+    """docs/operator.md: in the fault state every sensor is still recorded (the curves go
+    on), the valve commands are the safe command, and only a signal that did not arrive is
+    missing, in any state."""
+    from pathlib import Path
+
+    run_dir = tmp_path / "run"
+    assert main(["run", "--backend", "virtual", "--lockstep", "--duration", "2", "--quiet",
+                 "--channel", f"curves-{request.node.name}", "--run-dir", str(run_dir),
+                 "--inject", "drop:position1@0.5:for=0.1", "--on-fault", "hold"]) == \
+        runtime.EXIT_FAULT
+    tel = read_telemetry(run_dir / runtime.TELEMETRY_FILE)
+    fault = tel["state"] == runtime.FAULT
+    assert fault.sum() > 200
+    after_drop = fault & (tel["time_s"] > 0.7)  # the dropped frames came back at 0.6 s
+    for column in ("position1_m", "position2_m", "internal_force_n", "p1_cyl1_pa"):
+        assert np.isfinite(tel[column][after_drop]).all(), column
+    assert (tel["command1_v"][fault] == 0.0).all()  # config/hardware.yaml's safe command
+    dropped = (tel["time_s"] >= 0.5) & (tel["time_s"] < 0.6)
+    assert np.isnan(tel["position1_m"][dropped]).all()
+    text = (Path(__file__).resolve().parents[1] / "docs" / "operator.md").read_text()
+    assert "curves stop" not in text and "go on through a fault" in text
