@@ -9,16 +9,24 @@ version makes any change to a kernel start from a fresh cache.
 
 ``EHS_RT_NUMBA_CACHE`` (or numba's own ``NUMBA_CACHE_DIR``) chooses the parent directory;
 the default is ``$XDG_CACHE_HOME/ehs-rt`` or ``~/.cache/ehs-rt``.
+
+A cold cache (the first start, a new version, another user) compiles every kernel, tens of
+seconds on a small machine: :func:`announce_compilation` has the command say so, and name
+each kernel as it is compiled; a warm cache loads in a fraction of a second, silently.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numba
 import numba.core.config
+from numba.core import event
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 # Every numba kernel lives in these packages and files and calls only into them (the hal's
@@ -53,3 +61,70 @@ def configure() -> Path:
     path = cache_dir()
     numba.core.config.CACHE_DIR = str(path)
     return path
+
+
+class CompileNotice(event.Listener):
+    """numba's ``numba:compile`` events (a kernel that the cache could not give) as text:
+    one line before the first compilation, then each top-level kernel with its time (the
+    kernels it calls are compiled inside it). ``tty``: the kernel's name is written when its
+    compilation starts and the time when it ends, on one line; otherwise one whole line
+    when it ends (a log, the journal). Events of other processes (forked sweep workers) are
+    not said."""
+
+    def __init__(self, write: Callable[[str], None], tty: bool = False):
+        self.write = write
+        self.tty = tty
+        self.pid = os.getpid()
+        self.depth = 0  # nested compilations: a kernel's callees
+        self.kernels = 0
+        self.total_s = 0.0
+        self._start = 0.0
+
+    def on_start(self, ev: event.Event) -> None:
+        if os.getpid() != self.pid:
+            return
+        self.depth += 1
+        if self.depth > 1:
+            return
+        if self.kernels == 0:
+            self.write(f"compiling the numba kernels (first run only: they are cached in "
+                       f"{cache_dir()}) ...\n")
+        self.kernels += 1
+        self._start = time.perf_counter()
+        if self.tty:
+            self.write(f"  {kernel_name(ev)} ...")
+
+    def on_end(self, ev: event.Event) -> None:
+        if os.getpid() != self.pid or self.depth == 0:
+            return
+        self.depth -= 1
+        if self.depth:
+            return
+        elapsed_s = time.perf_counter() - self._start
+        self.total_s += elapsed_s
+        if self.tty:
+            self.write(f" {elapsed_s:.1f} s\n")
+        else:
+            self.write(f"  compiled {kernel_name(ev)} in {elapsed_s:.1f} s\n")
+
+
+def kernel_name(ev: event.Event) -> str:
+    """The compiled function's module and name, without the package's prefix."""
+    func = getattr(ev.data.get("dispatcher"), "py_func", None) if ev.data else None
+    if func is None:
+        return "?"
+    module = func.__module__.removeprefix("ehs_rt.")
+    return f"{module}.{func.__qualname__}"
+
+
+@contextlib.contextmanager
+def announce_compilation(write: Callable[[str], None], tty: bool = False
+                         ) -> Iterator[CompileNotice]:
+    """While inside: every compilation numba does in this process is said through
+    ``write`` (:class:`CompileNotice`)."""
+    notice = CompileNotice(write, tty)
+    event.register("numba:compile", notice)
+    try:
+        yield notice
+    finally:
+        event.unregister("numba:compile", notice)

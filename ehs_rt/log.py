@@ -214,6 +214,14 @@ def write_text(stream: TextIO, text: str, priority: int = INFO) -> None:
         _write(stream, text)
 
 
+def is_tty(stream: object) -> bool:
+    """Whether ``stream`` is a terminal (False for anything that cannot say)."""
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
 class QueuedText:
     """A write-only stream for :class:`ehs_rt.progress.Progress` that goes through
     ``write_text`` (a tty stays a tty, for the redrawn line)."""
@@ -229,9 +237,7 @@ class QueuedText:
         pass  # the writer flushes every chunk
 
     def isatty(self) -> bool:
-        with contextlib.suppress(OSError, ValueError, AttributeError):
-            return self.stream.isatty()
-        return False
+        return is_tty(self.stream)
 
 
 def drain(timeout_s: float = DRAIN_TIMEOUT_S) -> bool:

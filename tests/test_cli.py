@@ -48,7 +48,8 @@ def test_check_config_default_prints_ok(capsys: pytest.CaptureFixture[str]) -> N
     assert main(["check-config"]) == 0
     out, err = capsys.readouterr()
     assert out == "ok\n"
-    assert err == ""
+    # Nothing on stderr, but what a cold numba cache compiles (jit_cache.CompileNotice).
+    assert err == "" or err.startswith("compiling the numba kernels (first run only"), err
 
 
 def test_check_config_explicit_dir_prints_ok(capsys: pytest.CaptureFixture[str]) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ehs_rt import __version__, log
+from ehs_rt import __version__, jit_cache, log
 from ehs_rt.apps import (
     bench,
     check_config,
@@ -76,17 +76,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # The command logs through the bounded queue: a log line never stalls or ends a loop.
     log.configure(queued=True)
+    # A cold numba cache compiles for tens of seconds before anything else happens: said on
+    # stderr, kernel by kernel (through the queue: never blocking a loop that compiles late).
+    announce = jit_cache.announce_compilation(
+        lambda text: log.write_text(sys.stderr, text, log.NOTICE), tty=log.is_tty(sys.stderr))
     try:
-        return args.func(args)
+        with announce:
+            return args.func(args)
     except ConfigError as exc:
         for line in exc.problems:
-            print(line, file=sys.stderr)
+            log.say(line, log.ERR)
         return 2
     except ValueError as exc:
-        print(f"ehs-rt: {exc}", file=sys.stderr)
+        log.say(f"ehs-rt: {exc}", log.ERR)
         return 2
     except HardwareError as exc:
-        print(f"ehs-rt: {exc}", file=sys.stderr)
+        log.say(f"ehs-rt: {exc}", log.ERR)
         return 2
     finally:
         log.configure()  # the queued lines written first (or given up on), then direct again

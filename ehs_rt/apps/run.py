@@ -130,7 +130,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  backend=args.backend, channel=args.channel,
                                  lockstep=args.lockstep, duration_s=args.duration,
                                  record_path=args.record,
-                                 progress=not args.quiet and _is_tty(sys.stderr),
+                                 # On a terminal only: in a pipe, a file or the journal
+                                 # the line would be noise (and its redraws \r).
+                                 progress=not args.quiet and log.is_tty(sys.stderr),
                                  run_dir=args.run_dir, stop=stop, reset=reset,
                                  on_fault=args.on_fault, inject=tuple(args.inject))
     try:
@@ -221,15 +223,6 @@ def _guarded(step: Callable[[], None]) -> bool:
     except OSError as exc:
         with contextlib.suppress(OSError):
             log.say(f"ehs-rt: could not write: {exc}", log.ERR)
-        return False
-
-
-def _is_tty(stream: object) -> bool:
-    """Whether ``stream`` is a terminal (the progress line is drawn on one only: in a pipe,
-    a file or the journal it would be noise, and its redraws carriage returns)."""
-    try:
-        return stream.isatty()
-    except (AttributeError, OSError, ValueError):
         return False
 
 
