@@ -424,9 +424,14 @@ def test_install_sh_end_to_end(tmp_path):
     installed_cli.unlink()
     mine = config / "runtime.yaml"
     mine.write_text(mine.read_text() + "# edited by the user\n")
-    result = _run([*base, "--units-dir", units, "--networkd=all", "--network-dir", network],
-                  timeout=600)
+    cache = tmp_path / "numba"  # the units' cache would be /var/cache/ehs-rt
+    result = _run([*base, "--units-dir", units, "--networkd=all", "--network-dir", network,
+                   "--cache-dir", cache], timeout=900)
     assert result.returncode == 0, result.stdout + result.stderr
+    # The service's numba cache is warmed by the install: it compiled, the service will not.
+    assert f"warming the numba cache {cache}" in result.stdout
+    assert "compiling the numba kernels (first run only" in result.stdout
+    assert f"numba cache warm: {cache}" in result.stdout
     assert installed_cli.read_bytes() == (ROOT / "ehs_rt/apps/cli.py").read_bytes()
     assert "kept your runtime.yaml" in result.stdout
     assert mine.read_text().endswith("# edited by the user\n")
@@ -444,12 +449,14 @@ def test_install_sh_end_to_end(tmp_path):
         assert result.returncode == 0 and not result.stderr.strip(), result.stderr
         assert _exposure(units / "ehs-rt.service") <= MAX_EXPOSURE
 
-    # The installed command runs the controller (numba, drivers, the DBC of the config dir).
-    env = dict(os.environ, EHS_RT_NUMBA_CACHE=str(tmp_path / "numba"))
+    # The installed command runs the controller (numba, drivers, the DBC of the config dir),
+    # from the cache the install warmed: nothing is compiled.
+    env = dict(os.environ, EHS_RT_NUMBA_CACHE=str(cache))
     run = _run([ehs_rt, "run", "--config", config, "--backend", "virtual", "--lockstep",
                 "--duration", "0.5", "--quiet"], timeout=600, env=env, cwd=tmp_path)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "100 cycles" in run.stderr  # the summary (stdout: the log events)
+    assert "compil" not in run.stderr, run.stderr
 
     result = _run(["sh", INSTALL, "--uninstall", "--prefix", prefix], timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr

@@ -3,7 +3,7 @@
 #
 #   tools/install.sh [--prefix DIR] [--config-dir DIR] [--units-dir DIR] [--no-systemd]
 #                    [--networkd[=can|vcan|all]] [--network-dir DIR]
-#                    [--python PYTHON] [--system-site-packages]
+#                    [--python PYTHON] [--system-site-packages] [--cache-dir DIR] [--no-warm]
 #   tools/install.sh --uninstall [--purge] [--prefix DIR]
 #
 #   --prefix DIR            the virtual environment goes to DIR/venv, setup-can.sh to DIR/bin
@@ -20,6 +20,12 @@
 #                           existing DIR/venv is reused (--uninstall first for a new one)
 #   --system-site-packages  the venv sees PYTHON's packages (numpy, numba, ... already there are
 #                           not downloaded again)
+#   --cache-dir DIR         the numba cache to warm: the kernels are compiled into it now, so the
+#                           service's first start does not spend tens of seconds compiling
+#                           (default /var/cache/ehs-rt, the units' EHS_RT_NUMBA_CACHE; the sim
+#                           node's /var/cache/ehs-sim gets a copy); with --no-systemd nothing is
+#                           warmed unless it is given
+#   --no-warm               leave the numba cache cold
 #   --uninstall             remove what an install put there (its list: DIR/share/ehs-rt/manifest);
 #                           the config dir and the telemetry are kept, unless --purge
 #
@@ -37,6 +43,8 @@ PYTHON=python3
 SYSTEM_SITE=0
 SYSTEMD=1
 NETWORKD=
+CACHE_DIR=
+WARM=1
 UNINSTALL=0
 PURGE=0
 UNITS="ehs-rt.service ehs-sim.service"
@@ -65,6 +73,9 @@ while [ $# -gt 0 ]; do
         --python) need_arg "$@"; PYTHON=$2; shift 2 ;;
         --python=*) PYTHON=${1#*=}; shift ;;
         --system-site-packages) SYSTEM_SITE=1; shift ;;
+        --cache-dir) need_arg "$@"; CACHE_DIR=$2; shift 2 ;;
+        --cache-dir=*) CACHE_DIR=${1#*=}; shift ;;
+        --no-warm) WARM=0; shift ;;
         --uninstall) UNINSTALL=1; shift ;;
         --purge) PURGE=1; shift ;;
         *) bad_usage "unknown argument: $1" ;;
@@ -79,7 +90,7 @@ esac
 [ "$SYSTEMD" = 1 ] || [ -z "$NETWORKD" ] || bad_usage "--networkd and --no-systemd exclude each other"
 
 # Paths end up in unit files and in sed expressions: absolute, and plain characters only.
-for dir in "$PREFIX" "$CONFIG_DIR" "$UNITS_DIR" "$NETWORK_DIR"; do
+for dir in "$PREFIX" "$CONFIG_DIR" "$UNITS_DIR" "$NETWORK_DIR" ${CACHE_DIR:+"$CACHE_DIR"}; do
     case $dir in
         /*) ;;
         *) bad_usage "paths must be absolute, got '$dir'" ;;
@@ -349,11 +360,52 @@ if [ "$SYSTEMD" = 1 ]; then
 fi
 
 # 4. Check the config as the service will read it.
-if check=$("$VENV/bin/ehs-rt" check-config "$CONFIG_DIR" 2>&1); then
+config_ok=1
+check_status=0
+"$VENV/bin/ehs-rt" check-config "$CONFIG_DIR" >"$tmp/check.out" 2>"$tmp/check.err" ||
+    check_status=$?
+# Its result and problems, without the notes of a cold numba cache (step 5 says those).
+check=$(cat "$tmp/check.out"; grep -v -e '^compiling the numba kernels' -e '^  compiled ' \
+    "$tmp/check.err" || true)
+if [ "$check_status" = 0 ]; then
     say "ehs-rt check-config $CONFIG_DIR: $check"
 else
+    config_ok=0
     say "WARNING: the service will not start with this config (exit 2) until it is fixed:"
     echo "$check" | sed 's/^/  /' >&2
+fi
+
+# 5. Warm the numba cache the service reads (jit_cache.py): a short lockstep run against the
+#    simulated plant compiles every kernel of the controller (and the plant's, which the sim
+#    node uses), from the installed package, so that the cache matches what the service
+#    loads. It is written as root; systemd hands the directory to the unit's dynamic user at
+#    its start (CacheDirectory=, chowned recursively; moved under /var/cache/private).
+sim_cache=
+if [ -z "$CACHE_DIR" ] && [ "$SYSTEMD" = 1 ]; then
+    CACHE_DIR=/var/cache/ehs-rt
+    sim_cache=/var/cache/ehs-sim
+fi
+if [ "$WARM" = 1 ] && [ -n "$CACHE_DIR" ]; then
+    if [ "$config_ok" = 0 ]; then
+        say "WARNING: the numba cache is not warmed (the config does not load): the service's" \
+            "first start compiles"
+    else
+        say "warming the numba cache $CACHE_DIR (once; tens of seconds on a small machine)"
+        mkdir -p "$CACHE_DIR"
+        if EHS_RT_NUMBA_CACHE=$CACHE_DIR "$VENV/bin/ehs-rt" run --config "$CONFIG_DIR" \
+            --backend virtual --lockstep --duration 0.1 --quiet >/dev/null 2>"$tmp/warm.err"; then
+            grep -e 'compil' "$tmp/warm.err" | sed 's/^/  /' || true
+            say "numba cache warm: $CACHE_DIR"
+            if [ -n "$sim_cache" ]; then
+                # Into the directory (or, after a start, the link systemd made to it).
+                mkdir -p "$sim_cache"
+                cp -R "$CACHE_DIR/." "$sim_cache/"
+            fi
+        else
+            say "WARNING: warming the numba cache failed (the service's first start compiles):"
+            sed 's/^/  /' "$tmp/warm.err" >&2
+        fi
+    fi
 fi
 
 cat <<EOF
