@@ -159,7 +159,9 @@ def _doc_jq_commands() -> list[tuple[str, str]]:
             if not path.is_file() or path.suffix in (".png", ".svg", ".pdf", ".npz"):
                 continue
             for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-                if re.search(r"\|\s*jq\b", line):
+                # A command: jq in a pipe, or a line that starts with it (prose that names
+                # jq in backticks is neither).
+                if re.search(r"\|\s*jq\b", line) or re.match(r"\s*#?\s*jq\b", line):
                     found.append((f"{path.relative_to(ROOT)}:{n}", line))
     return found
 
@@ -169,13 +171,15 @@ def _doc_jq_commands() -> list[tuple[str, str]]:
 JOURNALCTL = re.compile(r"journalctl((?: -[a-z] [\w-]+| -f)*) -o cat \| (jq(?: -[a-zA-Z]+)* "
                         r"'[^']*')")
 PIPED = re.compile(r"(ehs-rt run [^|#']*)\| (jq(?: -[a-zA-Z]+)* '[^']*')")
+# jq FILTER FILE.json ...: files a run's --metrics-json writes.
+ON_FILES = re.compile(r"^\s*(jq ([.\w]+)((?: [\w-]+\.json)+))\s*$")
 
 
 def test_the_docs_have_jq_commands_and_each_has_a_form_the_test_runs():
     commands = _doc_jq_commands()
     assert len(commands) >= 8, commands
     for where, line in commands:
-        assert JOURNALCTL.search(line) or PIPED.search(line), (
+        assert JOURNALCTL.search(line) or PIPED.search(line) or ON_FILES.match(line), (
             f"{where}: a jq command this test cannot run (write it as "
             f"journalctl ... -o cat | jq -R 'fromjson? | ...'): {line.strip()}")
 
@@ -208,6 +212,20 @@ def _check_jq_output(where: str, jq_filter: str, output: str, *, errors_only: bo
 @pytest.mark.skipif(shutil.which("jq") is None, reason="jq is not installed (.ci/run installs it)")
 @pytest.mark.parametrize(("where", "line"), _doc_jq_commands(), ids=lambda v: str(v)[:60])
 def test_each_jq_command_of_the_docs_on_real_output(where, line, journal, tmp_path):
+    on_files = ON_FILES.match(line)
+    if on_files:
+        # Each file as a short run's --metrics-json writes it, then the command as written.
+        for name in on_files[3].split():
+            run = _ehs_rt(["run", "--backend", "virtual", "--lockstep", "--duration", "0.1",
+                           "--quiet", "--metrics-json", str(tmp_path / name)])
+            assert run.returncode == 0, run.stderr
+        result = subprocess.run(["sh", "-c", on_files[1]], capture_output=True, text=True,
+                                timeout=60, cwd=tmp_path)
+        assert result.returncode == 0, (where, result.stderr)
+        values = _objects(result.stdout)
+        assert len(values) == len(on_files[3].split()), (where, result.stdout)
+        assert all(value is not None for value in values), (where, result.stdout)
+        return
     piped = PIPED.search(line)
     if piped:
         # Run as written, with this checkout's ehs-rt first on the PATH.
