@@ -88,20 +88,36 @@ def path_label(path: str | Path) -> str:
         return str(resolved)
 
 
-def format_window_table(metrics: dict[str, dict[str, float]], in_mm: bool = False) -> str:
+def format_window_table(metrics: dict[str, dict[str, float]], in_mm: bool = False,
+                        end_s: float | None = None) -> str:
     """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres (or in mm,
-    beside figures drawn in mm)."""
+    beside figures drawn in mm). A window that ends after the run's last row (at ``end_s``)
+    is labelled with the span it holds, e.g. ``0-2 s (of 0-10)``: its maximum is not that of
+    the whole window."""
     sync = metrics["sync_error_max_m"]
     track = metrics["tracking_error_max_m"]
-    if not in_mm:
-        lines = [f"{'window':>10}  {'max |y1-y2| / m':>16}  {'max |r-y| / m':>14}"]
-        lines += [f"{label + ' s':>10}  {sync[label]:>16.3e}  {track[label]:>14.3e}"
-                  for label in sync]
-    else:
-        lines = [f"{'window':>10}  {'max |y1-y2| / mm':>16}  {'max |r-y| / mm':>14}"]
-        lines += [f"{label + ' s':>10}  {sync[label] * 1e3:>16.4f}  {track[label] * 1e3:>14.3f}"
-                  for label in sync]
+    labels = {label: _window_span(label, end_s) for label in sync}
+    width = max([10, *map(len, labels.values())])
+    unit = "mm" if in_mm else "m"
+    lines = [f"{'window':>{width}}  {'max |y1-y2| / ' + unit:>16}  {'max |r-y| / ' + unit:>14}"]
+    for label, shown in labels.items():
+        if in_mm:
+            lines.append(f"{shown:>{width}}  {sync[label] * 1e3:>16.4f}  "
+                         f"{track[label] * 1e3:>14.3f}")
+        else:
+            lines.append(f"{shown:>{width}}  {sync[label]:>16.3e}  {track[label]:>14.3e}")
     return "\n".join(lines)
+
+
+def _window_span(label: str, end_s: float | None) -> str:
+    """``label`` ("START-END", metrics.window_label) as the table shows it: "START-END s", or
+    "START-end_s s (of START-END)" when the run ended inside the window."""
+    start, _, end = label.partition("-")
+    try:
+        cut = end_s is not None and end_s < float(end)
+    except ValueError:
+        cut = False
+    return f"{start}-{end_s:.3g} s (of {label})" if cut else f"{label} s"
 
 
 def with_rate(config: Config, rate_hz: float | None) -> Config:
