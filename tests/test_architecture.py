@@ -16,9 +16,8 @@ import pytest
 from ehs_rt import record as rec
 from ehs_rt import runtime, signals
 from ehs_rt.config import load_config
-from ehs_rt.control import layout
+from ehs_rt.control import layout, setpoint
 from ehs_rt.control.controllers import controller_vector
-from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.runtime import kernel as cycle_kernel
 from ehs_rt.runtime.cycle import ControlCycle
 from ehs_rt.safety import SafetyMonitor
@@ -194,7 +193,8 @@ def phase():
     config = load_config()
     monitor = SafetyMonitor(config.safety, config.period_s)
     c = controller_vector("pid_rise", config.gains, config.plant.cylinders)
-    traj = trajectory_vector(config.cases["sine"].trajectory)
+    source = setpoint.build_source("case:sine", config.runtime.setpoint, config.cases,
+                                   (-1.0, 1.0), config.period_s)
     values = np.zeros(signals.N_SIGNALS)
     values[signals.P1_CYL1_PA:signals.FORCE_N] = 1e6
 
@@ -203,8 +203,9 @@ def phase():
         valve = np.zeros(2)
         r = cycle_kernel.control_phase(
             monitor.limits, monitor.value_state.copy(), v, np.zeros(2), c_vec,
-            np.zeros(layout.N_CTRL_STATE), traj, 0.0, 0.0, config.period_s,
-            np.zeros(layout.N_CTRL_OUT), valve, tel, 0, monitor.following_warn_m, np.zeros(1))
+            np.zeros(layout.N_CTRL_STATE), source.sp, 0.0, 0.0, config.period_s,
+            np.zeros(layout.N_CTRL_OUT), valve, tel, 0, monitor.following_warn_m, np.zeros(1),
+            source.table, np.zeros(setpoint.N_LIMIT_STATE))
         return r, valve, tel[0]
 
     return call, c, values

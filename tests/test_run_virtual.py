@@ -30,12 +30,16 @@ def lockstep_runs(config):
     """Full 50 s lockstep runs of both cases with all three controllers, and their offline
     twins (the same kernels, no bus)."""
     out = {}
+    # The square's ideal steps pass run's set-point limiter (runtime.yaml setpoint) only with
+    # limits no step exceeds within one period: the offline simulation has none.
+    unlimited = replace(config, runtime=replace(config.runtime, setpoint=replace(
+        config.runtime.setpoint, velocity_max_m_s=1e3, acceleration_max_m_s2=1e6)))
     for case in ("sine", "square"):
         for controller in ("pid", "pid_prop", "pid_rise"):
             opts = runtime.RunOptions(case=case, controller=controller, backend="virtual",
                                       channel=f"lockstep-{case}-{controller}", lockstep=True,
                                       progress=False)
-            bus_run = runtime.run(config, opts)
+            bus_run = runtime.run(config if case == "sine" else unlimited, opts)
             offline = simulate(config, case, controller)
             quantized = simulate(config, case, controller, sensors="frame_map")
             out[case, controller] = (bus_run, offline, quantized)

@@ -4,6 +4,7 @@ faults the bus cannot cause; docs/safety.md is what the code gives."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -104,8 +105,15 @@ def test_a_transient_fault_stays_latched_until_reset_then_the_loop_runs_again(co
     resumed = active[active > k]
     assert resumed.size > 100
     assert np.any(tel[resumed][:, COMMANDS] != 0.0)  # the controller drives again
-    # The trajectory starts anew at re-activation.
-    assert tel[resumed[0], TEL["reference_m"]] == pytest.approx(0.0, abs=1e-12)
+    # The trajectory starts anew at re-activation, from where the rods are (the set-point's
+    # limiter, runtime.yaml setpoint: no jump back to r(0)), then rejoins the sine.
+    first = resumed[0]
+    here = 0.5 * (tel[first, TEL["position1_m"]] + tel[first, TEL["position2_m"]])
+    assert abs(here) > 0.01  # the rods had moved: a jump to r(0) = 0 was possible
+    step = config.runtime.setpoint.acceleration_max_m_s2 * config.period_s**2
+    assert abs(tel[first, TEL["reference_m"]] - here) <= step + 1e-12
+    t_source = (resumed[-1] - first) * config.period_s
+    assert tel[resumed[-1], TEL["reference_m"]] == pytest.approx(math.sin(t_source), abs=1e-9)
 
 
 def test_a_reset_while_the_cause_persists_does_not_drive_the_valves(config):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import math
 import os
 import signal
@@ -110,8 +111,24 @@ def check_outputs(args: argparse.Namespace) -> None:
                              "telemetry); give each run a directory of its own")
 
 
+def setpoint_override(args: argparse.Namespace) -> None:
+    """``--setpoint SOURCE`` is ``--set runtime.setpoint.source=SOURCE`` (checked, and its
+    file read, with the config: exit 2 naming the file and line); a file:PATH given here is
+    relative to the current directory (in runtime.yaml: to the config directory)."""
+    if args.setpoint is None:
+        return
+    if args.case is not None:
+        raise ValueError(f"--case {args.case} and --setpoint {args.setpoint}: give one "
+                         "(--case NAME is --setpoint case:NAME)")
+    source = args.setpoint
+    if source.startswith("file:"):
+        source = "file:" + str(Path(source[len("file:"):]).expanduser().absolute())
+    args.overrides = [*(args.overrides or []), f"runtime.setpoint.source={json.dumps(source)}"]
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     check_outputs(args)
+    setpoint_override(args)
     config = with_loop_flags(with_rate(config_from_args(args), args.rate), args)
     # Set from signal handlers: no lock (runtime.Flag says why not threading.Event).
     stop = runtime.Flag()
@@ -229,10 +246,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=backend_names(), default=None,
                    help="hardware backend (default: config/hardware.yaml)")
     p.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: config)")
-    p.add_argument("--case", default="sine", help="a case of cases.yaml (e.g. sine, square)")
+    p.add_argument("--case", default=None,
+                   help="a case of cases.yaml (e.g. sine, square): the same as --setpoint "
+                        "case:NAME")
+    p.add_argument("--setpoint", metavar="SOURCE", default=None,
+                   help="hold, case:NAME, file:PATH (CSV), can (a PLC's set-point frame), "
+                        "chirp, steps, auto (default: runtime.yaml setpoint.source, shipped "
+                        "auto: the sine case on the virtual backend, hold on any other; "
+                        "docs/commissioning.md)")
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="pid_rise")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="seconds (default: the case's duration; 0: until stopped)")
+                   help="seconds (default: the set-point's own: a case's duration, a file's "
+                        "last time, an excitation's; hold and can: until stopped; 0: until "
+                        "stopped)")
     p.add_argument("--lockstep", action="store_true",
                    help="each SYNC advances the simulated plant by one period; run as fast "
                         "as it answers")

@@ -38,12 +38,14 @@ from ehs_rt.config.schema import (
     EHS_PROFILE,
     MAX_DURATION_S,
     MAX_SUBSTEPS,
+    SETPOINT_SOURCES,
     SYNC_OVERFLOW_MAX,
     SYNC_OVERFLOW_MIN,
     CanopenNodeConfig,
     CanopenProfile,
     CanopenSyncConfig,
     CaseConfig,
+    ChirpConfig,
     Config,
     ConfigError,
     CouplingParams,
@@ -60,10 +62,13 @@ from ehs_rt.config.schema import (
     PlantConfig,
     RuntimeConfig,
     SafetyConfig,
+    SetpointConfig,
     SimNodeConfig,
+    StepsConfig,
     TrajectoryConfig,
     check_value,
 )
+from ehs_rt.config.setpoint_file import read_setpoint_file
 
 
 def _default_config_dir() -> Path:
@@ -631,7 +636,7 @@ def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, Case
 
 def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfig:
     problems, data = _top_mapping(file, overrides)
-    _check_keys(data, ("rate_hz", "windows_s", "loop"), "", problems)
+    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
     if expected is None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
@@ -666,9 +671,92 @@ def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfi
                          f"expected [start_s, end_s] with 0 <= start < end, got {_describe(item)}")
         else:
             windows.append((float(item[0]), float(item[1])))
+    setpoint = _setpoint(data.get("setpoint"), problems)
     if problems.items:
         raise ConfigError(problems.items)
-    return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop)
+    return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop,
+                         setpoint=setpoint)
+
+
+def setpoint_source_problem(source: Any) -> str | None:
+    """What is wrong with a set-point source's name (None: nothing), before the files it
+    names are looked at."""
+    if isinstance(source, str):
+        kind, _, arg = source.partition(":")
+        if (source in SETPOINT_SOURCES
+                or (kind in ("case", "file") and arg.strip() and arg == arg.strip())):
+            return None
+    return (f"expected one of {', '.join(SETPOINT_SOURCES)}, case:NAME or file:PATH, got "
+            f"{_describe(source)}")
+
+
+def _setpoint(raw: Any, problems: _Problems) -> SetpointConfig:
+    """runtime.yaml's setpoint section; the defaults where it is missing. A file:PATH is read
+    later (_setpoint_file_problems), with the soft stroke of safety.yaml."""
+    if raw is None:
+        return SetpointConfig()
+    raw = _mapping(raw, "setpoint", problems)
+    if raw is None:
+        return SetpointConfig()
+    raw = dict(raw)
+    parts: dict[str, Any] = {}
+    chirp = raw.pop("chirp", None)
+    if chirp is not None:
+        parts["chirp"] = build_flat(ChirpConfig, chirp, "setpoint.chirp", problems)
+        if parts["chirp"] is not None and not parts["chirp"].end_hz > parts["chirp"].start_hz:
+            problems.add("setpoint.chirp.end_hz", f"expected more than start_hz "
+                                                  f"{parts['chirp'].start_hz:g}, got "
+                                                  f"{parts['chirp'].end_hz:g}")
+    steps = raw.pop("steps", None)
+    if steps is not None:
+        steps = _mapping(steps, "setpoint.steps", problems)
+    if steps is not None:
+        steps = dict(steps)
+        levels = steps.pop("levels_m", list(StepsConfig().levels_m))
+        if not (isinstance(levels, list) and levels
+                and all(check_value("finite", v) is None for v in levels)):
+            problems.add("setpoint.steps.levels_m", f"expected a list of positions (m, "
+                                                    f"relative), got {_describe(levels)}")
+            levels = []
+        parts["steps"] = build_flat(StepsConfig, steps, "setpoint.steps", problems,
+                                    levels_m=tuple(float(v) for v in levels))
+    before = len(problems.items)
+    values = check_fields(SetpointConfig, raw, "setpoint", problems)
+    if values is not None and "source" in values:
+        expected = setpoint_source_problem(values["source"])
+        if expected is not None:
+            problems.add("setpoint.source", expected)
+    if values is None or len(problems.items) > before or any(v is None for v in parts.values()):
+        return SetpointConfig()
+    return SetpointConfig(**values, **parts)
+
+
+def _setpoint_file_problems(base: Path, parts: dict[str, Any],
+                            overrides: dict[str, list[Override]]) -> list[str]:
+    """A set-point source that names another file: a case of cases.yaml, or a set-point
+    file (read now, every point inside safety.yaml's soft stroke); problems name
+    runtime.yaml, or the file and its line."""
+    runtime, safety, cases = parts.get("runtime"), parts.get("safety"), parts.get("cases")
+    if runtime is None:
+        return []
+    problems = _Problems(base / "runtime.yaml", overrides["runtime"])
+    source = runtime.setpoint.source
+    kind, _, arg = source.partition(":")
+    if kind == "case" and cases is not None and arg not in cases:
+        problems.add("setpoint.source", f"unknown case {arg!r} (cases.yaml: "
+                                        f"{', '.join(cases)})")
+    if kind == "file" and safety is not None:
+        path = Path(arg).expanduser()
+        if not path.is_absolute():
+            path = base / path  # as written in runtime.yaml: beside it
+        form, rows, found = read_setpoint_file(
+            path, (safety.soft_stroke_min_m, safety.soft_stroke_max_m))
+        if found:
+            return problems.items + [f"{problems.label(['setpoint.source'])}: setpoint.source: "
+                                     f"{problem}" for problem in found]
+        parts["runtime"] = dataclasses.replace(runtime, setpoint=dataclasses.replace(
+            runtime.setpoint, file=str(path), file_form=form, file_rows=rows))
+    return problems.items
 
 
 def _injections(raw: Any, path: str, problems: _Problems) -> tuple[str, ...]:
@@ -1052,6 +1140,7 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
         except ConfigError as exc:
             problems.extend(exc.problems)
     problems.extend(_cross_file_problems(base, parts, grouped, gains_file))
+    problems.extend(_setpoint_file_problems(base, parts, grouped))
     if problems:
         raise ConfigError(problems)
     return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],

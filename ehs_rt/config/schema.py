@@ -217,11 +217,56 @@ class LoopConfig:
     freeze_gc: bool = rule("bool", "collect, freeze and disable the GC inside the loop", True)
 
 
+# Set-point sources (runtime.yaml: setpoint.source; ehs-rt run --setpoint), besides
+# case:NAME (a case of cases.yaml) and file:PATH (ehs_rt.config.setpoint_file).
+SETPOINT_SOURCES = ("auto", "hold", "can", "chirp", "steps")
+
+
+@dataclass(frozen=True)
+class ChirpConfig:
+    """The chirp excitation (setpoint.chirp), about the position at activation."""
+
+    amplitude_m: float = rule("positive", "", 0.01)
+    start_hz: float = rule("positive", "", 0.1)
+    end_hz: float = rule("positive", "", 2.0)
+    duration_s: float = rule("positive", "", 60.0, at_most=MAX_DURATION_S)
+
+
+@dataclass(frozen=True)
+class StepsConfig:
+    """The step excitation (setpoint.steps): each level, relative to the position at
+    activation, held for dwell_s, then back to it."""
+
+    levels_m: tuple[float, ...] = (0.01, -0.01, 0.02, -0.02)
+    dwell_s: float = rule("positive", "", 2.0, at_most=MAX_DURATION_S)
+
+
+@dataclass(frozen=True)
+class SetpointConfig:
+    """Where the set-point comes from and the limits every source goes through
+    (runtime.yaml: setpoint; ehs_rt.control.setpoint)."""
+
+    source: str = rule("str", "auto, hold, can, chirp, steps, case:NAME or file:PATH", "auto")
+    velocity_max_m_s: float = rule("positive", "", 1.2)
+    acceleration_max_m_s2: float = rule("positive", "", 5.0)
+    # can: cycles without a fresh set-point frame held (the last set-point) before the
+    # fault; ehs_rt.safety's setpoint_lost.
+    can_hold_cycles: int = rule(COUNT_0, "", 10)
+    chirp: ChirpConfig = ChirpConfig()
+    steps: StepsConfig = StepsConfig()
+    # file:PATH, read and checked at load (ehs_rt.config.setpoint_file): its form ("points"
+    # or "moves"), its rows, the file.
+    file_form: str = ""
+    file_rows: tuple[tuple[float, ...], ...] = ()
+    file: str = ""
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     rate_hz: float = rule("positive", "control rate")
     windows_s: tuple[tuple[float, float], ...] = ()
     loop: LoopConfig = LoopConfig()
+    setpoint: SetpointConfig = SetpointConfig()
 
 
 @dataclass(frozen=True)

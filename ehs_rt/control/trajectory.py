@@ -59,7 +59,7 @@ def move_profile_s(travel_m: float, speed_m_s: float, accel_m_s2: float) -> tupl
 
 
 @njit(cache=True, error_model="numpy")
-def _moved_m(travel: float, speed: float, accel: float, tau: float) -> float:
+def moved_m(travel: float, speed: float, accel: float, tau: float) -> float:
     # Distance covered tau seconds into that move.
     duration, t_acc = move_profile_s(travel, speed, accel)
     if tau <= 0.0:
@@ -134,10 +134,10 @@ def reference_m(tr: np.ndarray, t_s: float) -> float:
         if phase < dwell:
             return off
         if phase < dwell + move:
-            return off + direction * _moved_m(length, speed, accel, phase - dwell)
+            return off + direction * moved_m(length, speed, accel, phase - dwell)
         if phase < 2.0 * dwell + move:
             return off + travel
-        return off + travel - direction * _moved_m(length, speed, accel,
+        return off + travel - direction * moved_m(length, speed, accel,
                                                   phase - 2.0 * dwell - move)
     return off
 

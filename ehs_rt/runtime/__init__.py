@@ -25,8 +25,8 @@ import numpy as np
 from ehs_rt import hal, log
 from ehs_rt import record as rec
 from ehs_rt.config.schema import Config, ConfigError, SafetyConfig
+from ehs_rt.control import setpoint
 from ehs_rt.control.controllers import Controller
-from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.drivers import backend_class
 from ehs_rt.drivers.busload import bus_load
 from ehs_rt.drivers.recorder import Recorder
@@ -109,8 +109,10 @@ class AtCycle:
 
 @dataclass
 class RunOptions:
-    case: str
-    controller: str
+    # A case of cases.yaml: the set-point is that case, whatever runtime.yaml's
+    # setpoint.source says; None: setpoint.source (resolve_source).
+    case: str | None = None
+    controller: str = "pid_rise"
     backend: str | None = None  # default: config/hardware.yaml
     channel: str | None = None
     lockstep: bool = False
@@ -180,16 +182,37 @@ class _Plan:
     cycles: int
     capacity: int  # telemetry rows kept in memory
     until_stopped: bool
+    source: setpoint.Source
+
+
+# What setpoint.source auto is on the virtual backend, whose plant is simulated in this
+# process: the paper's sine (the quick start). Every other backend may reach a rig: hold.
+AUTO_CASE = "sine"
+
+
+def resolve_source(config: Config, options: RunOptions) -> str:
+    """The set-point source of a run: ``case:NAME`` of ``options.case`` when it names one,
+    else runtime.yaml's ``setpoint.source``, whose ``auto`` is ``case:sine`` on the virtual
+    backend and ``hold`` on any other (nothing moves a rig unless motion is asked for)."""
+    if options.case is not None:
+        return f"case:{options.case}"
+    source = config.runtime.setpoint.source
+    if source == "auto":
+        backend = options.backend or config.hardware.backend
+        return f"case:{AUTO_CASE}" if backend == "virtual" else "hold"
+    return source
 
 
 def _plan(config: Config, options: RunOptions) -> _Plan:
-    if options.case not in config.cases:
+    if options.case is not None and options.case not in config.cases:
         raise ValueError(f"unknown case {options.case!r}; known: {', '.join(config.cases)}")
     safety_cfg = config.safety
     if options.on_fault is not None:
         safety_cfg = replace(safety_cfg, on_fault=options.on_fault)
-    spec = config.cases[options.case]
-    duration_s = spec.duration_s if options.duration_s is None else options.duration_s
+    source = setpoint.build_source(
+        resolve_source(config, options), config.runtime.setpoint, config.cases,
+        (safety_cfg.soft_stroke_min_m, safety_cfg.soft_stroke_max_m), config.period_s)
+    duration_s = source.duration_s if options.duration_s is None else options.duration_s
     if not (duration_s >= 0 and math.isfinite(duration_s)):
         raise ValueError(f"duration must be a number of seconds >= 0 (0: until stopped), "
                          f"got {duration_s!r}")
@@ -202,7 +225,7 @@ def _plan(config: Config, options: RunOptions) -> _Plan:
     # one (a ring; the run directory's telemetry file has every cycle, and the figures of the
     # whole run are folded as it goes).
     capacity = min(n, rec.n_periods(MEMORY_WINDOW_S, config.period_s))
-    return _Plan(safety_cfg, n, capacity, until_stopped)
+    return _Plan(safety_cfg, n, capacity, until_stopped, source)
 
 
 def build_backend(config: Config, options: RunOptions) -> hal.HardwareInterface:
@@ -218,18 +241,18 @@ def _build_cycle(config: Config, options: RunOptions, plan: _Plan) -> ControlCyc
     logger = log.get()
     controller = Controller(options.controller, config.gains, config.plant.cylinders)
     controller.warm_up()
-    traj = trajectory_vector(config.cases[options.case].trajectory)
     backend = build_backend(config, options)
     monitor = SafetyMonitor(plan.safety, config.period_s, backend.heartbeat_names,
                             warn=lambda kind, **v: logger.warning("warning", kind=kind, **v))
-    cycle = ControlCycle(backend, controller, monitor, traj, config.period_s,
+    cycle = ControlCycle(backend, controller, monitor, plan.source, config.period_s,
                          CycleRows(plan.capacity, windows_s=config.runtime.windows_s),
                          Notifier(), logger)
     cycle.warm_up()
     return cycle
 
 
-def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterface) -> float:
+def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterface,
+              source: setpoint.Source) -> float:
     """The setup on stderr (and a warning when a real bus could not carry it); the bus load
     in percent."""
     hardware = config.hardware
@@ -244,7 +267,7 @@ def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterfac
         log.write_text(sys.stderr,
                        f"backend {options.backend or hardware.backend} "
                        f"({backend.interface}:{backend.channel}), {mode}, "
-                       f"{config.runtime.rate_hz:g} Hz, case {options.case}, controller "
+                       f"{config.runtime.rate_hz:g} Hz, {_source_text(source)}, controller "
                        f"{options.controller}, gains {config.gains.name}; bus load "
                        f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
                        f"({load.bits_per_cycle} bits per cycle)\n")
@@ -271,8 +294,15 @@ class _Recordings:
         return None
 
 
-def _open_run_dir(stack: contextlib.ExitStack, config: Config,
-                  options: RunOptions) -> TelemetryWriter | None:
+def _source_text(source: setpoint.Source) -> str:
+    """How the setup line names the set-point: ``case sine``, ``set-point hold``, ..."""
+    if source.sp[setpoint.SP_KIND] == setpoint.SOURCE_FUNCTION:
+        return f"case {source.label}"
+    return f"set-point {source.label}"
+
+
+def _open_run_dir(stack: contextlib.ExitStack, config: Config, options: RunOptions,
+                  label: str) -> TelemetryWriter | None:
     """The run directory's telemetry file, closed (and its losses told) by ``stack``."""
     if not options.run_dir:
         return None
@@ -281,7 +311,7 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config,
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
-            "case": options.case, "controller": options.controller,
+            "case": label, "controller": options.controller,
             "gains": config.gains.name, "period_s": config.period_s,
             "lockstep": options.lockstep, "states": list(STATE_NAMES),
             "causes": list(CAUSE_NAMES)})
@@ -316,8 +346,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
             note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")))
         stack.callback(backend.deactivate)  # the safe command, first of all
         try:
-            load_percent = _announce(config, options, backend)
-            recordings.writer = _open_run_dir(files, config, options)
+            load_percent = _announce(config, options, backend, plan.source)
+            recordings.writer = _open_run_dir(files, config, options, plan.source.label)
             cycle.rows.ring = recordings.writer.ring if recordings.writer else None
             for line in apply_rt_settings(RtSettings(
                     fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
@@ -357,7 +387,7 @@ def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _
                    backend=options.backend or config.hardware.backend,
                    channel=cycle.backend.channel,
                    mode="lockstep" if options.lockstep else "realtime",
-                   rate_hz=config.runtime.rate_hz, case=options.case,
+                   rate_hz=config.runtime.rate_hz, case=plan.source.label,
                    controller=options.controller, gains=config.gains.name,
                    on_fault=plan.safety.on_fault, bus_load_percent=round(load_percent, 1))
 
@@ -425,7 +455,7 @@ def _result(config: Config, options: RunOptions, cycle: ControlCycle,
                      frames_lost=recording_lost, error=recordings.cause(), at="close")
         log.get().error("fault", **monitor.fault)
         cycle.state = FAULT
-    record = rec.RunRecord(case=options.case, controller=options.controller,
+    record = rec.RunRecord(case=plan.source.label, controller=options.controller,
                            gains=config.gains.name, period_s=config.period_s,
                            telemetry=rows.in_order(rows.tel))
     timing = rows.timing.summary(scheduler.overruns, scheduler.overruns_own_work,

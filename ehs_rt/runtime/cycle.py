@@ -22,8 +22,8 @@ import structlog
 
 from ehs_rt import hal, signals
 from ehs_rt import record as rec
+from ehs_rt.control import setpoint
 from ehs_rt.control.controllers import Controller
-from ehs_rt.control.trajectory import reference_m
 from ehs_rt.loop.stats import TimingLog
 from ehs_rt.metrics import SyncTracking
 from ehs_rt.notify import Notifier
@@ -98,12 +98,13 @@ class ControlCycle:
     """The cycle of ``ehs-rt run`` over one backend: :meth:`step` once per period."""
 
     def __init__(self, backend: hal.HardwareInterface, controller: Controller,
-                 monitor: SafetyMonitor, trajectory: np.ndarray, period_s: float,
+                 monitor: SafetyMonitor, source: setpoint.Source, period_s: float,
                  rows: CycleRows, notifier: Notifier, logger: structlog.BoundLogger):
         self.backend = backend
         self.controller = controller
         self.monitor = monitor
-        self.trajectory = trajectory
+        self.source = source  # the set-point's (ehs_rt.control.setpoint)
+        self.limiter = np.zeros(setpoint.N_LIMIT_STATE)  # its limiter's state
         self.period_s = period_s
         self.rows = rows
         self.notifier = notifier
@@ -115,7 +116,7 @@ class ControlCycle:
         self.held = 0  # cycles without valid measurements that did not (yet) fault
         self.sync_peak_m = np.zeros(1)  # max |y1 - y2| of the cycles that sent a command
         self.ready_sent = False
-        self.start_m = reference_m(trajectory, 0.0)  # where each activation starts
+        self.start_m = source.start_m  # where each activation starts (None: anywhere)
         self.safe_v = tuple(float(v) for v in backend.safe_commands())
         self.command_v = np.array(self.safe_v)  # the valve command in force
         self.commands = hal.Commands()
@@ -131,8 +132,11 @@ class ControlCycle:
         c = self.controller
         self.control_phase(self.monitor.limits, self.monitor.value_state.copy(),
                            np.zeros(signals.N_SIGNALS), np.zeros(2), c.params, c.state.copy(),
-                           self.trajectory, 0.0, 0.0, self.period_s, c.output.copy(),
-                           np.zeros(2), np.zeros((1, rec.N_TEL)), 0, 0.0, np.zeros(1))
+                           self.source.sp.copy(), 0.0, 0.0, self.period_s, c.output.copy(),
+                           np.zeros(2), np.zeros((1, rec.N_TEL)), 0, 0.0, np.zeros(1),
+                           self.source.table, self.limiter.copy())
+        setpoint.limit_start(self.source.sp.copy(), self.source.table, self.limiter.copy(),
+                             0.0, self.period_s)
 
     # --- states -------------------------------------------------------------------------------
     def enter(self, new_state: RuntimeState, k: int, **why: object) -> None:
@@ -257,6 +261,7 @@ class ControlCycle:
         if not problems:
             self.backend.activate()
             self.monitor.arm(k, self.backend.stats)
+            self._start_setpoint(m)
             self.k_active = k
             self.k_prev = -1
             self.enter(ACTIVE, k)
@@ -264,6 +269,14 @@ class ControlCycle:
             self.monitor.trip(k, "activation_timeout", implausible=problems)
             return self.fault(k)
         return SEND_SAFE
+
+    def _start_setpoint(self, m: hal.Measurements) -> None:
+        """At activation: a relative source (hold, chirp, steps) moves about the mean of the
+        two positions measured now; the limiter starts there."""
+        sp = self.source.sp
+        here_m = 0.5 * (m.values[signals.POSITION1_M] + m.values[signals.POSITION2_M])
+        sp[setpoint.SP_BASE_M] = here_m
+        setpoint.limit_start(sp, self.source.table, self.limiter, here_m, self.period_s)
 
     def _control(self, k: int, t: float, m: hal.Measurements, row: np.ndarray,
                  index: int) -> int:
@@ -275,9 +288,10 @@ class ControlCycle:
             dt = self.period_s * (k - self.k_prev) if self.k_prev >= 0 else self.period_s
             r = self.control_phase(monitor.limits, monitor.value_state, m.values,
                                    self.command_v, controller.params, controller.state,
-                                   self.trajectory, t, t_ref, dt, controller.output,
+                                   self.source.sp, t, t_ref, dt, controller.output,
                                    self.commands.valve_v, self.rows.tel, index,
-                                   monitor.following_warn_m, self.sync_peak_m)
+                                   monitor.following_warn_m, self.sync_peak_m,
+                                   self.source.table, self.limiter)
             if r:
                 code = self._resolve(k, r, m, row)
             if code == 0:  # the kernel, or _resolve, made it the command in force
@@ -289,7 +303,7 @@ class ControlCycle:
             # safe themselves if this goes on).
             self.held += 1
             self._record_inputs(row, t, m)
-            row[rec.COL_REFERENCE_M] = reference_m(self.trajectory, t_ref)
+            row[rec.COL_REFERENCE_M] = self.limiter[setpoint.LS_REFERENCE_M]  # held too
             return SEND_NOTHING
         return self.fault(k)
 

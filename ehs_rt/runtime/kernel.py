@@ -16,7 +16,7 @@ from ehs_rt import record as rec
 from ehs_rt import signals
 from ehs_rt.control import layout
 from ehs_rt.control.kernels import controller_step
-from ehs_rt.control.trajectory import reference_m
+from ehs_rt.control.setpoint import limit_setpoint, source_m
 from ehs_rt.safety.kernel import FAULT_SHIFT, check_values
 
 # Bit of the result: the outputs need SafetyMonitor.check_outputs (a following error past its
@@ -28,12 +28,15 @@ VALUES_MASK = CHECK_OUTPUTS - 1
 
 @njit(cache=True)
 def control_phase(limits: np.ndarray, checks: np.ndarray, values: np.ndarray,
-                  command_in_v: np.ndarray, c: np.ndarray, st: np.ndarray, tr: np.ndarray,
+                  command_in_v: np.ndarray, c: np.ndarray, st: np.ndarray, sp: np.ndarray,
                   t_s: float, t_ref_s: float, dt_s: float, out: np.ndarray,
                   valve_v: np.ndarray, tel: np.ndarray, index: int,
-                  following_warn_m: float, sync_peak_m: np.ndarray) -> int:
+                  following_warn_m: float, sync_peak_m: np.ndarray, table: np.ndarray,
+                  ls: np.ndarray) -> int:
     """check_values on ``values`` (the valve command in force: ``command_in_v``); unless that
-    faulted, the controller for the reference at ``t_ref_s`` (the trajectory's own time),
+    faulted, the controller for the set-point of source ``sp`` (``table``: its points) at
+    ``t_ref_s`` (the source's own time), through the limiter (state ``ls``,
+    :mod:`ehs_rt.control.setpoint`),
     the valve commands into ``valve_v`` and telemetry row ``index`` (time column ``t_s``).
     Returns check_values' result, with CHECK_OUTPUTS set when the outputs need a closer look;
     when they need none, the new command is the one in force (``command_in_v``) and
@@ -42,7 +45,7 @@ def control_phase(limits: np.ndarray, checks: np.ndarray, values: np.ndarray,
     r = check_values(limits, checks, values, command_in_v[0], command_in_v[1])
     if r >= FAULT_SHIFT:
         return r
-    ref = reference_m(tr, t_ref_s)
+    ref = limit_setpoint(sp, ls, source_m(sp, table, t_ref_s), dt_s)
     controller_step(c, st, values, ref, dt_s, out)
     u1 = out[layout.OUT_U1_V]
     u2 = out[layout.OUT_U2_V]

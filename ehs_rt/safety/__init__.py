@@ -260,11 +260,13 @@ class SafetyMonitor:
         return 0
 
     # --- activation ---------------------------------------------------------------------------
-    def implausible(self, m: hal.Measurements, start_m: float) -> list[str]:
+    def implausible(self, m: hal.Measurements, start_m: float | None) -> list[str]:
         """Why these measurements cannot start the loop ([] when every sensor reported
         plausibly: valid, in range, inside the soft stroke and the pressure limit, and each
         rod within following_error_max_m of the trajectory's start ``start_m``, so that
-        activating never asks for a jump; after a reset, move the rig there first)."""
+        activating never asks for a jump; after a reset, move the rig there first). A
+        set-point that starts where the rods are (hold, can, the excitations) has no start:
+        None."""
         c = self.config
         out = [f"{signals.SIGNAL_NAMES[i]} {signals.STATUS_NAMES[m.status[i]]}"
                for i in range(signals.N_CONTROL) if m.status[i] != signals.OK]
@@ -277,7 +279,7 @@ class SafetyMonitor:
         for i, name in _PRESSURES:
             if not v[i] <= c.pressure_max_pa:
                 out.append(f"{name} {v[i]:.6g} Pa above the limit")
-        for i, name in _POSITIONS:
+        for i, name in _POSITIONS if start_m is not None else ():
             if not abs(v[i] - start_m) <= c.following_error_max_m:
                 out.append(f"{name} {v[i]:.6g} m is {abs(v[i] - start_m):.3g} m from the "
                            f"trajectory's start {start_m:.6g} m (following_error_max_m "
