@@ -40,8 +40,9 @@ from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.canopen_protocol import EMCY_BASE, decode_emcy
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
+    FRAME_SLOTS,
     SENSOR_FRAMES,
-    SENSOR_SLOTS,
+    SETPOINT_FRAME,
     VALVE_FRAMES,
     FrameMap,
     FrameMapError,
@@ -66,7 +67,7 @@ NMT_PRE_OPERATIONAL = 0x7F
 def sensor_table(codecs: list) -> np.ndarray:
     """The frame kernel's table of the sensor frames (SENSOR_FRAMES order), each signal
     mapped to its Measurements slot."""
-    slots = [{codec.index[sig]: slot for sig, slot in SENSOR_SLOTS[codec.name]
+    slots = [{codec.index[sig]: slot for sig, slot in FRAME_SLOTS[codec.name]
               if sig in codec.index} for codec in codecs]
     return fk.frame_table(codecs, slots)
 
@@ -201,6 +202,12 @@ def receiver(bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> Re
     return receive
 
 
+def wants_setpoint_frame(config: Config) -> bool:
+    """Whether the run takes its set-point from a PLC's frame (runtime.yaml setpoint.source
+    can): then the backend receives it as one more sensor frame."""
+    return config.runtime.setpoint.source == "can"
+
+
 class CanBackend(hal.HardwareInterface):
     """:class:`ehs_rt.hal.HardwareInterface` over a python-can bus and the DBC frame map.
 
@@ -216,7 +223,7 @@ class CanBackend(hal.HardwareInterface):
                  interface: str | None = None, channel: str | None = None,
                  bus: can.BusABC | None = None, peer: Callable[[], object] | None = None,
                  lockstep: bool = False, clock: Callable[[], float] = time.monotonic,
-                 before_sync: Callable[[], object] | None = None):
+                 before_sync: Callable[[], object] | None = None, setpoint_frame: bool = False):
         super().__init__()
         self.hardware = hardware
         self.frame_map = frame_map
@@ -244,7 +251,9 @@ class CanBackend(hal.HardwareInterface):
         # A sensor sends one frame per SYNC, so its counter is the SYNC count plus a constant
         # offset (learnt from its first frame, again after a jump): a frame one behind is a
         # late one, from the SYNC before, and is never taken for this cycle's.
-        sensors = [frame_map[name] for name in SENSOR_FRAMES]
+        # With a set-point from a PLC, its frame is one more sensor (the last).
+        sensors = [frame_map[name] for name in SENSOR_FRAMES
+                   + ((SETPOINT_FRAME,) if setpoint_frame else ())]
         self._sensor_table = sensor_table(sensors)
         self._sensor_state = fk.new_state(len(sensors))
         self._sensor_of = {codec.frame_id: j for j, codec in enumerate(sensors)}
@@ -323,7 +332,8 @@ class CanBackend(hal.HardwareInterface):
         if problems:
             raise ConfigError(problems)
         return cls(config.hardware, frame_map(config), config.period_s,
-                   interface=name, channel=channel, lockstep=lockstep)
+                   interface=name, channel=channel, lockstep=lockstep,
+                   setpoint_frame=wants_setpoint_frame(config))
 
     @classmethod
     def config_problems(cls, config: Config, name: str,
@@ -332,9 +342,14 @@ class CanBackend(hal.HardwareInterface):
         outside a loopback-only namespace, and the base class's (injections)."""
         problems = super().config_problems(config, name, inject)
         try:
-            frame_map(config)
+            frames = frame_map(config)
         except FrameMapError as exc:
             problems.append(str(exc))
+        else:
+            if wants_setpoint_frame(config) and SETPOINT_FRAME not in frames.by_name:
+                problems.append(f"{Path(config.directory) / 'runtime.yaml'}: setpoint.source: "
+                                f"can needs the message {SETPOINT_FRAME} in the frame map "
+                                f"({frames.path}; docs/commissioning.md)")
         network = network_problem(config, name)
         if network:
             problems.append(network)

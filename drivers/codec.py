@@ -243,6 +243,11 @@ SENSOR_SLOTS = {
     "AXIS2_PRESSURE": (("PressureCap", signals.P1_CYL2_PA), ("PressureRod", signals.P2_CYL2_PA)),
     "LOADCELL_FORCE": (("Force", signals.FORCE_N),),
 }
+# A PLC's set-point frame (runtime.yaml setpoint.source: can), taken and checked as a sensor's
+# (one per SYNC, its counter locked to the SYNC count, DBC range, one source); optional in
+# the frame map, received only when the source is can.
+SETPOINT_FRAME = "PLC_SETPOINT"
+FRAME_SLOTS = {**SENSOR_SLOTS, SETPOINT_FRAME: (("Position", signals.SETPOINT_M),)}
 VALVE_FRAMES = ("AXIS1_VALVE", "AXIS2_VALVE")
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "config" / "ehs.dbc"
 # SocketCAN error classes (linux/can/error.h): the class bits an error frame's ID carries.

@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ehs_rt.config.schema import Config, ConfigError
-from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus
+from ehs_rt.drivers.can_backend import INPROCESS, CanBackend, make_bus, wants_setpoint_frame
 from ehs_rt.drivers.codec import frame_map as load_frame_map
 from ehs_rt.drivers.simnode import LOCKSTEP, REALTIME, SimNode
 from ehs_rt.plant.stability import substeps_problem
@@ -59,7 +59,8 @@ class VirtualBackend(CanBackend):
                            config.period_s)
         return cls(hardware, frame_map, config.period_s, interface=INPROCESS, channel=channel,
                    peer=lambda: sim_node.poll(0.0), lockstep=lockstep, sim_node=sim_node,
-                   before_sync=sim_node.before_sync)
+                   before_sync=sim_node.before_sync,
+                   setpoint_frame=wants_setpoint_frame(config))
 
     def on_shutdown(self) -> None:
         super().on_shutdown()

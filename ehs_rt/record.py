@@ -20,6 +20,7 @@ TEL_COLUMNS = (
     "position1_m", "position2_m", "velocity1_m_s", "velocity2_m_s",
     "p1_cyl1_pa", "p2_cyl1_pa", "p1_cyl2_pa", "p2_cyl2_pa",
     "internal_force_n", "command1_v", "command2_v", "force_adjust_v", "e_f",
+    "setpoint_m",  # what a PLC's set-point frame carried (source can; NaN: none, or no PLC)
 )
 TEL = {name: j for j, name in enumerate(TEL_COLUMNS)}
 N_TEL = len(TEL_COLUMNS)
@@ -38,6 +39,7 @@ COL_COMMAND1_V = TEL["command1_v"]
 COL_COMMAND2_V = TEL["command2_v"]
 COL_FORCE_ADJUST_V = TEL["force_adjust_v"]
 COL_E_F = TEL["e_f"]
+COL_SETPOINT_M = TEL["setpoint_m"]
 # The telemetry column of each measurement slot (ehs_rt.signals order); the load cell's
 # force_n is recorded as internal_force_n.
 SIGNAL_COLUMNS = np.array([TEL["internal_force_n" if name == "force_n" else name]

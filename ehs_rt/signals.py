@@ -18,9 +18,10 @@ FORCE_N = 6  # load cell on the coupling, positive when cylinder 1 leads
 N_CONTROL = 7
 VELOCITY1_M_S = 7
 VELOCITY2_M_S = 8
-N_SIGNALS = 9
+SETPOINT_M = 9  # a PLC's set-point frame (runtime.yaml setpoint.source: can)
+N_SIGNALS = 10
 SIGNAL_NAMES = ("position1_m", "position2_m", "p1_cyl1_pa", "p2_cyl1_pa", "p1_cyl2_pa",
-                "p2_cyl2_pa", "force_n", "velocity1_m_s", "velocity2_m_s")
+                "p2_cyl2_pa", "force_n", "velocity1_m_s", "velocity2_m_s", "setpoint_m")
 PRESSURES = (P1_CYL1_PA, P2_CYL1_PA, P1_CYL2_PA, P2_CYL2_PA)
 
 # Per-signal status of one cycle (Measurements.status): why a signal is not valid.

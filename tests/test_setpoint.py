@@ -270,3 +270,150 @@ def test_the_cli_setpoint_runs_its_source(tmp_path):
     tracking = json.loads(metrics.read_text())["tracking_error_max_m"]
     assert max(tracking.values()) < 1e-4
     assert not math.isnan(max(tracking.values()))
+
+
+# --- can: a PLC's set-point frame -------------------------------------------------------------
+
+class Plc:
+    """A PLC on the virtual backend's in-process bus: on each SYNC it sends PLC_SETPOINT with
+    ``position_m(n)`` (n: SYNCs seen) and its counter; ``stop_after`` SYNCs it falls silent,
+    ``stale_after`` its counter sticks."""
+
+    def __init__(self, backend, position_m, stop_after: int | None = None,
+                 stale_after: int | None = None):
+        import can
+
+        from ehs_rt.drivers.can_backend import INPROCESS, make_bus
+        from ehs_rt.drivers.codec import SETPOINT_FRAME
+        self.can = can
+        self.bus = make_bus(INPROCESS, backend.channel)
+        self.codec = backend.frame_map[SETPOINT_FRAME]
+        self.sync_id = backend.frame_map["SYNC"].frame_id
+        self.position_m, self.stop_after, self.stale_after = position_m, stop_after, stale_after
+        self.syncs = 0
+        self.sent: list[float] = []
+
+    def poll(self) -> None:
+        while (msg := self.bus.recv(0.0)) is not None:
+            if msg.arbitration_id != self.sync_id:
+                continue
+            self.syncs += 1
+            if self.stop_after is not None and self.syncs > self.stop_after:
+                continue
+            counter = self.syncs if self.stale_after is None else min(self.syncs,
+                                                                      self.stale_after)
+            values = [0.0] * len(self.codec.signals)
+            values[self.codec.index["Position"]] = self.position_m(self.syncs)
+            values[self.codec.index["Counter"]] = counter & 0xFF
+            data = bytearray(self.codec.dlc)
+            self.codec.encode(values, data)
+            self.bus.send(self.can.Message(arbitration_id=self.codec.frame_id,
+                                           is_extended_id=False, data=data))
+            self.sent.append(values[self.codec.index["Position"]])
+
+
+@pytest.fixture
+def with_plc(monkeypatch):
+    """Runs of the virtual backend with a Plc(**kw) beside the simulated plant, serviced
+    right before it (both in the backend's peer call: deterministic in lockstep)."""
+    from ehs_rt.drivers.virtual import VirtualBackend
+    made: list[Plc] = []
+    original = VirtualBackend.from_config.__func__
+
+    def run(config, duration_s: float, **kw) -> tuple[runtime.RunResult, Plc]:
+        def from_config(cls, *args, **kwargs):
+            backend = original(cls, *args, **kwargs)
+            plc = Plc(backend, **kw)
+            plant = backend.peer
+            backend.peer = lambda: (plc.poll(), plant())
+            made.append(plc)
+            return backend
+        monkeypatch.setattr(VirtualBackend, "from_config", classmethod(from_config))
+        outcome = runtime.run(config, runtime.RunOptions(
+            backend="virtual", channel=f"plc-{len(made)}", lockstep=True, progress=False,
+            duration_s=duration_s))
+        return outcome, made[-1]
+    return run
+
+
+def _plc_ramp(n: int) -> float:
+    return min(n * PERIOD_S * 0.05, 0.1)  # 0.05 m/s up to 0.1 m, then held
+
+
+def test_a_plc_setpoint_is_followed_within_the_limits(with_plc):
+    config = load_config(overrides=["runtime.setpoint.source=can"])
+    outcome, plc = with_plc(config, 4.0, position_m=_plc_ramp)
+    assert not outcome.faults, outcome.faults
+    tel = outcome.result.telemetry
+    received = tel[:, TEL["setpoint_m"]]
+    assert np.isfinite(received).all()
+    # each cycle's set-point is the PLC's answer to that cycle's SYNC (1 um frames)
+    np.testing.assert_allclose(received, plc.sent[:len(received)], atol=5e-7)
+    ref = tel[:, TEL["reference_m"]]
+    assert np.abs(ref - received).max() < 1e-3  # 0.05 m/s: inside the limits
+    assert ref[-1] == pytest.approx(0.1, abs=1e-6)
+    assert tel[-1, TEL["position1_m"]] == pytest.approx(0.1, abs=5e-3)
+
+
+def test_a_plc_setpoint_beyond_the_limits_is_limited(with_plc):
+    config = load_config(overrides=["runtime.setpoint.source=can"])
+    # a step to 2 m (the frame's range, beyond the soft stroke) at cycle 20: 1 s later the
+    # set-point is on its way at the velocity limit, never faster
+    outcome, _plc = with_plc(config, 1.0, position_m=lambda n: 2.0 if n > 20 else 0.0)
+    assert not outcome.faults, outcome.faults
+    ref = outcome.result.telemetry[:, TEL["reference_m"]]
+    _within_limits(ref, config)
+    v = np.diff(ref) / PERIOD_S
+    assert v.max() == pytest.approx(config.runtime.setpoint.velocity_max_m_s, rel=1e-9)
+
+
+@pytest.mark.parametrize(("kind", "status"), [("stop_after", "missing"),
+                                              ("stale_after", "stale")])
+def test_a_plc_setpoint_lost_is_held_then_a_latched_fault(with_plc, kind, status):
+    config = load_config(overrides=["runtime.setpoint.source=can"])
+    outcome, _plc = with_plc(config, 4.0, position_m=_plc_ramp, **{kind: 300})
+    hold = config.runtime.setpoint.can_hold_cycles
+    (fault,) = outcome.faults
+    assert fault["cause"] == "setpoint_lost" and fault["code"] == 35
+    assert fault["status"] == status
+    # SYNC 300 is cycle 299's: the first cycle without a fresh set-point is 300 (silent, or
+    # its counter repeated: stale), held for can_hold_cycles, then the fault
+    first_missed = 300
+    assert fault["cycle"] == first_missed + hold
+    tel = outcome.result.telemetry
+    held = tel[first_missed:fault["cycle"], TEL["reference_m"]]
+    last = tel[first_missed - 1, TEL["setpoint_m"]]
+    # the last set-point held: the limiter, at 0.05 m/s, stops within its acceleration limit
+    # (v^2 / 2a = 0.25 mm past it), then rests on it
+    assert np.abs(held - last).max() <= 0.05**2 / (2 * 5.0) + 1e-9
+    assert held[-1] == pytest.approx(last, abs=1e-12)
+    assert np.isnan(tel[first_missed:fault["cycle"], TEL["setpoint_m"]]).all()
+    states = outcome.states[:, 0]
+    assert np.all(states[fault["cycle"]:] == runtime.FAULT)  # latched
+    safe = config.hardware.safe_command_v
+    assert np.all(tel[fault["cycle"]:, TEL["command1_v"]] == safe)
+
+
+def test_no_plc_at_all_holds_where_the_rods_are_then_faults(request):
+    outcome = _run(request, "runtime.setpoint.source=can", duration_s=1.0)
+    (fault,) = outcome.faults
+    hold = load_config().runtime.setpoint.can_hold_cycles
+    assert fault["cause"] == "setpoint_lost" and fault["cycle"] == hold
+    ref = outcome.result.telemetry[:hold, TEL["reference_m"]]
+    assert np.abs(ref).max() < 1e-5  # held at the rods' position, 0
+
+
+def test_can_needs_the_frame_in_the_frame_map(tmp_path):
+    import shutil
+
+    from ehs_rt.runtime.preflight import preflight_problems
+    shutil.copytree(Path(__file__).resolve().parents[1] / "config", tmp_path / "cfg")
+    dbc = tmp_path / "cfg" / "ehs.dbc"
+    text = dbc.read_text()
+    start = text.index("BO_ 388 PLC_SETPOINT")
+    end = text.index("BO_ 513")
+    dbc.write_text(text[:start] + text[end:])
+    config = load_config(tmp_path / "cfg", overrides=["runtime.setpoint.source=can"])
+    problems = preflight_problems(config, "virtual")
+    assert any("setpoint.source: can needs the message PLC_SETPOINT" in p for p in problems)
+    assert not preflight_problems(load_config(tmp_path / "cfg"), "virtual")

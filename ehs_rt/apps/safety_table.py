@@ -210,6 +210,8 @@ NOT_INJECTED = {
                           "row_fault_as_sensor_frames_lost",
     "emcy": "tests/test_canopen_profile.py::test_an_emcy_of_a_profile_node_is_a_latched_fault_"
             "naming_it",
+    "setpoint_lost": "tests/test_setpoint.py::test_a_plc_setpoint_lost_is_held_then_a_latched_"
+                     "fault",
 }
 
 

@@ -233,6 +233,13 @@ class Source:
     table: np.ndarray  # float64[n, 2] (EMPTY_TABLE when the source has none)
     duration_s: float  # the source's own length (0: until stopped)
     start_m: float | None  # where the rods must be at activation (None: anywhere)
+    # can: cycles without a fresh set-point frame held before the fault (setpoint_lost)
+    hold_cycles: int = 0
+
+    @property
+    def from_bus(self) -> bool:
+        """The set-point is a PLC's frame, given to the kernel each cycle."""
+        return int(self.sp[SP_KIND]) == SOURCE_EXTERNAL
 
 
 def build_source(source: str, setpoint: SetpointConfig, cases: Mapping[str, CaseConfig],
@@ -261,7 +268,7 @@ def build_source(source: str, setpoint: SetpointConfig, cases: Mapping[str, Case
                       EMPTY_TABLE, 0.0, None)
     if kind == "can":
         return Source("can", setpoint_vector(SOURCE_EXTERNAL, **limits), EMPTY_TABLE, 0.0,
-                      None)
+                      None, setpoint.can_hold_cycles)
     if kind == "chirp":
         c = setpoint.chirp
         return Source("chirp", setpoint_vector(

@@ -114,6 +114,8 @@ class ControlCycle:
         self.k_active = 0  # cycle of the last activation: the trajectory starts there
         self.k_prev = -1  # cycle of the last control step since activation
         self.held = 0  # cycles without valid measurements that did not (yet) fault
+        self.setpoint_missed = 0  # cycles in a row without a fresh PLC set-point (source can)
+        self.setpoint_from_bus = source.from_bus
         self.sync_peak_m = np.zeros(1)  # max |y1 - y2| of the cycles that sent a command
         self.ready_sent = False
         self.start_m = source.start_m  # where each activation starts (None: anywhere)
@@ -276,13 +278,39 @@ class ControlCycle:
         sp = self.source.sp
         here_m = 0.5 * (m.values[signals.POSITION1_M] + m.values[signals.POSITION2_M])
         sp[setpoint.SP_BASE_M] = here_m
+        sp[setpoint.SP_EXTERNAL_M] = np.nan  # a PLC's first value comes with the first step
+        self.setpoint_missed = 0
         setpoint.limit_start(sp, self.source.table, self.limiter, here_m, self.period_s)
+
+    def _take_setpoint(self, k: int, m: hal.Measurements) -> bool:
+        """Source can: this cycle's PLC set-point to the kernel, or NaN (the limiter holds the
+        last one) while it is missing, late, stale or rejected, up to the source's
+        hold_cycles; then the fault setpoint_lost (False)."""
+        slot = signals.SETPOINT_M
+        if m.valid[slot]:
+            self.source.sp[setpoint.SP_EXTERNAL_M] = m.values[slot]
+            self.setpoint_missed = 0
+            return True
+        self.source.sp[setpoint.SP_EXTERNAL_M] = np.nan
+        self.setpoint_missed += 1
+        status = signals.STATUS_NAMES[m.status[slot]]
+        if self.setpoint_missed > self.source.hold_cycles:
+            self.monitor.trip(k, "setpoint_lost", status=status,
+                              consecutive_cycles=self.setpoint_missed,
+                              held_m=float(self.limiter[setpoint.LS_REFERENCE_M]))
+            return False
+        if self.setpoint_missed == 1:
+            self.log.warning("warning", kind="setpoint_held", cycle=k, status=status,
+                             held_m=float(self.limiter[setpoint.LS_REFERENCE_M]))
+        return True
 
     def _control(self, k: int, t: float, m: hal.Measurements, row: np.ndarray,
                  index: int) -> int:
         """The active state's checks and control law; what goes out (SEND_*)."""
         monitor, controller = self.monitor, self.controller
         code = monitor.check_frames(k, m, self.backend.heartbeat_cycle, self.backend.stats)
+        if code == 0 and self.setpoint_from_bus and not self._take_setpoint(k, m):
+            return self.fault(k)
         t_ref = (k - self.k_active) * self.period_s
         if code == 0:
             dt = self.period_s * (k - self.k_prev) if self.k_prev >= 0 else self.period_s

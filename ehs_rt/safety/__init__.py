@@ -93,6 +93,9 @@ CAUSES = (
     Cause(28, "emcy", "an EMCY of a CANopen profile's node (the device found an error of its "
           "own: the fault names it, its error code and the code's CiA 301 meaning)",
           "the cycle it is received"),
+    Cause(35, "setpoint_lost", "setpoint.source can: the PLC's set-point frame missing, late, "
+          "stale or rejected in more than can_hold_cycles cycles in a row (meanwhile the last "
+          "set-point is held)", "can_hold_cycles + 1 cycles"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_BY_CODE = {c.code: c.name for c in CAUSES}
@@ -525,6 +528,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
         "sensor_frames_lost": math.floor(c.max_frames_lost_fraction
                                          * monitor._lost_cycles) + 1,
         "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1, "emcy": 1,
+        "setpoint_lost": None,  # runtime.yaml setpoint.can_hold_cycles + 1
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
