@@ -42,8 +42,8 @@ from ehs_rt.telemetry import read_telemetry
 PERIOD_S = 0.005
 NAN = math.nan
 # Plausible values for every slot: rods at 0 m, 1 MPa in every chamber, no force; the
-# optional velocities are not sent.
-GOOD = (0.0, 0.0, 1e6, 1e6, 1e6, 1e6, 0.0, NAN, NAN)
+# optional velocities and the PLC set-point are not sent.
+GOOD = (0.0, 0.0, 1e6, 1e6, 1e6, 1e6, 0.0) + (NAN,) * (signals.N_SIGNALS - signals.N_CONTROL)
 IDX = {name: i for i, name in enumerate(signals.SIGNAL_NAMES)}
 
 
