@@ -542,3 +542,57 @@ def test_parameter_vector_carries_gains_and_plant(config):
         cyl.area_cap_m2, cyl.area_rod_m2, cyl2.area_cap_m2, cyl2.area_rod_m2]
     assert c[layout.FA_CROSSOVER_S] == fa.crossover_s
     assert list(c[layout.FA_MASSES_KG:layout.FA_MASSES_KG + 2]) == [cyl.mass_kg, cyl2.mass_kg]
+
+
+# --- feed-forward, valve bias, deadband (the hydraulic axis's terms) ----------------------------
+
+HYDRAULIC_TERMS = ("velocity_ff_v_s_m", "acceleration_ff_v_s2_m", "bias_v", "deadband_v")
+
+
+@pytest.mark.parametrize("name", ["default", "paper", "tuning-base"])
+def test_the_shipped_gain_sets_have_the_hydraulic_terms_off(name):
+    pid = load_gains(DEFAULT_CONFIG_DIR / "gains" / f"{name}.yaml").pid
+    assert all(getattr(pid, term) == 0.0 for term in HYDRAULIC_TERMS)
+
+
+def test_feed_forward_acts_on_the_set_points_differences(config):
+    off = {"kp_v_m": 0.0, "ki_v_m_s": 0.0, "kd_v_s_m": 0.0}
+    ctrl = make(config, "pid", pid={**off, "velocity_ff_v_s_m": 2.0,
+                                    "acceleration_ff_v_s2_m": 0.1})
+    refs = [0.0, 0.001, 0.003, 0.006]  # 0.2, 0.4, 0.6 m/s: 40 m/s^2
+    out = [ctrl.step(meas(), r, DT)[layout.OUT_U1_V] for r in refs]
+    assert out[0] == 0.0  # no difference yet
+    assert out[1] == pytest.approx(2.0 * 0.2)  # velocity only: no second difference yet
+    assert out[2] == pytest.approx(2.0 * 0.4 + 0.1 * 40.0)
+    assert out[3] == pytest.approx(2.0 * 0.6 + 0.1 * 40.0)
+    ctrl.reset()
+    assert ctrl.step(meas(), 0.5, DT)[layout.OUT_U1_V] == 0.0  # a reset forgets the set-point
+
+
+def test_bias_and_deadband(config):
+    ctrl = make(config, "pid", pid={"kp_v_m": 10.0, "ki_v_m_s": 0.0, "kd_v_s_m": 0.0,
+                                    "bias_v": 0.2, "deadband_v": 0.5})
+    assert ctrl.step(meas(), 0.0, DT)[layout.OUT_U1_V] == pytest.approx(0.2 + 0.5)
+    assert ctrl.step(meas(y1=0.1), 0.0, DT)[layout.OUT_U1_V] == pytest.approx(-1.0 + 0.2 - 0.5)
+    ctrl = make(config, "pid", pid={"kp_v_m": 10.0, "ki_v_m_s": 0.0, "kd_v_s_m": 0.0,
+                                    "deadband_v": 0.5})
+    assert ctrl.step(meas(), 0.0, DT)[layout.OUT_U1_V] == 0.0  # none asked: none added
+    assert ctrl.step(meas(y1=-0.01), 0.0, DT)[layout.OUT_U1_V] == pytest.approx(0.1 + 0.5)
+
+
+def test_velocity_feed_forward_cuts_the_sines_tracking_error(config):
+    """docs/tuning.md, "Feed-forward": ff1 = A / (g sqrt(Ps / 2)) of Table I, 3.78 V s/m."""
+    from ehs_rt.sim.offline import simulate
+    cyl = config.plant.cylinders[0]
+    ff1 = cyl.area_cap_m2 / (cyl.valve_gain * math.sqrt(cyl.supply_pressure_pa / 2))
+    assert ff1 == pytest.approx(3.78, abs=0.01)
+    with_ff = replace(config, gains=replace(config.gains, pid=replace(
+        config.gains.pid, velocity_ff_v_s_m=ff1)))
+    windows = config.runtime.windows_s
+    before = simulate(config, "sine", "pid_rise").metrics(windows)
+    after = simulate(with_ff, "sine", "pid_rise").metrics(windows)
+    for window in ("10-30", "30-50"):
+        assert after["tracking_error_max_m"][window] < 0.2 * before["tracking_error_max_m"][window]
+        # the synchronization stays what it was
+        assert after["sync_error_max_m"][window] == pytest.approx(
+            before["sync_error_max_m"][window], rel=0.1)

@@ -151,6 +151,15 @@ class PidGains:
     kd_v_s_m: float = rule("nonnegative", "derivative gain, V per (m/s)")
     derivative_filter_s: float = rule("nonnegative", "time constant of the D-term filter")
     output_limit_v: float = rule("positive", "command limit, ±V")
+    # Terms a hydraulic axis needs (LinuxCNC pid's FF1, FF2, bias, deadband), each 0 (off)
+    # unless given: on the set-point's velocity and acceleration (differenced from the
+    # set-point each period), the valve's null offset, and its overlap.
+    velocity_ff_v_s_m: float = rule("nonnegative", "V per (m/s) of set-point velocity", 0.0)
+    acceleration_ff_v_s2_m: float = rule("nonnegative", "V per (m/s^2) of set-point "
+                                         "acceleration", 0.0)
+    bias_v: float = rule("finite", "added to the command: the valve's null offset", 0.0)
+    deadband_v: float = rule("nonnegative", "added in the command's direction: the spool's "
+                             "overlap", 0.0)
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,10 @@ def controller_vector(name: str, gains: GainSet,
         c[o + layout.DERIV_TAU_S] = pid.derivative_filter_s
         c[o + layout.U_MIN_V] = -pid.output_limit_v
         c[o + layout.U_MAX_V] = pid.output_limit_v
+        c[o + layout.FF1_V_S_M] = pid.velocity_ff_v_s_m
+        c[o + layout.FF2_V_S2_M] = pid.acceleration_ff_v_s2_m
+        c[o + layout.BIAS_V] = pid.bias_v
+        c[o + layout.DEADBAND_V] = pid.deadband_v
     fa = gains.force_adjust
     c[layout.FA_MODE] = CONTROLLERS[name]
     c[layout.FA_K2_V_N] = fa.kr if name == "pid_rise" else fa.k2_v_n
