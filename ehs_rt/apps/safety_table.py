@@ -213,6 +213,8 @@ NOT_INJECTED = {
             "naming_it",
     "node_not_operational": "tests/test_canopen_run.py::test_a_node_dropping_out_of_"
                             "operational_mid_run_is_a_latched_fault",
+    "setpoint_lost": "tests/test_setpoint.py::test_a_plc_setpoint_lost_is_held_then_a_latched_"
+                     "fault",
 }
 
 

@@ -22,8 +22,8 @@ import structlog
 
 from ehs_rt import hal, signals
 from ehs_rt import record as rec
+from ehs_rt.control import setpoint
 from ehs_rt.control.controllers import Controller
-from ehs_rt.control.trajectory import reference_m
 from ehs_rt.loop.stats import TimingLog
 from ehs_rt.metrics import SyncTracking
 from ehs_rt.notify import Notifier
@@ -98,12 +98,13 @@ class ControlCycle:
     """The cycle of ``ehs-rt run`` over one backend: :meth:`step` once per period."""
 
     def __init__(self, backend: hal.HardwareInterface, controller: Controller,
-                 monitor: SafetyMonitor, trajectory: np.ndarray, period_s: float,
+                 monitor: SafetyMonitor, source: setpoint.Source, period_s: float,
                  rows: CycleRows, notifier: Notifier, logger: structlog.BoundLogger):
         self.backend = backend
         self.controller = controller
         self.monitor = monitor
-        self.trajectory = trajectory
+        self.source = source  # the set-point's (ehs_rt.control.setpoint)
+        self.limiter = np.zeros(setpoint.N_LIMIT_STATE)  # its limiter's state
         self.period_s = period_s
         self.rows = rows
         self.notifier = notifier
@@ -113,9 +114,11 @@ class ControlCycle:
         self.k_active = 0  # cycle of the last activation: the trajectory starts there
         self.k_prev = -1  # cycle of the last control step since activation
         self.held = 0  # cycles without valid measurements that did not (yet) fault
+        self.setpoint_missed = 0  # cycles in a row without a fresh PLC set-point (source can)
+        self.setpoint_from_bus = source.from_bus
         self.sync_peak_m = np.zeros(1)  # max |y1 - y2| of the cycles that sent a command
         self.ready_sent = False
-        self.start_m = reference_m(trajectory, 0.0)  # where each activation starts
+        self.start_m = source.start_m  # where each activation starts (None: anywhere)
         self.safe_v = tuple(float(v) for v in backend.safe_commands())
         self.command_v = np.array(self.safe_v)  # the valve command in force
         self.commands = hal.Commands()
@@ -131,8 +134,11 @@ class ControlCycle:
         c = self.controller
         self.control_phase(self.monitor.limits, self.monitor.value_state.copy(),
                            np.zeros(signals.N_SIGNALS), np.zeros(2), c.params, c.state.copy(),
-                           self.trajectory, 0.0, 0.0, self.period_s, c.output.copy(),
-                           np.zeros(2), np.zeros((1, rec.N_TEL)), 0, 0.0, np.zeros(1))
+                           self.source.sp.copy(), 0.0, 0.0, self.period_s, c.output.copy(),
+                           np.zeros(2), np.zeros((1, rec.N_TEL)), 0, 0.0, np.zeros(1),
+                           self.source.table, self.limiter.copy())
+        setpoint.limit_start(self.source.sp.copy(), self.source.table, self.limiter.copy(),
+                             0.0, self.period_s)
 
     # --- states -------------------------------------------------------------------------------
     def enter(self, new_state: RuntimeState, k: int, **why: object) -> None:
@@ -257,6 +263,7 @@ class ControlCycle:
         if not problems:
             self.backend.activate()
             self.monitor.arm(k, self.backend.stats)
+            self._start_setpoint(m)
             self.k_active = k
             self.k_prev = -1
             self.enter(ACTIVE, k)
@@ -265,19 +272,54 @@ class ControlCycle:
             return self.fault(k)
         return SEND_SAFE
 
+    def _start_setpoint(self, m: hal.Measurements) -> None:
+        """At activation: a relative source (hold, chirp, steps) moves about the mean of the
+        two positions measured now; the limiter starts there."""
+        sp = self.source.sp
+        here_m = 0.5 * (m.values[signals.POSITION1_M] + m.values[signals.POSITION2_M])
+        sp[setpoint.SP_BASE_M] = here_m
+        sp[setpoint.SP_EXTERNAL_M] = np.nan  # a PLC's first value comes with the first step
+        self.setpoint_missed = 0
+        setpoint.limit_start(sp, self.source.table, self.limiter, here_m, self.period_s)
+
+    def _take_setpoint(self, k: int, m: hal.Measurements) -> bool:
+        """Source can: this cycle's PLC set-point to the kernel, or NaN (the limiter holds the
+        last one) while it is missing, late, stale or rejected, up to the source's
+        hold_cycles; then the fault setpoint_lost (False)."""
+        slot = signals.SETPOINT_M
+        if m.valid[slot]:
+            self.source.sp[setpoint.SP_EXTERNAL_M] = m.values[slot]
+            self.setpoint_missed = 0
+            return True
+        self.source.sp[setpoint.SP_EXTERNAL_M] = np.nan
+        self.setpoint_missed += 1
+        status = signals.STATUS_NAMES[m.status[slot]]
+        if self.setpoint_missed > self.source.hold_cycles:
+            self.monitor.trip(k, "setpoint_lost", status=status,
+                              consecutive_cycles=self.setpoint_missed,
+                              held_m=float(self.limiter[setpoint.LS_REFERENCE_M]))
+            return False
+        if self.setpoint_missed == 1:
+            self.log.warning("warning", kind="setpoint_held", cycle=k, status=status,
+                             held_m=float(self.limiter[setpoint.LS_REFERENCE_M]))
+        return True
+
     def _control(self, k: int, t: float, m: hal.Measurements, row: np.ndarray,
                  index: int) -> int:
         """The active state's checks and control law; what goes out (SEND_*)."""
         monitor, controller = self.monitor, self.controller
         code = monitor.check_frames(k, m, self.backend.heartbeat_cycle, self.backend.stats)
+        if code == 0 and self.setpoint_from_bus and not self._take_setpoint(k, m):
+            return self.fault(k)
         t_ref = (k - self.k_active) * self.period_s
         if code == 0:
             dt = self.period_s * (k - self.k_prev) if self.k_prev >= 0 else self.period_s
             r = self.control_phase(monitor.limits, monitor.value_state, m.values,
                                    self.command_v, controller.params, controller.state,
-                                   self.trajectory, t, t_ref, dt, controller.output,
+                                   self.source.sp, t, t_ref, dt, controller.output,
                                    self.commands.valve_v, self.rows.tel, index,
-                                   monitor.following_warn_m, self.sync_peak_m)
+                                   monitor.following_warn_m, self.sync_peak_m,
+                                   self.source.table, self.limiter)
             if r:
                 code = self._resolve(k, r, m, row)
             if code == 0:  # the kernel, or _resolve, made it the command in force
@@ -289,7 +331,7 @@ class ControlCycle:
             # safe themselves if this goes on).
             self.held += 1
             self._record_inputs(row, t, m)
-            row[rec.COL_REFERENCE_M] = reference_m(self.trajectory, t_ref)
+            row[rec.COL_REFERENCE_M] = self.limiter[setpoint.LS_REFERENCE_M]  # held too
             return SEND_NOTHING
         return self.fault(k)
 

@@ -97,6 +97,9 @@ CAUSES = (
           "state than OPERATIONAL once active (it dropped out: it sends no PDO, a valve acts "
           "on none; the fault names the node and its state)",
           "the cycle its heartbeat is received (within its heartbeat period)"),
+    Cause(35, "setpoint_lost", "setpoint.source can: the PLC's set-point frame missing, late, "
+          "stale or rejected in more than can_hold_cycles cycles in a row (meanwhile the last "
+          "set-point is held)", "can_hold_cycles + 1 cycles"),
 )
 CAUSE = {c.name: c for c in CAUSES}
 CAUSE_BY_CODE = {c.code: c.name for c in CAUSES}
@@ -266,11 +269,13 @@ class SafetyMonitor:
         return 0
 
     # --- activation ---------------------------------------------------------------------------
-    def implausible(self, m: hal.Measurements, start_m: float) -> list[str]:
+    def implausible(self, m: hal.Measurements, start_m: float | None) -> list[str]:
         """Why these measurements cannot start the loop ([] when every sensor reported
         plausibly: valid, in range, inside the soft stroke and the pressure limit, and each
         rod within following_error_max_m of the trajectory's start ``start_m``, so that
-        activating never asks for a jump; after a reset, move the rig there first)."""
+        activating never asks for a jump; after a reset, move the rig there first). A
+        set-point that starts where the rods are (hold, can, the excitations) has no start:
+        None."""
         c = self.config
         out = [f"{signals.SIGNAL_NAMES[i]} {signals.STATUS_NAMES[m.status[i]]}"
                for i in range(signals.N_CONTROL) if m.status[i] != signals.OK]
@@ -283,7 +288,7 @@ class SafetyMonitor:
         for i, name in _PRESSURES:
             if not v[i] <= c.pressure_max_pa:
                 out.append(f"{name} {v[i]:.6g} Pa above the limit")
-        for i, name in _POSITIONS:
+        for i, name in _POSITIONS if start_m is not None else ():
             if not abs(v[i] - start_m) <= c.following_error_max_m:
                 out.append(f"{name} {v[i]:.6g} m is {abs(v[i] - start_m):.3g} m from the "
                            f"trajectory's start {start_m:.6g} m (following_error_max_m "
@@ -534,6 +539,7 @@ def describe(config: SafetyConfig, period_s: float) -> list[dict]:
                                          * monitor._lost_cycles) + 1,
         "foreign_transmitter": 1, "duplicate_source": 2, "heartbeat_invalid": 1, "emcy": 1,
         "node_not_operational": 1,
+        "setpoint_lost": None,  # runtime.yaml setpoint.can_hold_cycles + 1
     }
     return [{"code": cause.code, "cause": cause.name, "check": cause.check,
              "detection": cause.detection, "detection_cycles": cycles[cause.name]}
