@@ -126,7 +126,8 @@ def test_the_faults_show_and_the_missing_frames_are_counted(config, recorded):
     for valve, col in (("AXIS1_VALVE", "command1_v"), ("AXIS2_VALVE", "command2_v")):
         assert state.value(valve, "Command") == tel[-1, TEL[col]] == config.hardware.safe_command_v
     assert outcome.final_state == "fault"
-    assert "*" in screen.splitlines()[4]  # position 1 marked as an old value
+    axis1 = next(line for line in screen.splitlines() if line.startswith("axis 1"))
+    assert "*" in axis1  # position 1 marked as an old value
     assert "different SYNCs" in screen
 
 
@@ -211,32 +212,56 @@ def test_the_command_prints_plain_text_when_not_a_tty(recorded, capsys):
     assert "SYNC 600" in out and "BUS-OFF" in out and "AXIS2 LOST" in out
 
 
-def test_a_terminal_gets_an_ansi_redraw(config, recorded):
+def test_a_terminal_gets_rich_on_the_alternate_screen(config, recorded):
+    # rich on a terminal of 80 x 24 (a StringIO that says it is one): the alternate screen
+    # on, the cursor hidden, each draw in place; at the end both back.
+    from rich.console import Console
+
+    from ehs_rt.apps import monitor_screen
+
     _outcome, _path, frames = recorded
     out = io.StringIO()
-    screen = monitor.Screen(out, refresh_hz=4.0, tty=True)
+    console = Console(file=out, force_terminal=True, width=80, height=24,
+                      color_system="standard")
+    screen = monitor_screen.TerminalScreen(4.0, monitor.screen_lines, console=console,
+                                           stdin=io.StringIO())
     state = _feed(_state(config, sync_clock=True), frames[:200])
+    screen.start()
     screen.draw(state)
     screen.close(state)
+    screen.restore()  # twice is harmless
     text = out.getvalue()
-    assert text.count("\x1b[H") == 2 and text.endswith("\x1b[?25h")
-    assert "\x1b[K\n" in text
+    assert screen.draws == 2 and not screen.has_keys
+    assert text.count("\x1b[?1049h") == 1 and text.count("\x1b[?1049l") == 1
+    assert text.rindex("\x1b[?25h") > text.rindex("\x1b[?25l")
+    assert "sync error" in text and "AXIS1_POSITION" in text
 
 
-def test_replay_keeps_the_recorded_pace(config, recorded):
-    # A fake clock that sleep() advances: the replay waits out the recording's own span and
-    # redraws on the way, without any real waiting or timing assertion.
+@pytest.mark.parametrize("sync_clock", [False, True])
+def test_replay_keeps_the_pace_of_its_clock(config, recorded, sync_clock):
+    # A fake clock that sleep() advances: the replay waits out the recording's span on the
+    # state's clock (its timestamps, or the SYNCs x T) and redraws on the way, without any
+    # real waiting or timing assertion.
     _outcome, _path, frames = recorded
     now = [0.0]
 
     def sleep(s: float) -> None:
         now[0] += s
 
-    span = frames[-1].timestamp - frames[0].timestamp
+    if sync_clock:
+        def is_sync(m) -> bool:
+            return m.arbitration_id == 0x80 and not m.is_error_frame
+
+        # Frames before the first SYNC are at 0, SYNC k (1-based) and the frames after it
+        # at k T.
+        syncs = sum(1 for m in frames if is_sync(m))
+        span = (syncs - is_sync(frames[0])) * config.period_s
+    else:
+        span = frames[-1].timestamp - frames[0].timestamp
     out = io.StringIO()
-    screen = monitor.Screen(out, refresh_hz=100.0, tty=False, clock=lambda: now[0])
-    monitor.replay(frames, _state(config, sync_clock=True), screen, clock=lambda: now[0],
-                   sleep=sleep)
+    screen = monitor.Screen(out, refresh_hz=100.0, clock=lambda: now[0])
+    monitor.replay(frames, _state(config, sync_clock=sync_clock), screen,
+                   clock=lambda: now[0], sleep=sleep)
     assert now[0] == pytest.approx(span, abs=1e-6)
     assert screen.draws >= int(span * 100) // 2
     assert out.getvalue().count("ehs-rt monitor") == screen.draws
@@ -263,7 +288,7 @@ def test_live_on_an_in_process_bus(config, recorded):
     thread.start()
     try:
         # As --once: one screen, when the feeder is done (120 s only if something broke).
-        monitor.listen(bus, state, monitor.Screen(out, once=True, tty=False),
+        monitor.listen(bus, state, monitor.Screen(out, once=True),
                        duration_s=120.0, stop=stop)
     finally:
         thread.join()
