@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
+import re
 import threading
+import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -331,3 +335,451 @@ def test_ehs_rt_monitor_in_its_own_process(recorded):
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "SYNC 600" in proc.stdout and "\x1b" not in proc.stdout
+
+
+# --- the layouts, their marking, the trends ---------------------------------------------------
+
+def _styled(lines, name: str) -> list[tuple[str, str]]:
+    """The segments of the line that starts with ``name``."""
+    return next(line for line in lines if "".join(t for t, _ in line).startswith(name))
+
+
+@pytest.fixture(scope="module")
+def faulted(config, recorded):
+    """The state at the end of the recording (position 1 and heartbeat 2 dropped, a
+    bus-off), as the interactive replay has it: keys, the lockstep note, the end."""
+    _outcome, _path, frames = recorded
+    state = _feed(_state(config, sync_clock=True), frames)
+    state.playback = monitor.Playback(replay=True, keys=True, ended=True)
+    state.lockstep = monitor.recorded_pace(frames, state.frame_map, config.hardware.bitrate_bit_s)
+    state.update(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=0.0))  # unknown
+    return state
+
+
+def test_the_compact_layout_fits_80x24_and_marks_the_dead_sensor(faulted):
+    lines = monitor.screen_lines(faulted, 80, 24)
+    text = monitor.render(faulted, 80, 24)
+    assert len(lines) <= 24 and all(monitor._width(line) <= 80 for line in lines)
+    assert len(text.splitlines()) == len(lines)
+    assert "DLC!" not in text  # the compact table
+    assert "sync error" in text and "BUS-OFF" in text and "AXIS2 LOST" in text
+    assert "lockstep recording" in text and "END of recording" in text
+    assert "q quit" in text and "not in the DBC: 1 frame(s): 123 x1" in text
+    # The dropped sensor's row: MISSING, the whole row in the missing style; a healthy one ok.
+    dead = _styled(lines, "AXIS1_POSITION")
+    assert dead[-1] == ("MISSING", "missing") and dead[0][1] == "missing"
+    alive = _styled(lines, "AXIS2_POSITION")
+    assert alive[-1] == ("ok", "ok") and alive[0][1] == ""
+    # Its value: marked old, in the missing style; the sync error built on it too.
+    assert any(t.endswith("*") and s == "missing" for t, s in _styled(lines, "axis 1"))
+    assert any(t.endswith("*") and s == "missing" for t, s in _styled(lines, "sync error"))
+    heartbeats = _styled(lines, "heartbeats")
+    assert any(t.startswith("AXIS2 LOST") and s == "fault" for t, s in heartbeats)
+    assert any(t == "   BUS-OFF" and s == "fault" for t, s in _styled(lines, "bus errors"))
+
+
+def test_the_wide_layout_when_there_is_room_and_less_when_there_is_less(faulted):
+    wide = monitor.render(faulted, 140, 45)
+    assert "DLC!" in wide and "AXIS2_HEARTBEAT" in wide  # the full table
+    assert "(y1, y2 of different SYNCs)" in wide
+    assert all(len(line) <= 140 for line in wide.splitlines())
+    assert "DLC!" not in monitor.render(faulted, 140, 30)  # not tall enough: compact
+    assert "DLC!" not in monitor.render(faulted, 100, 45)  # not wide enough: compact
+    # Smaller than 80 x 24: the least needed lines go, every line is cut; what matters stays.
+    small = monitor.screen_lines(faulted, 60, 16)
+    assert len(small) == 16 and all(monitor._width(line) <= 60 for line in small)
+    text = monitor.render(faulted, 60, 16)
+    for needed in ("sync error", "AXIS1_POSITION", "AXIS2_VALVE", "axis 2"):
+        assert needed in text, needed
+
+
+def test_sparkline_levels_gaps_and_blanks():
+    samples = [(i + 0.5, float(i)) for i in range(8)]
+    line, lo, hi = monitor.sparkline(samples, 0.0, 8.0, 8)
+    assert line == [("▁▂▃▄▅▆▇█", "trend")] and (lo, hi) == (0.0, 7.0)
+    # Samples that are all NaN in a column: a red dot; no samples at all: blank.
+    line, lo, hi = monitor.sparkline([(0.5, 1.0), (1.5, math.nan), (3.5, 2.0)], 0.0, 4.0, 4)
+    assert line == [("▁", "trend"), ("·", "missing"), (" ", ""), ("█", "trend")]
+    line, lo, _hi = monitor.sparkline([], 0.0, 1.0, 0)
+    assert line == [] and math.isnan(lo)
+
+
+def test_the_trend_has_the_drop(config, recorded):
+    # One sample a SYNC interval over the last trend_s; after position 1 stopped, the sync
+    # error is NaN (no pair of one SYNC), the force goes on.
+    outcome, _path, frames = recorded
+    state = _feed(_state(config, sync_clock=True, trend_s=3.0), frames)
+    tel = outcome.result.telemetry
+    first_missing = int(np.flatnonzero(np.isnan(tel[:, TEL["position1_m"]]))[0])
+    assert len(state.trend) == state.syncs - 1  # 3 s: all of the run's closed intervals
+    errors = np.array([e for _t, e, _f in state.trend])
+    forces = np.array([f for _t, _e, f in state.trend])
+    assert np.isnan(errors[first_missing:]).all() and np.isfinite(errors[:first_missing]).all()
+    assert np.isfinite(forces).all()
+    # The samples of the intervals before the drop are the telemetry's y1 - y2, per cycle.
+    expected = tel[:first_missing, TEL["position1_m"]] - tel[:first_missing, TEL["position2_m"]]
+    np.testing.assert_array_equal(errors[:first_missing], expected)
+    line = _styled(monitor.screen_lines(state, 80, 24), "sync error")
+    assert ("·" * 3) in "".join(t for t, s in line if s == "missing")
+
+
+def test_plain_output_without_a_size_keeps_the_wide_layout(faulted):
+    assert monitor.render(faulted) == monitor.render(faulted, None, None)
+    assert "DLC!" in monitor.render(faulted)
+
+
+# --- the controller's own state ----------------------------------------------------------------
+
+CONTROLLER_FRAMES = """
+BO_ 1536 CONTROLLER_STATUS: 2 CONTROLLER
+ SG_ State : 0|8@1+ (1,0) [0|3] "" AXIS1
+ SG_ Fault : 8|8@1+ (1,0) [0|255] "" AXIS1
+
+BO_ 1919 CONTROLLER_HEARTBEAT: 1 CONTROLLER
+ SG_ State : 0|8@1+ (1,0) [0|127] "" AXIS1
+
+"""
+CONTROLLER_ATTRIBUTES = """BA_ "GenMsgCycleTime" BO_ 1536 100;
+BA_ "GenMsgCycleTime" BO_ 1919 100;
+VAL_ 1919 State 0 "boot_up" 4 "stopped" 5 "operational" 127 "pre_operational" ;
+"""
+
+
+def _controller_dbc(config, tmp_path):
+    text = Path(config.dbc_path).read_text()
+    first_comment = text.index("\nCM_ ")
+    text = text[:first_comment] + CONTROLLER_FRAMES + text[first_comment:]
+    text = text.rstrip("\n") + "\n" + CONTROLLER_ATTRIBUTES
+    path = tmp_path / "with-controller.dbc"
+    path.write_text(text)
+    return FrameMap(path)
+
+
+def test_the_controller_status_frame_and_heartbeat_show(config, tmp_path):
+    frames = _controller_dbc(config, tmp_path)
+    state = monitor.MonitorState(frames, config.hardware.bitrate_bit_s, rate_hz=200.0,
+                                 source="test")
+    assert (state.controller_status, state.controller_heartbeat) == (
+        "CONTROLLER_STATUS", "CONTROLLER_HEARTBEAT")
+    status, heartbeat = frames["CONTROLLER_STATUS"], frames["CONTROLLER_HEARTBEAT"]
+
+    def send(codec, values, t):
+        data = bytearray(codec.dlc)
+        codec.encode(values, data)
+        state.update(can.Message(arbitration_id=codec.frame_id, data=bytes(data),
+                                 is_extended_id=False, timestamp=t))
+
+    send(heartbeat, [5], 0.0)
+    send(status, [1, 0], 0.01)  # active, no fault
+    line = "".join(t for t, _ in _styled(monitor.screen_lines(state, 80, 24), "controller"))
+    assert "active" in line and "NMT operational" in line and "fault" not in line
+    send(status, [2, 10], 0.02)  # fault, cause 10 of ehs_rt.safety
+    lines = monitor.screen_lines(state, 80, 24)
+    styled = _styled(lines, "controller")
+    assert ("FAULT", "fault") in styled
+    assert ("  fault sync_error (code 10)", "fault") in styled
+    # The status frame stops: after 2.5 of its 100 ms, the line says it is lost.
+    state.tick(0.3)
+    assert "LOST" in "".join(t for t, _ in _styled(monitor.screen_lines(state, 80, 24),
+                                                    "controller"))
+
+
+def test_without_a_controller_frame_the_compact_layout_spends_no_line(faulted):
+    assert faulted.controller() is None
+    assert "controller:" not in monitor.render(faulted, 80, 24)
+    assert "no status frame or heartbeat of the controller's" in monitor.render(faulted)
+
+
+# --- lockstep recordings, the clock, the keys --------------------------------------------------
+
+def _retimed(frames, period_s: float):
+    """The frames with the timestamps of a real-time run: each SYNC one period after the
+    one before, the frames of an interval 0.1 ms apart after it."""
+    out, t = [], 1000.0
+    for msg in frames:
+        if msg.arbitration_id == 0x80 and not msg.is_error_frame:
+            t = (math.floor((t - 1000.0) / period_s) + 1) * period_s + 1000.0
+        else:
+            t += 1e-4
+        out.append(can.Message(timestamp=t, arbitration_id=msg.arbitration_id,
+                               is_extended_id=msg.is_extended_id, data=msg.data,
+                               dlc=msg.dlc, is_error_frame=msg.is_error_frame))
+    return out
+
+
+def test_a_lockstep_recording_is_told_from_a_real_time_one(config, recorded):
+    _outcome, _path, frames = recorded
+    fm = FrameMap(config.dbc_path)
+    lockstep = monitor.recorded_pace(frames, fm, config.hardware.bitrate_bit_s)
+    assert lockstep is not None and lockstep.syncs == monitor.PACE_SYNCS
+    assert lockstep.lockstep(config.runtime.rate_hz)
+    realtime = monitor.recorded_pace(_retimed(frames, config.period_s), fm,
+                                     config.hardware.bitrate_bit_s)
+    assert realtime.sync_hz == pytest.approx(config.runtime.rate_hz, rel=1e-6)
+    assert not realtime.lockstep(config.runtime.rate_hz)
+    assert realtime.load_percent < 100.0
+    assert monitor.recorded_pace(frames[:3], fm, config.hardware.bitrate_bit_s) is None
+
+
+def test_the_command_plays_a_lockstep_recording_on_the_sync_clock(recorded, capsys):
+    # No --sync-clock: found by its pace, with a note; the rates are the cycle's.
+    _outcome, path, _frames = recorded
+    args = _parser().parse_args(["monitor", "--replay", str(path), "--once"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "SYNC clock" in out and "lockstep recording: SYNC at" in out
+    sync_row = next(line for line in out.splitlines() if line.startswith("SYNC "))
+    assert sync_row.split()[3] == "200.0"  # Hz on the SYNC clock
+    args = _parser().parse_args(["monitor", "--replay", str(path), "--once", "--clock",
+                                 "recorded"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "recorded time" in out and "a lockstep run?" in out  # the live note instead
+
+
+def test_keys_pause_speed_and_quit(config, recorded):
+    p = monitor.Playback(replay=True)
+    assert p.key("+") and p.speed == 2.0 and p.key("=") and p.speed == 4.0
+    assert p.key("-") and p.key("_") and p.speed == 1.0
+    for _ in range(20):
+        p.key("-")
+    assert p.speed == monitor.SPEEDS[0]
+    assert p.key(" ") and p.paused and p.key(" ") and not p.paused
+    assert not p.key("x") and not p.quit
+    assert p.key("q") and p.quit
+    live = monitor.Playback(replay=False)
+    assert not live.key(" ") and not live.paused and live.key("q") and live.quit
+
+    # A replay driven by scripted keys on a fake clock: paused for 5 s of waiting, then at
+    # double speed: the clock ends at 5 s + half the recording's span; q at the end.
+    _outcome, _path, frames = recorded
+    now = [0.0]
+
+    class Keyed(monitor.Screen):
+        def __init__(self):
+            super().__init__(io.StringIO(), refresh_hz=10.0, clock=lambda: now[0])
+            self.has_keys = True
+            self.script = {0: " ", 50: " +"}  # key presses by poll count
+            self.polls = 0
+
+        def poll(self) -> str:
+            keys = self.script.get(self.polls, "")
+            self.polls += 1
+            return keys
+
+    def sleep(s: float) -> None:
+        now[0] += s
+
+    screen = Keyed()
+    state = _state(config, sync_clock=True)
+    state.playback = monitor.Playback(replay=True, keys=True)
+    waits_at_end = [0]
+
+    def sleep_then_quit(s: float) -> None:
+        sleep(s)
+        if state.playback.ended:  # held at the end: q three polls later
+            waits_at_end[0] += 1
+            if waits_at_end[0] == 1:
+                screen.script[screen.polls + 3] = "q"
+
+    monitor.replay(frames, state, screen, clock=lambda: now[0], sleep=sleep_then_quit,
+                   hold=True)
+    assert state.playback.quit and state.playback.ended and state.playback.speed == 2.0
+    assert state.syncs == 600 and waits_at_end[0] == 4
+    span = 600 * config.period_s  # frames before the first SYNC are at 0
+    paused = 49 * screen.interval_s  # polls 1..49 each waited one interval, paused
+    assert now[0] == pytest.approx(paused + span / 2 + 4 * screen.interval_s, abs=1e-6)
+
+
+def test_the_monitor_advises_a_replay_not_a_backend(monkeypatch):
+    import errno
+
+    def no_can(interface, channel):
+        raise OSError(errno.EAFNOSUPPORT, "Address family not supported by protocol")
+
+    monkeypatch.setattr(monitor, "make_bus", no_can)
+    with pytest.raises(monitor.HardwareError) as info:
+        monitor.open_listen_only("socketcan", "can0")
+    text = str(info.value)
+    assert "--backend" not in text and "ehs-rt monitor --replay FILE" in text
+    assert "modprobe can-raw" in text  # the rest of the advice is open_advice's
+
+
+def test_a_terminal_without_rich_is_told_what_to_install(monkeypatch, capsys):
+    import sys
+
+    for name in ("rich", "rich.console", "rich.live", "rich.text"):
+        monkeypatch.setitem(sys.modules, name, None)  # import rich fails
+    monkeypatch.delitem(sys.modules, "ehs_rt.apps.monitor_screen", raising=False)
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    args = _parser().parse_args(["monitor", "--interface", "virtual", "--channel", "x"])
+    assert args.func(args) == 2
+    assert "pip install 'ehs-rt[monitor]'" in capsys.readouterr().err
+
+
+# --- on a real terminal: tmux at 80 x 24 ---------------------------------------------------------
+
+class Tmux:
+    """A tmux server of the test's own (its own socket, no config) with one window running
+    a plain shell; ``type`` types a line into it, ``screen`` captures the pane."""
+
+    def __init__(self, socket: str, columns: int = 80, lines: int = 24):
+        import shutil
+        import subprocess
+
+        self.run = subprocess.run
+        self.base = [shutil.which("tmux"), "-L", socket, "-f", "/dev/null"]
+        self.tmux("new-session", "-d", "-s", "t", "-x", str(columns), "-y", str(lines),
+                  "env -u NO_COLOR -u FORCE_COLOR -u COLUMNS -u LINES PS1='$ ' "
+                  "bash --norc --noprofile")
+
+    def tmux(self, *args: str) -> str:
+        return self.run([*self.base, *args], capture_output=True, text=True, check=True,
+                        timeout=60).stdout
+
+    def type(self, line: str) -> None:
+        self.tmux("send-keys", "-t", "t", "-l", line)
+        self.tmux("send-keys", "-t", "t", "Enter")
+
+    def keys(self, *keys: str) -> None:
+        self.tmux("send-keys", "-t", "t", *keys)
+
+    def screen(self, escapes: bool = False) -> str:
+        return self.tmux("capture-pane", "-p", "-t", "t", *(["-e"] if escapes else []))
+
+    def flags(self) -> tuple[str, str]:
+        """(alternate screen on, cursor shown) of the pane, as tmux keeps them."""
+        out = self.tmux("display-message", "-p", "-t", "t", "#{alternate_on} #{cursor_flag}")
+        alternate, cursor = out.split()
+        return alternate, cursor
+
+    def wait_for(self, text: str, timeout_s: float = 120.0) -> str:
+        """The pane once ``text`` is on it (a deadline for a hang, not a timing check)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            screen = self.screen()
+            if text in screen:
+                return screen
+            time.sleep(0.1)
+        raise AssertionError(f"{text!r} never showed; the pane:\n{self.screen()}")
+
+    def close(self) -> None:
+        self.run([*self.base, "kill-server"], capture_output=True, timeout=60)
+
+
+def _tmux_available() -> bool:
+    import shutil
+
+    return shutil.which("tmux") is not None
+
+
+needs_tmux = pytest.mark.skipif(not _tmux_available(), reason="tmux is not installed "
+                                "(.ci/run installs it)")
+
+
+@pytest.fixture(scope="module")
+def dropped(config, tmp_path_factory):
+    """As ``ehs-rt run --backend virtual --lockstep --duration 4 --inject
+    drop:position1@2.0 --record FILE.log`` does, in this process (its numba cache warm)."""
+    path = tmp_path_factory.mktemp("tmux") / "drop.log"
+    opts = runtime.RunOptions(case="sine", controller="pid_rise", backend="virtual",
+                              channel="mon-tmux", lockstep=True, duration_s=4.0,
+                              progress=False, announce=False, record_path=str(path),
+                              inject=("drop:position1@2.0",))
+    runtime.run(config, opts)
+    return path
+
+
+def _monitor_line(tmp: Path, *args: str) -> str:
+    """The shell line that runs the monitor between two snapshots of the terminal's mode
+    and then prints its exit status as EXIT=N."""
+    import shlex
+    import sys
+
+    command = shlex.join([sys.executable, "-m", "ehs_rt.apps.cli", "monitor", *args])
+    return (f"stty -g > {tmp}/stty.before; {command} 2> {tmp}/stderr; "
+            f"printf 'EX%s=%s\\n' IT $?; stty -g > {tmp}/stty.after")  # the line has no EXIT=
+
+
+def _restored(tmux: Tmux, tmp: Path) -> None:
+    """The terminal is as it was: main screen, cursor shown, the same tty mode, no
+    traceback."""
+    assert tmux.flags() == ("0", "1")
+    assert (tmp / "stty.before").read_text() == (tmp / "stty.after").read_text()
+    assert "Traceback" not in (tmp / "stderr").read_text() + tmux.screen()
+
+
+@needs_tmux
+@pytest.mark.slow
+def test_tmux_80x24_replay_of_a_sensor_drop_and_q(dropped, tmp_path):
+    tmux = Tmux(f"ehs-mon-{tmp_path.name}")
+    try:
+        tmux.type(_monitor_line(tmp_path, "--replay", str(dropped), "--speed", "4"))
+        screen = tmux.wait_for("END of recording")
+        lines = screen.splitlines()
+        assert len(lines) <= 24 and all(len(line) <= 80 for line in lines)
+        sync = next(line for line in lines if line.startswith("sync error"))
+        assert "mm*" in sync  # y1 is old: the sync error is marked
+        dead = next(line for line in lines if line.startswith("AXIS1_POSITION"))
+        alive = next(line for line in lines if line.startswith("AXIS2_POSITION"))
+        assert dead.endswith("MISSING") and alive.endswith("ok")
+        assert "lockstep recording" in screen and "SYNC clock" in screen
+        # The colours: the dead row in red (SGR 31), the healthy one without red.
+        colour = tmux.screen(escapes=True).splitlines()
+        dead_c = next(line for line in colour if "AXIS1_POSITION" in line)
+        alive_c = next(line for line in colour if "AXIS2_POSITION" in line)
+        red = re.compile(r"\x1b\[(?:[0-9;]*;)?31m")  # SGR foreground red, alone or in a list
+        assert red.search(dead_c.split("AXIS1_POSITION")[0])  # set before the row's name
+        assert not red.search(alive_c)
+        tmux.keys("q")
+        assert "EXIT=0" in tmux.wait_for("EXIT=")
+        _restored(tmux, tmp_path)
+    finally:
+        tmux.close()
+
+
+@needs_tmux
+@pytest.mark.slow
+def test_tmux_ctrl_c_in_a_replay_and_q_live_with_a_resize(dropped, tmp_path):
+    tmux = Tmux(f"ehs-mon2-{tmp_path.name}")
+    try:
+        tmux.type(_monitor_line(tmp_path, "--replay", str(dropped), "--speed", "0.25"))
+        tmux.wait_for("playing x0.25")
+        tmux.keys(" ")
+        tmux.wait_for("PAUSED")
+        tmux.keys("C-c")
+        assert "EXIT=0" in tmux.wait_for("EXIT=")
+        _restored(tmux, tmp_path)
+        tmux.type("clear")
+        tmux.type(_monitor_line(tmp_path, "--interface", "virtual", "--channel", "tmux-live"))
+        screen = tmux.wait_for("never seen")
+        assert "virtual:tmux-live (listen-only)" in screen and "DLC!" not in screen
+        tmux.tmux("resize-window", "-t", "t", "-x", "140", "-y", "45")
+        screen = tmux.wait_for("DLC!")  # the wide layout, drawn on the resize
+        assert "LOADCELL_HEARTBEAT" in screen
+        tmux.keys("q")
+        assert "EXIT=0" in tmux.wait_for("EXIT=")
+        _restored(tmux, tmp_path)
+    finally:
+        tmux.close()
+
+
+def test_the_operator_guides_80x24_screen_is_what_the_command_prints(dropped, monkeypatch,
+                                                                       capsys):
+    # docs/operator.md shows `ehs-rt monitor --replay trace.log --once --size 80x24` of the
+    # recording `dropped` makes; only the lockstep pace in the note is the machine's.
+    import shutil
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "operator.md").read_text()
+    shown = doc.split("--once --size 80x24\n\n```\n", 1)[1].split("\n```", 1)[0]
+    shutil.copy(dropped, dropped.parent / "trace.log")
+    monkeypatch.chdir(dropped.parent)
+    args = _parser().parse_args(["monitor", "--replay", "trace.log", "--once", "--size",
+                                 "80x24"])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out.rstrip("\n")
+
+    def pace_masked(text: str) -> str:
+        return re.sub(r"\(SYNC \d+ Hz, \d+ % load", "(SYNC N Hz, N % load", text)
+
+    assert pace_masked(printed) == pace_masked(shown)

@@ -759,8 +759,8 @@ def _notes(state: MonitorState, wide: bool) -> list[Line]:
             "override)", "note")])
     elif pace is not None:
         notes.append([("note: ", "note"), (
-            f"lockstep recording (SYNC {pace.sync_hz:.0f} Hz, load {pace.load_percent:.0f} "
-            "% as recorded): on the SYNC clock", "note")])
+            f"lockstep recording (SYNC {pace.sync_hz:.0f} Hz, {pace.load_percent:.0f} % "
+            "load as recorded): SYNC clock", "note")])
     sync_hz = state.rate_hz("SYNC")
     if (state.sync_period_s is None and rate and sync_hz == sync_hz
             and sync_hz > LOCKSTEP_RATE_FACTOR * rate):
@@ -787,8 +787,8 @@ def _title(state: MonitorState, width: int | None) -> Line:
     right: Line = []
     if p is not None and p.replay:
         speed = f"x{p.speed:g}"
-        if p.ended:
-            right = [("END of recording", "paused"), (f" {speed}", "dim")]
+        if p.ended:  # the speed it ended at, where keys could change it
+            right = [("END of recording", "paused"), *([(f" {speed}", "dim")] if p.keys else [])]
         elif p.paused:
             right = [("PAUSED", "paused"), (f" {speed}", "dim")]
         else:
@@ -876,8 +876,10 @@ class Screen:
     ``once``: only the final screen."""
 
     def __init__(self, out: TextIO, refresh_hz: float = DEFAULT_REFRESH_HZ,
-                 once: bool = False, clock: Callable[[], float] = time.monotonic):
+                 once: bool = False, clock: Callable[[], float] = time.monotonic,
+                 size: tuple[int, int] | None = None):
         self.out = out
+        self.size = size  # (columns, lines) to lay the text out for; None: no limit
         self.interval_s = 1.0 / refresh_hz
         self.once = once
         self.clock = clock
@@ -890,7 +892,8 @@ class Screen:
 
     def draw(self, state: MonitorState) -> None:
         self.next_s = self.clock() + self.interval_s
-        self.out.write(("\n" if self.draws else "") + render(state) + "\n")
+        self.out.write(("\n" if self.draws else "") + render(state, *(self.size or (None, None)))
+                       + "\n")
         self.out.flush()
         self.draws += 1
 
@@ -1034,9 +1037,11 @@ def replay(messages: Iterable[can.Message], state: MonitorState, screen,
     playback.ended = not stopped()
     if hold and playback.keys:
         screen.draw(state)
-        while not stopped():
+        while True:
             if _handle_keys(screen, playback):
                 screen.draw(state)
+            if stopped():
+                break
             wait(screen.interval_s)
             screen.maybe_draw(state)
     screen.close(state)
@@ -1160,7 +1165,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                       "pipe or file)", file=sys.stderr)
                 return 2
         else:
-            screen = Screen(sys.stdout, args.refresh, once=args.once)
+            screen = Screen(sys.stdout, args.refresh, once=args.once, size=args.size)
         if args.replay:
             path = Path(args.replay)
             if not path.is_file():
@@ -1202,6 +1207,18 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             signal.signal(s, handler)
 
 
+def _size(text: str) -> tuple[int, int]:
+    """--size COLSxLINES."""
+    try:
+        columns, lines = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected COLSxLINES, e.g. 80x24, got {text!r}"
+                                         ) from None
+    if columns < 20 or lines < 5:
+        raise argparse.ArgumentTypeError(f"at least 20x5, got {text!r}")
+    return columns, lines
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """``monitor`` on the ``ehs-rt`` subcommands."""
     p = subparsers.add_parser(
@@ -1239,6 +1256,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="listen this long, then print the final screen and exit "
                         "(default: until q)")
+    p.add_argument("--size", type=_size, default=None, metavar="COLSxLINES",
+                   help="plain text laid out for a terminal of this size, e.g. 80x24 "
+                        "(default: no limit, the wide layout)")
     p.add_argument("--clock", choices=("auto", "sync", "recorded"), default="auto",
                    help="time of the frames: their timestamps (recorded), or SYNCs x the "
                         "configured period (sync); auto (default): sync for a replay whose "
