@@ -428,6 +428,39 @@ def test_plain_output_without_a_size_keeps_the_wide_layout(faulted):
     assert "DLC!" in monitor.render(faulted)
 
 
+def test_many_heartbeats_fit_the_compact_line(config):
+    # The CANopen profile has seven nodes: on 80 columns the line groups them by state,
+    # the lost ones first and named, the operational ones counted.
+    from ehs_rt.config import load_config
+    from ehs_rt.drivers.codec import frame_map
+
+    co = load_config(None, overrides=["hardware.profile=canopen"])
+    frames = frame_map(co)
+    state = monitor.MonitorState(frames, co.hardware.bitrate_bit_s, rate_hz=200.0)
+    assert len(state.heartbeats) == 7
+
+    def beat(name: str, t: float) -> None:
+        state.update(can.Message(arbitration_id=frames[name].frame_id, data=b"\x05",
+                                 is_extended_id=False, timestamp=t))
+
+    def line() -> str:
+        return "".join(t for t, _ in _styled(monitor.screen_lines(state, 80, 24),
+                                             "heartbeats"))
+
+    for name in state.heartbeats:
+        beat(name, 1.0)
+    assert line() == "heartbeats: 7 operational"
+    for name in state.heartbeats[:4]:
+        beat(name, 1.3)
+    state.tick(1.3)
+    lost = ", ".join(n.removesuffix("_HEARTBEAT") for n in state.heartbeats[4:])
+    assert line() == f"heartbeats: {lost} LOST · 4 operational"
+    assert len(line()) <= 80
+    wide = monitor.render(state)
+    assert all(f"{n.removesuffix('_HEARTBEAT')} LOST 0.300 s" in wide
+               for n in state.heartbeats[4:])
+
+
 # --- the controller's own state ----------------------------------------------------------------
 
 CONTROLLER_FRAMES = """
@@ -666,6 +699,12 @@ class Tmux:
     def close(self) -> None:
         self.run([*self.base, "kill-server"], capture_output=True, timeout=60)
 
+    def __enter__(self) -> Tmux:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
 
 def _tmux_available() -> bool:
     import shutil
@@ -701,9 +740,11 @@ def _monitor_line(tmp: Path, *args: str) -> str:
             f"printf 'EX%s=%s\\n' IT $?; stty -g > {tmp}/stty.after")  # the line has no EXIT=
 
 
-def _restored(tmux: Tmux, tmp: Path) -> None:
-    """The terminal is as it was: main screen, cursor shown, the same tty mode, no
-    traceback."""
+def _ends_well(tmux: Tmux, tmp: Path, key: str) -> None:
+    """``key`` ends the monitor with exit status 0, and the terminal is as it was: main
+    screen, cursor shown, the same tty mode, no traceback."""
+    tmux.keys(key)
+    assert "EXIT=0" in tmux.wait_for("EXIT=")
     assert tmux.flags() == ("0", "1")
     assert (tmp / "stty.before").read_text() == (tmp / "stty.after").read_text()
     assert "Traceback" not in (tmp / "stderr").read_text() + tmux.screen()
@@ -712,8 +753,7 @@ def _restored(tmux: Tmux, tmp: Path) -> None:
 @needs_tmux
 @pytest.mark.slow
 def test_tmux_80x24_replay_of_a_sensor_drop_and_q(dropped, tmp_path):
-    tmux = Tmux(f"ehs-mon-{tmp_path.name}")
-    try:
+    with Tmux(f"ehs-mon-{tmp_path.name}") as tmux:
         tmux.type(_monitor_line(tmp_path, "--replay", str(dropped), "--speed", "4"))
         screen = tmux.wait_for("END of recording")
         lines = screen.splitlines()
@@ -731,25 +771,18 @@ def test_tmux_80x24_replay_of_a_sensor_drop_and_q(dropped, tmp_path):
         red = re.compile(r"\x1b\[(?:[0-9;]*;)?31m")  # SGR foreground red, alone or in a list
         assert red.search(dead_c.split("AXIS1_POSITION")[0])  # set before the row's name
         assert not red.search(alive_c)
-        tmux.keys("q")
-        assert "EXIT=0" in tmux.wait_for("EXIT=")
-        _restored(tmux, tmp_path)
-    finally:
-        tmux.close()
+        _ends_well(tmux, tmp_path, "q")
 
 
 @needs_tmux
 @pytest.mark.slow
-def test_tmux_ctrl_c_in_a_replay_and_q_live_with_a_resize(dropped, tmp_path):
-    tmux = Tmux(f"ehs-mon2-{tmp_path.name}")
-    try:
+def test_tmux_ctrl_c_in_a_replay_q_and_ctrl_c_live_with_a_resize(dropped, tmp_path):
+    with Tmux(f"ehs-mon2-{tmp_path.name}") as tmux:
         tmux.type(_monitor_line(tmp_path, "--replay", str(dropped), "--speed", "0.25"))
         tmux.wait_for("playing x0.25")
         tmux.keys(" ")
         tmux.wait_for("PAUSED")
-        tmux.keys("C-c")
-        assert "EXIT=0" in tmux.wait_for("EXIT=")
-        _restored(tmux, tmp_path)
+        _ends_well(tmux, tmp_path, "C-c")
         tmux.type("clear")
         tmux.type(_monitor_line(tmp_path, "--interface", "virtual", "--channel", "tmux-live"))
         screen = tmux.wait_for("never seen")
@@ -757,11 +790,11 @@ def test_tmux_ctrl_c_in_a_replay_and_q_live_with_a_resize(dropped, tmp_path):
         tmux.tmux("resize-window", "-t", "t", "-x", "140", "-y", "45")
         screen = tmux.wait_for("DLC!")  # the wide layout, drawn on the resize
         assert "LOADCELL_HEARTBEAT" in screen
-        tmux.keys("q")
-        assert "EXIT=0" in tmux.wait_for("EXIT=")
-        _restored(tmux, tmp_path)
-    finally:
-        tmux.close()
+        _ends_well(tmux, tmp_path, "q")
+        tmux.type("clear")
+        tmux.type(_monitor_line(tmp_path, "--interface", "virtual", "--channel", "tmux-live"))
+        tmux.wait_for("never seen")
+        _ends_well(tmux, tmp_path, "C-c")
 
 
 def test_the_operator_guides_80x24_screen_is_what_the_command_prints(dropped, monkeypatch,

@@ -705,24 +705,55 @@ def _table(state: MonitorState, wide: bool) -> tuple[Line, list[Line], list[Line
     return [(head, "head")], must, more
 
 
-def _heartbeats(state: MonitorState, wide: bool) -> Line | None:
+def _heartbeats(state: MonitorState, wide: bool, width: int | None) -> Line | None:
+    """The heartbeats on one line: each node's state, the lost ones first in the compact
+    layout; when that does not fit, the nodes in the same state together, the operational
+    ones only counted."""
     if not state.heartbeats:
         return None
     period = state.messages[state.heartbeats[0]].codec.cycle_time_s
-    line: Line = [(f"heartbeats (lost after {HEARTBEAT_LOST_PERIODS:g} x {period * 1e3:g} ms):"
+    head: Line = [(f"heartbeats (lost after {HEARTBEAT_LOST_PERIODS:g} x {period * 1e3:g} ms):"
                    if wide else "heartbeats:", "head")]
-    infos = [(name, *state.heartbeat(name)) for name in state.heartbeats]
+    infos = [(name.removesuffix("_HEARTBEAT"), *state.heartbeat(name))
+             for name in state.heartbeats]
     if not wide:  # the lost ones first: a long list is cut at the right
         infos.sort(key=lambda x: not x[1])
-    for j, (name, lost, text, quiet) in enumerate(infos):
-        label = name.removesuffix("_HEARTBEAT")
-        line.append((" · " if j else " ", "dim"))
+    items: list[Segment] = []
+    for label, lost, text, quiet in infos:
         if lost:
-            line.append((f"{label} never seen" if text == "never seen" else
-                         f"{label} LOST {quiet:.3f} s", "fault"))
+            items.append((f"{label} never seen" if text == "never seen" else
+                          f"{label} LOST {quiet:.3f} s", "fault"))
         else:
-            line.append((f"{label} {text}", "" if text == "operational" else "warn"))
-    return line
+            items.append((f"{label} {text}", "" if text == "operational" else "warn"))
+
+    def joined(parts: list[Segment]) -> Line:
+        line = list(head)
+        for j, part in enumerate(parts):
+            line += [(" · " if j else " ", "dim"), part]
+        return line
+
+    line = joined(items)
+    if width is None or _width(line) <= width:
+        return line
+    groups: dict[tuple[bool, str], list[str]] = {}
+    for label, lost, text, _quiet in infos:
+        groups.setdefault((lost, "LOST" if lost and text != "never seen" else text),
+                          []).append(label)
+    ordered = sorted(groups.items(), key=lambda g: not g[0][0])
+    parts: list[Segment] = []
+    for (lost, text), labels in ordered:
+        if text == "operational":
+            parts.append((f"{len(labels)} operational", ""))
+        else:
+            parts.append((f"{', '.join(labels)} {text}", "fault" if lost else "warn"))
+    line = joined(parts)
+    if _width(line) <= width:
+        return line
+    # Still too long: every group counted, the operational ones first, names cut at the end.
+    ordered.sort(key=lambda g: g[0][1] != "operational")
+    return joined([(f"{len(labels)} operational", "") if text == "operational" else
+                   (f"{len(labels)} {text}: {', '.join(labels)}", "fault" if lost else "warn")
+                   for (lost, text), labels in ordered])
 
 
 def _bus(state: MonitorState, wide: bool) -> list[Line]:
@@ -848,7 +879,7 @@ def screen_lines(state: MonitorState, width: int | None = None,
                          "warn")]))
     if wide:
         out.append((3, []))
-    heartbeats = _heartbeats(state, wide)
+    heartbeats = _heartbeats(state, wide, width)
     if heartbeats is not None:
         out.append((1, heartbeats))
     errors, load = _bus(state, wide)
