@@ -461,6 +461,24 @@ def test_many_heartbeats_fit_the_compact_line(config):
                for n in state.heartbeats[4:])
 
 
+def test_a_bus_gone_quiet_marks_every_row(config, recorded):
+    # Live (recorded time): the controller stops sending SYNC, so no interval closes; after
+    # 2.5 configured periods without a frame the rows and values are marked all the same.
+    _outcome, _path, frames = recorded
+    state = _feed(_state(config, sync_clock=False), frames, until_sync=101)
+    last = state.now_s
+    assert state.row_status("AXIS2_POSITION") == ("ok", "ok")
+    state.tick(last + 2.0 / config.runtime.rate_hz)  # not yet
+    assert state.row_status("AXIS2_POSITION") == ("ok", "ok")
+    state.tick(last + 3.0 / config.runtime.rate_hz)
+    for name in ("SYNC", *SENSORS_AND_VALVES):
+        assert state.row_status(name) == ("MISSING", "missing"), name
+    assert not state.heartbeat("AXIS1_HEARTBEAT")[0]  # its own period (100 ms): not lost
+    axis2 = next(line for line in monitor.render(state, 80, 24).splitlines()
+                 if line.startswith("axis 2"))
+    assert axis2.count("*") == 4
+
+
 # --- the controller's own state ----------------------------------------------------------------
 
 CONTROLLER_FRAMES = """

@@ -412,9 +412,18 @@ class MonitorState:
     def is_old(self, message: str) -> bool:
         """The message's value is older than the last complete SYNC interval: it did not
         come in it nor after the latest SYNC (its sender has stopped). A frame not yet in
-        after the latest SYNC is not old: the screen may be drawn between SYNC and reply."""
+        after the latest SYNC is not old: the screen may be drawn between SYNC and reply.
+        In recorded time, also a sensor or valve value older than 2.5 configured periods:
+        when SYNC itself stops, no interval closes to say so."""
         age = self.age_syncs(message)
-        return age is not None and age >= 2
+        if age is None:
+            return False
+        if age >= 2:
+            return True
+        stats = self.messages[message]
+        rate = self.configured_rate_hz
+        return bool(self.sync_period_s is None and rate and stats.per_sync
+                    and self.now_s - stats.last_s > HEARTBEAT_LOST_PERIODS / rate)
 
     def _quiet(self, stats: MessageStats) -> tuple[bool, float]:
         """(lost, seconds since it came): lost after 2.5 of its DBC period (never seen:
