@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import TextIO
+from typing import Protocol, TextIO
 
 import can
 from can.io.canutils import CanutilsLogReader
@@ -145,6 +145,8 @@ class Playback:
 
     def key(self, ch: str) -> bool:
         """One key; True when it changed something."""
+        if len(ch) != 1:
+            return False
         if ch in "qQ":
             self.quit = True
         elif not self.replay:
@@ -911,6 +913,22 @@ def render(state: MonitorState, width: int | None = None, height: int | None = N
                      for line in screen_lines(state, width, height))
 
 
+class Drawing(Protocol):
+    """What the sources draw on: :class:`Screen` (plain text), or the terminal's
+    (monitor_screen.TerminalScreen)."""
+
+    interval_s: float
+    has_keys: bool
+
+    def start(self) -> None: ...
+    def restore(self) -> None: ...
+    def draw(self, state: MonitorState) -> None: ...
+    def maybe_draw(self, state: MonitorState) -> None: ...
+    def poll(self) -> str: ...
+    def wait(self, timeout_s: float) -> None: ...
+    def close(self, state: MonitorState) -> None: ...
+
+
 class Screen:
     """Draws the rendered state as plain text blocks (stdout not a terminal, or --once);
     ``once``: only the final screen."""
@@ -926,6 +944,12 @@ class Screen:
         self.next_s = -math.inf
         self.draws = 0
         self.has_keys = False
+
+    def start(self) -> None:
+        """Nothing to set up on a stream (the terminal's screen enters its own)."""
+
+    def restore(self) -> None:
+        """Nothing to give back."""
 
     def due(self) -> bool:
         return not self.once and self.clock() >= self.next_s
@@ -1019,7 +1043,7 @@ def recorded_pace(messages: Iterable[can.Message], frames: FrameMap, bitrate_bit
     return RecordedPace(n, n / span, 100.0 * bits_at_last / span / bitrate_bit_s)
 
 
-def _handle_keys(screen, playback: Playback) -> bool:
+def _handle_keys(screen: Drawing, playback: Playback) -> bool:
     """Apply the keys pressed; True when one changed something (redraw now)."""
     changed = False
     for ch in screen.poll():
@@ -1027,7 +1051,7 @@ def _handle_keys(screen, playback: Playback) -> bool:
     return changed
 
 
-def replay(messages: Iterable[can.Message], state: MonitorState, screen,
+def replay(messages: Iterable[can.Message], state: MonitorState, screen: Drawing,
            realtime: bool = True, stop: threading.Event | None = None,
            clock: Callable[[], float] = time.monotonic,
            sleep: Callable[[float], None] | None = None,
@@ -1037,7 +1061,7 @@ def replay(messages: Iterable[can.Message], state: MonitorState, screen,
     (``realtime``), redrawing ``screen`` as it is due; or as fast as they read. ``hold``:
     at the end, keep the screen until the keys quit. The final screen at the end."""
     if state.playback is None:
-        state.playback = Playback(replay=True, keys=getattr(screen, "has_keys", False))
+        state.playback = Playback(replay=True, keys=screen.has_keys)
     playback = state.playback
     wait = sleep if sleep is not None else screen.wait
 
@@ -1088,7 +1112,7 @@ def replay(messages: Iterable[can.Message], state: MonitorState, screen,
     return state
 
 
-def listen(bus: can.BusABC, state: MonitorState, screen,
+def listen(bus: can.BusABC, state: MonitorState, screen: Drawing,
            duration_s: float | None = None, stop: threading.Event | None = None,
            clock: Callable[[], float] = time.monotonic,
            wall: Callable[[], float] = time.time) -> MonitorState:
@@ -1096,7 +1120,7 @@ def listen(bus: can.BusABC, state: MonitorState, screen,
     ``stop`` is set or the keys quit; what is queued then is taken too, and the final
     screen drawn."""
     if state.playback is None:
-        state.playback = Playback(replay=False, keys=getattr(screen, "has_keys", False))
+        state.playback = Playback(replay=False, keys=screen.has_keys)
     playback = state.playback
     end_s = math.inf if duration_s is None else clock() + duration_s
     if state.sync_period_s is None and math.isnan(state.start_s):
@@ -1170,7 +1194,7 @@ def _replay_clock(args: argparse.Namespace, config: Config, path: Path,
     return True, pace
 
 
-def _terminal_screen(args: argparse.Namespace):
+def _terminal_screen(args: argparse.Namespace) -> Drawing:
     """The terminal's screen (rich: the optional 'monitor' extra, imported only for a
     terminal, so that plain text needs none)."""
     from ehs_rt.apps.monitor_screen import TerminalScreen
@@ -1193,7 +1217,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    screen = None
+    screen: Drawing | None = None
     try:
         config = load_config(args.config, overrides=args.overrides)
         if sys.stdout.isatty() and not args.once:
@@ -1216,8 +1240,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             state = new_state(args, config, f"replay {path}", sync_clock, frames)
             state.lockstep = pace
             state.playback = Playback(replay=True, speed=args.speed, keys=screen.has_keys)
-            if hasattr(screen, "start"):
-                screen.start()
+            screen.start()
             replay(read_log(path), state, screen, realtime=not args.once, stop=stop,
                    hold=True)
             return 0
@@ -1227,21 +1250,20 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         bus = open_listen_only(args.interface, channel)
         try:
             state.playback = Playback(replay=False, keys=screen.has_keys)
-            if hasattr(screen, "start"):
-                screen.start()
+            screen.start()
             duration = 1.0 if args.once and args.duration is None else args.duration
             listen(bus, state, screen, duration, stop)
         finally:
             bus.shutdown()
         return 0
     except (ConfigError, FrameMapError, HardwareError, OSError, ValueError) as exc:
-        if screen is not None and hasattr(screen, "restore"):
+        if screen is not None:
             screen.restore()
         lines = exc.problems if isinstance(exc, ConfigError) else [f"ehs-rt monitor: {exc}"]
         print("\n".join(lines), file=sys.stderr)
         return 2
     finally:
-        if screen is not None and hasattr(screen, "restore"):
+        if screen is not None:
             screen.restore()
         for s, handler in previous.items():
             signal.signal(s, handler)
