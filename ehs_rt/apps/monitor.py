@@ -1324,8 +1324,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--clock", choices=("auto", "sync", "recorded"), default="auto",
                    help="time of the frames: their timestamps (recorded), or SYNCs x the "
                         "configured period (sync); auto (default): sync for a replay whose "
-                        "SYNCs came faster than the bus could carry them (lockstep), with a "
-                        "note, else recorded")
+                        "first SYNCs came faster than 1.5 x the configured rate or with more "
+                        "bits per second than the bitrate (a lockstep run), with a note, "
+                        "else recorded")
     p.add_argument("--sync-clock", action="store_true",
                    help="the same as --clock sync")
     p.set_defaults(func=cmd_monitor)
