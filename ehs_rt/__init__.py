@@ -12,9 +12,11 @@ if (threading.current_thread() is threading.main_thread()
         and signal.getsignal(signal.SIGUSR1) is signal.SIG_DFL):
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)
 
-from ehs_rt import jit_cache  # after the signal: it loads numba
+from ehs_rt import jit_cache
 
-# Before any kernel module is imported: their @njit(cache=True) decorators read it.
-NUMBA_CACHE_DIR = jit_cache.configure()
+# numba's cache directory is set as numba's import ends, before any kernel module's
+# @njit(cache=True) reads it; so a module that needs no kernel (ehs_rt.ehst, the telemetry
+# reader) loads without numba.
+jit_cache.configure_on_import()
 
 __version__ = "0.1.0"

@@ -9,16 +9,21 @@ version makes any change to a kernel start from a fresh cache.
 
 ``EHS_RT_NUMBA_CACHE`` (or numba's own ``NUMBA_CACHE_DIR``) chooses the parent directory;
 the default is ``$XDG_CACHE_HOME/ehs-rt`` or ``~/.cache/ehs-rt``.
+
+``import ehs_rt`` does not load numba: :func:`configure_on_import` sets the cache as numba's
+import ends (before any module below it can decorate a kernel), so what needs no kernel (the
+telemetry reader ``ehs_rt.ehst``, an export) starts without numba and llvmlite.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.abc
+import importlib.machinery
 import os
+import sys
 from pathlib import Path
-
-import numba
-import numba.core.config
+from types import ModuleType
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 # Every numba kernel lives in these packages and files and calls only into them (the hal's
@@ -32,6 +37,8 @@ KERNEL_FILES = (PACKAGE_DIR / "hal" / "__init__.py",
 
 def source_digest() -> str:
     """A short hash of the kernel packages' sources and of the numba version."""
+    import numba  # called once numba is loaded (configure), or to name the directory
+
     h = hashlib.sha256(numba.__version__.encode())
     files = [p for pkg in KERNEL_PACKAGES for p in (PACKAGE_DIR / pkg).rglob("*.py")]
     for path in sorted(files) + [p for p in KERNEL_FILES if p.exists()]:
@@ -50,6 +57,49 @@ def cache_dir() -> Path:
 
 def configure() -> Path:
     """Point numba's cache at :func:`cache_dir`; must run before any kernel is decorated."""
+    import numba.core.config
+
     path = cache_dir()
     numba.core.config.CACHE_DIR = str(path)
     return path
+
+
+class _ConfigureAfterExec(importlib.abc.Loader):
+    """numba's own loader, and then :func:`configure`."""
+
+    def __init__(self, loader: importlib.abc.Loader):
+        self._loader = loader
+
+    def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType | None:
+        return self._loader.create_module(spec)
+
+    def exec_module(self, module: ModuleType) -> None:
+        self._loader.exec_module(module)
+        configure()
+
+
+class _NumbaImportHook(importlib.abc.MetaPathFinder):
+    """Finds ``numba`` with the other finders and wraps its loader; once only."""
+
+    def find_spec(self, name: str, path: object = None,
+                  target: ModuleType | None = None) -> importlib.machinery.ModuleSpec | None:
+        if name != "numba":
+            return None
+        sys.meta_path.remove(self)
+        for finder in sys.meta_path:
+            find = getattr(finder, "find_spec", None)
+            spec = find(name, path, target) if find is not None else None
+            if spec is not None:
+                if spec.loader is not None:
+                    spec.loader = _ConfigureAfterExec(spec.loader)
+                return spec
+        return None
+
+
+def configure_on_import() -> None:
+    """:func:`configure` now if numba is loaded already (a host program imported it first),
+    else as soon as its import ends: the kernels' ``@njit(cache=True)`` run after that."""
+    if "numba" in sys.modules:
+        configure()
+    elif not any(isinstance(f, _NumbaImportHook) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NumbaImportHook())

@@ -13,51 +13,41 @@ comes back. Every lost row is counted (``TelemetryWriter.lost_rows``, with the r
 dropped) and told by a :class:`LossReport`: a warning with the cause and the path at once, then
 at most one per ``LOSS_REPORT_INTERVAL_S`` while rows go on being lost, and the total at close.
 
-File format (all integers little-endian)::
-
-    file header : b"EHSTEL01" | u32 json_len | u32 crc32(json) | json (utf-8)
-                  json = {"format": "ehs-rt telemetry", "version": 1, "dtype": "<f8",
-                          "columns": [...], "meta": {...}}
-    chunk       : 32-byte header | payload
-                  header  = b"TCHK" | u32 n_rows | u64 first_row | u32 n_cols
-                            | u32 crc32(payload) | u32 reserved (0) | u32 crc32(header[:28])
-                  payload = n_rows * n_cols float64, little-endian, row-major
-                  first_row = push sequence number of the chunk's first row, so rows lost to
-                  ring overflow show up as a gap instead of silently shifting time.
-
-Every chunk carries its own length and two CRCs, so a file cut at any byte (or with a damaged
-tail) reads back exactly the chunks before the damage: ``read_telemetry`` stops at the first
-chunk that is incomplete or fails a check and says so (``truncated``). The payload is plain
-``<f8``: ``np.frombuffer(payload, "<f8").reshape(n_rows, n_cols)`` is all numpy needs.
+The file's format and its reader are :mod:`ehs_rt.ehst` (numpy only, no numba: for
+analysis and export); ``read_telemetry`` and ``TelemetryData`` are the same here.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
-import json
 import math
 import os
-import struct
 import threading
 import time
-import zlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ehs_rt import log
+from ehs_rt.ehst import (  # the format, and the reader under its old names here
+    CHUNK_HEADER,
+    CHUNK_HEADER_BYTES,
+    CHUNK_MAGIC,
+    DTYPE,
+    FILE_MAGIC,
+    FORMAT_VERSION,
+    TelemetryData,
+    chunk_header,
+    file_header,
+    read_telemetry,
+)
 
-FILE_MAGIC = b"EHSTEL01"
-FORMAT_VERSION = 1
-_FILE_HEADER = struct.Struct("<8sII")  # magic, json_len, crc32(json)
-CHUNK_MAGIC = b"TCHK"
-CHUNK_HEADER = struct.Struct("<4sIQIIII")  # magic, n_rows, first_row, n_cols, crc, 0, hcrc
-CHUNK_HEADER_BYTES = CHUNK_HEADER.size  # 32
-_DTYPE = np.dtype("<f8")  # fixed byte order: the file reads the same on any host
+__all__ = ["CHUNK_HEADER", "CHUNK_HEADER_BYTES", "CHUNK_MAGIC", "FILE_MAGIC", "FORMAT_VERSION",
+           "LossReport", "TelemetryData", "TelemetryRing", "TelemetryWriter", "describe_error",
+           "read_telemetry"]
 
 DEFAULT_CAPACITY_ROWS = 8192  # > 8 s at 1 kHz: the writer (4 passes a second) never laps
 MAX_FLUSH_INTERVAL_S = 1.0  # the requirement: at most 1 s of rows lost on SIGKILL
@@ -84,7 +74,7 @@ class TelemetryRing:
             raise ValueError("capacity_rows must be >= 1")
         self.columns: tuple[str, ...] = tuple(columns)
         self.capacity_rows = int(capacity_rows)
-        self._buf = np.zeros((self.capacity_rows, len(self.columns)), dtype=_DTYPE)
+        self._buf = np.zeros((self.capacity_rows, len(self.columns)), dtype=DTYPE)
         self._started = 0  # rows whose copy into the buffer has begun
         self._pushed = 0  # rows fully copied in (published to the consumer)
         self._consumed = 0  # next row the consumer will take
@@ -263,19 +253,16 @@ class TelemetryWriter:
         self._closed = False
         self._cannot_cut = False  # the file could not be cut back: nothing more is appended
         self._dropped_seen = 0  # ring.dropped as of the last pass
-        header = json.dumps({"format": "ehs-rt telemetry", "version": FORMAT_VERSION,
-                             "dtype": _DTYPE.str, "columns": list(ring.columns),
-                             "meta": meta or {}}).encode()
+        header = file_header(ring.columns, meta or {})
         flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
         self._fd = os.open(self.path, flags, 0o644)
         try:
-            _write_all(self._fd, _FILE_HEADER.pack(FILE_MAGIC, len(header), zlib.crc32(header)))
             _write_all(self._fd, header)
             os.fsync(self._fd)
         except BaseException:
             os.close(self._fd)
             raise
-        self._good_bytes = _FILE_HEADER.size + len(header)  # the file up to its last chunk
+        self._good_bytes = len(header)  # the file up to its last chunk
         _fsync_dir(self.path.parent)
         self._thread: threading.Thread | None = None
         if start:
@@ -313,9 +300,7 @@ class TelemetryWriter:
                 self.loss.lost_some(n, self.loss.cause or "the file cannot be appended to")
                 return 0
             payload = memoryview(self._scratch[:n]).cast("B")
-            header = CHUNK_HEADER.pack(CHUNK_MAGIC, n, first_row, self.ring.n_cols,
-                                        zlib.crc32(payload), 0, 0)
-            header = header[:-4] + struct.pack("<I", zlib.crc32(header[:-4]))
+            header = chunk_header(n, first_row, self.ring.n_cols, payload)
             try:
                 _write_all(self._fd, header)
                 _write_all(self._fd, payload)
@@ -363,90 +348,3 @@ class TelemetryWriter:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-
-@dataclass
-class TelemetryData:
-    """What ``read_telemetry`` found: ``rows[k]`` is push number ``row_index[k]``."""
-
-    columns: tuple[str, ...]
-    rows: np.ndarray  # (n, n_cols) float64
-    row_index: np.ndarray  # (n,) int64; a jump means rows dropped by ring overflow
-    chunks: int  # complete, valid chunks read
-    truncated: bool  # the file ends in an incomplete or damaged part (cut or corrupt tail)
-    valid_bytes: int  # length of the readable prefix
-    file_bytes: int
-    meta: dict[str, Any] = field(default_factory=dict)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.rows[:, self.columns.index(name)]
-
-    def __len__(self) -> int:
-        return self.rows.shape[0]
-
-    @property
-    def missing_rows(self) -> int:
-        """Rows between the first and the last one read that are not in the file."""
-        if len(self) == 0:
-            return 0
-        return int(self.row_index[-1] - self.row_index[0] + 1 - len(self))
-
-    def as_dict(self) -> dict[str, np.ndarray]:
-        return {name: self.rows[:, j] for j, name in enumerate(self.columns)}
-
-
-def _empty(file_bytes: int) -> TelemetryData:
-    return TelemetryData((), np.zeros((0, 0)), np.zeros(0, dtype=np.int64), 0, True, 0,
-                         file_bytes)
-
-
-def read_telemetry(path: str | os.PathLike[str]) -> TelemetryData:
-    """Every complete, valid chunk of a telemetry file, up to the first bad or partial one.
-
-    A file cut inside its own header (only possible while the writer opened it) reads as
-    empty with ``truncated=True``. Raises ``ValueError`` for a file that is not telemetry.
-    """
-    data = Path(path).read_bytes()
-    size = len(data)
-    hb = _FILE_HEADER.size
-    if size < hb:
-        if not FILE_MAGIC.startswith(data[: len(FILE_MAGIC)]):
-            raise ValueError(f"{path}: not an ehs-rt telemetry file")
-        return _empty(size)
-    magic, json_len, json_crc = _FILE_HEADER.unpack_from(data)
-    if magic != FILE_MAGIC:
-        raise ValueError(f"{path}: not an ehs-rt telemetry file")
-    raw = data[hb:hb + json_len]
-    if len(raw) < json_len or zlib.crc32(raw) != json_crc:
-        return _empty(size)
-    header = json.loads(raw)
-    if header.get("version") != FORMAT_VERSION or header.get("dtype") != _DTYPE.str:
-        raise ValueError(f"{path}: unsupported telemetry version/dtype {header!r}")
-    columns = tuple(header["columns"])
-    n_cols = len(columns)
-    view = memoryview(data)
-    pos = hb + json_len
-    spans: list[tuple[int, int, int]] = []  # (payload offset, n_rows, first_row)
-    next_row = 0
-    while pos + CHUNK_HEADER_BYTES <= size:
-        magic, n, first_row, cols, crc, _reserved, hcrc = CHUNK_HEADER.unpack_from(data, pos)
-        if (magic != CHUNK_MAGIC or zlib.crc32(view[pos:pos + CHUNK_HEADER_BYTES - 4]) != hcrc
-                or cols != n_cols or n == 0 or first_row < next_row):
-            break
-        start = pos + CHUNK_HEADER_BYTES
-        end = start + n * n_cols * _DTYPE.itemsize
-        if end > size or zlib.crc32(view[start:end]) != crc:
-            break
-        spans.append((start, n, first_row))
-        next_row = first_row + n
-        pos = end
-    total = sum(n for _, n, _ in spans)
-    rows = np.empty((total, n_cols), dtype=np.float64)
-    row_index = np.empty(total, dtype=np.int64)
-    k = 0
-    for start, n, first_row in spans:
-        rows[k:k + n] = np.frombuffer(data, _DTYPE, n * n_cols, start).reshape(n, n_cols)
-        row_index[k:k + n] = np.arange(first_row, first_row + n)
-        k += n
-    return TelemetryData(columns, rows, row_index, len(spans), pos != size, pos, size,
-                         header.get("meta", {}))

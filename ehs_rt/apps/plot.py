@@ -23,25 +23,20 @@ from __future__ import annotations
 
 import argparse
 import sys
-import zipfile
-import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ehs_rt import telemetry as tm
 from ehs_rt.apps.options import add_set_arg, format_window_table
+from ehs_rt.apps.runfile import RunData, RunFileError, cause_name, load_run
 from ehs_rt.config import ConfigError, load_config
 from ehs_rt.config.schema import Config
 from ehs_rt.loop.stats import summarize_us
 from ehs_rt.metrics import sync_and_tracking
-from ehs_rt.record import TEL_COLUMNS
-from ehs_rt.runtime import STATE_NAMES, TELEMETRY_FILE
-from ehs_rt.safety import CAUSE_NAMES
-from ehs_rt.telemetry import read_telemetry
+from ehs_rt.runtime import STATE_NAMES
 
 if TYPE_CHECKING:  # matplotlib is the 'figures' extra: imported where figures are built
     from matplotlib.axes import Axes
@@ -56,46 +51,6 @@ STATE_COLORS = {"configured": "gold", "active": "tab:green", "fault": "tab:red",
 STATE_ALPHA = {"active": 0.06}  # the normal state: barely tinted; the others 0.15
 FAULT_COLOR = "tab:red"
 AXIS_STYLE = ({"color": "tab:blue"}, {"color": "tab:orange", "ls": "--"})  # cylinder 1, 2
-
-
-class RunFileError(ValueError):
-    """RUN cannot be plotted: missing, empty, not telemetry, or without the columns."""
-
-
-@dataclass
-class RunData:
-    """One run's columns (by TEL / SAFETY / TIMING column name) and what is known of it."""
-
-    source: Path
-    kind: str  # "telemetry" or "npz"
-    columns: dict[str, np.ndarray]
-    meta: dict
-    truncated: bool = False
-    lost_rows: int | None = 0  # rows in a damaged or cut tail (None: not known exactly)
-    missing_rows: int = 0  # gaps inside the file (the writer fell a ring behind)
-    row_index: np.ndarray | None = None  # the telemetry file's push number of each row
-    notes: list[str] = field(default_factory=list)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.columns[name]
-
-    def has(self, name: str) -> bool:
-        return name in self.columns
-
-    def __len__(self) -> int:
-        return len(self.columns["time_s"])
-
-    @property
-    def period_s(self) -> float:
-        period = self.meta.get("period_s")
-        if period:
-            return float(period)
-        t = self.columns["time_s"]
-        return float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
-
-    @property
-    def time_s(self) -> np.ndarray:
-        return self.columns["time_s"]
 
 
 @dataclass(frozen=True)
@@ -143,88 +98,6 @@ def _limit_lines(ax: Axes, values: list[float], label: str, style: dict | None =
 
 # --- loading ------------------------------------------------------------------------------
 
-def _lost_in_tail(path: Path, valid_bytes: int) -> tuple[int, bool]:
-    """Rows in the part of a telemetry file after its readable prefix, and whether that count
-    is exact: the row counts of the chunk headers still intact there (a chunk cut short
-    keeps its header); what follows a damaged header cannot be counted."""
-    raw = path.read_bytes()
-    pos, lost = valid_bytes, 0
-    while pos + tm.CHUNK_HEADER_BYTES <= len(raw):
-        magic, n, _first, cols, _crc, _reserved, hcrc = tm.CHUNK_HEADER.unpack_from(raw, pos)
-        if magic != tm.CHUNK_MAGIC or zlib.crc32(raw[pos:pos + tm.CHUNK_HEADER_BYTES - 4]) != hcrc:
-            break
-        lost += n
-        pos += tm.CHUNK_HEADER_BYTES + n * cols * 8
-    return lost, pos >= len(raw)
-
-
-def _load_telemetry(path: Path) -> RunData:
-    try:
-        data = read_telemetry(path)
-    except ValueError as exc:
-        raise RunFileError(f"{exc} (corrupt, or another kind of file)") from None
-    except OSError as exc:
-        raise RunFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if data.file_bytes == 0:
-        raise RunFileError(f"{path}: empty file (0 bytes): the run wrote nothing")
-    if not data.columns:
-        raise RunFileError(f"{path}: the file ends inside its header ({data.file_bytes} "
-                           "bytes): the run stopped as it started; nothing to plot")
-    missing = [c for c in TEL_COLUMNS if c not in data.columns]
-    if missing:
-        raise RunFileError(f"{path}: not the runtime's telemetry: no column(s) "
-                           f"{', '.join(missing)}")
-    lost, exact = _lost_in_tail(path, data.valid_bytes) if data.truncated else (0, True)
-    what = f"{lost} row(s)" if exact else f"at least {lost} row(s)"  # in the headers left
-    if len(data) == 0:
-        raise RunFileError(f"{path}: no rows: the run wrote its header but no complete "
-                           f"chunk of telemetry ({what} in a cut or damaged chunk)")
-    run = RunData(path, "telemetry", data.as_dict(), dict(data.meta), data.truncated,
-                  lost if exact else None, data.missing_rows, row_index=data.row_index)
-    if data.truncated:
-        run.notes.append(f"truncated file: {len(data)} rows read; lost: the {what} of the "
-                         f"cut or damaged chunk(s) in the last "
-                         f"{data.file_bytes - data.valid_bytes} bytes, and any written after")
-    if data.missing_rows:
-        run.notes.append(f"{data.missing_rows} row(s) missing inside the file (the writer "
-                         "fell a ring behind)")
-    return run
-
-
-def _load_npz(path: Path) -> RunData:
-    if path.stat().st_size == 0:
-        raise RunFileError(f"{path}: empty file (0 bytes)")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in npz.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-        raise RunFileError(f"{path}: not a readable .npz file: {exc}") from None
-    missing = [c for c in TEL_COLUMNS if c not in arrays]
-    if missing:
-        raise RunFileError(f"{path}: not the telemetry of ehs-rt run/simulate --out: no "
-                           f"column(s) {', '.join(missing)}")
-    columns = {c: np.asarray(arrays[c], dtype=float) for c in TEL_COLUMNS}
-    if len(columns["time_s"]) == 0:
-        raise RunFileError(f"{path}: no rows")
-    meta = {k: v.item() for k, v in arrays.items() if k not in columns and v.ndim == 0}
-    run = RunData(path, "npz", columns, meta)
-    run.notes.append(".npz: the TEL columns only (no states, faults or timing)")
-    return run
-
-
-def load_run(run: str | Path) -> RunData:
-    """RUN as a run directory, a telemetry file or an .npz; RunFileError says what is wrong."""
-    path = Path(run)
-    if path.is_dir():
-        if not (path / TELEMETRY_FILE).exists():
-            raise RunFileError(f"{path}: no {TELEMETRY_FILE} in this directory (a run "
-                               "directory is written by ehs-rt run --run-dir DIR)")
-        path = path / TELEMETRY_FILE
-    elif not path.exists():
-        raise RunFileError(f"{path}: no such file or directory")
-    return _load_npz(path) if path.suffix == ".npz" else _load_telemetry(path)
-
-
 # --- what the figures mark ------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -232,11 +105,6 @@ class FaultMark:
     time_s: float
     code: int
     cause: str
-
-
-def _cause_name(run: RunData, code: int) -> str:
-    names = run.meta.get("causes") or CAUSE_NAMES
-    return names[code] if 0 <= code < len(names) else f"code {code}"
 
 
 def fault_marks(run: RunData) -> list[FaultMark]:
@@ -247,7 +115,7 @@ def fault_marks(run: RunData) -> list[FaultMark]:
     code = np.nan_to_num(run["fault_code"]).astype(int)
     previous = np.concatenate(([0], code[:-1]))
     starts = np.flatnonzero((code != 0) & (code != previous))
-    return [FaultMark(float(run.time_s[i]), int(code[i]), _cause_name(run, int(code[i])))
+    return [FaultMark(float(run.time_s[i]), int(code[i]), cause_name(run, int(code[i])))
             for i in starts]
 
 
