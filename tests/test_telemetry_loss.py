@@ -22,8 +22,11 @@ import structlog
 
 from ehs_rt import runtime
 from ehs_rt.apps.cli import main
+from ehs_rt.config import load_config
+from ehs_rt.config.schema import plain
 from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.drivers.recorder import Recorder
+from ehs_rt.ehst import file_header
 from ehs_rt.record import TEL_COLUMNS
 from ehs_rt.telemetry import LossReport, TelemetryRing, TelemetryWriter, read_telemetry
 
@@ -46,6 +49,16 @@ def tiny_disk(tmp_path: Path):
 
 
 PAGE = 4096  # tmpfs allocates by page: a file's partly used page takes writes on a full disk
+
+
+def _run_header_pages() -> int:
+    """Pages the header of a run's telemetry file takes (its meta records the whole config
+    and the run), with 2 kB to spare for the run's paths and command line."""
+    meta = {"config": plain(load_config()), "run": {"command": ["x" * 30] * 20}}
+    return -(-(len(file_header(TEL_COLUMNS * 2, meta)) + 2048) // PAGE)
+
+
+HEADER_PAGES = _run_header_pages()  # room for a run's file header, not for its rows
 
 
 def fill(disk: Path, leave_pages: int = 0) -> Path:
@@ -143,7 +156,7 @@ def _run(config, channel: str, run_dir: Path, duration_s: float = 3.0, lockstep:
 
 
 def test_a_run_on_a_full_disk_warns_and_counts_the_rows_lost(config, request, tiny_disk):
-    fill(tiny_disk, leave_pages=1)  # room for the file's header, not for the rows
+    fill(tiny_disk, leave_pages=HEADER_PAGES)
     with structlog.testing.capture_logs() as logs:
         outcome = _run(config, f"tl-{request.node.name}", tiny_disk / "run")
     assert outcome.final_state != "fault"
@@ -158,7 +171,7 @@ def test_a_run_on_a_full_disk_warns_and_counts_the_rows_lost(config, request, ti
 
 def test_telemetry_required_makes_a_full_disk_a_fault_and_exit_3(config, request, tiny_disk,
                                                                   capsys):
-    filler = fill(tiny_disk, leave_pages=1)
+    filler = fill(tiny_disk, leave_pages=HEADER_PAGES)
     # In real time, so that the writer's passes (every 0.25 s) come while the loop runs.
     outcome = _run(config, f"tl-{request.node.name}", tiny_disk / "run", duration_s=2.0,
                    lockstep=False, telemetry_required=True)
@@ -179,7 +192,7 @@ def test_telemetry_required_makes_a_full_disk_a_fault_and_exit_3(config, request
     (tiny_disk / "run" / runtime.TELEMETRY_FILE).unlink()
     (tiny_disk / "run").rmdir()
     filler.unlink()
-    fill(tiny_disk, leave_pages=1)
+    fill(tiny_disk, leave_pages=HEADER_PAGES)
     status = main(["run", "--backend", "virtual", "--lockstep", "--duration", "3", "--quiet",
                    "--channel", f"tl2-{request.node.name}", "--run-dir",
                    str(tiny_disk / "run"), "--set", "safety.telemetry_required=true",
@@ -190,7 +203,7 @@ def test_telemetry_required_makes_a_full_disk_a_fault_and_exit_3(config, request
 
 def test_without_telemetry_required_a_full_disk_is_no_fault_and_exits_0(request, tiny_disk,
                                                                         capsys, tmp_path):
-    fill(tiny_disk, leave_pages=1)
+    fill(tiny_disk, leave_pages=HEADER_PAGES)
     metrics = tmp_path / "m.json"
     status = main(["run", "--backend", "virtual", "--lockstep", "--duration", "2", "--quiet",
                    "--channel", f"tl-{request.node.name}", "--run-dir", str(tiny_disk / "run"),

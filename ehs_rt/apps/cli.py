@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     """``ehs-rt ARGS``: the exit status of the command, or 2 when it cannot start."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    # As typed, for the records a command writes (the run's telemetry file).
+    args.command_line = ["ehs-rt", *(sys.argv[1:] if argv is None else argv)]
     # The command logs through the bounded queue: a log line never stalls or ends a loop.
     log.configure(queued=True)
     try:

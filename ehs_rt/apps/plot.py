@@ -22,7 +22,9 @@ curves is named in a corner instead of squeezing them.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
+import textwrap
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
@@ -309,6 +311,23 @@ TIMING_HISTOGRAMS = (("wake_latency_s", "wake-up latency", "tab:blue"),
 
 # --- the figures ------------------------------------------------------------------------------
 
+def provenance_lines(meta: dict, width: int = 64) -> list[str]:
+    """Where, when and how the run ran, from its telemetry file's record (format version 2;
+    none for an older file or an .npz): start (UTC), host, version, recording, command."""
+    run = meta.get("run")
+    if not run:
+        return []
+    start = str(run.get("start_utc", "?")).replace("T", " ").split(".")[0]
+    lines = [f"started {start} UTC on {run.get('host', '?')}, ehs-rt "
+             f"{run.get('ehs_rt_version', '?')}"]
+    if run.get("record_file"):
+        lines.append(f"CAN recording: {Path(run['record_file']).name}")
+    if run.get("command"):
+        lines += textwrap.wrap(shlex.join(run["command"]), width, initial_indent="command: ",
+                               subsequent_indent="  ", break_on_hyphens=False)
+    return lines
+
+
 def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> str:
     """The summary page's text: setup, cycles, per-window errors, timing, faults."""
     meta = run.meta
@@ -318,6 +337,7 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
              f"gains {meta.get('gains', '?')}{mode}",
              f"{run.source.name}: {len(run)} cycles, {t[0]:.3f} - {t[-1]:.3f} s, "
              f"T = {run.period_s * 1e3:g} ms"]
+    lines += provenance_lines(meta)
     lines += run.notes
     if run.has("state"):
         names = meta.get("states") or STATE_NAMES

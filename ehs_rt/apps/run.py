@@ -131,7 +131,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  lockstep=args.lockstep, duration_s=args.duration,
                                  record_path=args.record, progress=not args.quiet,
                                  run_dir=args.run_dir, stop=stop, reset=reset,
-                                 on_fault=args.on_fault, inject=tuple(args.inject))
+                                 on_fault=args.on_fault, inject=tuple(args.inject),
+                                 command=tuple(getattr(args, "command_line", sys.argv)))
     try:
         outcome = runtime.run(config, options)
     except (ConfigError, HardwareError, ValueError):

@@ -7,6 +7,7 @@ written here is also the message a user sees.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -456,3 +457,20 @@ class Config:
     @property
     def period_s(self) -> float:
         return 1.0 / self.runtime.rate_hz
+
+
+def plain(value: Any) -> Any:
+    """A config object as JSON's values, for a record of what a run ran with: a dataclass as a
+    dict of its fields (every one, defaults too), a mapping as a dict, a tuple as a list, a
+    path as a string, and a float that JSON cannot hold (inf, nan) as its name."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)

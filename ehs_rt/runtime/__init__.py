@@ -11,20 +11,24 @@ deadline start + k T on the monotonic clock.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import json
 import math
 import os
 import resource
+import socket
 import sys
 import threading
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+import ehs_rt
 from ehs_rt import hal, log
 from ehs_rt import record as rec
-from ehs_rt.config.schema import Config, ConfigError, SafetyConfig
+from ehs_rt.config.schema import Config, ConfigError, SafetyConfig, plain
 from ehs_rt.control.controllers import Controller
 from ehs_rt.control.trajectory import trajectory_vector
 from ehs_rt.drivers import backend_class
@@ -125,6 +129,7 @@ class RunOptions:
     reset: Flag | threading.Event | AtCycle | None = None  # set: reset a latched fault
     on_fault: str | None = None  # hold | exit (default: safety.yaml)
     inject: tuple[str, ...] = ()  # faults for the in-process plant, KIND:TARGET@TIME[:ARGS]
+    command: tuple[str, ...] = ()  # the command line that started the run, for its record
 
 
 @dataclass
@@ -271,6 +276,33 @@ class _Recordings:
         return None
 
 
+def provenance(config: Config, options: RunOptions) -> dict:
+    """What a run's telemetry file records of where, when and how it ran, so that the file
+    alone lines it up with its CAN recording and reproduces it: the wall clock (UTC) when
+    the file is opened, just before the first cycle; host, ehs-rt version, command line, the
+    recording's file name, and the options that are not config (the config is recorded
+    whole beside this)."""
+    now_s = time.time()
+    return {
+        "start_utc": datetime.datetime.fromtimestamp(now_s, datetime.UTC).isoformat(
+            timespec="microseconds"),
+        "start_unix_s": now_s,
+        "host": socket.gethostname(),
+        "ehs_rt_version": ehs_rt.__version__,
+        "python": sys.version.split()[0],
+        "pid": os.getpid(),
+        "command": list(options.command),
+        "config_dir": config.directory,
+        "overrides": list(config.overrides),
+        "record_file": options.record_path,
+        "backend": options.backend or config.hardware.backend,
+        "channel": options.channel or config.hardware.channel,
+        "duration_s": options.duration_s,
+        "on_fault": options.on_fault or (config.safety.on_fault if config.safety else None),
+        "inject": list(options.inject),
+    }
+
+
 def _open_run_dir(stack: contextlib.ExitStack, config: Config,
                   options: RunOptions) -> TelemetryWriter | None:
     """The run directory's telemetry file, closed (and its losses told) by ``stack``."""
@@ -284,7 +316,8 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config,
             "case": options.case, "controller": options.controller,
             "gains": config.gains.name, "period_s": config.period_s,
             "lockstep": options.lockstep, "states": list(STATE_NAMES),
-            "causes": list(CAUSE_NAMES)})
+            "causes": list(CAUSE_NAMES), "run": provenance(config, options),
+            "config": plain(config)})
     except OSError as exc:  # a full disk already, a file where the directory should be
         raise OutputError(f"--run-dir {run_dir}: cannot write {run_dir / TELEMETRY_FILE}: "
                           f"{describe_error(exc)}") from exc
