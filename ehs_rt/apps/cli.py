@@ -18,6 +18,7 @@ from ehs_rt.apps import (
     dbc,
     devices,
     evaluate,
+    export,
     identify,
     monitor,
     plot,
@@ -32,7 +33,7 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
+APPS = (plot, export, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
         identify, evaluate, safety_table, bench, dbc)
 
 

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ehs_rt.apps.options import add_set_arg, format_window_table
-from ehs_rt.apps.runfile import RunData, RunFileError, cause_name, load_run
+from ehs_rt.apps.runfile import RunData, RunFileError, add_run_arg, cause_name, load_run, tell_notes
 from ehs_rt.config import ConfigError, load_config
 from ehs_rt.config.schema import Config
 from ehs_rt.loop.stats import summarize_us
@@ -442,8 +442,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except ImportError as exc:
         print(f"ehs-rt plot: {exc} (pip install 'ehs-rt[figures]')", file=sys.stderr)
         return 2
-    for note in run.notes:
-        print(f"ehs-rt plot: {run.source}: {note}", file=sys.stderr)
+    tell_notes("plot", run)
     out_dir = Path(args.out) if args.out else run.source.parent
     limits = None if args.no_limits else Limits.from_config(config)
     figures = build_figures(run, config.runtime.windows_s, limits)
@@ -459,8 +458,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      "timing, faults, and a one-page summary",
         description="Figures of a run directory (ehs-rt run --run-dir), its telemetry.ehst, "
                     "or an .npz of run/simulate --out. Prints the paths written.")
-    p.add_argument("run", metavar="RUN",
-                   help="a run directory, a telemetry.ehst file or an .npz file")
+    add_run_arg(p)
     p.add_argument("--out", metavar="DIR", default=None,
                    help="where the PNGs go (default: beside the telemetry file)")
     p.add_argument("--config", metavar="DIR", default=None,

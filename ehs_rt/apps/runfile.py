@@ -4,6 +4,8 @@ wrong with a missing, empty, cut or corrupt file."""
 
 from __future__ import annotations
 
+import argparse
+import sys
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +35,7 @@ class RunData:
     missing_rows: int = 0  # gaps inside the file (the writer fell a ring behind)
     row_index: np.ndarray | None = None  # the telemetry file's push number of each row
     notes: list[str] = field(default_factory=list)
+    version: int = 0  # the telemetry file's format version (0: an .npz)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.columns[name]
@@ -80,7 +83,8 @@ def _load_telemetry(path: Path) -> RunData:
         raise RunFileError(f"{path}: no rows: the run wrote its header but no complete "
                            f"chunk of telemetry ({what} in a cut or damaged chunk)")
     run = RunData(path, "telemetry", data.as_dict(), dict(data.meta), data.truncated,
-                  lost if exact else None, data.missing_rows, row_index=data.row_index)
+                  lost if exact else None, data.missing_rows, row_index=data.row_index,
+                  version=data.version)
     if data.truncated:
         run.notes.append(f"truncated file: {len(data)} rows read; lost: the {what} of the "
                          f"cut or damaged chunk(s) in the last "
@@ -135,3 +139,15 @@ def state_name(run: RunData, code: int) -> str:
     """The runtime state of ``code`` (the run's own table, else today's)."""
     names = run.meta.get("states") or STATE_NAMES
     return names[code] if 0 <= code < len(names) else f"state {code}"
+
+
+def add_run_arg(p: argparse.ArgumentParser) -> None:
+    """The RUN argument of a command that reads a run back (:func:`load_run`)."""
+    p.add_argument("run", metavar="RUN",
+                   help="a run directory, a telemetry.ehst file or an .npz file")
+
+
+def tell_notes(command: str, run: RunData) -> None:
+    """What the loading noticed (a cut tail, missing rows, an .npz's columns), on stderr."""
+    for note in run.notes:
+        print(f"ehs-rt {command}: {run.source}: {note}", file=sys.stderr)
