@@ -224,6 +224,18 @@ def _json_schema(table: Table, topic: str, columns: tuple[str, ...]) -> dict[str
             "properties": {name: prop(name) for name in keys + columns}}
 
 
+def _json_texts(values: np.ndarray) -> list[str]:
+    """Each value as JSON text, the same as json.dumps writes it; a NaN or an infinity (no
+    JSON number) as null. Formatted per column, not per message: a 1 h run is 4.3 million
+    messages."""
+    if values.dtype == object:
+        names = {v: json.dumps(v) for v in set(values.tolist())}
+        return [names[v] for v in values.tolist()]
+    if values.dtype.kind == "i":
+        return [str(v) for v in values.tolist()]
+    return [repr(v) if math.isfinite(v) else "null" for v in values.tolist()]
+
+
 def write_mcap(table: Table, path: Path, progress: Progress) -> None:
     from mcap.writer import Writer
 
@@ -248,16 +260,15 @@ def write_mcap(table: Table, path: Path, progress: Progress) -> None:
             **{k: str(table.metadata[k]) for k in ("case", "controller", "gains")
                if k in table.metadata}})
         time_s = table.columns["time_s"]
+        templates = ["{" + ",".join(f"{json.dumps(n)}:%s" for n in names) + "}"
+                     for _, names in channels]
         for first, end in table.blocks():
             log_ns = np.round((start_s + time_s[first:end]) * 1e9).astype(np.int64).tolist()
-            for channel, names in channels:
-                block = [[None if isinstance(v, float) and not math.isfinite(v) else v
-                          for v in table.columns[n][first:end].tolist()] for n in names]
-                for k, row in enumerate(zip(*block, strict=True)):
+            texts = {n: _json_texts(v[first:end]) for n, v in table.columns.items()}
+            for (channel, names), template in zip(channels, templates, strict=True):
+                for k, row in enumerate(zip(*(texts[n] for n in names), strict=True)):
                     writer.add_message(channel, log_time=log_ns[k], publish_time=log_ns[k],
-                                       sequence=first + k,
-                                       data=json.dumps(dict(zip(names, row, strict=True)),
-                                                       separators=(",", ":")).encode())
+                                       sequence=first + k, data=(template % row).encode())
             progress.update(end)
         writer.finish()
 
