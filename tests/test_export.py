@@ -324,3 +324,17 @@ def test_an_npz_exports_its_telemetry_columns(tmp_path, capsys):
     assert list(df.columns) == list(TEL_COLUMNS) and len(df) == len(arrays["time_s"])
     assert df.attrs["ehs_rt"]["controller"] == "pid"
     assert df.attrs["ehs_rt"]["source_kind"] == "npz"
+
+
+def test_an_export_that_fails_leaves_nothing(recorded, tmp_path, capsys, monkeypatch):
+    run_dir, *_ = recorded
+
+    def interrupted(table, path, progress):
+        path.write_text("half a file")
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(export.WRITERS, "csv", interrupted)
+    assert cli.main(["export", str(run_dir), "--format", "csv",
+                     "--out", str(tmp_path / "x.csv")]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

@@ -352,12 +352,16 @@ COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune
             "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
             "plot": ["run-dir"], "evaluate": [], "dbc": [],
             "devices": []}
+# ... and those that load none: export converts a run's file, whose record holds its config.
+NO_CONFIG = {"export"}
 
 
 def test_every_command_that_loads_config_takes_set() -> None:
     sub = next(a for a in cli.build_parser()._actions
                if isinstance(a, argparse._SubParsersAction))
-    assert set(COMMANDS) == set(sub.choices)  # a new command is added here too
+    assert set(COMMANDS) | NO_CONFIG == set(sub.choices)  # a new command is added here too
+    for command in NO_CONFIG:  # no --set that would do nothing
+        assert "--set" not in sub.choices[command]._option_string_actions, command
     for command, extra in COMMANDS.items():
         args = cli.build_parser().parse_args([command, *extra, "--set", "runtime.rate_hz=300",
                                               "--set", "plant.substeps=2"])

@@ -407,6 +407,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"ehs-rt export: cannot write {out}: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # the partial file is gone already (export's finally)
+        print(f"ehs-rt export: interrupted: {out} not written", file=sys.stderr)
+        return 130
     for path in written:
         print(path)
     return 0
