@@ -351,7 +351,7 @@ def test_check_directory_sets_gains_in_the_default_set_only(cfg: Path) -> None:
 COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune": [],
             "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
             "plot": ["run-dir"], "evaluate": [], "dbc": [],
-            "devices": []}
+            "devices": [], "identify": ["run-dir", "--out", "fitted"]}
 # ... and those that load none: export converts a run's file, whose record holds its config.
 NO_CONFIG = {"export"}
 

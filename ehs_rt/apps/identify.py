@@ -49,7 +49,7 @@ import numpy as np
 import yaml
 
 from ehs_rt.apps.options import add_config_args, config_from_args
-from ehs_rt.apps.plot import RunData, RunFileError, load_run
+from ehs_rt.apps.runfile import RunData, RunFileError, load_run
 from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config, CylinderParams, PlantConfig
 
