@@ -18,6 +18,7 @@ from ehs_rt.apps import (
     dbc,
     devices,
     evaluate,
+    export,
     identify,
     monitor,
     plot,
@@ -32,7 +33,7 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
+APPS = (plot, export, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
         identify, evaluate, safety_table, bench, dbc)
 
 
@@ -75,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     """``ehs-rt ARGS``: the exit status of the command, or 2 when it cannot start."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    # As typed, for the records a command writes (the run's telemetry file).
+    args.command_line = ["ehs-rt", *(sys.argv[1:] if argv is None else argv)]
     # The command logs through the bounded queue: a log line never stalls or ends a loop.
     log.configure(queued=True)
     # A cold numba cache compiles for tens of seconds before anything else happens: said on

@@ -151,7 +151,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  # the line would be noise (and its redraws \r).
                                  progress=not args.quiet and log.is_tty(sys.stderr),
                                  run_dir=args.run_dir, stop=stop, reset=reset,
-                                 on_fault=args.on_fault, inject=tuple(args.inject))
+                                 on_fault=args.on_fault, inject=tuple(args.inject),
+                                 command=tuple(getattr(args, "command_line", sys.argv)))
     try:
         outcome = runtime.run(config, options)
     except (ConfigError, HardwareError, ValueError):
