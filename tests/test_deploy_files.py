@@ -119,7 +119,8 @@ def sim() -> dict:
     return parse_unit(SYSTEMD / "ehs-sim.service")
 
 
-SYSTEMD_ENV = {"STATE_DIRECTORY": "/var/lib/ehs-rt", "CACHE_DIRECTORY": "/var/cache/ehs-rt",
+SYSTEMD_ENV = {"STATE_DIRECTORY": "/var/lib/ehs-rt", "RUNTIME_DIRECTORY": "/run/ehs-rt",
+               "CACHE_DIRECTORY": "/var/cache/ehs-rt",
                "INVOCATION_ID": "0123456789abcdef0123456789abcdef"}
 
 
@@ -278,6 +279,10 @@ def test_controller_command_line(rt, env_source):
     # Each start's telemetry in a directory of its own, under StateDirectory=.
     assert args.run_dir == f"/var/lib/ehs-rt/runs/{SYSTEMD_ENV['INVOCATION_ID']}"
     assert (args.fifo, args.cpus, args.mlock) == (80, "1", True)
+    # The operator's control socket (ehs-rt ctl) in RuntimeDirectory=.
+    assert args.control_socket == "/run/ehs-rt/control.sock"
+    assert one(rt, "Service", "RuntimeDirectory") == "ehs-rt"
+    assert build_parser().parse_args(["ctl", "status"]).socket is None  # its default: there
     pre = rt["Service"]["ExecStartPre"]
     assert any("setup-can.sh --wait ${EHS_RT_CHANNEL}" in p for p in pre)
 

@@ -352,8 +352,9 @@ COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune
             "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
             "plot": ["run-dir"], "evaluate": [], "dbc": [],
             "devices": [], "identify": ["run-dir", "--out", "fitted"]}
-# ... and those that load none: export converts a run's file, whose record holds its config.
-NO_CONFIG = {"export"}
+# ... and those that load none: export converts a run's file, whose record holds its config;
+# ctl talks to a running run, whose config is loaded.
+NO_CONFIG = {"export", "ctl"}
 
 
 def test_every_command_that_loads_config_takes_set() -> None:

@@ -46,7 +46,8 @@ def service_argv(state_dir: Path, config_dir: Path) -> list[str]:
     # 80 on CPU 1 of this shared 2-core machine starves the sim node, whose frames then come
     # late (sensor_late) -- a fault, safe command, no motion either, but not what is tested.
     env = {**environment(unit), **SYSTEMD_ENV, **env_file(SYSTEMD / "ehs-rt.env"),
-           "STATE_DIRECTORY": str(state_dir), "EHS_RT_RT_ARGS": ""}
+           "STATE_DIRECTORY": str(state_dir), "RUNTIME_DIRECTORY": str(state_dir),
+           "EHS_RT_RT_ARGS": ""}
     argv = command_line(one(unit, "Service", "ExecStart"), env)
     assert argv[0] == "/opt/ehs-rt/venv/bin/ehs-rt"
     assert "--setpoint" not in argv and "--case" not in argv  # the default decides

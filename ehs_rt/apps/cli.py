@@ -15,6 +15,7 @@ from ehs_rt import __version__, jit_cache, log
 from ehs_rt.apps import (
     bench,
     check_config,
+    ctl,
     dbc,
     devices,
     evaluate,
@@ -33,8 +34,8 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, export, monitor, devices, check_config, simulate, run, sim_node, reproduce, tune,
-        identify, evaluate, safety_table, bench, dbc)
+APPS = (plot, export, monitor, devices, check_config, simulate, run, ctl, sim_node, reproduce,
+        tune, identify, evaluate, safety_table, bench, dbc)
 
 
 class DefaultsFormatter(argparse.HelpFormatter):

@@ -67,7 +67,7 @@ CODE_COLUMNS = ("state", "fault_code")  # integer codes; names beside them
 METADATA_KEY = "ehs_rt"
 # MCAP: one channel per signal group; a column in no group goes to /ehs_rt/other.
 MCAP_GROUPS = (
-    ("reference", ("reference_m",)),
+    ("reference", ("reference_m", "setpoint_m")),
     ("cylinder1", ("position1_m", "velocity1_m_s", "p1_cyl1_pa", "p2_cyl1_pa", "command1_v")),
     ("cylinder2", ("position2_m", "velocity2_m_s", "p1_cyl2_pa", "p2_cyl2_pa", "command2_v")),
     ("force", ("internal_force_n", "force_adjust_v", "e_f")),
@@ -425,7 +425,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "FILE.json), Foxglove (mcap) or an MDF tool (mf4). Prints the paths "
                     f"written. parquet, mcap and mf4 need the extra: {INSTALL_HINT}.")
     add_run_arg(p)
-    p.add_argument("--format", choices=tuple(FORMATS), required=True)
+    p.add_argument("--format", choices=tuple(FORMATS), required=True,
+                   help="parquet (pandas, pyarrow), csv, mcap (Foxglove), mf4 (MDF tools)")
     p.add_argument("--out", metavar="FILE", default=None,
                    help="the output file (default: beside the telemetry, e.g. "
                         "DIR/telemetry.parquet)")

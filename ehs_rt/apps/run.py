@@ -152,6 +152,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  progress=not args.quiet and log.is_tty(sys.stderr),
                                  run_dir=args.run_dir, stop=stop, reset=reset,
                                  on_fault=args.on_fault, inject=tuple(args.inject),
+                                 control_socket=args.control_socket,
+                                 control_group=args.control_group,
                                  command=tuple(getattr(args, "command_line", sys.argv)))
     try:
         outcome = runtime.run(config, options)
@@ -285,6 +287,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", metavar="DIR", default=None,
                    help="write every cycle's telemetry and timing to DIR/telemetry.ehst "
                         "(crash-tolerant; read with ehs_rt.telemetry.read_telemetry)")
+    p.add_argument("--control-socket", metavar="PATH", default=None,
+                   help="a Unix-domain socket (mode 0660) for ehs-rt ctl: status, hold, move, "
+                        "setpoint, reset, gains, stop (docs/operator.md)")
+    p.add_argument("--control-group", metavar="GROUP", default=None,
+                   help="the group that may use the control socket (default: the process's)")
     p.add_argument("--on-fault", choices=["hold", "exit"], default=None,
                    help="after a fault: hold the safe state until reset (SIGUSR1) or stop, "
                         "or exit (default: safety.yaml)")

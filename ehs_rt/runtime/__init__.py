@@ -40,6 +40,9 @@ from ehs_rt.loop.stats import TIMING_COLUMNS, TimingLog
 from ehs_rt.metrics import SyncTracking
 from ehs_rt.notify import Notifier
 from ehs_rt.progress import Progress
+from ehs_rt.runtime import commands
+from ehs_rt.runtime.commands import Commander
+from ehs_rt.runtime.control_socket import ControlServer, ControlSocketError, Mailbox
 from ehs_rt.runtime.cycle import (
     ACTIVE,
     CONFIGURED,
@@ -131,6 +134,10 @@ class RunOptions:
     reset: Flag | threading.Event | AtCycle | None = None  # set: reset a latched fault
     on_fault: str | None = None  # hold | exit (default: safety.yaml)
     inject: tuple[str, ...] = ()  # faults for the in-process plant, KIND:TARGET@TIME[:ARGS]
+    # The operator's control socket (ehs-rt ctl; ehs_rt/runtime/control_socket.py), and the
+    # group that may use it (None: the process's own).
+    control_socket: str | None = None
+    control_group: str | None = None
     command: tuple[str, ...] = ()  # the command line that started the run, for its record
 
 
@@ -386,6 +393,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
                     fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
                     lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
                 log.get().info("rt_setup", step=line)
+            mailbox = _open_control_socket(files, cycle, config, options, plan)
             if options.record_path:
                 try:
                     recordings.recorder = Recorder(backend.interface, backend.channel,
@@ -399,7 +407,8 @@ def run(config: Config, options: RunOptions) -> RunResult:
             # first cycle would let the amplifiers' communication timeout expire.
             with FrozenGc(loop_cfg.freeze_gc):
                 _configure(cycle, config, options, plan, load_percent)
-                startup_s = _cycles(cycle, scheduler, plan, options, progress, recordings)
+                startup_s = _cycles(cycle, scheduler, plan, options, progress, recordings,
+                                    mailbox)
         except BaseException as exc:
             # Whatever broke, the valves get the safe command before the process goes on.
             backend.error()
@@ -425,8 +434,28 @@ def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _
                    on_fault=plan.safety.on_fault, bus_load_percent=round(load_percent, 1))
 
 
+def _open_control_socket(stack: contextlib.ExitStack, cycle: ControlCycle, config: Config,
+                         options: RunOptions, plan: _Plan) -> Mailbox:
+    """The operator's requests, from the control socket if the run has one (closed by
+    ``stack``); an empty mailbox otherwise."""
+    mailbox = Mailbox()
+    if options.control_socket:
+        stroke_m = (plan.safety.soft_stroke_min_m, plan.safety.soft_stroke_max_m)
+        commander = Commander(cycle, config, options.controller, stroke_m)
+        try:
+            server = ControlServer(options.control_socket, mailbox, options.control_group,
+                                   prepare=commander.prepare)
+        except ControlSocketError as exc:
+            raise OutputError(f"--control-socket: {exc}") from exc
+        stack.callback(server.close)
+        log.get().info("control_socket", path=str(server.path),
+                       group=options.control_group)
+    return mailbox
+
+
 def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
-            options: RunOptions, progress: Progress, recordings: _Recordings) -> float:
+            options: RunOptions, progress: Progress, recordings: _Recordings,
+            mailbox: Mailbox) -> float:
     """The loop: wait for the deadline, reset if asked, one cycle, until the end. Returns
     the process's age at the first cycle (s)."""
     clock, notifier, period, rows = cycle.clock, cycle.notifier, cycle.period_s, cycle.rows
@@ -448,6 +477,8 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
         if reset is not None and reset.is_set():
             reset.clear()
             cycle.reset(k)
+        if mailbox:  # an operator's command, at the cycle boundary (one a cycle)
+            commands.apply(cycle, k, mailbox.take())
         latency = float("nan") if lockstep else wake - scheduler.deadline(k)
         t_end = cycle.step(k, wake, latency, last_wake)
         last_wake = wake
@@ -459,7 +490,8 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
             cycle.telemetry_lost(k, rows_lost=lost[0], frames_lost=lost[1],
                                  error=recordings.cause())
         progress.update(k * period)
-        if (stop is not None and stop.is_set()) or (cycle.state == FAULT and exit_on_fault):
+        if ((stop is not None and stop.is_set()) or cycle.stop_requested
+                or (cycle.state == FAULT and exit_on_fault)):
             break
         if lockstep:
             scheduler.cycle += 1

@@ -27,6 +27,7 @@ import socket
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +35,7 @@ MAX_REQUEST_BYTES = 4096
 CLIENT_DEADLINE_S = 2.0  # a client has this long to send its line and take its answer
 LOOP_ANSWER_S = 2.0  # the loop answers at its next cycle boundary: far within this
 SOCKET_NAME = "control.sock"
+FLUSH_S = 0.2  # at the end, each answer still owed gets this long to go out
 
 
 class ControlSocketError(OSError):
@@ -47,6 +49,7 @@ class Request:
     words: list[str]
     answer: dict | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    payload: object = None  # what the server thread's ``prepare`` made for the loop
 
     def reply(self, **answer: object) -> None:
         self.answer = {"ok": True, **answer}
@@ -99,9 +102,12 @@ class ControlServer:
     thread until :meth:`close`. Each complete request line goes to ``mailbox``."""
 
     def __init__(self, path: str | os.PathLike[str], mailbox: Mailbox,
-                 group: str | None = None):
+                 group: str | None = None,
+                 prepare: Callable[[Request], bool] | None = None):
         self.path = Path(path)
         self.mailbox = mailbox
+        # In this thread, before the loop sees a request: its slow part (False: answered).
+        self.prepare = prepare
         self.clients_served = 0
         self.clients_dropped = 0  # timed out or too long
         gid = -1
@@ -141,12 +147,13 @@ class ControlServer:
         self._thread.start()
 
     def close(self) -> None:
-        """Stop serving, refuse what is still waiting, remove the socket file."""
+        """Refuse what still waits for the loop, send the answers owed, stop serving,
+        remove the socket file."""
+        while (request := self.mailbox.take()) is not None:
+            request.refuse("the run is ending")
         with contextlib.suppress(OSError):
             os.write(self._stop_w, b"x")
         self._thread.join(timeout=5.0)
-        while (request := self.mailbox.take()) is not None:
-            request.refuse("the run is ending")
         for fd in (self._stop_r, self._stop_w):
             with contextlib.suppress(OSError):
                 os.close(fd)
@@ -164,6 +171,11 @@ class ControlServer:
                 now = time.monotonic()
                 for fd, client in list(clients.items()):
                     if self._progress(client, now):
+                        # Asked for writability only while there is an answer to send: a
+                        # socket is nearly always writable, and the thread would spin.
+                        events = selectors.EVENT_WRITE if client.outbox else selectors.EVENT_READ
+                        if sel.get_key(client.sock).events != events:
+                            sel.modify(client.sock, events)
                         continue
                     sel.unregister(client.sock)
                     client.sock.close()
@@ -175,6 +187,7 @@ class ControlServer:
                     timeout = min(timeout, now + 0.002)
                 for key, events in sel.select(max(timeout - now, 0.0)):
                     if key.data == "stop":
+                        self._flush(clients.values())
                         return
                     if key.fileobj is self._sock:
                         self._accept(sel, clients)
@@ -189,6 +202,19 @@ class ControlServer:
                 client.sock.close()
             sel.close()
 
+    @staticmethod
+    def _flush(clients: Iterable[_Client]) -> None:
+        """At the end: the answers the loop gave (its last, ``stop``'s, among them) still go
+        out, each with a short deadline of its own."""
+        for client in clients:
+            request = client.request
+            if not client.outbox and request is not None and request.done.is_set():
+                client.outbox = _line(request.answer or {"ok": False, "error": "no answer"})
+            if client.outbox and not client.finished:
+                with contextlib.suppress(OSError):
+                    client.sock.settimeout(FLUSH_S)
+                    client.sock.sendall(client.outbox)
+
     def _accept(self, sel: selectors.BaseSelector, clients: dict[int, _Client]) -> None:
         try:
             sock, _ = self._sock.accept()
@@ -196,7 +222,7 @@ class ControlServer:
             return
         sock.setblocking(False)
         clients[sock.fileno()] = _Client(sock, time.monotonic() + CLIENT_DEADLINE_S)
-        sel.register(sock, selectors.EVENT_READ | selectors.EVENT_WRITE, None)
+        sel.register(sock, selectors.EVENT_READ, None)
 
     def _read(self, client: _Client) -> None:
         if client.request is not None or client.outbox:
@@ -224,10 +250,18 @@ class ControlServer:
         if not words:
             client.outbox = _line({"ok": False, "error": "empty request (try: status)"})
             return
-        client.request = Request(words)
+        client.request = request = Request(words)
         client.asked_s = time.monotonic()
         client.deadline_s = client.asked_s + LOOP_ANSWER_S + CLIENT_DEADLINE_S
-        self.mailbox.put(client.request)
+        if self.prepare is not None:
+            try:
+                to_loop = self.prepare(request)
+            except Exception as exc:  # a bug in a command must not end the socket's thread
+                request.refuse(f"internal error: {exc!r}")
+                to_loop = False
+            if not to_loop:
+                return  # answered: the next pass sends it
+        self.mailbox.put(request)
 
     def _write(self, client: _Client) -> None:
         if not client.outbox:

@@ -118,6 +118,7 @@ class ControlCycle:
         self.setpoint_from_bus = source.from_bus
         self.sync_peak_m = np.zeros(1)  # max |y1 - y2| of the cycles that sent a command
         self.ready_sent = False
+        self.stop_requested = False  # by an operator's command (ehs-rt ctl stop)
         self.start_m = source.start_m  # where each activation starts (None: anywhere)
         self.safe_v = tuple(float(v) for v in backend.safe_commands())
         self.command_v = np.array(self.safe_v)  # the valve command in force
@@ -194,6 +195,29 @@ class ControlCycle:
         self.controller.reset()
         self.configured_at = k
         self.enter(CONFIGURED, k, reset=cleared)
+
+    @property
+    def state_name(self) -> str:
+        return STATE_NAMES[self.state]
+
+    def switch_source(self, k: int, source: setpoint.Source, hold_at_m: float | None = None
+                      ) -> float:
+        """An operator's new set-point source (ehs-rt ctl), from cycle k: it starts where the
+        set-point is now (the limiter goes on from there, so the switch is bumpless), a
+        relative source about that point, or about ``hold_at_m`` (move). Before activation
+        it is the source the activation starts. Returns where the set-point was."""
+        here_m = float(self.limiter[setpoint.LS_REFERENCE_M])
+        if source.sp[setpoint.SP_RELATIVE] != 0.0:
+            source.sp[setpoint.SP_BASE_M] = here_m if hold_at_m is None else hold_at_m
+        self.source = source
+        self.setpoint_from_bus = source.from_bus
+        if self.state == ACTIVE:
+            self.k_active = k  # the source's own time starts now
+        else:
+            self.start_m = source.start_m
+        self.log.info("setpoint", cycle=k, source=source.label, from_m=round(here_m, 9),
+                      state=self.state_name)
+        return here_m
 
     def stop(self, k: int) -> None:
         if self.state != FAULT:
