@@ -259,9 +259,10 @@ def test_two_processes_over_udp_multicast_bring_up_and_run(tmp_path):
     run_out = (tmp_path / "run.out").read_text()
     assert proc.returncode == 0, (time.monotonic() - t0, run_out[-2000:],
                                   (tmp_path / "run.err").read_text()[-2000:])
-    assert '"canopen_done"' in run_out
-    assert "FAULT" not in run_out
-    assert "400 cycles" in run_out
+    run_err = (tmp_path / "run.err").read_text()
+    assert '"canopen_done"' in run_out  # the log events on stdout, the summary on stderr
+    assert "FAULT" not in run_err
+    assert "400 cycles" in run_err
 
 
 # --- the devices' injected faults ------------------------------------------------------------
@@ -318,12 +319,12 @@ def _fault_time_s(out: str) -> float:
 
 
 def test_an_injected_emcy_is_the_latched_fault_emcy_exit_3(capsys, tmp_path, co_map):
-    rc, out, err, frames = _cli_run(capsys, tmp_path, "co-emcy", "--inject",
+    rc, _stdout, err, frames = _cli_run(capsys, tmp_path, "co-emcy", "--inject",
                                     "emcy:valve1@1.0:0x5000")
-    assert rc == 3, err
-    assert "emcy" in out and "device=valve1" in out and "error_code=0x5000" in out
-    assert "meaning=device hardware" in out
-    assert _fault_time_s(out) == pytest.approx(1.0, abs=0.006)
+    assert rc == 3, err  # the summary and its FAULT line are on stderr
+    assert "emcy" in err and "device=valve1" in err and "error_code=0x5000" in err
+    assert "meaning=device hardware" in err
+    assert _fault_time_s(err) == pytest.approx(1.0, abs=0.006)
     assert any(m.arbitration_id == cp.EMCY_BASE + 1 for m in frames)
 
 
@@ -331,25 +332,25 @@ def test_an_injected_emcy_is_the_latched_fault_emcy_exit_3(capsys, tmp_path, co_
 def test_a_node_dropping_out_of_operational_mid_run_is_a_latched_fault(capsys, tmp_path,
                                                                        co_config, co_map,
                                                                        node):
-    rc, out, err, frames = _cli_run(capsys, tmp_path, f"co-preop-{node}", "--inject",
+    rc, _stdout, err, frames = _cli_run(capsys, tmp_path, f"co-preop-{node}", "--inject",
                                     f"pre_operational:{node}@1.0")
-    assert rc == 3, err
+    assert rc == 3, err  # the summary and its FAULT line are on stderr
     period_s = co_config.period_s
     if node == "valve1":
         # Its RPDOs go unused (the valve at its fail-safe spool); its next heartbeat says so.
-        assert "node_not_operational" in out and f"device={node}" in out
-        assert "state=PRE-OPERATIONAL" in out
+        assert "node_not_operational" in err and f"device={node}" in err
+        assert "state=PRE-OPERATIONAL" in err
         hb_s = co_config.hardware.canopen.heartbeat_period_ms / 1e3
-        assert 1.0 <= _fault_time_s(out) <= 1.0 + hb_s + period_s
+        assert 1.0 <= _fault_time_s(err) <= 1.0 + hb_s + period_s
     else:
         # A sensor's PDOs stop at once: missing frames or its heartbeat, whichever first.
-        fault = next(x for x in out.splitlines() if x.startswith("FAULT"))
+        fault = next(x for x in err.splitlines() if x.startswith("FAULT"))
         assert ("node_not_operational" in fault and f"device={node}" in fault) or (
             "sensor_missing" in fault)
         bound_s = (co_config.safety.max_missing_cycles + 1) * period_s
-        assert 1.0 <= _fault_time_s(out) <= 1.0 + bound_s + 1e-9
+        assert 1.0 <= _fault_time_s(err) <= 1.0 + bound_s + 1e-9
     # From the fault on, only the safe command goes to the valves (raw 0: 0 V).
-    fault_cycle = round(_fault_time_s(out) / period_s)
+    fault_cycle = round(_fault_time_s(err) / period_s)
     syncs = [j for j, m in enumerate(frames) if m.arbitration_id == co_map["SYNC"].frame_id]
     after = frames[syncs[fault_cycle + 1]:]
     assert {bytes(m.data) for m in _valve_frames(co_map, after)} == {b"\x00\x00"}

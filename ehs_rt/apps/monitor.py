@@ -694,6 +694,8 @@ def _table(state: MonitorState, wide: bool) -> tuple[Line, list[Line], list[Line
     for name, s in state.messages.items():
         if not wide and name in state.heartbeats:
             continue  # the compact layout has them on the heartbeats line
+        if not (s.per_sync or s.frames or name == "SYNC" or name in state.heartbeats):
+            continue  # an optional frame (a PLC's set-point) gets a row once it comes
         ident = f"{s.codec.frame_id:0{8 if s.codec.is_extended else 3}X}"
         age = state.age_syncs(name)
         miss = s.missing if s.per_sync else "-"
