@@ -370,8 +370,8 @@ def test_profile_is_a_set_of_hardware_profile_wherever_set_is_taken():
     sub = next(a for a in cli.build_parser()._actions
                if isinstance(a, argparse._SubParsersAction))
     for name, parser in sub.choices.items():
-        if name == "export":  # loads no config: converts a run's file (test_overrides.py)
-            continue
+        if name in ("export", "ctl"):  # load no config: a run's file, a running run
+            continue  # (test_overrides.py's NO_CONFIG)
         options = {o for a in parser._actions for o in a.option_strings}
         assert "--set" in options and "--profile" in options, name
     for command in ("run", "sim-node", "dbc", "bench"):
