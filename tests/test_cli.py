@@ -298,3 +298,16 @@ def test_every_option_has_help_and_shows_its_default() -> None:
             assert "default" in shown, f"{option}: {shown}"
             checked += 1
     assert checked >= 15
+
+
+def test_a_window_the_run_fills_is_not_labelled_as_cut():
+    """A 50 s run's last row is at 49.995 s: its rows cover 30-50 s whole, and the table
+    must not say otherwise (it once printed '30-50 s (of 30-50)')."""
+    from ehs_rt.apps.options import format_window_table
+
+    metrics = {"sync_error_max_m": {"0-10": 1e-4, "30-50": 4e-5},
+               "tracking_error_max_m": {"0-10": 0.1, "30-50": 0.04}}
+    full = format_window_table(metrics, end_s=49.995 + 0.005)
+    assert "30-50 s " in full and "(of" not in full
+    cut = format_window_table(metrics, end_s=41.0)
+    assert "30-41 s (of 30-50)" in cut and "0-10 s " in cut

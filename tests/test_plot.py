@@ -147,7 +147,8 @@ def test_the_summary_page(config, faulted, figures):
     # In mm, as the panels beside it (the metres of the run's summary were hard to compare).
     assert window == "0-10" and f"{value * 1e3:.4f}" in body and "max |y1-y2| / mm" in body
     # The run ended inside that window: labelled with what it holds, not as the full 0-10 s.
-    assert f"0-{run.time_s[-1]:.3g} s (of 0-10)" in body and "  0-10 s  " not in body
+    assert f"0-{run.time_s[-1] + run.period_s:.3g} s (of 0-10)" in body
+    assert "  0-10 s  " not in body
     assert "FAULT at t = 1.015 s: sensor_missing (code 1)" in body
     assert "work" in body and "p99" in body
     titles = {ax.get_title() for ax in fig.axes}

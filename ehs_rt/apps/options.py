@@ -91,9 +91,9 @@ def path_label(path: str | Path) -> str:
 def format_window_table(metrics: dict[str, dict[str, float]], in_mm: bool = False,
                         end_s: float | None = None) -> str:
     """max |y1-y2| and max |r-y| per evaluation window, one line each, in metres (or in mm,
-    beside figures drawn in mm). A window that ends after the run's last row (at ``end_s``)
-    is labelled with the span it holds, e.g. ``0-2 s (of 0-10)``: its maximum is not that of
-    the whole window."""
+    beside figures drawn in mm). A window that ends after the run does (``end_s``: its last
+    row's time plus a period, the span the rows cover) is labelled with the span it holds,
+    e.g. ``0-2 s (of 0-10)``: its maximum is not that of the whole window."""
     sync = metrics["sync_error_max_m"]
     track = metrics["tracking_error_max_m"]
     labels = {label: _window_span(label, end_s) for label in sync}
@@ -114,7 +114,7 @@ def _window_span(label: str, end_s: float | None) -> str:
     "START-end_s s (of START-END)" when the run ended inside the window."""
     start, _, end = label.partition("-")
     try:
-        cut = end_s is not None and end_s < float(end)
+        cut = end_s is not None and end_s < float(end) - 1e-9
     except ValueError:
         cut = False
     return f"{start}-{end_s:.3g} s (of {label})" if cut else f"{label} s"

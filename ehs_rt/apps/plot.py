@@ -348,7 +348,8 @@ def summary_text(run: RunData, windows_s: tuple[tuple[float, float], ...]) -> st
             for c, n in zip(codes, counts, strict=True)))
     metrics = sync_and_tracking(t, run["reference_m"], run["position1_m"], run["position2_m"],
                                 windows_s)
-    lines += ["", format_window_table(metrics, in_mm=True, end_s=float(t[-1]))]
+    lines += ["", format_window_table(metrics, in_mm=True,
+                                           end_s=float(t[-1]) + run.period_s)]
     if run.has("work_s"):
         lines += ["", f"{'timing / us':>16} {'p50':>9} {'p99':>9} {'max':>9}"]
         for column, label, _ in TIMING_HISTOGRAMS:

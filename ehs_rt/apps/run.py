@@ -217,7 +217,8 @@ def _summary(args: argparse.Namespace, outcome: runtime.RunResult, metrics: dict
              f"{metrics['frames']['received']}, missing {metrics['frames']['missing']}, "
              f"rejected {metrics['frames']['rejected']}; bus load "
              f"{metrics['bus_load_percent']:.1f} %",
-             format_window_table(metrics, end_s=outcome.sync_tracking.end_s)]
+             format_window_table(metrics, end_s=outcome.sync_tracking.end_s
+                                 + outcome.result.period_s)]
     if not args.lockstep:
         lines.append(format_timing(metrics["timing"]))
     lines += [format_fault(fault) for fault in outcome.faults]

@@ -20,7 +20,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(f"case {args.case}, controller {args.controller}, gains {config.gains.name}, "
           f"{result.telemetry.shape[0]} periods of {config.period_s * 1e3:g} ms{sensors}")
     time_s = result.column("time_s")
-    print(format_window_table(metrics, end_s=float(time_s[-1]) if time_s.size else None))
+    print(format_window_table(
+        metrics, end_s=float(time_s[-1]) + config.period_s if time_s.size else None))
     if args.out:
         result.save_npz(args.out)
         print(f"telemetry written to {args.out}")
