@@ -55,7 +55,10 @@ def test_the_reader_is_a_file_of_its_own(tmp_path: Path) -> None:
     path = tmp_path / "telemetry.ehst"
     rows = _write(path)
     shutil.copy(REPO / "ehs_rt" / "ehst.py", tmp_path / "ehst.py")
-    code = ("import sys; sys.path = [p for p in sys.path if 'ehs' not in p and p];"
+    # Every path from which ehs_rt imports as a directory is dropped (not every path with
+    # "ehs" in it: a checkout at /x/ehs-rt has its venv's site-packages, numpy's, there).
+    code = ("import os, sys; sys.path = [p for p in sys.path if p and not "
+            "os.path.isdir(os.path.join(p, 'ehs_rt'))];"
             "sys.path.insert(0, '.'); import ehst;"
             "d = ehst.read_telemetry('telemetry.ehst'); print(len(d), d.columns[2]);"
             "assert not any(m.startswith('ehs_rt') for m in sys.modules)")

@@ -53,7 +53,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
 
@@ -753,6 +753,9 @@ def test_socketcan_subset_passes_in_the_vm():
         assert counts.get(bad, 0) == 0, summary[-1]
 
 
+VM_CONSUMER_MS = 10_000  # generous, as the test's other time-outs
+
+
 # --- CANopen bring-up over vcan0 (drivers/canopen_bringup.py, drivers/canopen_device.py) -----
 @socketcan
 def test_canopen_bring_up_and_devices_scan_over_vcan0(vcan0, capsys, tmp_path):
@@ -760,7 +763,11 @@ def test_canopen_bring_up_and_devices_scan_over_vcan0(vcan0, capsys, tmp_path):
     controller's bring-up on another: the same bring-up as on the in-process bus, through
     the kernel; then ``ehs-rt devices --check`` sees them. The time-outs are generous: Python
     is slow under TCG, and no time is asserted."""
-    specs = seven_nodes()
+    # The valves' consumer of the controller's heartbeat (100 ms in the in-process test):
+    # the bring-up beats between its SDO transfers, and one transfer under TCG can take
+    # longer than that (seen: a valve latched FAULT_INIT in a 15 min VM run).
+    specs = [replace(s, heartbeat_consumer_ms=VM_CONSUMER_MS) if s.valve else s
+             for s in seven_nodes()]
     device_bus = can.Bus(interface="socketcan", channel=vcan0)
     bus = can.Bus(interface="socketcan", channel=vcan0)
     devices = DeviceSet(device_bus, [CanopenDevice(device_bus, s.node_id, s.eds_path)
