@@ -51,8 +51,9 @@ def app_files() -> list[Path]:
 
 
 def test_no_app_imports_the_cli():
+    """Only the console script (entry.py, which hands every command but ctl to it)."""
     offenders = [str(p.relative_to(PACKAGE)) for p in app_files()
-                 if p.name != "cli.py" and "ehs_rt.apps.cli" in imported(p)]
+                 if p.name not in ("cli.py", "entry.py") and "ehs_rt.apps.cli" in imported(p)]
     assert offenders == []
 
 

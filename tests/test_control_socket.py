@@ -1,4 +1,4 @@
-"""The control socket's server on its own (ehs_rt/runtime/control_socket.py): a fake loop
+"""The control socket's server on its own (ehs_rt/control_socket.py): a fake loop
 answers the mailbox as ControlCycle does at its cycle boundary; hung and slow clients hold
 only their own connection; the socket file's mode and the refusals."""
 
@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from ehs_rt.runtime import control_socket as cs
+from ehs_rt import control_socket as cs
 
 
 class FakeLoop:

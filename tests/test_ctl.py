@@ -6,18 +6,20 @@ from __future__ import annotations
 
 import contextlib
 import json
+import subprocess
+import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
+from ehs_rt import control_socket as cs
 from ehs_rt import runtime
 from ehs_rt.apps import cli
 from ehs_rt.config import load_config
 from ehs_rt.ehst import read_telemetry
 from ehs_rt.runtime import commands
-from ehs_rt.runtime import control_socket as cs
 
 LOADED = ["safety.max_stall_s=1.0"]  # a loaded 2-core machine may stall a cycle by itself
 
@@ -245,3 +247,51 @@ def test_run_takes_the_control_socket_and_its_group(tmp_path):
     args = cli.build_parser().parse_args(["run", "--control-socket", str(tmp_path / "c"),
                                           "--control-group", "adm"])
     assert (args.control_socket, args.control_group) == (str(tmp_path / "c"), "adm")
+
+
+# What `ehs-rt ctl` must not load: it runs on the controller beside the 200 Hz loop.
+HEAVY = ("numpy", "numba", "can", "yaml", "ehs_rt.runtime", "ehs_rt.apps.cli")
+PROBE = f"""
+import sys, time
+t0 = time.perf_counter()
+from ehs_rt.apps import entry
+status = entry.main(sys.argv[1:])
+heavy = [m for m in sys.modules if m in {HEAVY!r} or m.split('.')[0] in {HEAVY!r}]
+print(round(time.perf_counter() - t0, 3), status, *sorted(heavy))
+"""
+
+
+def test_ctl_through_the_console_script_imports_none_of_the_loop(tmp_path, capsys):
+    """The console script answers ``ehs-rt ctl`` without numpy, numba, python-can or the
+    runtime, with the same exit status as the full command line (2: no run answers).
+    ``-rP`` prints the wall time of both, measured in this test."""
+    args = ["ctl", "--socket", str(tmp_path / "none.sock"), "status"]
+    light = subprocess.run([sys.executable, "-c", PROBE, *args], capture_output=True,
+                           text=True, timeout=60)
+    seconds, status, *loaded = light.stdout.split()
+    assert (status, loaded) == ("2", []), light.stdout + light.stderr
+    assert "no run answers" in light.stderr
+    t0 = time.perf_counter()
+    full = subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", *args],
+                          capture_output=True, text=True, timeout=120)
+    full_s = time.perf_counter() - t0
+    assert full.returncode == 2 and "no run answers" in full.stderr
+    with capsys.disabled():
+        print(f"\nehs-rt ctl to its answer: {float(seconds):.3f} s through the console script,"
+              f" {full_s:.3f} s through the full command line")
+
+
+def test_ctl_help_on_its_own_is_the_full_command_lines(capsys):
+    """``ehs-rt ctl --help`` from the console script lists the same options as through the
+    full parser."""
+    from ehs_rt.apps import ctl, entry
+    with pytest.raises(SystemExit):
+        entry.main(["ctl", "--help"])
+    alone = capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        cli.main(["ctl", "--help"])
+    full = capsys.readouterr().out
+    for option in ("--socket", "--json", "--timeout", "COMMAND"):
+        assert option in alone and option in full
+    assert alone.split("\n", 1)[0].startswith("usage: ehs-rt ctl")
+    assert ctl.DESCRIPTION.split()[0] in alone

@@ -30,33 +30,13 @@ from ehs_rt.apps import (
     simulate,
     tune,
 )
+from ehs_rt.apps.parser import Parser
 from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
 APPS = (plot, export, monitor, devices, check_config, simulate, run, ctl, sim_node, reproduce,
         tune, identify, evaluate, safety_table, bench, dbc)
-
-
-class DefaultsFormatter(argparse.HelpFormatter):
-    """Every option's default in its help ("(default: X)"), unless the help already says
-    it, or there is none to tell (None, off, an empty list)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        default = action.default
-        if (not action.option_strings or default in (None, False, [], argparse.SUPPRESS)
-                or "default" in text or "%(default)" in text):
-            return text
-        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
-
-
-class Parser(argparse.ArgumentParser):
-    """The parser of ``ehs-rt`` and of each subcommand: options shown with their defaults."""
-
-    def __init__(self, *args: object, **kwargs: object) -> None:
-        kwargs.setdefault("formatter_class", DefaultsFormatter)
-        super().__init__(*args, **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,5 +1,5 @@
 """``ehs-rt ctl COMMAND``: ask a running ``ehs-rt run`` through its control socket
-(ehs_rt/runtime/control_socket.py; docs/operator.md, "Commanding a running rig").
+(ehs_rt/control_socket.py; docs/operator.md, "Commanding a running rig").
 
 Commands: ``status``, ``hold``, ``move POS_M``, ``setpoint SOURCE``, ``reset``,
 ``gains get``, ``gains set KEY=VALUE [KEY=VALUE ...]``, ``gains save FILE``, ``stop``.
@@ -13,7 +13,8 @@ import json
 import sys
 from pathlib import Path
 
-from ehs_rt.runtime import control_socket as cs
+from ehs_rt import control_socket as cs
+from ehs_rt.apps.parser import Parser
 
 FALLBACK_SOCKET = Path("/run/ehs-rt") / cs.SOCKET_NAME  # the service's RuntimeDirectory
 
@@ -58,11 +59,11 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """``ctl`` on the ``ehs-rt`` subcommands."""
-    p = subparsers.add_parser(
-        "ctl", help="status and commands to a running ehs-rt run (its control socket)",
-        description=__doc__.split("\n\n")[1].replace("``", ""))
+DESCRIPTION = __doc__.split("\n\n")[1].replace("``", "")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``ehs-rt ctl``, for the full command line and for :func:`main`."""
     p.add_argument("words", nargs="+", metavar="COMMAND",
                    help="status | hold | move POS_M | setpoint SOURCE | reset | gains get | "
                         "gains set KEY=VALUE ... | gains save FILE | stop")
@@ -73,3 +74,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="give up after S seconds (default 5)")
     p.set_defaults(func=cmd_ctl)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """``ctl`` on the ``ehs-rt`` subcommands."""
+    add_arguments(subparsers.add_parser(
+        "ctl", help="status and commands to a running ehs-rt run (its control socket)",
+        description=DESCRIPTION))
+
+
+def main(argv: list[str]) -> int:
+    """``ehs-rt ctl ARGS`` on its own (ehs_rt/apps/entry.py): the same parser and exit
+    statuses as through the full command line."""
+    parser = Parser(prog="ehs-rt ctl", description=DESCRIPTION)
+    add_arguments(parser)
+    return cmd_ctl(parser.parse_args(argv))

@@ -31,6 +31,7 @@ from ehs_rt import record as rec
 from ehs_rt.config.schema import Config, ConfigError, SafetyConfig, plain
 from ehs_rt.control import setpoint
 from ehs_rt.control.controllers import Controller
+from ehs_rt.control_socket import ControlServer, ControlSocketError, Mailbox
 from ehs_rt.drivers import backend_class
 from ehs_rt.drivers.busload import bus_load
 from ehs_rt.drivers.recorder import Recorder
@@ -42,7 +43,6 @@ from ehs_rt.notify import Notifier
 from ehs_rt.progress import Progress
 from ehs_rt.runtime import commands
 from ehs_rt.runtime.commands import Commander
-from ehs_rt.runtime.control_socket import ControlServer, ControlSocketError, Mailbox
 from ehs_rt.runtime.cycle import (
     ACTIVE,
     CONFIGURED,
@@ -134,7 +134,7 @@ class RunOptions:
     reset: Flag | threading.Event | AtCycle | None = None  # set: reset a latched fault
     on_fault: str | None = None  # hold | exit (default: safety.yaml)
     inject: tuple[str, ...] = ()  # faults for the in-process plant, KIND:TARGET@TIME[:ARGS]
-    # The operator's control socket (ehs-rt ctl; ehs_rt/runtime/control_socket.py), and the
+    # The operator's control socket (ehs-rt ctl; ehs_rt/control_socket.py), and the
     # group that may use it (None: the process's own).
     control_socket: str | None = None
     control_group: str | None = None

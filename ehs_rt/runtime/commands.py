@@ -36,7 +36,7 @@ from ehs_rt.config.loader import load_gains, parse_overrides, stability_problems
 from ehs_rt.config.schema import Config, GainSet, plain
 from ehs_rt.control import setpoint
 from ehs_rt.control.controllers import controller_vector
-from ehs_rt.runtime.control_socket import Request
+from ehs_rt.control_socket import Request
 
 if TYPE_CHECKING:
     from ehs_rt.runtime.cycle import ControlCycle
