@@ -103,6 +103,21 @@ def test_a_gain_change_is_checked_as_the_gains_file_is(config):
                                                                                  request.answer)
 
 
+def test_a_new_source_is_loaded_with_the_runs_gains_file(tmp_path):
+    """``setpoint`` loads the run's config again: with the gains file the run started with
+    (here the directory has no default.yaml), not the directory's default."""
+    import shutil
+
+    directory = tmp_path / "config"
+    shutil.copytree(load_config().directory, directory)
+    gains = tmp_path / "rig.yaml"
+    shutil.move(directory / "gains" / "default.yaml", gains)
+    config = load_config(directory, gains)
+    commander = commands.Commander(_FakeCycle(config), config, "pid_rise", (-1.35, 1.35))
+    request = cs.Request(["setpoint", "case:square"])
+    assert commander.prepare(request), request.answer
+
+
 class _FakeCycle:
     def __init__(self, config):
         from ehs_rt.control.controllers import Controller

@@ -1155,7 +1155,7 @@ def load_config(directory: str | Path | None = None, gains: str | Path | None = 
     return Config(directory=str(base), plant=parts["plant"], gains=parts["gains"],
                   cases=types.MappingProxyType(parts["cases"]), runtime=parts["runtime"],
                   hardware=parts["hardware"], safety=parts["safety"],
-                  overrides=tuple(overrides))
+                  overrides=tuple(overrides), gains_file=str(gains_file))
 
 
 def check_directory(directory: str | Path | None = None, *,

@@ -517,6 +517,9 @@ class Config:
     # The FILE.key.path=VALUE (--set) it was loaded with, as given: for what a command passes
     # on to another process or writes in a report, so that neither drops them.
     overrides: tuple[str, ...] = ()
+    # The gain-set file it was loaded from: what loads this config again (a ctl request, a
+    # child process) must take the same gains, not the directory's default.
+    gains_file: str | None = None
 
     @property
     def dbc_path(self) -> str:

@@ -125,7 +125,7 @@ class Commander:
             raise ValueError(f"setpoint {text}: only at the start of a run (a PLC's frame is "
                              "received only when the run starts with setpoint.source can)")
         # The runtime's own loader: a file's rows and a case's name checked as at the start.
-        config = load_config(self.config.directory,
+        config = load_config(self.config.directory, self.config.gains_file,
                              overrides=[*self.config.overrides,
                                         f"runtime.setpoint.source={text}"])
         return setpoint.build_source(text, config.runtime.setpoint, config.cases,
