@@ -455,13 +455,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """``plot`` on the ``ehs-rt`` subcommands."""
     p = subparsers.add_parser(
-        "plot", help="PNG figures of one run: positions, errors, force, commands, pressures, "
-                     "timing, faults, and a one-page summary",
+        "plot", help="figures of one run (PNG, SVG or PDF): positions, errors, force, commands, "
+                     "pressures, timing, faults, and a one-page summary",
         description="Figures of a run directory (ehs-rt run --run-dir), its telemetry.ehst, "
                     "or an .npz of run/simulate --out. Prints the paths written.")
     add_run_arg(p)
     p.add_argument("--out", metavar="DIR", default=None,
-                   help="where the PNGs go (default: beside the telemetry file)")
+                   help="where the figures go (default: beside the telemetry file)")
     p.add_argument("--config", metavar="DIR", default=None,
                    help="config directory for the evaluation windows and the limits drawn "
                         "(default: built-in)")
