@@ -15,7 +15,7 @@ import pytest
 from ehs_rt import signals
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains
 from ehs_rt.control import layout
-from ehs_rt.control.controllers import CONTROLLERS, Controller
+from ehs_rt.control.controllers import CONTROLLERS, Controller, controller_vector
 
 DT = 0.005  # s, the paper's step and config/runtime.yaml's 200 Hz
 P_BASE = 3.5e6  # Pa, a chamber pressure to build hydraulic forces on
@@ -546,7 +546,8 @@ def test_parameter_vector_carries_gains_and_plant(config):
 
 # --- feed-forward, valve bias, deadband (the hydraulic axis's terms) ----------------------------
 
-HYDRAULIC_TERMS = ("velocity_ff_v_s_m", "acceleration_ff_v_s2_m", "bias_v", "deadband_v")
+HYDRAULIC_TERMS = ("velocity_ff_v_s_m", "acceleration_ff_v_s2_m", "bias_v", "deadband_v",
+                   "area_ratio_compensation")
 
 
 @pytest.mark.parametrize("name", ["default", "paper", "tuning-base"])
@@ -596,3 +597,67 @@ def test_velocity_feed_forward_cuts_the_sines_tracking_error(config):
         # the synchronization stays what it was
         assert after["sync_error_max_m"][window] == pytest.approx(
             before["sync_error_max_m"][window], rel=0.1)
+
+
+# --- area-ratio compensation (differential cylinders) -------------------------------------------
+
+def _differential(config, alpha=0.5):
+    """Both cylinders with A2 = alpha A1."""
+    cylinders = tuple(replace(c, area_rod_m2=alpha * c.area_cap_m2)
+                      for c in config.plant.cylinders)
+    return replace(config, plant=replace(config.plant, cylinders=cylinders))
+
+
+def test_a_symmetric_valve_retracts_a_differential_cylinder_slower_by_sqrt_alpha(config):
+    """The physics behind the retract gain: eq. (8)-(11) with the chambers' force balance
+    give, without load and leakage, v_in / v_out = sqrt(A2 / A1) per volt. Open loop,
+    uncoupled, the mean velocity over 1-3 s at +-1 V. (Table I's cross-port leakage, which
+    flows rod to cap in both directions here, makes it 0.28 instead of 0.71.)"""
+    from ehs_rt.sim.offline import open_loop
+    diff = _differential(config).plant
+    diff = replace(diff, coupling=replace(diff.coupling, stiffness_n_m=0.0, damping_n_s_m=0.0),
+                   cylinders=tuple(replace(c, disturbance_constant_n=0.0, leakage_m5_n_s=0.0,
+                                           disturbance_amplitude_n=0.0) for c in diff.cylinders))
+    a, b = round(1.0 / DT), round(3.0 / DT)
+    mean_m_s = {}
+    for u_v in (1.0, -1.0):
+        y_m = open_loop(diff, np.tile([u_v, u_v], (b, 1)), DT)[:, 0]
+        mean_m_s[u_v] = (y_m[b] - y_m[a]) / ((b - a) * DT)
+    assert mean_m_s[1.0] > 0 > mean_m_s[-1.0]
+    assert -mean_m_s[-1.0] / mean_m_s[1.0] == pytest.approx(math.sqrt(0.5), rel=0.02)
+
+
+def test_area_ratio_compensation_scales_retracting_commands_only(config):
+    diff = _differential(config)
+    kp = {"kp_v_m": 10.0, "ki_v_m_s": 0.0, "kd_v_s_m": 0.0, "area_ratio_compensation": True}
+    ctrl = make(diff, "pid", pid=kp)
+    assert ctrl.step(meas(), 0.01, DT)[layout.OUT_U1_V] == pytest.approx(0.1)
+    ctrl = make(diff, "pid", pid=kp)
+    assert ctrl.step(meas(), -0.01, DT)[layout.OUT_U1_V] == pytest.approx(-0.1 * math.sqrt(2))
+    # the valve's null offset is the spool's: added after the gain, whatever the direction
+    ctrl = make(diff, "pid", pid={**kp, "bias_v": 0.2})
+    assert ctrl.step(meas(), -0.01, DT)[layout.OUT_U1_V] == pytest.approx(
+        -0.1 * math.sqrt(2) + 0.2)
+    off = controller_vector("pid_rise", diff.gains, diff.plant.cylinders)
+    assert off[layout.RETRACT_GAIN] == off[layout.PID_STRIDE + layout.RETRACT_GAIN] == 1.0
+
+
+def test_area_ratio_compensation_does_nothing_on_table_i_and_halves_the_lag_on_a_differential_pair(
+        config):
+    """Table I's cylinders have A1 = A2: the term is 1 there, the run bit-identical. On a pair
+    with A2 = A1 / 2 the sine's tracking error drops (docs/tuning.md: 76.6 -> 44.9 mm)."""
+    from ehs_rt.sim.offline import simulate
+
+    def on(cfg):
+        return replace(cfg, gains=replace(cfg.gains, pid=replace(
+            cfg.gains.pid, area_ratio_compensation=True)))
+
+    windows = config.runtime.windows_s
+    same = [simulate(c, "sine", "pid_rise").metrics(windows) for c in (config, on(config))]
+    assert same[0] == same[1]
+    diff = _differential(config)
+    before = simulate(diff, "sine", "pid_rise").metrics(windows)
+    after = simulate(on(diff), "sine", "pid_rise").metrics(windows)
+    for window in ("10-30", "30-50"):
+        assert after["tracking_error_max_m"][window] < 0.7 * before["tracking_error_max_m"][window]
+        assert after["sync_error_max_m"][window] <= before["sync_error_max_m"][window]

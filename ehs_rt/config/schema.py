@@ -161,6 +161,12 @@ class PidGains:
     bias_v: float = rule("finite", "added to the command: the valve's null offset", 0.0)
     deadband_v: float = rule("nonnegative", "added in the command's direction: the spool's "
                              "overlap", 0.0)
+    # A symmetric valve on a differential cylinder (A2 < A1) moves it slower per volt inward
+    # than outward, by sqrt(A2 / A1) without load and leakage (eq. (8)-(11) with the chambers'
+    # force balance); on: a retracting command is multiplied by sqrt(A1 / A2) of that cylinder's
+    # own areas (1 when they are equal, as in Table I).
+    area_ratio_compensation: bool = rule("bool", "retracting commands times sqrt(A1 / A2)",
+                                         False)
 
 
 @dataclass(frozen=True)

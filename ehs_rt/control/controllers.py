@@ -9,6 +9,8 @@ fused loop. ``step()`` runs the same kernel on its own, for tests and tools.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ehs_rt import signals
@@ -54,6 +56,9 @@ def controller_vector(name: str, gains: GainSet,
         c[o + layout.FF2_V_S2_M] = pid.acceleration_ff_v_s2_m
         c[o + layout.BIAS_V] = pid.bias_v
         c[o + layout.DEADBAND_V] = pid.deadband_v
+        cyl = cylinders[i]
+        c[o + layout.RETRACT_GAIN] = (math.sqrt(cyl.area_cap_m2 / cyl.area_rod_m2)
+                                      if pid.area_ratio_compensation else 1.0)
     fa = gains.force_adjust
     c[layout.FA_MODE] = CONTROLLERS[name]
     c[layout.FA_K2_V_N] = fa.kr if name == "pid_rise" else fa.k2_v_n

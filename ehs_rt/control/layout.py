@@ -17,7 +17,8 @@ FF1_V_S_M = 6  # velocity feed-forward
 FF2_V_S2_M = 7  # acceleration feed-forward
 BIAS_V = 8
 DEADBAND_V = 9
-PID_STRIDE = 10
+RETRACT_GAIN = 10  # a negative (retracting) command times this: sqrt(A1 / A2), or 1 when off
+PID_STRIDE = 11
 # Internal-force adjustment block.
 FA_MODE = 2 * PID_STRIDE  # MODE_NONE | MODE_PROP | MODE_RISE
 FA_K2_V_N = FA_MODE + 1
