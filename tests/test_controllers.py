@@ -661,3 +661,16 @@ def test_area_ratio_compensation_does_nothing_on_table_i_and_halves_the_lag_on_a
     for window in ("10-30", "30-50"):
         assert after["tracking_error_max_m"][window] < 0.7 * before["tracking_error_max_m"][window]
         assert after["sync_error_max_m"][window] <= before["sync_error_max_m"][window]
+
+
+def test_the_example_rigs_feed_forward_is_the_models_value(config):
+    """config/gains/example-rig.yaml (docs/tuning.md): ff1 = A1 / (g sqrt(Ps / 2)) of the
+    shipped plant, to the 0.01 V s/m it is written with; the rest as the default set."""
+    rig = load_gains(DEFAULT_CONFIG_DIR / "gains" / "example-rig.yaml")
+    cyl = config.plant.cylinders[0]
+    ff1 = cyl.area_cap_m2 / (cyl.valve_gain * math.sqrt(cyl.supply_pressure_pa / 2))
+    assert rig.pid.velocity_ff_v_s_m == pytest.approx(ff1, abs=0.01)
+    assert rig.pid.area_ratio_compensation and rig.pid.acceleration_ff_v_s2_m == 0.0
+    default = load_gains(DEFAULT_CONFIG_DIR / "gains" / "default.yaml")
+    assert rig.force_adjust == default.force_adjust
+    assert replace(rig.pid, velocity_ff_v_s_m=0.0, area_ratio_compensation=False) == default.pid

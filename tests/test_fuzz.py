@@ -1029,7 +1029,8 @@ def test_the_unmodified_config_written_back_loads():
                                                          sort_keys=False))
         assert check_directory(directory) == []
         assert load_config(directory) == dataclasses.replace(
-            load_config(DEFAULT_CONFIG_DIR), directory=str(directory))
+            load_config(DEFAULT_CONFIG_DIR), directory=str(directory),
+            gains_file=str(directory / "gains" / "default.yaml"))
 
 
 @fuzz(80)
