@@ -986,3 +986,21 @@ def test_the_loop_allocates_nothing_per_cycle(config: Config, request) -> None:
         assert loop.timing.count == loop.k
     finally:
         loop.close()
+
+
+def test_an_overrun_past_the_runs_end_counts_only_the_runs_deadlines() -> None:
+    """A run of 10 cycles whose cycle 8 ends 3 periods late: cycle 9 is the one deadline
+    missed; the two past the end are not the run's (cycles + missed = 10, as
+    tests/test_run_virtual.py checks on a real run)."""
+    s, clock = scheduler(0.005)
+    s.start(0.0, end_cycle=10)
+    woken_at(s, clock, 8)
+    assert s.finish(s.deadline(8) + 3 * 0.005 + 0.001) == 1
+    assert (s.cycle, s.missed_cycles, s.overruns) == (12, 1, 1)
+    s.start(0.0, end_cycle=10)  # the last cycle late: an overrun, no deadline missed
+    woken_at(s, clock, 9)
+    assert s.finish(s.deadline(9) + 2.5 * 0.005) == 0
+    assert (s.cycle, s.overruns) == (12, 2)
+    s.start(0.0)  # no end: every skipped deadline counts
+    woken_at(s, clock, 8)
+    assert s.finish(s.deadline(8) + 3 * 0.005 + 0.001) == 3

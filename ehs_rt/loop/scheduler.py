@@ -50,6 +50,7 @@ class FixedRateScheduler:
         self.log = log
         self.log_interval_s = log_interval_s
         self.start_s = float("nan")
+        self.end_cycle: int | None = None  # set by start()
         self.cycle = 0  # index k of the current cycle
         self.wake_s = float("nan")
         self.overruns = 0
@@ -59,9 +60,12 @@ class FixedRateScheduler:
         self._next_log_s = -math.inf
         self._unlogged_missed = 0
 
-    def start(self, start_s: float | None = None) -> None:
-        """Cycle 0's deadline is ``start_s`` (default: now)."""
+    def start(self, start_s: float | None = None, end_cycle: int | None = None) -> None:
+        """Cycle 0's deadline is ``start_s`` (default: now). ``end_cycle``: the run's
+        cycles are 0 .. end_cycle - 1; a deadline at or past it that an overrun skips is not
+        counted as missed (the run ends there anyway)."""
         self.start_s = self.clock() if start_s is None else start_s
+        self.end_cycle = end_cycle
         self.cycle = 0
 
     def deadline(self, cycle: int) -> float:
@@ -98,7 +102,9 @@ class FixedRateScheduler:
         while self.deadline(target) <= end_s:
             target += 1
         target = max(target, next_cycle + 1)
-        missed = target - next_cycle
+        counted = target if self.end_cycle is None else min(target, max(self.end_cycle,
+                                                                         next_cycle))
+        missed = counted - next_cycle
         if work_s is None:
             work_s = end_s - self.wake_s
         self.overruns += 1

@@ -466,7 +466,7 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
     exit_on_fault = plan.safety.on_fault == "exit"
     watchdog_on = notifier.watchdog_interval_s > 0
     last_wake = startup_s = float("nan")
-    scheduler.start()
+    scheduler.start(end_cycle=plan.cycles)
     while scheduler.cycle < plan.cycles:
         k = scheduler.cycle
         wake = clock() if lockstep else scheduler.wait()
