@@ -10,7 +10,10 @@ only what a frame is (ID, flags, up to 8 data bytes) and queues it on a ``deque`
 
 ``collections.deque`` appends and pops are atomic in CPython, so a reader in another
 thread (the recorder) is safe; a blocking ``recv`` there polls, which is fine for a
-recorder and not used on the hot path (the loop receives with timeout 0).
+recorder and not used on the hot path (the loop receives with timeout 0). A bounded bus
+(the recorder's) takes a lock around the full-queue test with its append and around each
+pop, so that a frame popped between the two is not counted as dropped; the loop's buses
+are unbounded and take none.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ class InProcessBus(can.BusABC):
         self._queue: deque[can.Message] = deque(maxlen=max_queue)
         self.max_queue = max_queue
         self.dropped = 0
+        self._lock = threading.Lock() if max_queue is not None else None
         self._open = True
         with _channels_lock:
             self._peers = _channels.setdefault(self.channel_id, [])
@@ -69,25 +73,35 @@ class InProcessBus(can.BusABC):
         now = time.time()
         for bus in self._peers:
             if bus is not self or self.receive_own_messages:
-                queue = bus._queue
-                if bus.max_queue is not None and len(queue) == bus.max_queue:
-                    bus.dropped += 1
-                queue.append(_copy(msg, now, self.channel_id))
+                frame = _copy(msg, now, self.channel_id)
+                if bus._lock is None:
+                    bus._queue.append(frame)
+                    continue
+                with bus._lock:
+                    if len(bus._queue) == bus.max_queue:
+                        bus.dropped += 1
+                    bus._queue.append(frame)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         # The loop's case, without BusABC.recv's clock reads and logging: no filters.
         if self._filters is None:
-            queue = self._queue
-            if queue:
-                return queue.popleft()
+            if self._queue:
+                return self._pop()
             if timeout == 0.0:
                 return None
         return super().recv(timeout)
 
+    def _pop(self) -> can.Message | None:
+        queue = self._queue
+        if self._lock is None:
+            return queue.popleft() if queue else None
+        with self._lock:
+            return queue.popleft() if queue else None
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         queue = self._queue
         if queue:
-            return queue.popleft(), False
+            return self._pop(), False
         if timeout is not None and timeout <= 0.0:
             return None, False
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -95,7 +109,7 @@ class InProcessBus(can.BusABC):
             if deadline is not None and time.monotonic() >= deadline:
                 return None, False
             time.sleep(POLL_S)
-        return (queue.popleft() if queue else None), False
+        return self._pop(), False
 
     def shutdown(self) -> None:
         if self._open:

@@ -89,3 +89,32 @@ def test_a_shut_down_bus_neither_sends_nor_is_sent_to(pair):
     a.send(can.Message(arbitration_id=1, data=b""))  # no receiver left: fine
     with pytest.raises(can.CanOperationError):
         b.send(can.Message(arbitration_id=1, data=b""))
+
+
+def test_a_bounded_bus_counts_exactly_what_it_dropped_while_read_from_another_thread(request):
+    """The recorder's case: a full queue read in another thread as it is sent to. Every frame
+    is received or counted as dropped, never both (a frame popped between the full-queue
+    test and the append was counted as dropped and received: 2001 of 2000)."""
+    sent = 20_000
+    tx = InProcessBus(channel=request.node.name)
+    rx = InProcessBus(channel=request.node.name, max_queue=8)
+    received = 0
+    done = threading.Event()
+
+    def read() -> None:
+        nonlocal received
+        while not done.is_set() or rx._queue:
+            if rx.recv(0.0) is not None:
+                received += 1
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    msg = can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False)
+    for _ in range(sent):
+        tx.send(msg)
+    done.set()
+    reader.join()
+    assert rx.dropped > 0  # the queue did fill: the test saw the race's ground
+    assert received + rx.dropped == sent
+    tx.shutdown()
+    rx.shutdown()
