@@ -8,6 +8,8 @@ and owned by a :class:`ehs_rt.drivers.simnode.SimNode`, which calls it at three 
   applied (drop, freeze, bias, noise, corrupt, delay, silence), and the bus faults (bus-off,
   error frames) sent along;
 * :meth:`FaultInjector.heartbeat_blocked` before each heartbeat (drop, silence);
+* :meth:`FaultInjector.valve_polarity` when a valve takes a set-point (reverse: a valve
+  wired the wrong way round);
 * :meth:`FaultInjector.send_due` to send the delayed frames that are due
   (:attr:`FaultInjector.next_due_s` says when the next one is).
 
@@ -145,6 +147,16 @@ class FaultInjector:
             self._sensor_faults(sample, active, now_s)
         return True
 
+    def valve_polarity(self, axis_frame: str, node_time_s: float) -> float:
+        """-1.0 while a ``reverse`` of the valve taking ``axis_frame`` is active (the
+        amplifier drives the spool against its command), else 1.0."""
+        t_s = node_time_s - self._first_sync_s
+        for inj in self.injections:
+            if inj.kind == "reverse" and inj.frame == axis_frame and inj.active(t_s):
+                self._count(inj)
+                return -1.0
+        return 1.0
+
     def heartbeat_blocked(self, frame_id: int, node_time_s: float) -> bool:
         """Whether an active injection withholds the heartbeat ``frame_id`` now."""
         name = self._heartbeat_names.get(frame_id)
@@ -220,6 +232,10 @@ class FaultInjector:
                 elif inj.kind == "noise":
                     for signal_idx, _slot in slots:
                         values[signal_idx] += inj.value * float(self._rng.standard_normal())
+                elif inj.kind in ("scale", "reverse"):
+                    factor = -1.0 if inj.kind == "reverse" else inj.value
+                    for signal_idx, _slot in slots:
+                        values[signal_idx] *= factor
             stuck = [(i, inj) for i, inj in mine if inj.kind == "freeze" and inj.mode == "stop"]
             if counter_idx >= 0:  # -1: a PDO without a counter
                 values[counter_idx] = self._frozen[(stuck[0][0], j)][1] if stuck else counters[j]

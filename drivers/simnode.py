@@ -583,10 +583,13 @@ class SimNode:
             self._rx_time_s[axis] = now_s
         self._last_counter[axis] = counter
         self._last_payload[axis][:] = msg.data
+        command_v = values[self._valve_cmd_idx[axis]]
+        if self._faults is not None:  # reverse:valveN, a valve wired the wrong way round
+            command_v *= self._faults.valve_polarity(VALVE_FRAMES[axis], self._time_s)
         if self._sync_actuated[axis]:
-            self._pending_v[axis] = values[self._valve_cmd_idx[axis]]
+            self._pending_v[axis] = command_v
         else:
-            self._u_v[axis] = values[self._valve_cmd_idx[axis]]
+            self._u_v[axis] = command_v
             self._failsafe[axis] = False
         self.stats.valve_accepted[axis] += 1
         self.stats.last_valve_frame_s[axis] = (self._rx_time_s[axis] if self.lockstep

@@ -558,8 +558,12 @@ or `sim_node.inject` in hardware.yaml; TIME is the sim node's time in s, `for=S`
 after S seconds. Kinds: `drop`, `freeze` (`counter=run|stop`), `bias`, `noise`, `delay`,
 `corrupt` (`dlc|range`), `silence`, `busoff`, `error_frames`; targets `position1`,
 `position2`, `pressure1`, `pressure2`, `force`, `heartbeat1..3`, `all`, `bus` (see
-ehs_rt/config/inject.py). On socketcan the sim node's `busoff` and `error_frames` are error
-frames it sends; a real bus-off comes from the CAN controller's driver.
+ehs_rt/config/inject.py). Miswiring, which no check of a cycle can tell from a real motion
+and which `ehs-rt commission` is there to find before the loop closes
+(docs/commissioning.md): `scale` (a sensor's value times a factor), `reverse` (a sensor's
+sign, or `valve1`, `valve2`: a valve driven against its command). On socketcan the sim
+node's `busoff` and `error_frames` are error frames it sends; a real bus-off comes from the
+CAN controller's driver.
 
 A CANopen profile's simulated devices (`--profile canopen`, docs/canopen.md) take a node of
 the profile as TARGET: `no_boot`, `wrong_device_type` (the 0x1000 it reports), `sdo_abort`

@@ -14,6 +14,9 @@ one, and ``for=S`` to end the fault after S seconds (default: it lasts). Example
     delay:position1@1.0:0.004        frames 4 ms late (lockstep: after the receive window)
     corrupt:pressure2@1.0:dlc        frames one byte short; corrupt:...:range -> value out
                                      of its DBC range
+    scale:position1@0:10             the sensor reads 10x the value (a wrong scale; SI units)
+    reverse:pressure2@0              the sensor reads minus the value (its sign reversed)
+    reverse:valve1@0                 valve 1 does the opposite of its command (polarity)
     silence:all@2.0                  the plant stops answering entirely
     busoff:bus@2.0                   a bus-off error frame (as the CAN controller reports it)
     error_frames:bus@2.0:50          50 error frames a second
@@ -51,6 +54,11 @@ SENSOR_TARGETS = {
     "pressure2": "AXIS2_PRESSURE",
     "force": "LOADCELL_FORCE",
 }
+# The valves, as a miswired amplifier reverses them (reverse:valve1): the frame they take.
+VALVE_TARGETS = {
+    "valve1": "AXIS1_VALVE",
+    "valve2": "AXIS2_VALVE",
+}
 HEARTBEAT_TARGETS = {
     "heartbeat1": "AXIS1_HEARTBEAT",
     "heartbeat2": "AXIS2_HEARTBEAT",
@@ -62,6 +70,9 @@ KINDS: dict[str, tuple[tuple[str, ...], str | None]] = {
     "freeze": (tuple(SENSOR_TARGETS), None),
     "bias": (tuple(SENSOR_TARGETS), "offset in SI units (m, Pa, N)"),
     "noise": (tuple(SENSOR_TARGETS), "standard deviation in SI units (m, Pa, N)"),
+    # Miswiring, for ehs-rt commission: a sensor's scale or sign, a valve's polarity.
+    "scale": (tuple(SENSOR_TARGETS), "factor the sensor's value is multiplied by"),
+    "reverse": (tuple(SENSOR_TARGETS) + tuple(VALVE_TARGETS), None),
     "delay": (tuple(SENSOR_TARGETS), "delay in s"),
     "corrupt": (tuple(SENSOR_TARGETS), "dlc or range"),
     "silence": (("all",), None),
@@ -124,7 +135,8 @@ class Injection:
         CANopen device's fault: it acts on the device)."""
         if self.kind in NODE_KINDS:
             return ""
-        return SENSOR_TARGETS.get(self.target) or HEARTBEAT_TARGETS.get(self.target, "")
+        return (SENSOR_TARGETS.get(self.target) or VALVE_TARGETS.get(self.target)
+                or HEARTBEAT_TARGETS.get(self.target, ""))
 
     def active(self, t_s: float) -> bool:
         return self.time_s <= t_s + 1e-9 and t_s < self.time_s + self.duration_s - 1e-9
@@ -245,6 +257,9 @@ def parse_injection(spec: object) -> Injection:
         mode = given
     elif given is not None:
         value = _number(given, positional, text)
+        if kind == "scale" and value == 0:
+            raise InjectionError(f"{text!r}: {positional} must not be 0 (a dead sensor: "
+                                 f"freeze:{target} or drop:{target})")
         if kind in ("noise", "delay", "error_frames") and value <= 0:
             raise InjectionError(f"{text!r}: {positional} must be > 0, got {value:g}")
         if kind == "delay" and value > MAX_DELAY_S:
