@@ -34,3 +34,38 @@ setpoint:
   steps:                        # each level (relative to the position at activation) held
     levels_m: [0.01, -0.01, 0.02, -0.02]  # dwell_s, then back to it
     dwell_s: 2.0
+
+# ehs-rt commission (docs/commissioning.md, "Commission"): the limits of each step, shown at
+# its prompt for the operator to confirm (--yes takes them as they are).
+commission:
+  settle_s: 0.25                # at rest, valves at their safe command, before a step's motion
+  # 1. sensors, the valves at their safe command, over sensor_window_s:
+  sensor_window_s: 1.0
+  pressure_margin_pa: 5.0e5     # each chamber within [return - margin, supply + margin]
+  position_noise_max_m: 1.0e-4  # standard deviations at rest
+  pressure_noise_max_pa: 1.0e5
+  force_noise_max_n: 50.0
+  force_at_rest_max_n: 500.0    # |load cell| at rest: its zero
+  # 2. valves open loop: one valve at a time (the other at its safe command), each level for
+  # pulse_s, + then -, at rest pulse_rest_s after each: direction of motion and of the
+  # pressures against the command's sign, the command where motion starts (deadband, null)
+  pulse_levels_v: [0.02, 0.05, 0.1, 0.2]
+  pulse_s: 0.1
+  pulse_rest_s: 0.3
+  motion_min_m: 2.0e-4          # a pulse that moves its rod less did not move it
+  stiffness_ratio_max: 3.0      # load cell / (y1 - y2) within 1/3..3 x plant.yaml's coupling
+  # 3. closed loop, a step on one axis (the other valve at its safe command), then the
+  # other, then both; 4. the same step of both with the force adjustment (RISE) on
+  axis_step_m: 0.002            # one axis: the other stays, so the sync error grows with it
+  both_step_m: 0.005
+  axis_loop_s: 1.0              # one axis's step, after settle_s: it must reach 90 % of the
+                                # step, in its direction, within overshoot_max_fraction; it
+                                # need not settle (gains for both axes: on the Table I plant
+                                # the default PID alone, against the other rod's leakage,
+                                # oscillates with a growing amplitude)
+  closed_loop_s: 3.0            # the steps of both axes, after settle_s: reach, and decay:
+  decay_ratio_max: 0.8          # max |r - y| over the last half of the step's time at most
+                                # this much of the first half's (from the set-point's arrival):
+                                # a stable loop, however lightly damped (tuning is not this)
+  overshoot_max_fraction: 1.5   # beyond the step's target, of the step
+  sync_error_max_m: 2.0e-3      # |y1 - y2| in the steps of both axes

@@ -47,6 +47,7 @@ from ehs_rt.config.schema import (
     CanopenSyncConfig,
     CaseConfig,
     ChirpConfig,
+    CommissionConfig,
     Config,
     ConfigError,
     CouplingParams,
@@ -87,6 +88,8 @@ def _default_config_dir() -> Path:
 DEFAULT_CONFIG_DIR = _default_config_dir()
 MIN_RATE_HZ = 100.0
 MAX_RATE_HZ = 1000.0
+# A commissioning pulse is small by definition: refused above 2 V (of a 10 V valve).
+MAX_PULSE_V = 2.0
 MAX_CPU = 4095  # CPU numbers beyond a kernel's CPU mask size are not CPUs
 # A config file is a few kB; these bound what a file (or a --set VALUE) can make the loader
 # and its messages do: the bytes read, and the values its aliases expand to.
@@ -637,7 +640,8 @@ def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, Case
 
 def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfig:
     problems, data = _top_mapping(file, overrides)
-    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint"), "", problems)
+    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint", "commission"), "",
+                problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
     if expected is None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
@@ -673,10 +677,38 @@ def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfi
         else:
             windows.append((float(item[0]), float(item[1])))
     setpoint = _setpoint(data.get("setpoint"), problems)
+    commission = _commission(data.get("commission"), problems)
     if problems.items:
         raise ConfigError(problems.items)
     return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop,
-                         setpoint=setpoint)
+                         setpoint=setpoint, commission=commission)
+
+
+def _section(raw: Any, path: str, problems: _Problems) -> dict | None:
+    """A section of a file as a mapping of its own (a copy to pop keys from); None when it
+    is missing (its defaults) or is no mapping (a problem added)."""
+    if raw is None:
+        return None
+    raw = _mapping(raw, path, problems)
+    return None if raw is None else dict(raw)
+
+
+def _commission(raw: Any, problems: _Problems) -> CommissionConfig:
+    """runtime.yaml's commission section (ehs-rt commission's limits); the defaults where
+    it is missing."""
+    raw = _section(raw, "commission", problems)
+    if raw is None:
+        return CommissionConfig()
+    levels = raw.pop("pulse_levels_v", list(CommissionConfig().pulse_levels_v))
+    if not (isinstance(levels, list) and levels
+            and all(check_value("positive", v) is None and v <= MAX_PULSE_V for v in levels)):
+        problems.add("commission.pulse_levels_v", f"expected a list of valve commands "
+                                                  f"(V, > 0 and <= {MAX_PULSE_V:g}), got "
+                                                  f"{_describe(levels)}")
+        levels = [1.0]
+    built = build_flat(CommissionConfig, raw, "commission", problems,
+                       pulse_levels_v=tuple(sorted(float(v) for v in levels)))
+    return built if built is not None else CommissionConfig()
 
 
 def setpoint_source_problem(source: Any) -> str | None:
@@ -694,12 +726,9 @@ def setpoint_source_problem(source: Any) -> str | None:
 def _setpoint(raw: Any, problems: _Problems) -> SetpointConfig:
     """runtime.yaml's setpoint section; the defaults where it is missing. A file:PATH is read
     later (_setpoint_file_problems), with the soft stroke of safety.yaml."""
+    raw = _section(raw, "setpoint", problems)
     if raw is None:
         return SetpointConfig()
-    raw = _mapping(raw, "setpoint", problems)
-    if raw is None:
-        return SetpointConfig()
-    raw = dict(raw)
     parts: dict[str, Any] = {}
     chirp = raw.pop("chirp", None)
     if chirp is not None:

@@ -278,11 +278,42 @@ class SetpointConfig:
 
 
 @dataclass(frozen=True)
+class CommissionConfig:
+    """The limits of ehs-rt commission's steps (runtime.yaml: commission), which the operator
+    confirms at each step's prompt (or takes with --yes)."""
+
+    settle_s: float = rule("positive", "at rest before each step's motion", 0.25,
+                           at_most=60.0)
+    # 1. sensors, the valves at their safe command
+    sensor_window_s: float = rule("positive", "", 1.0, at_most=60.0)
+    pressure_margin_pa: float = rule("nonnegative", "", 5.0e5)
+    position_noise_max_m: float = rule("positive", "", 1.0e-4)
+    pressure_noise_max_pa: float = rule("positive", "", 1.0e5)
+    force_noise_max_n: float = rule("positive", "", 50.0)
+    force_at_rest_max_n: float = rule("positive", "", 500.0)
+    # 2. valves open loop: each level, + then -, on one valve, the other at its safe command
+    pulse_levels_v: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2)
+    pulse_s: float = rule("positive", "", 0.1, at_most=10.0)
+    pulse_rest_s: float = rule("positive", "", 0.3, at_most=10.0)
+    motion_min_m: float = rule("positive", "", 2.0e-4)
+    stiffness_ratio_max: float = rule("positive", "", 3.0)
+    # 3. closed loop: one axis (the other valve safe), the other, both; 4. force adjustment
+    axis_step_m: float = rule("positive", "", 0.002, at_most=0.1)
+    both_step_m: float = rule("positive", "", 0.005, at_most=0.1)
+    axis_loop_s: float = rule("positive", "", 1.0, at_most=60.0)
+    closed_loop_s: float = rule("positive", "", 3.0, at_most=60.0)
+    decay_ratio_max: float = rule("fraction", "", 0.8)
+    overshoot_max_fraction: float = rule("positive", "", 1.5)
+    sync_error_max_m: float = rule("positive", "", 2.0e-3)
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     rate_hz: float = rule("positive", "control rate")
     windows_s: tuple[tuple[float, float], ...] = ()
     loop: LoopConfig = LoopConfig()
     setpoint: SetpointConfig = SetpointConfig()
+    commission: CommissionConfig = CommissionConfig()
 
 
 @dataclass(frozen=True)

@@ -79,6 +79,28 @@ def controller_vector(name: str, gains: GainSet,
     return c
 
 
+def with_fixed_axes(params: np.ndarray, fixed_v: tuple[float | None, float | None],
+                    force_adjust: bool = True) -> np.ndarray:
+    """A copy of the controller vector ``params`` in which each axis whose ``fixed_v`` is a
+    number gives that constant command (V), open loop: its P, I, D, feed-forward and
+    deadband gains 0, the bias the command. ``force_adjust`` False: no internal-force share
+    on either axis (MODE_NONE). Commissioning drives the valves one at a time with it,
+    through the same control phase as any run (ehs-rt commission)."""
+    c = params.copy()
+    for axis, command_v in enumerate(fixed_v):
+        if command_v is None:
+            continue
+        o = layout.PID_STRIDE * axis
+        for key in (layout.KP_V_M, layout.KI_V_M_S, layout.KD_V_S_M, layout.FF1_V_S_M,
+                    layout.FF2_V_S2_M, layout.DEADBAND_V):
+            c[o + key] = 0.0
+        c[o + layout.BIAS_V] = float(command_v)
+    if not force_adjust or any(v is not None for v in fixed_v):
+        # An axis held open loop must not get the other's share of u_F either.
+        c[layout.FA_MODE] = layout.MODE_NONE
+    return c
+
+
 class Controller:
     """One of the three synchronous controllers, stepping over preallocated arrays.
 

@@ -20,6 +20,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -139,6 +140,10 @@ class RunOptions:
     control_socket: str | None = None
     control_group: str | None = None
     command: tuple[str, ...] = ()  # the command line that started the run, for its record
+    # Called as program(cycle, k) at each cycle boundary, where an operator's command is
+    # applied: a scripted sequence of controller parameters and set-point sources (ehs-rt
+    # commission's steps), deterministic in lockstep. None: nothing.
+    program: Callable[[ControlCycle, int], None] | None = None
 
 
 @dataclass
@@ -463,6 +468,7 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
         recordings.writer is not None or recordings.recorder is not None)
     lost_seen = (0, 0)
     stop, reset, lockstep = options.stop, options.reset, options.lockstep
+    program = options.program
     exit_on_fault = plan.safety.on_fault == "exit"
     watchdog_on = notifier.watchdog_interval_s > 0
     last_wake = startup_s = float("nan")
@@ -479,6 +485,8 @@ def _cycles(cycle: ControlCycle, scheduler: FixedRateScheduler, plan: _Plan,
             cycle.reset(k)
         if mailbox:  # an operator's command, at the cycle boundary (one a cycle)
             commands.apply(cycle, k, mailbox.take())
+        if program is not None:
+            program(cycle, k)
         latency = float("nan") if lockstep else wake - scheduler.deadline(k)
         t_end = cycle.step(k, wake, latency, last_wake)
         last_wake = wake
