@@ -17,7 +17,7 @@ APPS = PACKAGE / "apps"
 # since.
 SUBCOMMANDS = {"plot", "monitor", "check-config", "simulate", "run", "sim-node", "reproduce",
                "tune", "safety-table", "bench", "evaluate", "dbc",
-               "devices", "export", "identify", "ctl"}
+               "devices", "export", "identify", "ctl", "commission"}
 
 
 def module_name(path: Path) -> str:

@@ -352,7 +352,7 @@ def test_check_directory_sets_gains_in_the_default_set_only(cfg: Path) -> None:
 COMMANDS = {"simulate": [], "run": [], "sim-node": [], "check-config": [], "tune": [],
             "reproduce": [], "safety-table": [], "bench": [], "monitor": [],
             "plot": ["run-dir"], "evaluate": [], "dbc": [],
-            "devices": [], "identify": ["run-dir", "--out", "fitted"]}
+            "devices": [], "identify": ["run-dir", "--out", "fitted"], "commission": []}
 # ... and those that load none: export converts a run's file, whose record holds its config;
 # ctl talks to a running run, whose config is loaded.
 NO_CONFIG = {"export", "ctl"}

@@ -15,6 +15,7 @@ from ehs_rt import __version__, jit_cache, log
 from ehs_rt.apps import (
     bench,
     check_config,
+    commission,
     ctl,
     dbc,
     devices,
@@ -35,8 +36,8 @@ from ehs_rt.config import ConfigError
 from ehs_rt.hal import HardwareError
 
 # In the order ``ehs-rt --help`` lists their subcommands.
-APPS = (plot, export, monitor, devices, check_config, simulate, run, ctl, sim_node, reproduce,
-        tune, identify, evaluate, safety_table, bench, dbc)
+APPS = (plot, export, monitor, devices, check_config, simulate, run, ctl, commission, sim_node,
+        reproduce, tune, identify, evaluate, safety_table, bench, dbc)
 
 
 def build_parser() -> argparse.ArgumentParser:
