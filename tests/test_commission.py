@@ -202,3 +202,31 @@ def test_the_sim_node_miswires_valves_and_sensors(config):
     finally:
         node_bus.shutdown()
         ctl.shutdown()
+
+
+NOISE = ["--set", "hardware.sim_node.position_noise_m=2e-6", "--set",
+         "hardware.sim_node.pressure_noise_pa=2e4", "--set", "hardware.sim_node.force_noise_n=1"]
+
+
+@pytest.mark.parametrize(("spec", "step", "says"), [
+    (None, None, ""),
+    ("reverse:valve1@0", "valves", "too little (< 7.2e+04 Pa) to tell valve 1's polarity"),
+    ("scale:force@0:10", "valves", "the load cell could not be weighed"),
+    ("scale:position2@0:10", "valves", "a position sensor's scale"),
+])
+def test_with_sensor_noise_the_checks_judge_only_what_stands_out_of_it(tmp_path, spec, step,
+                                                                      says):
+    """The sim node's noise (2 um, 2e4 Pa, 1 N, the sensors of tests/test_identify.py):
+    the healthy plant still passes; a pulse whose pressure change is within the noise does
+    not decide a polarity, but its wrong motion still stops the pulses; a load cell whose
+    noise (10 x) hides the coupling's force is not passed unchecked."""
+    status, report = commission(tmp_path, *NOISE, *(("--inject", spec) if spec else ()))
+    statuses = [s["status"] for s in report["steps"]]
+    if spec is None:
+        assert status == 0 and statuses == ["pass"] * 4
+        std = report["steps"][0]["figures"]["p1_cyl1_pa"]["std"]
+        assert 1.5e4 < std < 2.5e4
+        return
+    assert status == 1 and statuses == ["pass", "fail", "not run", "not run"]
+    assert says in report["steps"][1]["message"], report["steps"][1]["message"]
+    assert set(run_dirs(tmp_path)) <= OPEN_LOOP_RUNS

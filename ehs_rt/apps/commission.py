@@ -61,9 +61,12 @@ STEPS = (("sensors", "1. sensors, valves at their safe command"),
          ("closed_loop", "3. closed loop: axis 1, axis 2, both"),
          ("force_adjust", "4. force adjustment (RISE) on"))
 EDGE_CYCLES = 5  # cycles averaged for a position before and after a pulse
-# A change of y1 - y2 smaller than this (10 of the DBC's 1 um steps) does not weigh the load
-# cell against the coupling.
+# The smallest changes a pulse is judged on, whatever the noise at rest: a few of the DBC's
+# steps (1 um, 1 kPa, 0.01 N), so that quantization alone never decides a sign.
 RELATIVE_MIN_M = 1e-5
+PRESSURE_MIN_PA = 5e3
+FORCE_MIN_N = 0.1
+NOISE_SIGMAS = 4.0  # a change counts when it is this many standard deviations of its noise
 PASS, FAIL, NOT_RUN, REFUSED = "pass", "fail", "not run", "refused"
 
 
@@ -165,6 +168,26 @@ def step_source(config: Config, step_m: float, at_s: float) -> setpoint.Source:
     return setpoint.Source(f"step {step_m:g} m", vector, table, 0.0, None)
 
 
+@dataclass(frozen=True)
+class Resolvable:
+    """The smallest changes of a pulse's figures that are told from the noise at rest
+    (step 1's standard deviations): NOISE_SIGMAS deviations of a difference of two means of
+    EDGE_CYCLES samples, at least the floors above."""
+
+    pressure_pa: float = PRESSURE_MIN_PA  # of an axis's cap - rod difference
+    relative_m: float = RELATIVE_MIN_M  # of y1 - y2
+    force_n: float = FORCE_MIN_N  # of the load cell
+
+    @classmethod
+    def from_noise(cls, std: dict[str, float]) -> Resolvable:
+        k = NOISE_SIGMAS * math.sqrt(2.0 / EDGE_CYCLES)
+        pressure = max(math.hypot(std.get(f"p1_cyl{n}_pa", 0.0), std.get(f"p2_cyl{n}_pa", 0.0))
+                       for n in (1, 2))
+        relative = math.hypot(std.get("position1_m", 0.0), std.get("position2_m", 0.0))
+        return cls(max(k * pressure, PRESSURE_MIN_PA), max(k * relative, RELATIVE_MIN_M),
+                   max(k * std.get("internal_force_n", 0.0), FORCE_MIN_N))
+
+
 @dataclass
 class Session:
     """What every step's run shares: the config, the backend options, where runs go."""
@@ -177,6 +200,7 @@ class Session:
     out: Path | None
     command: tuple[str, ...]
     runs: int = 0
+    resolvable: Resolvable = Resolvable()  # from step 1's noise
 
     @property
     def limits(self) -> CommissionConfig:
@@ -294,6 +318,7 @@ def sensors(session: Session, report: StepReport) -> bool:
                            f"<= {lim.force_at_rest_max_n:g}",
                            abs(f["mean"]) <= lim.force_at_rest_max_n)
     report.figures = figures
+    session.resolvable = Resolvable.from_noise({k: f["std"] for k, f in figures.items()})
     if not ok and not report.message:
         report.message = "; ".join(ch.name for ch in report.checks if not ch.ok)
     return ok
@@ -323,45 +348,52 @@ def _mean_before(x: np.ndarray, t: np.ndarray, t_s: float) -> float:
 def _pulse(c: dict[str, np.ndarray], axis: int, pulse: Segment, rest: Segment,
            settled_s: float, safe_v: float) -> dict:
     """One pulse's figures: the rod's travel (at rest before, at rest after), the change of
-    the axis's pressure difference (cap - rod) over the pulse, of y1 - y2 and of the load
-    cell (at rest before and after)."""
+    the axis's pressure difference (cap - rod) over the pulse (its last EDGE_CYCLES against
+    before), of y1 - y2 and of the load cell (at rest before and after)."""
     n = axis + 1
     t = c["time_s"]
     y = c[f"position{n}_m"]
     dp = c[f"p1_cyl{n}_pa"] - c[f"p2_cyl{n}_pa"]
     rel = c["position1_m"] - c["position2_m"]
     force = c["internal_force_n"]
-    last = int(np.searchsorted(t, rest.start_s - 1e-9)) - 1  # the pulse's last row
-
     def change(x: np.ndarray) -> float:
         return _mean_before(x, t, settled_s) - _mean_before(x, t, pulse.start_s)
 
     return {"command_v": pulse.fixed_v[axis] - safe_v, "moved_m": change(y),
-            "pressure_change_pa": float(dp[last]) - _mean_before(dp, t, pulse.start_s),
+            "pressure_change_pa": _mean_before(dp, t, rest.start_s)
+            - _mean_before(dp, t, pulse.start_s),
             "relative_m": change(rel), "force_change_n": change(force)}
 
 
-def _pulse_problem(p: dict, n: int, lim: CommissionConfig, k_c: float) -> str | None:
-    """What a pulse that moved its rod says is miswired (None: nothing)."""
+def _pulse_problem(p: dict, n: int, lim: CommissionConfig, k_c: float,
+                   res: Resolvable) -> str | None:
+    """What a pulse that moved its rod says is miswired (None: nothing); a pressure or a
+    relative motion too small to tell from the noise (``res``) is not judged, but a wrong
+    direction of motion always ends the pulses."""
     if abs(p["moved_m"]) < lim.motion_min_m:
         return None
     sign = np.sign(p["command_v"])
     motion_ok = np.sign(p["moved_m"]) == sign
     pressure = p["pressure_change_pa"]
-    if pressure == 0.0:
+    if pressure == 0.0:  # bit for bit: a frame whose value does not change
         return (f"valve {n}: rod {n} moves, its pressures do not change: a stuck pressure "
                 f"sensor {n}")
+    known = abs(pressure) >= res.pressure_pa
     pressure_ok = np.sign(pressure) == sign
-    if not motion_ok and not pressure_ok:
+    if not motion_ok and not known:
+        return (f"valve {n}: rod {n} moves against the command; its pressures changed by "
+                f"{pressure:.3g} Pa, too little (< {res.pressure_pa:.3g} Pa) to tell valve "
+                f"{n}'s polarity from position sensor {n}'s sign")
+    if known and not motion_ok and not pressure_ok:
         return (f"valve {n}: motion and pressures both against the command: valve {n}'s "
                 "polarity is reversed")
     if not motion_ok:
         return (f"valve {n}: rod {n} moves against the command and the pressures: position "
                 f"sensor {n}'s sign is reversed")
-    if not pressure_ok:
+    if known and not pressure_ok:
         return (f"valve {n}: the pressures answer against the command and the motion: "
                 f"pressure sensor {n} reversed, or its chambers swapped")
-    if k_c > 0 and abs(p["relative_m"]) >= RELATIVE_MIN_M:
+    if _weighs_load_cell(p, k_c, res):
         ratio = p["force_change_n"] / p["relative_m"] / k_c
         r = lim.stiffness_ratio_max
         if not 1 / r <= ratio <= r:
@@ -371,16 +403,21 @@ def _pulse_problem(p: dict, n: int, lim: CommissionConfig, k_c: float) -> str | 
     return None
 
 
+def _weighs_load_cell(p: dict, k_c: float, res: Resolvable) -> bool:
+    """The pulse moved the rods against each other enough to weigh the load cell: y1 - y2
+    and the force the coupling should give for it both above their noise."""
+    return (k_c > 0 and abs(p["relative_m"]) >= res.relative_m
+            and k_c * abs(p["relative_m"]) >= res.force_n)
+
+
 class PulseWatch:
     """Ends a valve's pulse train as soon as a pulse that moved its rod says something is
     miswired: at the first cycle of the next pulse, before it is applied (the valves stay
     at rest for that cycle, then the run stops: the safe command). No larger pulse follows
     a wrong direction."""
 
-    def __init__(self, axis: int, segments: list[Segment], lim: CommissionConfig,
-                 safe_v: float, k_c: float):
-        self.axis, self.segments, self.lim, self.safe_v, self.k_c = (axis, segments, lim,
-                                                                     safe_v, k_c)
+    def __init__(self, axis: int, segments: list[Segment], session: Session):
+        self.axis, self.segments, self.session = axis, segments, session
         self.problem: str | None = None
 
     def __call__(self, cycle: ControlCycle, index: int) -> None:
@@ -391,8 +428,11 @@ class PulseWatch:
         tel = rows.in_order(rows.tel)
         c = {name: tel[:, j] for name, j in rec.TEL.items()}
         pulse, rest = self.segments[index - 2], self.segments[index - 1]
-        p = _pulse(c, self.axis, pulse, rest, self.segments[index].start_s, self.safe_v)
-        self.problem = _pulse_problem(p, self.axis + 1, self.lim, self.k_c)
+        session = self.session
+        p = _pulse(c, self.axis, pulse, rest, self.segments[index].start_s, session.safe_v)
+        self.problem = _pulse_problem(p, self.axis + 1, session.limits,
+                                      session.config.plant.coupling.stiffness_n_m,
+                                      session.resolvable)
         if self.problem is not None:
             cycle.log.warning("commission_stop", cycle=rows.count, problem=self.problem)
             cycle.stop_requested = True
@@ -405,7 +445,7 @@ def valves(session: Session, report: StepReport) -> bool:
     for axis in (0, 1):
         n = axis + 1
         segments = _pulse_plan(lim, session.safe_v, axis)
-        watch = PulseWatch(axis, segments, lim, session.safe_v, k_c)
+        watch = PulseWatch(axis, segments, session)
         duration = segments[-1].start_s + lim.pulse_rest_s
         outcome = session.run(report, f"valve{n}", duration,
                               Program(segments, cfg.period_s, on_segment=watch))
@@ -418,8 +458,9 @@ def valves(session: Session, report: StepReport) -> bool:
             if settled > end_s + 1e-9:
                 break  # the run ended before this pulse was over (a fault, or stopped)
             pulses.append(_pulse(c, axis, pulse, rest, settled, session.safe_v))
-        problems = [q for p in pulses if (q := _pulse_problem(p, n, lim, k_c))]
-        figures: dict = {"pulses": pulses}
+        res = session.resolvable
+        problems = [q for p in pulses if (q := _pulse_problem(p, n, lim, k_c, res))]
+        figures: dict = {"pulses": pulses, "resolvable": vars(res)}
         report.figures[f"valve{n}"] = figures
         up = [p["command_v"] for p in pulses
               if abs(p["moved_m"]) >= lim.motion_min_m and p["command_v"] > 0]
@@ -444,22 +485,34 @@ def valves(session: Session, report: StepReport) -> bool:
         ok &= report.check(f"valve {n}: rod {n} moves at ±{lim.pulse_levels_v[-1]:g} V", moved,
                            f"|moved| >= {lim.motion_min_m:g} m",
                            all(abs(v) >= lim.motion_min_m for v in moved))
-        ok &= report.check(f"valve {n}: its pressures answer", pressures, "!= 0",
-                           all(v != 0 for v in pressures))
-        stiff = [p["force_change_n"] / p["relative_m"] for p in largest
-                 if abs(p["relative_m"]) >= RELATIVE_MIN_M]
+        answered = all(abs(v) >= res.pressure_pa for v in pressures)
+        ok &= report.check(f"valve {n}: its pressures answer", pressures,
+                           f"|change| >= {res.pressure_pa:.3g} Pa", answered)
+        stiff = [p["force_change_n"] / p["relative_m"] for p in pulses
+                 if _weighs_load_cell(p, k_c, res)]
         if stiff:
-            figures["coupling_stiffness_n_m"] = float(np.mean(stiff))
-        if not ok:
-            moved_ok = all(abs(v) >= lim.motion_min_m for v in moved)
+            figures["coupling_stiffness_n_m"] = float(np.median(stiff))
+        if k_c > 0:
+            ok &= report.check(f"valve {n}: pulses that weigh the load cell against the "
+                               f"coupling (relative motion >= {res.relative_m:.3g} m and "
+                               f">= {res.force_n:.3g} N at {k_c:g} N/m)", len(stiff), ">= 1",
+                               len(stiff) >= 1)
+        if ok:
+            continue
+        moved_ok = all(abs(v) >= lim.motion_min_m for v in moved)
+        if moved_ok and answered:
+            report.message = (f"valve {n}: the load cell could not be weighed against the "
+                              "rods' relative motion (too little of it against the noise at "
+                              "rest: the load cell's scale, or larger pulses needed)")
+        else:
             report.message = (f"valve {n}: the pressures answer, position {n} does not move: "
                               f"a stuck position sensor {n} (or a blocked axis)"
-                              if not moved_ok and all(v != 0 for v in pressures) else
+                              if not moved_ok and answered else
                               f"valve {n}: neither motion nor pressure: the valve is not "
                               "driven (wiring, enable)" if not moved_ok else
                               f"valve {n}: rod {n} moves, its pressures do not change: a "
                               f"stuck pressure sensor {n}")
-            return False
+        return False
     return True
 
 
