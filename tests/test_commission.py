@@ -230,3 +230,25 @@ def test_with_sensor_noise_the_checks_judge_only_what_stands_out_of_it(tmp_path,
     assert status == 1 and statuses == ["pass", "fail", "not run", "not run"]
     assert says in report["steps"][1]["message"], report["steps"][1]["message"]
     assert set(run_dirs(tmp_path)) <= OPEN_LOOP_RUNS
+
+
+def test_commission_in_real_time_on_the_virtual_backend(tmp_path):
+    """The same steps on the monotonic clock (the plant integrating the elapsed time, as a
+    rig moves), shortened; a loaded machine may stall a cycle: max_stall_s 1 s. The open-loop
+    steps pass and every run leaves the valves at the safe command."""
+    short = ["--set", "safety.max_stall_s=1.0", "--set", "runtime.commission.settle_s=0.1",
+             "--set", "runtime.commission.sensor_window_s=0.3", "--set",
+             "runtime.commission.pulse_levels_v=[0.05, 0.2]", "--set",
+             "runtime.commission.axis_loop_s=0.5", "--set",
+             "runtime.commission.closed_loop_s=1.0"]
+    cli.main(["commission", "--backend", "virtual", "--yes", "--out", str(tmp_path), *short])
+    report = json.loads((tmp_path / "commission.json").read_text())
+    assert report["mode"] == "realtime"
+    steps = report["steps"]
+    assert steps[0]["status"] == "pass" and steps[1]["status"] == "pass", steps[:2]
+    for valve in ("valve1", "valve2"):
+        pulses = steps[1]["figures"][valve]["pulses"]
+        assert all(np.sign(p["moved_m"]) == np.sign(p["command_v"]) for p in pulses[-2:])
+    for s in steps:
+        for ended in s["ended"]:
+            assert ended["valve_input_v"] == [0.0, 0.0]

@@ -629,7 +629,9 @@ def ask(title: str, text: str) -> bool:
     try:
         answer = input()
     except EOFError:
-        return False
+        answer = ""
+    if not sys.stdin.isatty():  # a terminal echoes the operator's Enter; a pipe does not
+        sys.stderr.write("\n")
     return answer.strip().lower() in ("y", "yes")
 
 
