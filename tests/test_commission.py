@@ -210,7 +210,7 @@ NOISE = ["--set", "hardware.sim_node.position_noise_m=2e-6", "--set",
 
 @pytest.mark.parametrize(("spec", "step", "says"), [
     (None, None, ""),
-    ("reverse:valve1@0", "valves", "too little (< 7.2e+04 Pa) to tell valve 1's polarity"),
+    ("reverse:valve1@0", "valves", "Pa) to tell valve 1's polarity from position sensor 1"),
     ("scale:force@0:10", "valves", "the load cell could not be weighed"),
     ("scale:position2@0:10", "valves", "a position sensor's scale"),
 ])
@@ -252,3 +252,17 @@ def test_commission_in_real_time_on_the_virtual_backend(tmp_path):
     for s in steps:
         for ended in s["ended"]:
             assert ended["valve_input_v"] == [0.0, 0.0]
+
+
+def test_the_steps_count_from_the_activation(tmp_path):
+    """A sensor that reports only from 0.3 s on delays the activation by 60 cycles: every
+    step's schedule and figures count from it, so the plant (at rest until then) gives
+    the same figures as without the delay."""
+    _, plain = commission(tmp_path / "plain")
+    status, late = commission(tmp_path / "late", "--inject", "drop:position1@0:for=0.3")
+    assert status == 0
+    for a, b in zip(plain["steps"], late["steps"], strict=True):
+        assert b["status"] == "pass"
+        assert [e["cycles"] + 60 for e in a["ended"]] == [e["cycles"] for e in b["ended"]]
+        if a["name"] != "sensors":  # the window at rest is the same, its rows are too
+            assert a["figures"] == b["figures"], a["name"]

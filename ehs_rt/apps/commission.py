@@ -127,8 +127,10 @@ class Segment:
 
 class Program:
     """A step's schedule, applied at the cycle boundaries (``RunOptions.program``): the
-    controller vector of each segment from its first cycle on, and the set-point source (a
-    step, relative to where the rods are at activation) before the first cycle."""
+    controller vector of each segment from its first cycle on, its time counted from the
+    activation (a rig's sensors may take some cycles to be plausible; until then the valves
+    get the safe command whatever the vector), and the set-point source (a step, relative to
+    where the rods are at activation, on the same clock) before the first cycle."""
 
     def __init__(self, segments: list[Segment], period_s: float,
                  source: setpoint.Source | None = None,
@@ -139,13 +141,20 @@ class Program:
         self.on_segment = on_segment  # called with each segment's index at its first cycle
         self.base: np.ndarray | None = None
         self.next = 0
+        self.end_cycles: int | None = None  # the run stops this many cycles after activation
 
     def __call__(self, cycle: ControlCycle, k: int) -> None:
         if k == 0:
             self.base = cycle.controller.params.copy()
             if self.source is not None:
                 cycle.switch_source(0, self.source)
-        while self.next < len(self.starts) and k >= self.starts[self.next]:
+        elif cycle.state != ACTIVE:
+            return  # the first segment's vector waits for the activation
+        since = k - cycle.k_active if k else 0
+        if self.end_cycles is not None and since >= self.end_cycles:
+            cycle.stop_requested = True  # the schedule is over: this cycle, then the stop
+            return
+        while self.next < len(self.starts) and since >= self.starts[self.next]:
             seg = self.segments[self.next]
             if self.on_segment is not None:
                 self.on_segment(cycle, self.next)
@@ -212,8 +221,10 @@ class Session:
 
     def run(self, report: StepReport, label: str, duration_s: float,
             program: Program) -> runtime.RunResult:
-        """One run of a step: hold set-point (the program's source replaces it), faults end
-        it (on_fault exit), its telemetry in ``out/NN-label`` when there is an out dir."""
+        """One run of a step: ``duration_s`` from the activation (the program stops it),
+        hold set-point (the program's source replaces it), faults end it (on_fault exit),
+        its telemetry in ``out/NN-label`` when there is an out dir. The run's own length
+        bounds it: the activation's time-out and a second more."""
         self.runs += 1
         run_dir = None
         if self.out is not None:
@@ -222,9 +233,11 @@ class Session:
         config = replace(self.config, runtime=replace(
             self.config.runtime, setpoint=replace(self.config.runtime.setpoint,
                                                   source="hold")))
+        program.end_cycles = round(duration_s / config.period_s)
+        bound_s = duration_s + config.safety.activation_timeout_s + 1.0
         options = runtime.RunOptions(
             controller=CONTROLLER, backend=self.backend, channel=self.channel,
-            lockstep=self.lockstep, duration_s=duration_s, progress=False, announce=False,
+            lockstep=self.lockstep, duration_s=bound_s, progress=False, announce=False,
             run_dir=str(run_dir) if run_dir else None, on_fault="exit", inject=self.inject,
             program=program, command=self.command)
         outcome = runtime.run(config, options)
@@ -243,9 +256,14 @@ class Session:
 # --- the steps --------------------------------------------------------------------------
 
 def _columns(outcome: runtime.RunResult) -> dict[str, np.ndarray]:
+    """The run's telemetry by column, ``time_s`` counted from the activation (as the
+    program's segments and the step's set-point are)."""
     tel = outcome.result.telemetry
-    out = {name: tel[:, j] for name, j in rec.TEL.items()}
+    out = {name: tel[:, j].copy() for name, j in rec.TEL.items()}
     out["state"] = outcome.states[:, 0]
+    active = np.nonzero(out["state"] == ACTIVE)[0]
+    if active.size:
+        out["time_s"] -= out["time_s"][active[0]]
     return out
 
 
@@ -427,6 +445,7 @@ class PulseWatch:
         rows = cycle.rows
         tel = rows.in_order(rows.tel)
         c = {name: tel[:, j] for name, j in rec.TEL.items()}
+        c["time_s"] = c["time_s"] - cycle.k_active * cycle.period_s  # the segments' clock
         pulse, rest = self.segments[index - 2], self.segments[index - 1]
         session = self.session
         p = _pulse(c, self.axis, pulse, rest, self.segments[index].start_s, session.safe_v)
