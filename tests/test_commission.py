@@ -145,6 +145,11 @@ def test_the_commission_limits_are_checked_as_config(capsys, tmp_path):
     assert cli.main(["commission", "--yes", "--out", str(tmp_path / "x"), "--set",
                      "runtime.commission.decay_ratio_max=2"]) == 2
     assert "commission.decay_ratio_max: expected a number in (0, 1]" in capsys.readouterr().err
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "commission.json").write_text("{}")
+    assert cli.main(["commission", "--yes", "--out", str(tmp_path / "used")]) == 2
+    assert "exists and is not empty" in capsys.readouterr().err
+    assert (tmp_path / "used" / "commission.json").read_text() == "{}"  # kept
 
 
 @pytest.mark.parametrize(("spec", "problem"), [
