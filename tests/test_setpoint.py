@@ -142,6 +142,28 @@ def test_a_moves_file_becomes_a_trapezoid_profile_within_its_limits(request, tmp
     assert np.abs(y1 - ref).max() < 0.05
 
 
+def test_a_moves_file_with_jerk_limits_becomes_an_s_curve_within_them(request, tmp_path):
+    """The jerk column: each move's speed, acceleration and jerk (by differences of the
+    run's set-point) within its row's limits, and each move ends where it was asked."""
+    f = _write(tmp_path / "moves.csv",
+               "position_m,velocity_m_s,acceleration_m_s2,jerk_m_s3\n0,,,\n"
+               "0.3,0.2,0.5,2\n-0.1,0.4,1.0,10\n")
+    outcome = _run(request, f"runtime.setpoint.source=file:{f}")
+    _t, ref, y1, _y2 = _columns(outcome)
+    v = np.diff(ref) / PERIOD_S
+    a = np.diff(v) / PERIOD_S
+    j = np.diff(a) / PERIOD_S
+    turn = int(np.argmax(ref))  # the first move ends at its top
+    assert ref[turn] == pytest.approx(0.3, abs=1e-9) and ref[-1] == pytest.approx(-0.1, abs=1e-9)
+    assert v[:turn].max() <= 0.2 + 1e-9 and v.min() >= -0.4 - 1e-9
+    assert np.abs(a[:turn]).max() <= 0.5 + 1e-6 and np.abs(a).max() <= 1.0 + 1e-6
+    assert np.abs(j[:turn - 1]).max() <= 2.0 * (1 + 1e-6) and np.abs(j).max() <= 10 * (1 + 1e-6)
+    # the trapezoid of the same moves steps its acceleration: a jerk of a / T
+    trapezoid = sp_mod.moves_table(((0.0,), (0.3, 0.2, 0.5)), PERIOD_S)[:, 1]
+    assert np.abs(np.diff(trapezoid, 3)).max() / PERIOD_S**3 > 50
+    assert np.abs(y1 - ref).max() < 0.05
+
+
 def test_a_file_faster_than_the_limits_is_limited(request, tmp_path):
     # 0.4 m in 0.1 s: 4 m/s asked, 1.2 m/s allowed
     f = _write(tmp_path / "fast.csv", "time_s,position_m\n0,0\n0.1,0.4\n3,0.4\n")
@@ -161,6 +183,8 @@ def test_a_file_faster_than_the_limits_is_limited(request, tmp_path):
     ("time_s,position_m\n0,0\n1\n", 3, "expected 2 values"),
     ("t,x\n0,0\n", 1, "expected the header time_s,position_m or"),
     ("position_m,velocity_m_s,acceleration_m_s2\n0,,\n0.2,0,1\n", 3, "a move needs"),
+    ("position_m,velocity_m_s,acceleration_m_s2,jerk_m_s3\n0,,,\n0.2,0.1,1,0\n", 3,
+     "a move needs velocity_m_s > 0, acceleration_m_s2 > 0, jerk_m_s3 > 0, got 0.1, 1, 0"),
 ])
 def test_a_bad_file_is_refused_naming_its_line(tmp_path, text, line, words):
     f = _write(tmp_path / "bad.csv", text)

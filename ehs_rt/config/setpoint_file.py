@@ -13,6 +13,11 @@ and not a ``#`` comment):
     trapezoid velocity profile, as the cases' ``trapezoid``), one after the other; turned
     into points at the control period when the run starts.
 
+``position_m,velocity_m_s,acceleration_m_s2,jerk_m_s3``
+    the same moves with a jerk limit as well (the start row's three limits empty or 0):
+    each trapezoid is smoothed into an S-curve that keeps the speed, acceleration and jerk
+    within the row's limits (ehs_rt.control.setpoint.moves_table).
+
 Every position must lie inside safety.yaml's soft stroke: a point outside it is refused with
 the file and line, not clipped (a file that asks for more than the machine may do is wrong,
 not a detail). Velocity and acceleration between points are left to the run's limiter
@@ -28,6 +33,8 @@ from pathlib import Path
 MAX_POINTS = 1_000_000
 POINTS_HEADER = ("time_s", "position_m")
 MOVES_HEADER = ("position_m", "velocity_m_s", "acceleration_m_s2")
+JERK_MOVES_HEADER = (*MOVES_HEADER, "jerk_m_s3")
+HEADERS = (POINTS_HEADER, MOVES_HEADER, JERK_MOVES_HEADER)
 
 
 def _number(text: str) -> float | None:
@@ -58,17 +65,17 @@ def read_setpoint_file(path: Path, stroke_m: tuple[float, float]
         cells = [c.strip() for c in stripped.split(",")]
         if header is None:
             header = tuple(cells)
-            if header not in (POINTS_HEADER, MOVES_HEADER):
+            if header not in HEADERS:
                 problems.append(f"{path}:{number}: expected the header "
-                                f"{','.join(POINTS_HEADER)} or {','.join(MOVES_HEADER)}, got "
-                                f"{stripped!r}")
+                                f"{','.join(POINTS_HEADER)} or {','.join(MOVES_HEADER)}"
+                                f"[,{JERK_MOVES_HEADER[-1]}], got {stripped!r}")
                 return "", (), problems
             continue
         if len(cells) != len(header):
             problems.append(f"{path}:{number}: expected {len(header)} values "
                             f"({','.join(header)}), got {len(cells)}")
             continue
-        values = [0.0 if (c == "" and header == MOVES_HEADER and not rows and j) else
+        values = [0.0 if (c == "" and header != POINTS_HEADER and not rows and j) else
                   _number(c) for j, c in enumerate(cells)]
         if any(v is None for v in values):
             problems.append(f"{path}:{number}: expected finite numbers, got {stripped!r}")
@@ -97,10 +104,11 @@ def read_setpoint_file(path: Path, stroke_m: tuple[float, float]
                                 f"previous row's {before[0]:g}")
         form = "points"
     else:
-        for number, (_, speed, accel) in rows[1:]:
-            if not (speed > 0 and accel > 0):
-                problems.append(f"{path}:{number}: a move needs velocity_m_s > 0 and "
-                                f"acceleration_m_s2 > 0, got {speed:g}, {accel:g}")
+        for number, (_, speed, accel, *jerk) in rows[1:]:
+            if not (speed > 0 and accel > 0 and all(j > 0 for j in jerk)):
+                limits = ", ".join(f"{v:g}" for v in (speed, accel, *jerk))
+                problems.append(f"{path}:{number}: a move needs {' > 0, '.join(header[1:])} "
+                                f"> 0, got {limits}")
         form = "moves"
     if problems:
         return "", (), problems

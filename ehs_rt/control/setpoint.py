@@ -199,18 +199,32 @@ def setpoint_vector(kind: int, *, stroke_m: tuple[float, float], velocity_max_m_
 def moves_table(moves: tuple[tuple[float, ...], ...], period_s: float) -> np.ndarray:
     """(time_s, position_m) rows at the control period of rest-to-rest trapezoid moves, one
     after the other: ``moves[0]`` is the start position, each next (position_m,
-    velocity_m_s, acceleration_m_s2) a move to that position with those limits."""
+    velocity_m_s, acceleration_m_s2[, jerk_m_s3]) a move to that position with those limits.
+
+    With a jerk limit j the move's trapezoid is averaged over a window of 2 a / j (rounded
+    up to whole periods): a moving average of a rest-to-rest motion ends at the same
+    position, and keeps its speed and acceleration within their maxima; its jerk is the
+    difference of two accelerations across the window, at most 2 a, over the window: j.
+    An S-curve that costs the move 2 a / j more time than the time-optimal one (a / j)."""
     position = moves[0][0]
     times, positions = [0.0], [position]
     t = 0.0
-    for target, speed, accel in (m[:3] for m in moves[1:]):
+    for target, speed, accel, *jerk in moves[1:]:
         travel = abs(target - position)
         duration, _t_acc = move_profile_s(travel, speed, accel)
         direction = 1.0 if target >= position else -1.0
-        for j in range(1, math.ceil(duration / period_s - 1e-9) + 1):
-            tau = min(j * period_s, duration)
+        steps = math.ceil(duration / period_s - 1e-9)
+        taus = [min(j * period_s, duration) for j in range(steps + 1)]
+        moved = np.array([moved_m(travel, speed, accel, tau) for tau in taus])
+        if jerk and travel > 0.0:
+            window = max(1, math.ceil(2.0 * accel / (jerk[0] * period_s) - 1e-9))
+            # At rest before and after: the average runs window - 1 periods past the end.
+            padded = np.concatenate([np.zeros(window - 1), moved, np.full(window - 1, travel)])
+            moved = np.convolve(padded, np.full(window, 1.0 / window), mode="valid")
+            taus = [j * period_s for j in range(len(moved))]  # on the grid: the last is rest
+        for tau, moved_so_far_m in zip(taus[1:], moved[1:], strict=True):
             times.append(t + tau)
-            positions.append(position + direction * moved_m(travel, speed, accel, tau))
+            positions.append(position + direction * float(moved_so_far_m))
         t = times[-1]
         position = target
         positions[-1] = target
