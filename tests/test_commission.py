@@ -271,3 +271,19 @@ def test_the_steps_count_from_the_activation(tmp_path):
         assert [e["cycles"] + 60 for e in a["ended"]] == [e["cycles"] for e in b["ended"]]
         if a["name"] != "sensors":  # the window at rest is the same, its rows are too
             assert a["figures"] == b["figures"], a["name"]
+
+
+def test_a_failed_step_is_logged_at_error_level(tmp_path):
+    """stdout's log events: a passed step at info, a failed one at error (under journald
+    `journalctl -p err` shows it)."""
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-m", "ehs_rt.apps.cli", "commission", "--backend",
+                           "virtual", "--lockstep", "--yes", "--out", str(tmp_path / "out"),
+                           "--inject", "reverse:valve1@0"], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 1, proc.stderr
+    results = [e for e in map(json.loads, proc.stdout.splitlines())
+               if e["event"] == "commission_result"]
+    assert [(e["step"], e["level"]) for e in results] == [("sensors", "info"),
+                                                         ("valves", "error")]

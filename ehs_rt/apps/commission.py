@@ -666,8 +666,10 @@ def commission(session: Session, confirm: Confirm) -> list[StepReport]:
         log.get().info("commission_step", step=report.name, limits=text)
         ok = STEP_FUNCTIONS[report.name](session, report)
         report.status = PASS if ok else FAIL
-        log.get().info("commission_result", step=report.name, status=report.status,
-                       message=report.message)
+        # A failed step at error level: `journalctl -p err` shows it beside the faults.
+        emit = log.get().info if ok else log.get().error
+        emit("commission_result", step=report.name, status=report.status,
+             message=report.message)
         if not ok:
             break
     return reports
