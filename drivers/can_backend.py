@@ -39,6 +39,9 @@ from ehs_rt import hal, log
 from ehs_rt.config.schema import Config, ConfigError, HardwareConfig
 from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.canopen_protocol import (
+    CONTROLWORD_ACTIVE,
+    CONTROLWORD_DISABLED,
+    CONTROLWORD_HOLD,
     EMCY_BASE,
     HEARTBEAT_BASE,
     NMT_STATE_NAMES,
@@ -47,9 +50,11 @@ from ehs_rt.drivers.canopen_protocol import (
 )
 from ehs_rt.drivers.codec import (
     CAN_ERR_BUSOFF,
+    CONTROLWORD_FRAMES,
     FRAME_SLOTS,
     SENSOR_FRAMES,
     SETPOINT_FRAME,
+    STATUS_FRAME,
     VALVE_FRAMES,
     FrameMap,
     FrameMapError,
@@ -358,6 +363,41 @@ class CanBackend(hal.HardwareInterface):
         # The kernel writes the payloads into the messages' own bytes.
         self._valve_views = [np.frombuffer(msg.data, dtype=np.uint8) for msg in self._valve_msgs]
         self._valve_counter = 0
+        # The controller's status frame (STATUS_FRAME: runtime state, fault cause, cycle),
+        # one preallocated message encoded by the frame kernel at the end of every cycle.
+        status = frame_map.by_name.get(STATUS_FRAME)
+        self._status_msg = None
+        if status is not None:
+            self._status_table = fk.frame_table([status])
+            self._status_values = np.zeros(len(status.signals))
+            # State, FaultCode (or a DBC's Fault), Cycle (optional: -1, encoded as 0).
+            cycle_slot = status.index.get("Cycle", -1)
+            self._status_slots = (status.index["State"], status.index.get(
+                "FaultCode", status.index.get("Fault")), cycle_slot)
+            self._status_cycles = (1 << status.signals[cycle_slot].length_bits
+                                   if cycle_slot >= 0 else 1)
+            self._status_msg = can.Message(arbitration_id=status.frame_id,
+                                           is_extended_id=status.is_extended,
+                                           data=bytearray(status.dlc))
+            self._status_view = np.frombuffer(self._status_msg.data, dtype=np.uint8)
+        # Each CiA 408 valve's controlword RPDO (CONTROLWORD_FRAMES), encoded once: DISABLED
+        # (the fail-safe spool) on entering the safe state; HOLD, ACTIVE when the loop is
+        # activated again after it (docs/canopen.md, "The safe state").
+        self._failsafe_msgs: list[can.Message] = []
+        self._enable_msgs: list[can.Message] = []
+        self._failsafe_sent = False
+        controlwords = [frame_map.by_name.get(name) for name in CONTROLWORD_FRAMES]
+        if all(controlwords):
+            def controlword(codec: object, value: int) -> can.Message:
+                values = [0.0] * len(codec.signals)
+                values[codec.index["Controlword"]] = value
+                data = bytearray(codec.dlc)
+                codec.encode(values, data)
+                return can.Message(arbitration_id=codec.frame_id,
+                                   is_extended_id=codec.is_extended, data=data)
+            self._failsafe_msgs = [controlword(c, CONTROLWORD_DISABLED) for c in controlwords]
+            self._enable_msgs = [controlword(c, value) for c in controlwords
+                                 for value in (CONTROLWORD_HOLD, CONTROLWORD_ACTIVE)]
         # Per ID we transmit: its ID length, and the payloads sent whose echo has not come.
         self._tx_ext = {c.frame_id: c.is_extended for c in (self._sync, *valves)}
         self._echo_queues = {i: deque(maxlen=ECHO_DEPTH) for i in self._tx_ext}
@@ -369,7 +409,7 @@ class CanBackend(hal.HardwareInterface):
         # SYNC and valve frames (udp_multicast delivers them; counted everywhere, so the
         # allowance errs high), the heartbeats at their DBC period.
         self.expected_frames_per_cycle = (
-            len(sensors) + len(self._tx_ext)
+            len(sensors) + len(self._tx_ext) + (self._status_msg is not None)
             + sum(period_s / c.cycle_time_s if c.cycle_time_s else 1.0
                   for c in (frame_map[n] for n in present)))
         # The most frames one read() takes; a safety monitor sets it from its allowance
@@ -416,6 +456,9 @@ class CanBackend(hal.HardwareInterface):
         outs = [np.zeros(len(view), dtype=np.uint8) for view in self._valve_views]
         fk.encode_valves(self._valve_table, self._valve_values.copy(), np.zeros(2), 0, outs[0],
                          outs[1])
+        if self._status_msg is not None:
+            fk.encode(self._status_table, 0, self._status_values.copy(),
+                      np.zeros(len(self._status_view), dtype=np.uint8))
 
     # --- lifecycle hooks ------------------------------------------------------------------
     @contextlib.contextmanager
@@ -439,13 +482,17 @@ class CanBackend(hal.HardwareInterface):
         # profile's run needs it.
         from ehs_rt.drivers.canopen_bringup import bring_up, node_specs
         self._canopen_specs = node_specs(self.hardware.canopen, self.hardware.safe_command_v)
+        timeouts = self.hardware.canopen.bring_up
         bus = self._canopen_bus()
         try:
             with self.peer_served():
                 self._canopen_down = False  # a failed bring-up shut its nodes down itself
                 self.canopen_report = bring_up(
                     bus, self._canopen_specs, controller_node_id=self.controller_node_id,
-                    heartbeat=self.controller_heartbeat, clock=self.clock)
+                    heartbeat=self.controller_heartbeat, clock=self.clock,
+                    reset_faults=self.hardware.reset_faults,
+                    boot_timeout_s=timeouts.boot_timeout_s,
+                    sdo_timeout_s=timeouts.sdo_timeout_s, dsm_timeout_s=timeouts.dsm_timeout_s)
         except hal.HardwareError:
             self._canopen_down = True
             raise
@@ -470,6 +517,7 @@ class CanBackend(hal.HardwareInterface):
             with self.peer_served():
                 problems = shut_down(bus, self._canopen_specs,
                                      controller_node_id=self.controller_node_id,
+                                     sdo_timeout_s=self.hardware.canopen.bring_up.sdo_timeout_s,
                                      heartbeat=self.controller_heartbeat, clock=self.clock)
         finally:
             bus.shutdown()
@@ -479,6 +527,34 @@ class CanBackend(hal.HardwareInterface):
     def on_activate(self) -> None:
         if self.controller_heartbeat is not None:
             self.controller_heartbeat.state = NMT_OPERATIONAL
+        if self._failsafe_sent:
+            # Activated again after a safe state (a reset): the valves were put DISABLED,
+            # and ACTIVE applies the safe set-point they hold now, then the loop's.
+            for msg in self._enable_msgs:
+                self._send_untracked(msg)
+            self._failsafe_sent = False
+
+    def on_safe_state(self) -> None:
+        """Each valve's controlword to DISABLED (the fail-safe spool), one preallocated RPDO
+        each, sent without waiting for anything (no SDO round trip in the cycle)."""
+        if self._failsafe_msgs and self.bus is not None:
+            for msg in self._failsafe_msgs:
+                self._send_untracked(msg)
+            self._failsafe_sent = True
+
+    def send_status(self, state: int, fault_code: int, cycle: int) -> None:
+        """The status frame, when the frame map has one (the canopen profile's)."""
+        msg = self._status_msg
+        if msg is None or self.bus is None:
+            return
+        values = self._status_values
+        i_state, i_fault, i_cycle = self._status_slots
+        values[i_state] = state
+        values[i_fault] = fault_code
+        if i_cycle >= 0:
+            values[i_cycle] = cycle % self._status_cycles
+        fk.encode(self._status_table, 0, values, self._status_view)
+        self._send_untracked(msg)
 
     def on_deactivate(self) -> None:
         self._shut_down_nodes()
@@ -802,8 +878,9 @@ class CanBackend(hal.HardwareInterface):
             self._fault("send_error", frame=hex(msg.arbitration_id), detail=str(exc))
 
     def _send_untracked(self, msg: can.Message) -> None:
-        """A frame whose echo nobody matches (the controller's heartbeat: not on our
-        filters, nor in the frame map as ours)."""
+        """A frame whose echo nobody matches (the controller's heartbeat, its status frame,
+        the valves' controlwords: not on our filters; sent rarely or, the status, not
+        needed to tell a foreign sender from us)."""
         try:
             self.bus.send(msg, timeout=self._send_timeout)
             self.stats.sent += 1

@@ -7,8 +7,9 @@ node, the object and what was expected (docs/canopen.md):
 1. NMT reset communication of every node, and its boot-up message (0x700 + id, 0x00)
    within ``boot_timeout_s``;
 2. SDO upload of 0x1000 (device type) and 0x1018 (identity) checked against the spec;
-3. SDO download of the spec's writes (PDO communication and mapping parameters, and any
-   SYNC-related object), in the order given, each encoded by the node's EDS; then the
+3. SDO download of the spec's device settings (profile.yaml ``sdo_writes``, each by its
+   type), then its writes (PDO communication and mapping parameters, and any SYNC-related
+   object), in the order given, each encoded by the node's EDS; then the
    heartbeat producer time 0x1017 and the consumer entry for the controller 0x1016;
 4. NMT start of every node and, where it produces a heartbeat, its first one in
    OPERATIONAL;
@@ -59,12 +60,14 @@ class NodeSpec:
     """One node as the controller expects it and configures it.
 
     ``device_type`` and the identity fields (None: not checked) are compared with 0x1000 and
-    0x1018; ``writes`` are (index, subindex, value) downloads in the order given (PDO
-    communication and mapping parameters: disable the PDO, clear its mapping count, map,
-    set the count, enable); ``heartbeat_producer_ms`` goes to 0x1017 and, when
-    ``heartbeat_consumer_ms`` > 0, 0x1016 sub ``consumer_subindex`` watches the controller's
-    heartbeat. A ``valve`` (CiA 408) gets ``safe_setpoint`` (raw, in the valve's set-point
-    unit) at 0x6300 sub 1 before it is made ACTIVE."""
+    0x1018; ``settings`` are the profile's SDO writes of device settings (0x6042, ...),
+    written first, each encoded by its given type; ``writes`` are (index, subindex, value)
+    downloads in the order given (PDO communication and mapping parameters: disable the
+    PDO, clear its mapping count, map, set the count, enable); ``heartbeat_producer_ms``
+    goes to 0x1017 and, when ``heartbeat_consumer_ms`` > 0, 0x1016 sub
+    ``consumer_subindex`` watches the controller's heartbeat. A ``valve`` (CiA 408) gets
+    ``safe_setpoint`` (raw, in the valve's set-point unit) at 0x6300 sub 1 before it is
+    made ACTIVE."""
 
     node_id: int
     eds_path: str
@@ -75,6 +78,9 @@ class NodeSpec:
     revision: int | None = None
     serial: int | None = None
     writes: tuple[tuple[int, int, int], ...] = ()
+    # Device settings before the PDOs (profile.yaml sdo_writes): (index, subindex, value,
+    # struct format of its type, name for the log).
+    settings: tuple[tuple[int, int, int, str, str], ...] = ()
     heartbeat_producer_ms: int = 0
     heartbeat_consumer_ms: int = 0
     consumer_subindex: int = 1
@@ -151,6 +157,8 @@ def node_specs(profile: CanopenProfile, safe_command_v: float) -> list[NodeSpec]
         specs.append(NodeSpec(
             node.node_id, node.eds_path, node.device_type, name=name,
             vendor_id=node.vendor_id, product_code=node.product_code,
+            settings=tuple((w.index, w.subindex, w.value, w.fmt, w.name)
+                           for w in node.sdo_writes),
             writes=tuple(writes), heartbeat_producer_ms=profile.heartbeat_period_ms,
             heartbeat_consumer_ms=(controller.valve_consumer_ms
                                    if valve and controller is not None else 0),
@@ -365,6 +373,8 @@ def _check_device(s: _Session, spec: NodeSpec) -> None:
 
 
 def _configure(s: _Session, spec: NodeSpec) -> None:
+    for index, subindex, value, fmt, name in spec.settings:
+        s.download(spec, index, subindex, value, name, fmt)
     for index, subindex, value in spec.writes:
         s.download(spec, index, subindex, value)
     s.download(spec, cp.OBJ_PRODUCER_HEARTBEAT, 0, spec.heartbeat_producer_ms,

@@ -101,6 +101,9 @@ class DeviceStats:
     emcy_sent: list[int] = field(default_factory=list)  # error codes, in order
     heartbeat_errors: int = 0  # consumer timeouts
     failsafe_engagements: int = 0  # a valve leaving HOLD/ACTIVE (or faulted in it)
+    rpdos_received: int = 0  # RPDOs the device processed itself (a valve's controlword)
+    rpdos_ignored: int = 0  # RPDOs shorter than their mapping
+    failsafe_reasons: list[str] = field(default_factory=list)  # why, each engagement
 
 
 class CanopenDevice:
@@ -149,6 +152,7 @@ class CanopenDevice:
         # An injected SDO abort is for the client's transfers, not the device's own reads
         # of its dictionary (a reset reloading 0x1017 from it).
         self._serving_sdo = False
+        self._rpdo_table: dict[int, tuple[tuple[int, int, int], ...]] | None = None
         # Called as on_failsafe(device, reason) when a valve goes to its fail-safe spool.
         self.on_failsafe: Callable[[CanopenDevice, str], None] | None = None
         self._load_comm_params()
@@ -254,6 +258,10 @@ class CanopenDevice:
             if entry is not None and len(msg.data) == 1:
                 entry.last_s = now_s
                 entry.lost = False
+        elif self.nmt_state == cp.NMT_OPERATIONAL:
+            mapping = self._rpdos().get(cob_id)
+            if mapping is not None:
+                self._on_rpdo(mapping, msg.data)
 
     def poll(self, now_s: float) -> None:
         """Boot, the heartbeat due, the consumer's timeouts, at the owner's time ``now_s``."""
@@ -273,6 +281,40 @@ class CanopenDevice:
                 entry.lost = True
                 self._heartbeat_lost(producer)
 
+    # --- RPDOs ------------------------------------------------------------------------------
+    def _rpdos(self) -> dict[int, tuple[tuple[int, int, int], ...]]:
+        """The valid RPDOs by COB-ID: their mapped (index, subindex, bits), from the
+        dictionary as written (rebuilt after a write of PDO parameters or a reset)."""
+        if self._rpdo_table is None:
+            table = {}
+            for comm in [i for i in self._node.object_dictionary if 0x1400 <= i < 0x1600]:
+                cob_id = self._read_u(comm, 1)
+                if cob_id & cp.PDO_INVALID:
+                    continue
+                mapping = comm + 0x200
+                entries = [self._read_u(mapping, k) for k in range(1, self._read_u(mapping, 0)
+                                                                    + 1)]
+                table[cob_id & 0x7FF] = tuple((e >> 16, (e >> 8) & 0xFF, e & 0xFF)
+                                              for e in entries)
+            self._rpdo_table = table
+        return self._rpdo_table
+
+    def _on_rpdo(self, mapping: tuple[tuple[int, int, int], ...], data: bytes) -> None:
+        """An RPDO's data into its mapped objects, in order (CiA 301: little-endian, packed),
+        as an SDO write would (the controlword acts at once: transmission type 255). A
+        frame shorter than its mapping is not processed."""
+        bits = sum(length for _, _, length in mapping)
+        if len(data) * 8 < bits or any(length % 8 for _, _, length in mapping):
+            self.stats.rpdos_ignored += 1
+            return
+        at = 0
+        for index, subindex, length in mapping:
+            chunk = bytes(data[at:at + length // 8])
+            at += length // 8
+            if index >= 0x1000:  # below: a dummy entry, padding
+                self._node.set_data(index, subindex, chunk)
+        self.stats.rpdos_received += 1
+
     # --- NMT --------------------------------------------------------------------------------
     def _boot(self, now_s: float) -> None:
         self._booted = True
@@ -290,6 +332,7 @@ class CanopenDevice:
         elif command == cp.NMT_ENTER_PRE_OPERATIONAL:
             self.nmt_state = cp.NMT_PRE_OPERATIONAL
         elif command in (cp.NMT_RESET_NODE, cp.NMT_RESET_COMMUNICATION):
+            self._rpdo_table = None
             store = self._node.data_store
             for index in [i for i in store if command == cp.NMT_RESET_NODE
                           or i in COMM_OBJECTS]:
@@ -347,6 +390,7 @@ class CanopenDevice:
 
     def _engaged(self, reason: str) -> None:
         self.stats.failsafe_engagements += 1
+        self.stats.failsafe_reasons.append(reason)
         if self.on_failsafe is not None:
             self.on_failsafe(self, reason)
 
@@ -392,6 +436,7 @@ class CanopenDevice:
         self._check_abort(index, subindex)
         if index in cp.PDO_PARAMETERS:
             self._check_pdo_write(index, subindex, data)
+            self._rpdo_table = None
         if index == cp.OBJ_PRODUCER_HEARTBEAT:
             self._set_producer(struct.unpack_from("<H", data)[0])
         elif index == cp.OBJ_CONSUMER_HEARTBEAT and subindex:

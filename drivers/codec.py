@@ -29,9 +29,11 @@ from ehs_rt.config.schema import (
     SYNC_OVERFLOW_MAX,
     SYNC_OVERFLOW_MIN,
     CanopenProfile,
+    CanopenStatusConfig,
     Config,
     PdoConfig,
 )
+from ehs_rt.safety import CAUSE_BY_CODE
 
 # cantools warns through the logging module ("Overwriting message ... identical masked frame
 # ids") while it parses a DBC, and with no handler configured Python prints that on stderr
@@ -257,6 +259,11 @@ SENSOR_SLOTS = {
 SETPOINT_FRAME = "PLC_SETPOINT"
 FRAME_SLOTS = {**SENSOR_SLOTS, SETPOINT_FRAME: (("Position", signals.SETPOINT_M),)}
 VALVE_FRAMES = ("AXIS1_VALVE", "AXIS2_VALVE")
+# Optional: the controller's status frame, sent every cycle (runtime state, the latched
+# fault's cause code, the cycle counter), and each valve's controlword frame (a CiA 408
+# RPDO of 0x6040), sent when the runtime enters its safe state (docs/canopen.md).
+STATUS_FRAME = "CONTROLLER_STATUS"
+CONTROLWORD_FRAMES = ("AXIS1_CONTROLWORD", "AXIS2_CONTROLWORD")
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "config" / "ehs.dbc"
 # SocketCAN error classes (linux/can/error.h): the class bits an error frame's ID carries.
 CAN_ERR_PROT = 0x00000008  # protocol violation (an error frame on the bus)
@@ -411,6 +418,16 @@ class FrameMap:
             elif codec is not None and not codec.cycle_time_s:
                 problems.append(f"message {name} needs its period as the GenMsgCycleTime "
                                 "attribute (ms)")
+        status = self.by_name.get(STATUS_FRAME)
+        if status is not None and not ("State" in status.index and (
+                "FaultCode" in status.index or "Fault" in status.index)):
+            problems.append(f"message {STATUS_FRAME} needs the signals State and FaultCode (or "
+                            f"Fault), and may carry Cycle (has: "
+                            f"{', '.join(status.index) or 'none'})")
+        for name in CONTROLWORD_FRAMES:
+            codec = self.by_name.get(name)
+            if codec is not None and "Controlword" not in codec.index:
+                problems.append(f"message {name} has no signal Controlword")
         if problems:
             raise FrameMapError(f"{self.path}: " + "; ".join(problems))
 
@@ -469,10 +486,40 @@ def _pdo_message(frame: PdoConfig, node: str) -> Message:
                            f"transmission type {frame.transmission_type}: {actuation}.")
 
 
-def profile_database(profile: CanopenProfile) -> Database:
+_STATUS_COMMENTS = {
+    "State": "the runtime's state (ehs_rt.runtime.RuntimeState): 0 configured, 1 active, "
+             "2 fault, 3 stopping",
+    "FaultCode": "the latched fault's cause code (docs/safety.md), 0: none",
+    "Cycle": "the control cycle, counting from 0 at the loop's start, modulo its bits",
+}
+
+
+def _status_message(status: CanopenStatusConfig, node_id: int, period_s: float) -> Message:
+    """The controller's status PDO (profile.yaml controller.status): its signals by role,
+    little-endian in the order given; FaultCode with the Cause names as its value table."""
+    sigs = []
+    start = 0
+    for role, bits in status.signals.items():
+        choices = ({code: name for code, name in CAUSE_BY_CODE.items()} | {0: "none"}
+                   if role == "FaultCode" else None)
+        sigs.append(Signal(role, start, bits, "little_endian", False,
+                           conversion=BaseConversion.factory(scale=1, offset=0, choices=choices),
+                           minimum=0, maximum=(1 << bits) - 1,
+                           comment=_STATUS_COMMENTS[role]))
+        start += bits
+    cycle_ms = max(1, round(period_s * 1e3)) if period_s > 0 else None
+    return Message(status.cob_id, STATUS_FRAME, (start + 7) // 8, sigs, senders=[CONTROLLER],
+                   is_extended_frame=False, cycle_time=cycle_ms,
+                   comment=f"The controller's status (node {node_id}), sent every cycle after "
+                           "the valve set-points.")
+
+
+def profile_database(profile: CanopenProfile, period_s: float = 0.0) -> Database:
     """The frame map of a CANopen profile as a cantools database: SYNC (with the CiA 301
     counter of 0x1019, or DLC 0), ehs-rt's frames as the nodes' PDOs, each node's heartbeat
-    (0x700 + node ID) at its producer time. ``ehs-rt dbc`` writes it as a DBC."""
+    (0x700 + node ID) at its producer time, the controller's status frame (if the profile
+    has one) every ``period_s`` (its GenMsgCycleTime, from which a monitor tells it lost).
+    ``ehs-rt dbc`` writes it as a DBC."""
     overflow = profile.sync.counter_overflow
     sync_signals = [Signal("Counter", 0, 8, "little_endian", False,
                            conversion=BaseConversion.factory(scale=1, offset=0),
@@ -485,6 +532,9 @@ def profile_database(profile: CanopenProfile) -> Database:
                         comment="SYNC, sent by the controller at the start of every period.")]
     for frame in profile.frames.values():
         messages.append(_pdo_message(frame, frame.node))
+    status = profile.controller.status if profile.controller is not None else None
+    if status is not None:
+        messages.append(_status_message(status, profile.controller.node_id, period_s))
     for name, node in profile.nodes.items():
         state = Signal("State", 0, 8, "little_endian", False,
                        conversion=BaseConversion.factory(scale=1, offset=0, choices=NMT_STATES),
@@ -507,7 +557,7 @@ def frame_map(config: Config) -> FrameMap:
         return FrameMap(config.dbc_path)
     profile = hardware.canopen
     try:
-        database = profile_database(profile)
+        database = profile_database(profile, config.period_s)
     except Exception as exc:  # cantools checks the layout as it builds (overlapping signals)
         raise FrameMapError(f"{profile.file}: cannot build the frame map: {exc}") from None
     synchronous = frozenset(f.name for f in profile.frames.values()

@@ -87,6 +87,7 @@ import numpy as np
 from ehs_rt import signals
 from ehs_rt.config.inject import BRING_UP_KINDS, Injection, parse_injection
 from ehs_rt.config.schema import CanopenProfile, PlantConfig, SimNodeConfig
+from ehs_rt.drivers.canopen_protocol import DSM_STATE_NAMES
 from ehs_rt.drivers.codec import (
     SENSOR_FRAMES,
     SENSOR_SLOTS,
@@ -453,6 +454,20 @@ class SimNode:
         """Simulated time: (k - 1) * period_s once k SYNCs have been handled (lockstep; 0
         before the first), the integrated clock time since construction (realtime)."""
         return self._time_s
+
+    @property
+    def canopen_devices(self) -> dict:
+        """The CANopen devices by node name (empty unless a profile's nodes are served)."""
+        return dict(self._device_of)
+
+    def valve_devices(self) -> dict[str, dict]:
+        """Each CiA 408 valve device by node name: its device state and why it went to its
+        fail-safe spool each time (for the stats; empty without a profile's nodes)."""
+        with self._lock:
+            return {name: {"dsm_state": DSM_STATE_NAMES.get(d.dsm_state, hex(d.dsm_state)),
+                           "failsafe_reasons": list(d.stats.failsafe_reasons),
+                           "heartbeat_errors": d.stats.heartbeat_errors}
+                    for name, d in self._device_of.items() if d.valve}
 
     @property
     def failsafe_active(self) -> tuple[bool, bool]:

@@ -86,5 +86,7 @@ class VirtualBackend(CanBackend):
         """The simulated plant's counters and the valve input it ended with."""
         if self.sim_node is None:
             return None
+        devices = self.sim_node.valve_devices()
         return dict(self.sim_node.stats.as_dict(),
-                    valve_input_v=self.sim_node.valve_input_v.tolist())
+                    valve_input_v=self.sim_node.valve_input_v.tolist(),
+                    **({"valves": devices} if devices else {}))

@@ -23,6 +23,7 @@ from ehs_rt.drivers import frame_kernel as fk
 from ehs_rt.drivers.can_backend import CanBackend, sensor_table
 from ehs_rt.drivers.canopen_protocol import emcy_frame
 from ehs_rt.drivers.codec import (
+    CONTROLWORD_FRAMES,
     SENSOR_FRAMES,
     VALVE_FRAMES,
     FrameMap,
@@ -53,9 +54,11 @@ def test_the_profile_reads_seven_nodes_and_their_pdos_from_the_eds_files(co_conf
     assert len(set(ids.values())) == 7
     for frame in profile.frames.values():
         node_id = ids[frame.node]
-        # The EDS's $NODEID+0x180 / +0x200, resolved for this node.
-        assert frame.cob_id == (0x200 if frame.receive else 0x180) + node_id
-        assert frame.receive == (frame.name in VALVE_FRAMES)
+        # The EDS's $NODEID+0x180 / +0x200 / +0x300 (TPDO1, RPDO1, RPDO2), resolved for
+        # this node.
+        base = {"tpdo1": 0x180, "rpdo1": 0x200, "rpdo2": 0x300}[frame.pdo]
+        assert frame.cob_id == base + node_id
+        assert frame.receive == (frame.name in VALVE_FRAMES + CONTROLWORD_FRAMES)
     pressure = profile.frames["AXIS1_PRESSURE"]
     assert [(e.index, e.subindex, e.length_bits) for e in pressure.entries] == [
         (0x7130, 1, 16), (0x7130, 2, 16)]

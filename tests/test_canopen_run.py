@@ -8,6 +8,7 @@ No test asserts a wall-clock duration; the realtime ones use a generous max_stal
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -22,14 +23,15 @@ import pytest
 import yaml
 
 from ehs_rt import runtime
-from ehs_rt.apps import cli
+from ehs_rt.apps import cli, monitor
 from ehs_rt.config import load_config
 from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import bring_up, node_specs, shut_down
-from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, frame_map
+from ehs_rt.drivers.codec import SENSOR_FRAMES, STATUS_FRAME, VALVE_FRAMES, frame_map
 from ehs_rt.drivers.inprocess import InProcessBus
 from ehs_rt.drivers.simnode import SimNode
+from ehs_rt.safety import CAUSE
 
 CANOPEN = ["hardware.profile=canopen"]
 REPO = Path(__file__).resolve().parents[1]
@@ -427,3 +429,226 @@ def test_the_worked_examples_of_docs_canopen_are_accepted(tmp_path, capsys):
     assert int.from_bytes(out[:2], "little", signed=True) == 0x4000
     codec.encode([-5.0], out)
     assert int.from_bytes(out[:2], "little", signed=True) == -0x2000
+
+
+# --- the controller's status PDO and the safe state's controlword -----------------------------
+def _decoded(co_config, tmp_path: Path, frames: list[can.Message], frame_id: int) -> list[dict]:
+    """The frames of ``frame_id`` decoded with the DBC that ``ehs-rt dbc`` writes."""
+    import cantools  # the standard decoder of a trace, as docs/canopen.md uses it
+    dbc = tmp_path / "canopen.dbc"
+    assert cli.main(["dbc", "--profile", "canopen", "--out", str(dbc)]) == 0
+    db = cantools.database.load_file(str(dbc))
+    return [db.decode_message(m.arbitration_id, m.data, decode_choices=False)
+            for m in frames if m.arbitration_id == frame_id]
+
+
+@pytest.mark.parametrize("inject", ["", "drop:position1@1.0", "emcy:valve1@1.0:0x5000"])
+def test_the_status_pdo_carries_state_fault_and_cycle_every_cycle(capsys, tmp_path, co_config,
+                                                                  co_map, inject):
+    rc, _out, err, frames = _cli_run(capsys, tmp_path, "co-status" + inject.split(":")[0],
+                                     *(["--inject", inject] if inject else []))
+    status = co_config.hardware.canopen.controller.status
+    rows = _decoded(co_config, tmp_path, frames, status.cob_id)
+    cycles = round(2.0 / co_config.period_s)
+    assert [r["Cycle"] for r in rows] == list(range(cycles))  # one a cycle, in order
+    active = runtime.STATE_NAMES.index("active")
+    if not inject:
+        assert rc == 0, err
+        assert {(r["State"], r["FaultCode"]) for r in rows} == {(active, 0)}
+    else:
+        assert rc == 3, err
+        fault = next(x for x in err.splitlines() if x.startswith("FAULT"))
+        cause = fault.split(": ")[1].split()[0]
+        k = int(re.search(r"cycle=(\d+)", fault)[1])
+        assert {(r["State"], r["FaultCode"]) for r in rows[:k]} == {(active, 0)}
+        assert {(r["State"], r["FaultCode"]) for r in rows[k:]} == {
+            (runtime.STATE_NAMES.index("fault"), CAUSE[cause].code)}
+        assert cause == ("sensor_missing" if inject.startswith("drop") else "emcy")
+    # ehs-rt monitor shows it: the status frame is the controller's (CONTROLLER sends it,
+    # with State and FaultCode), read from the recording.
+    state = monitor.MonitorState(co_map, co_config.hardware.bitrate_bit_s, rate_hz=200.0)
+    assert state.controller_status == STATUS_FRAME
+    for m in frames:
+        state.update(m)
+    shown = state.controller()
+    assert (shown["state"], shown["fault"]) == (("fault", cause) if inject else ("active", ""))
+    # Each cycle's status frame comes after its SYNC and its valve frames, before the next.
+    sync_id, valve_ids = co_map["SYNC"].frame_id, {co_map[n].frame_id for n in VALVE_FRAMES}
+    ids = [m.arbitration_id for m in frames]
+    first = ids.index(sync_id)
+    cycle = ids[first:ids.index(sync_id, first + 1)]
+    assert cycle.index(status.cob_id) > max(cycle.index(v) for v in valve_ids)
+
+
+@pytest.mark.parametrize("inject", ["drop:position1@1.0", "emcy:valve1@1.0:0x5000"])
+def test_the_safe_state_drives_each_valves_controlword_to_disabled(tmp_path, co_config, co_map,
+                                                                   inject):
+    out, frames = _run(co_config, "co-cw-" + inject.split(":")[0], tmp_path, inject=(inject,))
+    assert out.final_state == "fault"
+    fault_s = out.faults[0]["cycle"] * co_config.period_s
+    ids = [m.arbitration_id for m in frames]
+    syncs = [j for j, i in enumerate(ids) if i == co_map["SYNC"].frame_id]
+    fault_cycle = out.faults[0]["cycle"]
+    # The controlword RPDO of each valve: DISABLED (0x0001), once, in the fault's cycle
+    # (after its SYNC, before the next), and none before.
+    for name in ("AXIS1_CONTROLWORD", "AXIS2_CONTROLWORD"):
+        sent = [(j, bytes(m.data)) for j, m in enumerate(frames)
+                if m.arbitration_id == co_map[name].frame_id]
+        assert [data for _, data in sent] == [cp.CONTROLWORD_DISABLED.to_bytes(2, "little")]
+        assert syncs[fault_cycle] < sent[0][0] < syncs[fault_cycle + 1]
+    # The simulated valves went to their fail-safe spool then, by the controlword (valve1's
+    # own EMCY faulted it first in the emcy case), long before the shutdown's SDO.
+    sim = out.sim_node
+    assert sim["failsafe_engagements"] == [1, 1]
+    assert sim["failsafe_time_s"] == pytest.approx([fault_s, fault_s], abs=co_config.period_s)
+    assert sim["valve_input_v"] == [co_config.hardware.sim_node.failsafe_command_v] * 2
+    reasons = {name: v["failsafe_reasons"][0] for name, v in sim["valves"].items()}
+    assert reasons["valve2"] == "controlword 0x0001"
+    assert reasons["valve1"] == ("EMCY 0x5000" if "emcy" in inject else "controlword 0x0001")
+    assert {v["dsm_state"] for v in sim["valves"].values()} <= {"DISABLED", "FAULT_DISABLED"}
+
+
+# --- the operator's fault reset at bring-up, and the profile's SDO writes ----------------------
+def test_reset_faults_flag_is_the_hardware_key():
+    from ehs_rt.apps.options import config_from_args
+    parser = cli.build_parser()
+    args = parser.parse_args(["run", "--profile", "canopen", "--reset-faults"])
+    assert "hardware.reset_faults=true" in args.overrides
+    assert config_from_args(args).hardware.reset_faults is True
+    args = parser.parse_args(["run", "--profile", "canopen"])
+    assert config_from_args(args).hardware.reset_faults is False
+
+
+def test_a_second_bring_up_after_a_killed_controller_needs_the_operators_reset(co_config,
+                                                                               co_map):
+    """The first controller brings the valves up and dies (no shutdown, its heartbeat
+    stops): each valve's consumer latches a fault. The next bring-up refuses them, naming
+    the fault, unless hardware.reset_faults (run --reset-faults) says to reset them."""
+    from ehs_rt import hal
+    from ehs_rt.drivers.can_backend import INPROCESS, CanBackend
+    channel = "co-reset-faults"
+    sim = replace(co_config.hardware.sim_node, timing="realtime")
+    node = SimNode(InProcessBus(channel), co_map, co_config.plant, sim, co_config.period_s,
+                   canopen=co_config.hardware.canopen)
+    valves = [node.canopen_devices[n] for n in ("valve1", "valve2")]
+
+    def backend(reset: bool) -> CanBackend:
+        return CanBackend(replace(co_config.hardware, reset_faults=reset), co_map,
+                          co_config.period_s, interface=INPROCESS, channel=channel)
+
+    node.start_thread()
+    try:
+        first = backend(False)
+        first.configure()
+        assert {v.dsm_state for v in valves} == {cp.DSM_ACTIVE}
+        first.bus.shutdown()  # killed: no shutdown of its nodes, no more heartbeats
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and {v.dsm_state for v in valves} != {
+                cp.DSM_FAULT_DISABLED}:
+            time.sleep(0.01)
+        assert {v.dsm_state for v in valves} == {cp.DSM_FAULT_DISABLED}
+        with pytest.raises(hal.HardwareError, match=r"node 1 \(valve1\): the valve's statusword "
+                                                    r"0x6041 shows .* it latched a fault"):
+            backend(False).configure()
+        assert not any(v.applies_setpoint for v in valves)
+        again = backend(True)
+        again.configure()
+        try:
+            assert {v.dsm_state for v in valves} == {cp.DSM_ACTIVE}
+            resets = [s for s in again.canopen_report.steps
+                      if s.get("name") == "controlword: fault reset"]
+            assert [s["node"] for s in resets] == [1, 2]
+        finally:
+            again.shutdown()
+    finally:
+        node.stop()
+        node.bus.shutdown()
+
+
+def test_the_profiles_sdo_writes_go_first_logged_in_the_recording(capsys, tmp_path, co_config):
+    rc, out, err, frames = _cli_run(capsys, tmp_path, "co-sdo-writes", "--duration", "0.1")
+    assert rc == 0, err
+    for name in ("valve1", "valve2"):
+        node = co_config.hardware.canopen.nodes[name]
+        assert [(w.index, w.subindex, w.value, w.type) for w in node.sdo_writes] == [
+            (0x6042, 0, 1, "INTEGER8")]
+        # An expedited download of one byte (0x2F) of 0x6042:00 = 1, before the node's PDO
+        # parameters (0x1400..).
+        requests = [m for m in frames if m.arbitration_id == cp.SDO_RX_BASE + node.node_id
+                    and m.data[0] & 0xE0 == 0x20]
+        objects = [int.from_bytes(m.data[1:3], "little") for m in requests]
+        at = objects.index(0x6042)
+        assert requests[at].data[0] == 0x2F and requests[at].data[3:5] == b"\x00\x01"
+        assert at < objects.index(0x1400)
+        logged = [e for e in map(json.loads, out.splitlines())
+                  if e["event"] == "canopen_sdo_write" and e["node"] == node.node_id]
+        assert {k: logged[0][k] for k in ("object", "name", "value")} == {
+            "object": "0x6042:00", "name": "Device mode", "value": "0x1"}
+
+
+def test_a_rejected_sdo_write_of_the_profile_is_exit_2_naming_it(capsys, tmp_path, co_map):
+    rc, _out, err, frames = _cli_run(capsys, tmp_path, "co-sdo-rejected", "--inject",
+                                     "sdo_abort:valve1@0:0x6042,code=0x06090030")
+    assert rc == 2, err
+    assert ("node 1 (valve1): SDO write of 0x6042:00 (Device mode) = 0x1 aborted: "
+            "Code 0x06090030") in err
+    assert _valve_frames(co_map, frames) == []
+
+
+@pytest.mark.parametrize(("writes", "key", "message"), [
+    ("[{index: 0x6042, value: 1, type: UNSIGNED16}]", "nodes.valve1.sdo_writes[0].type",
+     "expected INTEGER8, the type of 0x6042 sub-index 0"),
+    ("[{index: 0x6042, value: 300}]", "nodes.valve1.sdo_writes[0].value",
+     "expected a value of INTEGER8 (-128 to 127), got 300"),
+    ("[{index: 0x2100, value: 5}]", "nodes.valve1.sdo_writes[0].type",
+     "missing: ", ),
+    ("[{index: 0x2100, value: 5, type: FLOAT}]", "nodes.valve1.sdo_writes[0].type",
+     "expected one of INTEGER8"),
+    ("{index: 0x6042}", "nodes.valve1.sdo_writes", "expected a list"),
+])
+def test_a_profile_sdo_write_that_cannot_be_encoded_is_a_config_error(tmp_path, writes, key,
+                                                                      message):
+    from ehs_rt.config import ConfigError
+    directory = tmp_path / "config"
+    shutil.copytree(DEFAULT_CONFIG_DIR, directory)
+    profile = directory / "canopen" / "profile.yaml"
+    text = profile.read_text()
+    old = "    sdo_writes: [{index: 0x6042, value: 1, type: INTEGER8}]\n"
+    assert text.count(old) == 2
+    profile.write_text(text.replace(old, f"    sdo_writes: {writes}\n", 1))
+    with pytest.raises(ConfigError) as caught:
+        load_config(directory, overrides=CANOPEN)
+    text = str(caught.value)
+    assert key in text and message in text, text
+
+
+def test_the_controlword_frames_of_the_safe_state_and_of_a_new_activation(co_config, co_map):
+    from ehs_rt.drivers.can_backend import CanBackend
+    channel = "co-cw-frames"
+    bus, listener = InProcessBus(channel), InProcessBus(channel)
+    backend = CanBackend(co_config.hardware, co_map, co_config.period_s, bus=bus)
+    cw = {co_map[n].frame_id: n for n in ("AXIS1_CONTROLWORD", "AXIS2_CONTROLWORD")}
+
+    def controlwords() -> list[tuple[str, int]]:
+        return [(cw[m.arbitration_id], int.from_bytes(m.data, "little"))
+                for m in _drain(listener) if m.arbitration_id in cw]
+
+    try:
+        backend.configure()
+        backend.activate()
+        assert controlwords() == []  # the bring-up made them ACTIVE: nothing to send
+        backend.error()
+        assert controlwords() == [("AXIS1_CONTROLWORD", cp.CONTROLWORD_DISABLED),
+                                  ("AXIS2_CONTROLWORD", cp.CONTROLWORD_DISABLED)]
+        backend.write_safe()  # the safe command of the cycles after: no controlword again
+        assert controlwords() == []
+        backend.recover()
+        backend.activate()  # after a reset: HOLD, ACTIVE, before any set-point
+        assert controlwords() == [(name, value) for name in cw.values()
+                                  for value in (cp.CONTROLWORD_HOLD, cp.CONTROLWORD_ACTIVE)]
+        backend.deactivate()  # the end of the loop is a safe state too
+        assert controlwords() == [("AXIS1_CONTROLWORD", cp.CONTROLWORD_DISABLED),
+                                  ("AXIS2_CONTROLWORD", cp.CONTROLWORD_DISABLED)]
+    finally:
+        backend.shutdown()
+        listener.shutdown()

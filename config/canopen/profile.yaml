@@ -17,14 +17,34 @@ controller:
   node_id: 100
   heartbeat_period_ms: 50
   valve_consumer_ms: 150
+  # Its status PDO, sent every cycle after the valve set-points: the runtime state, the
+  # latched fault's cause code (docs/safety.md; 0: none) and the cycle counter, for the
+  # monitor, a PLC and the recording. COB-ID 0x180 + 100: TPDO1 of node 100 in CiA 301's
+  # predefined connection set. signals: each one's bits, in frame order (little-endian).
+  status:
+    cob_id: 0x1E4
+    signals: {State: 8, FaultCode: 8, Cycle: 32}
 
 # Every node's producer heartbeat time (0x1017), ms: the controller watches each heartbeat.
 heartbeat_period_ms: 100
 
+# How long the bring-up waits: for the boot-ups after NMT reset communication, for each SDO
+# answer, for a valve's statusword to show each device state (a slow bus or device: more).
+bring_up: {boot_timeout_s: 2.0, sdo_timeout_s: 0.3, dsm_timeout_s: 1.0}
+
 # The nodes: a name, the node ID (1..127) and the EDS (relative to this directory).
+# sdo_writes: device settings written at bring-up before the PDOs, each {index, subindex
+# (0), value, type (the EDS's if omitted: INTEGER8..32, UNSIGNED8..32)}, e.g. a CiA 408
+# valve's device mode 0x6042 = 1: set-points from the bus.
 nodes:
-  valve1:    {node_id: 1, eds: valve408.eds}       # CiA 408 valve amplifier, axis 1
-  valve2:    {node_id: 2, eds: valve408.eds}       # CiA 408 valve amplifier, axis 2
+  valve1:                                          # CiA 408 valve amplifier, axis 1
+    node_id: 1
+    eds: valve408.eds
+    sdo_writes: [{index: 0x6042, value: 1, type: INTEGER8}]
+  valve2:                                          # CiA 408 valve amplifier, axis 2
+    node_id: 2
+    eds: valve408.eds
+    sdo_writes: [{index: 0x6042, value: 1, type: INTEGER8}]
   position1: {node_id: 3, eds: position406.eds}    # CiA 406 linear position sensor, axis 1
   position2: {node_id: 4, eds: position406.eds}    # CiA 406 linear position sensor, axis 2
   pressure1: {node_id: 5, eds: pressure404.eds}    # CiA 404 pressure module: cap, rod of axis 1
@@ -73,6 +93,20 @@ frames:
       # 0x9130 with 2 decimal digits in N: 0.01 N per digit.
       Force: {index: 0x9130, subindex: 1, scale: 0.01, minimum: -50000.0, maximum: 50000.0,
               unit: N}
+  # Each valve's controlword (0x6040) in an RPDO of its own, sent only when the runtime
+  # enters its safe state: DISABLED (0x0001), the fail-safe spool, besides the safe
+  # set-point (docs/canopen.md, "The safe state"); the EDS's transmission type 255: acted
+  # on at reception.
+  AXIS1_CONTROLWORD:
+    node: valve1
+    pdo: rpdo2
+    signals:
+      Controlword: {index: 0x6040, scale: 1.0, minimum: 0.0, maximum: 65535.0}
+  AXIS2_CONTROLWORD:
+    node: valve2
+    pdo: rpdo2
+    signals:
+      Controlword: {index: 0x6040, scale: 1.0, minimum: 0.0, maximum: 65535.0}
   AXIS1_VALVE:
     node: valve1
     pdo: rpdo1

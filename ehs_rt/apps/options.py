@@ -29,6 +29,29 @@ class _ProfileAction(argparse.Action):
         namespace.overrides = overrides
 
 
+class _SetFlagAction(argparse.Action):
+    """A flag that stands for one ``--set`` (its ``const``), in its place among the --set."""
+
+    def __init__(self, option_strings: list[str], dest: str, const: str,
+                 **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, const=const, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        namespace.overrides = [*(getattr(namespace, "overrides", None) or []), self.const]
+
+
+def add_reset_faults_arg(p: argparse.ArgumentParser) -> None:
+    """``--reset-faults``: ``--set hardware.reset_faults=true`` (a CANopen bring-up resets a
+    valve's latched fault instead of refusing it)."""
+    p.add_argument("--reset-faults", dest="overrides", action=_SetFlagAction,
+                   const="hardware.reset_faults=true",
+                   help="CANopen profile: the bring-up resets a valve's latched fault (e.g. its "
+                        "consumer's, after a killed controller) with the controlword's R bit "
+                        "instead of refusing it, once the cause is understood; as --set "
+                        "hardware.reset_faults=true (docs/canopen.md)")
+
+
 def add_set_arg(p: argparse.ArgumentParser) -> None:
     """``--set FILE.key.path=VALUE``, any number of times, into ``args.overrides`` (for
     load_config's ``overrides``), and ``--profile NAME``, one of them; :func:`add_config_args`

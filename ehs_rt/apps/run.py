@@ -18,6 +18,7 @@ from ehs_rt.apps.options import (
     add_config_args,
     add_inject_arg,
     add_loop_args,
+    add_reset_faults_arg,
     config_from_args,
     format_window_table,
     with_loop_flags,
@@ -297,4 +298,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="after a fault: hold the safe state until reset (SIGUSR1) or stop, "
                         "or exit (default: safety.yaml)")
     add_inject_arg(p, "the in-process simulated plant (--backend virtual)")
+    add_reset_faults_arg(p)
     p.set_defaults(func=cmd_run)

@@ -15,6 +15,7 @@ from ehs_rt.config import load_config
 from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.can_backend import CONTROLLERLESS_INTERFACES, network_problem, open_bus
+from ehs_rt.drivers.codec import CONTROLWORD_FRAMES
 from ehs_rt.drivers.codec import frame_map as load_frame_map
 from ehs_rt.drivers.simnode import SimNode, SimNodeStats
 from ehs_rt.plant.stability import substeps_for
@@ -54,6 +55,10 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
         listen += [(cp.SDO_RX_BASE + node.node_id, False) for node in canopen.nodes.values()]
         if canopen.controller is not None:
             listen.append((cp.HEARTBEAT_BASE + canopen.controller.node_id, False))
+        # The valves' controlword RPDOs (the safe state's DISABLED); not the controller's
+        # status frame: no device takes it.
+        listen += [(frame_map[n].frame_id, frame_map[n].is_extended)
+                   for n in CONTROLWORD_FRAMES if n in frame_map.by_name]
     bus = open_bus(interface, channel, listen, bitrate_bit_s=hardware.bitrate_bit_s)
     node = SimNode(bus, frame_map, config.plant, sim_cfg, config.period_s, canopen=canopen)
     logger = log.get()
@@ -88,7 +93,9 @@ def serve(config: Config, interface: str, channel: str | None, timing: str | Non
     log.say(f"sim node stopped after {time.monotonic() - start:.1f} s: "
             f"{format_stats(node.stats)}")
     if stats_json:
-        write_metrics(stats_json, node.stats.as_dict())  # strict JSON: NaN as null
+        valves = node.valve_devices()  # a profile's CiA 408 valves: state, why fail-safe
+        write_metrics(stats_json, {**node.stats.as_dict(),  # strict JSON: NaN as null
+                                   **({"valves": valves} if valves else {})})
     return 0
 
 

@@ -26,6 +26,7 @@ import dataclasses
 import math
 import os
 import re
+import struct
 import types
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -38,12 +39,17 @@ from ehs_rt.config.schema import (
     EHS_PROFILE,
     MAX_DURATION_S,
     MAX_SUBSTEPS,
+    SDO_TYPES,
     SETPOINT_SOURCES,
+    STATUS_BITS,
+    STATUS_SIGNALS,
     SYNC_OVERFLOW_MAX,
     SYNC_OVERFLOW_MIN,
+    CanopenBringUpConfig,
     CanopenControllerConfig,
     CanopenNodeConfig,
     CanopenProfile,
+    CanopenStatusConfig,
     CanopenSyncConfig,
     CaseConfig,
     ChirpConfig,
@@ -63,6 +69,7 @@ from ehs_rt.config.schema import (
     PlantConfig,
     RuntimeConfig,
     SafetyConfig,
+    SdoWriteConfig,
     SetpointConfig,
     SimNodeConfig,
     StepsConfig,
@@ -784,7 +791,7 @@ def _is_file(path: Path) -> bool:
 # --- a CANopen profile (config/NAME/profile.yaml) ----------------------------------------
 
 PROFILE_FILE = "profile.yaml"
-_PROFILE_KEYS = ("sync", "controller", "heartbeat_period_ms", "nodes", "frames")
+_PROFILE_KEYS = ("sync", "controller", "heartbeat_period_ms", "bring_up", "nodes", "frames")
 # CiA 301 data types the frame kernel reads (integers), by code: (bits, signed).
 _INTEGER_TYPES = {0x1: (1, False), 0x2: (8, True), 0x3: (16, True), 0x4: (32, True),
                   0x5: (8, False), 0x6: (16, False), 0x7: (32, False), 0x10: (24, True),
@@ -899,6 +906,88 @@ def _pdo_of(frame: PdoConfig, path: str, od: Any, eds: Path,
                                transmission_type=ttype, entries=tuple(entries))
 
 
+def _status_of(raw: Any, path: str, problems: _Problems) -> CanopenStatusConfig | None:
+    """The controller's status PDO (controller.status): a COB-ID and its signals by role,
+    each with its bits, in frame order."""
+    raw = dict(raw) if isinstance(raw, dict) else raw
+    raw_signals = raw.pop("signals", None) if isinstance(raw, dict) else None
+    before = len(problems.items)
+    signals = _mapping(raw_signals, f"{path}.signals", problems) or {}
+    for role in signals:
+        if role not in STATUS_SIGNALS:
+            problems.add(f"{path}.signals.{role}",
+                         f"unknown signal (known: {', '.join(STATUS_SIGNALS)})")
+    for role in STATUS_SIGNALS:
+        bits = signals.get(role)
+        if role not in signals:
+            problems.add(f"{path}.signals.{role}", "missing (its bits: 8, 16 or 32)")
+        elif isinstance(bits, bool) or bits not in STATUS_BITS:
+            problems.add(f"{path}.signals.{role}", f"expected its bits, 8, 16 or 32, got "
+                                                   f"{_describe(bits)}")
+    if len(problems.items) == before and sum(signals.values()) > 64:
+        problems.add(f"{path}.signals", f"expected at most 64 bits in all (a PDO's 8 bytes), "
+                                        f"got {sum(signals.values())}")
+    status = build_flat(CanopenStatusConfig, raw, path, problems,
+                        signals=types.MappingProxyType({str(k): v for k, v in signals.items()}))
+    return status if len(problems.items) == before else None
+
+
+def _sdo_writes_of(raw: Any, path: str, od: Any, eds: Path,
+                   problems: _Problems) -> tuple[SdoWriteConfig, ...]:
+    """A node's sdo_writes: each object's type from the EDS (or as given, for an object the
+    EDS lacks), the value checked against it."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        problems.add(path, f"expected a list of {{index, subindex, value, type}}, got "
+                           f"{_describe(raw)}")
+        return ()
+    writes = []
+    by_fmt = {fmt: name for name, fmt in SDO_TYPES.items()}
+    for i, item in enumerate(raw):
+        where = f"{path}[{i}]"
+        write = build_flat(SdoWriteConfig, item, where, problems)
+        if write is None:
+            continue
+        var = None
+        if write.index in od:
+            obj = od[write.index]
+            if hasattr(obj, "subindices"):
+                var = obj.get(write.subindex)
+            elif write.subindex == 0:
+                var = obj
+        eds_type = ""
+        if var is not None:
+            bits, signed = _INTEGER_TYPES.get(var.data_type, (0, False))
+            eds_type = f"{'INTEGER' if signed else 'UNSIGNED'}{bits}"
+            if eds_type not in SDO_TYPES:
+                problems.add(f"{where}.index", f"{eds}: 0x{write.index:04X} sub-index "
+                                               f"{write.subindex} is no integer of 8, 16 or "
+                                               f"32 bits (data type 0x{var.data_type:04X})")
+                continue
+        if write.type and eds_type and write.type != eds_type:
+            problems.add(f"{where}.type", f"expected {eds_type}, the type of 0x{write.index:04X}"
+                                          f" sub-index {write.subindex} in {eds}, got "
+                                          f"{write.type}")
+            continue
+        type_name = write.type or eds_type
+        if not type_name:
+            problems.add(f"{where}.type", f"missing: {eds} has no 0x{write.index:04X} sub-index "
+                                          f"{write.subindex} to take its type from")
+            continue
+        fmt = SDO_TYPES[type_name]
+        bits = struct.calcsize(fmt) * 8
+        low, high = ((-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if fmt[1].islower()
+                     else (0, (1 << bits) - 1))
+        if not low <= write.value <= high:
+            problems.add(f"{where}.value", f"expected a value of {type_name} ({low} to {high}), "
+                                           f"got {write.value}")
+            continue
+        name = var.name if var is not None else by_fmt[fmt]
+        writes.append(dataclasses.replace(write, type=type_name, fmt=fmt, name=name))
+    return tuple(writes)
+
+
 def load_profile(file: Path) -> CanopenProfile:
     """A CANopen profile: its nodes' EDS files parsed (canopen package) for their identity
     and the PDO layout of each of ehs-rt's frames."""
@@ -912,8 +1001,15 @@ def load_profile(file: Path) -> CanopenProfile:
                      f"{SYNC_OVERFLOW_MIN} to {SYNC_OVERFLOW_MAX} (CiA 301, object 0x1019), "
                      f"got {sync.counter_overflow}")
         sync = None
-    controller = build_flat(CanopenControllerConfig, data.get("controller"), "controller",
-                            problems)
+    raw_controller = data.get("controller")
+    status = None
+    if isinstance(raw_controller, dict) and "status" in raw_controller:
+        raw_controller = dict(raw_controller)
+        status = _status_of(raw_controller.pop("status"), "controller.status", problems)
+    controller = build_flat(CanopenControllerConfig, raw_controller, "controller", problems,
+                            status=status)
+    bring_up = (build_flat(CanopenBringUpConfig, data["bring_up"], "bring_up", problems)
+                if "bring_up" in data else CanopenBringUpConfig())
     top = check_fields(CanopenProfile, {k: v for k, v in data.items()
                                         if k == "heartbeat_period_ms"}, "", problems)
     nodes: dict[str, CanopenNodeConfig] = {}
@@ -922,6 +1018,10 @@ def load_profile(file: Path) -> CanopenProfile:
     ids: dict[int, str] = {}
     for name, raw in raw_nodes.items():
         path = f"nodes.{name}"
+        raw_writes = None
+        if isinstance(raw, dict) and "sdo_writes" in raw:
+            raw = dict(raw)
+            raw_writes = raw.pop("sdo_writes")
         node = build_flat(CanopenNodeConfig, raw, path, problems, name=str(name))
         if node is None:
             continue
@@ -953,7 +1053,8 @@ def load_profile(file: Path) -> CanopenProfile:
         ods[str(name)] = od
         nodes[str(name)] = dataclasses.replace(
             node, eds_path=str(eds), device_type=device_type, vendor_id=identity[0],
-            product_code=identity[1], revision_number=identity[2])
+            product_code=identity[1], revision_number=identity[2],
+            sdo_writes=_sdo_writes_of(raw_writes, f"{path}.sdo_writes", od, eds, problems))
     frames: dict[str, PdoConfig] = {}
     raw_frames = _mapping(data.get("frames"), "frames", problems) or {}
     for name, raw in raw_frames.items():
@@ -986,7 +1087,7 @@ def load_profile(file: Path) -> CanopenProfile:
     if problems.items:
         raise ConfigError(problems.items)
     return CanopenProfile(heartbeat_period_ms=top["heartbeat_period_ms"], file=str(file),
-                          sync=sync, controller=controller,
+                          sync=sync, controller=controller, bring_up=bring_up,
                           nodes=types.MappingProxyType(nodes),
                           frames=types.MappingProxyType(frames))
 

@@ -315,7 +315,8 @@ class PdoSignalConfig:
     scale: float = rule("finite", "SI units per raw digit: value = raw * scale + offset")
     minimum: float = rule("finite", "lowest plausible SI value; below it the frame is rejected")
     maximum: float = rule("finite", "highest plausible SI value")
-    unit: str = rule("str", "the SI unit (m, Pa, N, V)")
+    unit: str = rule("str", "the SI unit (m, Pa, N, V); none for a bit field (a controlword)",
+                     "")
     subindex: int = rule("int:0..255", "its sub-index", 0)
     offset: float = rule("finite", "the SI value of raw 0 (a sensor's zero)", 0.0)
 
@@ -365,12 +366,32 @@ class PdoConfig:
         return self.transmission_type <= 240
 
 
+# CiA 301 integer data types an SDO write of the profile may name, with their struct format.
+SDO_TYPES = {"INTEGER8": "<b", "INTEGER16": "<h", "INTEGER32": "<i", "UNSIGNED8": "<B",
+             "UNSIGNED16": "<H", "UNSIGNED32": "<I"}
+
+
+@dataclass(frozen=True)
+class SdoWriteConfig:
+    """One SDO download of a node's bring-up (profile.yaml nodes.NAME.sdo_writes[i]): a
+    device setting such as the device mode 0x6042, written before the PDOs."""
+
+    index: int = rule("int:1..65535", "object index, e.g. 0x6042")
+    value: int = rule("int", "the value written")
+    subindex: int = rule("int:0..255", "its sub-index", 0)
+    type: str = rule("choice:" + "|".join(SDO_TYPES), "its CiA 301 data type (default: the "
+                                                       "EDS's)", "")
+    fmt: str = ""  # the struct format of the type (from the EDS when type is '')
+    name: str = ""  # the object's name in the EDS, or the type
+
+
 @dataclass(frozen=True)
 class CanopenNodeConfig:
     """A CANopen node of the profile (profile.yaml nodes.NAME), with its EDS's identity."""
 
     node_id: int = rule("int:1..127", "the node ID")
     eds: str = rule("str", "its EDS (or DCF) file, relative to the profile's directory")
+    sdo_writes: tuple[SdoWriteConfig, ...] = ()  # written at bring-up, before the PDOs
     name: str = ""
     eds_path: str = ""
     device_type: int = 0  # 0x1000: the profile number in the low 16 bits
@@ -389,6 +410,21 @@ class CanopenSyncConfig:
     cob_id: int = rule("int:1..2047", "COB-ID of the SYNC (0x1005)", 0x080)
 
 
+# The controller's status PDO (profile.yaml controller.status): its signals by role, in
+# any order; the monitor and a PLC read the runtime state and the latched fault's cause.
+STATUS_SIGNALS = ("State", "FaultCode", "Cycle")
+STATUS_BITS = (8, 16, 32)
+
+
+@dataclass(frozen=True)
+class CanopenStatusConfig:
+    """The controller's status PDO, sent every cycle (profile.yaml controller.status)."""
+
+    cob_id: int = rule("int:1..2047", "its COB-ID (e.g. 0x180 + the controller's node ID, "
+                                      "CiA 301's TPDO1 of that node)")
+    signals: Mapping[str, int] = field(default_factory=dict)  # role -> bits, frame order
+
+
 @dataclass(frozen=True)
 class CanopenControllerConfig:
     """The controller as a CANopen node (profile.yaml controller): its node ID and heartbeat,
@@ -400,6 +436,18 @@ class CanopenControllerConfig:
         "int:0..65535", "each valve's consumer heartbeat time of the controller (0x1016), ms: "
                         "a valve goes fail-safe on its own when the controller's heartbeat "
                         "stops this long (0: not watched)")
+    status: CanopenStatusConfig | None = None  # its status PDO (None: none sent)
+
+
+@dataclass(frozen=True)
+class CanopenBringUpConfig:
+    """How long the bring-up waits for the nodes (profile.yaml bring_up)."""
+
+    boot_timeout_s: float = rule("positive", "for every node's boot-up after NMT reset "
+                                             "communication", 2.0, at_most=MAX_TIMEOUT_S)
+    sdo_timeout_s: float = rule("positive", "for each SDO answer", 0.3, at_most=MAX_TIMEOUT_S)
+    dsm_timeout_s: float = rule("positive", "for a valve's statusword to show each device "
+                                            "state", 1.0, at_most=MAX_TIMEOUT_S)
 
 
 @dataclass(frozen=True)
@@ -411,6 +459,7 @@ class CanopenProfile:
     file: str = ""
     sync: CanopenSyncConfig | None = None
     controller: CanopenControllerConfig | None = None
+    bring_up: CanopenBringUpConfig = field(default_factory=CanopenBringUpConfig)
     nodes: Mapping[str, CanopenNodeConfig] = field(default_factory=dict)
     frames: Mapping[str, PdoConfig] = field(default_factory=dict)
 
@@ -438,6 +487,10 @@ class HardwareConfig:
     profile: str = rule(
         "str", "ehs: the frame map of dbc_file; another NAME: the CANopen nodes of "
                "NAME/profile.yaml in the config directory (docs/canopen.md)", EHS_PROFILE)
+    reset_faults: bool = rule(
+        "bool", "a CANopen profile's bring-up resets a valve's latched fault (controlword "
+                "bit R) instead of refusing the valve: an operator's decision once the cause "
+                "is understood, e.g. after a killed controller (run --reset-faults)", False)
     sim_node: SimNodeConfig | None = None
     canopen: CanopenProfile | None = None  # the profile's nodes, unless profile is ehs
 

@@ -200,6 +200,7 @@ class HardwareInterface(ABC):
         if self.state is LifecycleState.ACTIVE:
             self.state = LifecycleState.INACTIVE
             self.write_safe()
+            self.on_safe_state()
             self.on_deactivate()
 
     def error(self) -> None:
@@ -207,6 +208,7 @@ class HardwareInterface(ABC):
         if self.state in (LifecycleState.ACTIVE, LifecycleState.INACTIVE):
             self.state = LifecycleState.ERROR
             self.write_safe()
+            self.on_safe_state()
 
     def recover(self) -> None:
         """Leave the error state after a reset: back to inactive (safe command), from where
@@ -276,6 +278,16 @@ class HardwareInterface(ABC):
 
     def on_shutdown(self) -> None:  # noqa: B027
         pass
+
+    def on_safe_state(self) -> None:  # noqa: B027
+        """Entering the safe state (error, deactivate), right after the safe command: what
+        else the devices need for it (a CiA 408 valve's fail-safe controlword). In the
+        cycle: it must not block."""
+
+    def send_status(self, state: int, fault_code: int, cycle: int) -> None:  # noqa: B027
+        """The runtime's state, the latched fault's cause code (0: none) and the cycle, at
+        the end of every cycle: a backend with a status frame sends it (it must not
+        block)."""
 
     def faults(self) -> list[dict]:
         """Faults the backend itself detected (bus-off, error frames, ...), oldest first."""

@@ -261,7 +261,9 @@ class ControlCycle:
         if self.state != FAULT and self.monitor.check_stall(k, t_end - wake_s + latency_s):
             self._fault_after_write(k)
         fault = self.monitor.fault
-        rows.states[index] = (self.state, fault["code"] if fault is not None else 0)
+        code = fault["code"] if fault is not None else 0
+        rows.states[index] = (self.state, code)
+        backend.send_status(self.state, code, k)  # the status frame, if the backend has one
         plant = peer.peer_time_s - plant_before
         # Own work: this thread's CPU time in the cycle, less the in-process plant's. Waiting
         # for frames and time the machine took the CPU away do not count; they show in the
