@@ -66,6 +66,7 @@ from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import bring_up, shut_down
 from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
 from ehs_rt.drivers.codec import SENSOR_FRAMES, VALVE_FRAMES, FrameMap
+from ehs_rt.safety import CAUSE
 
 REPO = Path(__file__).resolve().parents[1]
 VCAN_VM = REPO / "tools" / "vcan-vm"
@@ -801,3 +802,242 @@ def test_canopen_bring_up_and_devices_scan_over_vcan0(vcan0, capsys, tmp_path):
         thread.join(30)
         bus.shutdown()
         device_bus.shutdown()
+
+
+# --- the canopen profile as two processes over vcan0 (issue 15, "What must be shown") --------
+# The profile as shipped but for the valves' consumer of the controller's heartbeat (150 ms
+# is two heartbeats of a loaded controller on a real machine; Python under TCG pauses
+# longer than that) and the bring-up's waits (an SDO answer of a sim node under TCG).
+CO_CONSUMER_MS = 3000
+CO_BRING_UP = "bring_up: {boot_timeout_s: 120.0, sdo_timeout_s: 20.0, dsm_timeout_s: 120.0}"
+CO_ACTIVE_S = 3.0  # each controller runs this long active before the test acts
+# What a starved loop under TCG may trip on its own is relaxed: the scenario is the CANopen
+# devices', not the loop's timing (the SIGKILL and intrusion scenarios above are that).
+CO_SAFETY = ["--set", "safety.max_stall_s=1.0", "--set", "safety.heartbeat_timeout_s=10.0",
+             "--set", "safety.activation_timeout_s=120.0", "--set",
+             "runtime.loop.max_consecutive_overruns=1000"]
+EMCY_HEARTBEAT = cp.EMCY_HEARTBEAT.to_bytes(2, "little")  # 0x8130: heartbeat error
+
+
+@dataclass
+class CanopenVcanRun:
+    config_dir: Path
+    frames: list[Frame]
+    sim_stats: dict
+    sim_rc: int
+    first_rc: int  # -SIGKILL
+    first_events: list[dict]
+    t_kill: float
+    refused_rc: int
+    refused_err: str
+    second_rc: int
+    second_events: list[dict]
+    second_err: str
+    t_second: float  # the second controller started (wall clock)
+    t_emcy: float
+    sim_err: str
+
+
+def _canopen_config(work: Path) -> Path:
+    from ehs_rt.config.loader import DEFAULT_CONFIG_DIR
+    directory = work / "config"
+    shutil.copytree(DEFAULT_CONFIG_DIR, directory)
+    profile = directory / "canopen" / "profile.yaml"
+    text = profile.read_text()
+    old_bring_up = next(line for line in text.splitlines() if line.startswith("bring_up:"))
+    assert "  valve_consumer_ms: 150\n" in text
+    profile.write_text(text.replace("  valve_consumer_ms: 150\n",
+                                    f"  valve_consumer_ms: {CO_CONSUMER_MS}\n")
+                       .replace(old_bring_up, CO_BRING_UP))
+    return directory
+
+
+def _co_run(procs: Processes, name: str, directory: Path, *extra: str) -> Proc:
+    return procs.start(name, [*CLI, "run", "--backend", "socketcan", "--channel", CHANNEL,
+                              "--config", str(directory), "--profile", "canopen", "--rate",
+                              f"{REALTIME_RATE_HZ:g}", "--case", "sine", "--controller",
+                              "pid_rise", "--duration", "600", "--quiet", *CO_SAFETY, *extra])
+
+
+def _wait_frames(candump: Proc, wanted: list[str], limit_s: float) -> None:
+    """Until every ``ID#DATA`` of ``wanted`` is in candump's file."""
+    give_up = time.monotonic() + limit_s
+    while time.monotonic() < give_up:
+        text = candump.text("out")
+        if all(w in text for w in wanted):
+            return
+        time.sleep(0.1)
+    pytest.fail(f"candump did not see {wanted} within {limit_s:g} s")
+
+
+def _send_emcy(node_id: int, code: int, register: int = 0x01) -> None:
+    """An EMCY as the node sends it (CiA 301: code, error register, 5 bytes)."""
+    data = code.to_bytes(2, "little") + bytes([register]) + bytes(5)
+    with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+        sock.bind((CHANNEL,))
+        sock.send(struct.pack("=IB3x8s", cp.EMCY_BASE + node_id, len(data), data))
+
+
+@pytest.fixture(scope="module")
+def canopen_vcan_run(vcan0, tmp_path_factory) -> CanopenVcanRun:
+    """One sim node of the canopen profile (realtime) on vcan0, candump beside it, and three
+    controllers in turn: the first brings the nodes up, runs the closed loop and is
+    SIGKILLed (each valve's consumer latches its fault); the second is refused by the
+    latched faults; the third, with --reset-faults, resets them, runs, and gets an EMCY as
+    valve1 sends it (from the test's socket, at a moment after the bring-up: the sim node's
+    --inject emcy: counts from its own start, which under TCG cannot be placed after a
+    bring-up of unknown length) -> the fault emcy and the safe state."""
+    work = tmp_path_factory.mktemp("canopen")
+    directory = _canopen_config(work)
+    limit_s = START_LIMIT_S + RUN_LIMIT_S
+    with Processes(work) as procs:
+        # Every kernel compiled once (numba cache), before processes start side by side.
+        warm = procs.start("warm-up", [*CLI, "run", "--backend", "virtual", "--lockstep",
+                                       "--config", str(directory), "--profile", "canopen",
+                                       "--duration", "0.05", "--quiet"])
+        assert warm.popen.wait(START_LIMIT_S) == 0, warm.text()
+        candump = start_candump(procs, "candump")
+        sim = procs.start("sim", [*CLI, "sim-node", "--interface", "socketcan", "--channel",
+                                  CHANNEL, "--timing", "realtime", "--config", str(directory),
+                                  "--profile", "canopen", "--stats-json",
+                                  str(work / "stats.json")])
+        sim.wait_for("sim node on")
+        first = _co_run(procs, "first", directory)
+        first.wait_for('"to": "active"', which="out", limit_s=limit_s)
+        time.sleep(CO_ACTIVE_S)
+        assert first.popen.poll() is None, first.text()
+        t_kill = time.time()
+        first_rc = first.stop(signal.SIGKILL)
+        # Each valve's consumer: its EMCY 0x8130 once the controller's heartbeat stopped.
+        _wait_frames(candump, [f"{cp.EMCY_BASE + n:03X}#{EMCY_HEARTBEAT.hex().upper()}"
+                               for n in (1, 2)], limit_s)
+        refused = _co_run(procs, "refused", directory)
+        try:
+            refused_rc = refused.popen.wait(limit_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the refused bring-up did not end:\n{refused.text()[-3000:]}")
+        t_second = time.time()
+        second = _co_run(procs, "second", directory, "--reset-faults")
+        second.wait_for('"to": "active"', which="out", limit_s=limit_s)
+        time.sleep(CO_ACTIVE_S)
+        t_emcy = time.time()
+        _send_emcy(1, 0x5000)
+        second.wait_for('"event": "fault"', which="out", limit_s=limit_s)
+        time.sleep(1.0)  # the safe state's frames reach candump
+        second_rc = second.stop()
+        sim_rc = sim.stop()
+        candump.stop()
+    return CanopenVcanRun(config_dir=directory, frames=read_candump(candump.out),
+                          sim_stats=json.loads((work / "stats.json").read_text()),
+                          sim_rc=sim_rc, first_rc=first_rc, first_events=first.events(),
+                          t_kill=t_kill, refused_rc=refused_rc, refused_err=refused.text(),
+                          second_rc=second_rc, second_events=second.events(),
+                          second_err=second.text(), t_second=t_second, t_emcy=t_emcy,
+                          sim_err=sim.text())
+
+
+def _canopen_dbc(run: CanopenVcanRun, tmp_path: Path):
+    import cantools  # the decoder docs/canopen.md names for a candump trace
+    dbc = tmp_path / "canopen.dbc"
+    assert cli.main(["dbc", "--config", str(run.config_dir), "--profile", "canopen",
+                     "--out", str(dbc)]) == 0
+    return cantools.database.load_file(str(dbc))
+
+
+@socketcan
+def test_canopen_two_processes_bring_up_run_and_the_trace_decodes_with_the_dbc(
+        canopen_vcan_run, tmp_path):
+    run = canopen_vcan_run
+    db = _canopen_dbc(run, tmp_path)
+    known = {m.frame_id: m for m in db.messages}
+    decoded = []
+    for f in run.frames:
+        message = known.get(f.frame_id)
+        if message is not None:  # NMT, SDO, EMCY, the controller's heartbeat: no PDOs
+            decoded.append((f, message.name, db.decode_message(f.frame_id, f.data,
+                                                               decode_choices=False)))
+    names = {name for _, name, _ in decoded}
+    assert {"SYNC", *SENSOR_FRAMES, *VALVE_FRAMES, "CONTROLLER_STATUS"} <= names, names
+    # The bring-up of the first controller: NMT reset communication, SDO, NMT start, before
+    # its first SYNC; its closed loop: the valves driven away from the safe command.
+    events = [e.get("event") for e in run.first_events]
+    assert "canopen_done" in events and events.index("canopen_done") < events.index("state")
+    first_status = [(f, v) for f, n, v in decoded if n == "CONTROLLER_STATUS"
+                    and f.t < run.t_kill]
+    cycles = [int(v["Cycle"]) for _, v in first_status]
+    assert cycles == list(range(cycles[0], cycles[0] + len(cycles))), "a status every cycle"
+    active = [v for _, v in first_status if v["State"] == 1]
+    commands = {v["Command"] for f, n, v in decoded if n == "AXIS1_VALVE" and f.t < run.t_kill}
+    print(f"first controller: {len(cycles)} status frames (cycles {cycles[0]}..{cycles[-1]}),"
+          f" {len(active)} of them active; {len(commands)} distinct axis-1 commands; "
+          f"sim node {run.sim_stats['valve_accepted']} valve frames taken")
+    assert active and len(commands) > 10
+    assert run.sim_stats["rejected"] == 0, run.sim_stats
+
+
+@socketcan
+def test_canopen_sigkilled_controller_each_valve_fail_safe_by_its_consumer(canopen_vcan_run):
+    run = canopen_vcan_run
+    assert run.first_rc == -signal.SIGKILL
+    hb_id = cp.HEARTBEAT_BASE + 100  # the profile's controller.node_id
+    last_hb = max(f.t for f in run.frames if f.frame_id == hb_id and f.t < run.t_kill + 1.0)
+    consumer_s = CO_CONSUMER_MS / 1e3
+    for node in (1, 2):
+        emcy = [f.t for f in run.frames if f.frame_id == cp.EMCY_BASE + node
+                and f.data[:2] == EMCY_HEARTBEAT and f.t > last_hb]
+        assert emcy, f"valve node {node}: no heartbeat-error EMCY after the controller died"
+        print(f"valve node {node}: fail-safe by its consumer {emcy[0] - last_hb:.3f} s after "
+              f"the controller's last heartbeat ({emcy[0] - run.t_kill:+.3f} s from the "
+              f"SIGKILL; consumer time {consumer_s:g} s)")
+        # Never before its time: the consumer, not anything else, tripped.
+        assert emcy[0] - last_hb >= consumer_s - 0.005
+    # The device faulted by it (FAULT_DISABLED: fail-safe spool; a loop fault before the
+    # kill would have put it DISABLED by the controlword first).
+    first_faults = [e for e in run.first_events if e.get("event") == "fault"]
+    for name in ("valve1", "valve2"):
+        reasons = run.sim_stats["valves"][name]["failsafe_reasons"]
+        assert run.sim_stats["valves"][name]["heartbeat_errors"] >= 1
+        expected = "controlword 0x0001" if first_faults else "heartbeat of node 100 lost"
+        assert reasons[0] == expected, (reasons, first_faults)
+    # The next bring-up refuses the latched faults; --reset-faults clears them.
+    assert run.refused_rc == 2, run.refused_err
+    assert "it latched a fault" in run.refused_err
+    events = [e.get("event") for e in run.second_events]
+    assert "canopen_done" in events
+
+
+@socketcan
+def test_canopen_emcy_is_the_named_fault_and_each_valve_gets_the_disabled_controlword(
+        canopen_vcan_run, tmp_path):
+    run = canopen_vcan_run
+    faults = [e for e in run.second_events if e.get("event") == "fault"]
+    assert faults, run.second_err[-3000:]
+    first = faults[0]
+    if first["cause"] in MACHINE_CAUSED:
+        print(f"a machine-caused fault latched first: {first}")
+    else:
+        assert first["cause"] == "emcy", first
+        assert (first["device"], first["error_code"], first["meaning"]) == (
+            "valve1", "0x5000", "device hardware"), first
+    assert run.second_rc == 3, run.second_err[-3000:]
+    db = _canopen_dbc(run, tmp_path)
+    # The second controller's bring-up writes the controlword by SDO: any controlword RPDO
+    # since its start is its safe state's (the EMCY's fault, or a machine-caused one first).
+    after = [f for f in run.frames if f.t >= run.t_second]
+    for name in ("AXIS1_CONTROLWORD", "AXIS2_CONTROLWORD"):
+        frame_id = db.get_message_by_name(name).frame_id
+        sent = [db.decode_message(f.frame_id, f.data)["Controlword"] for f in after
+                if f.frame_id == frame_id]
+        assert sent[:1] == [cp.CONTROLWORD_DISABLED], (name, sent)
+    status = db.get_message_by_name("CONTROLLER_STATUS")
+    last = db.decode_message(status.frame_id, next(f.data for f in reversed(after)
+                                                  if f.frame_id == status.frame_id),
+                             decode_choices=False)
+    assert last["State"] == 2 and last["FaultCode"] == CAUSE[first["cause"]].code, last
+    for name in ("valve1", "valve2"):
+        reasons = run.sim_stats["valves"][name]["failsafe_reasons"]
+        print(f"{name}: fail-safe engagements {reasons}, state "
+              f"{run.sim_stats['valves'][name]['dsm_state']}")
+        assert reasons[-1] == "controlword 0x0001"
+        assert run.sim_stats["valves"][name]["dsm_state"] == "DISABLED"
+    assert run.sim_rc == 0, run.sim_err[-3000:]
