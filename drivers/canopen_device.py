@@ -30,6 +30,9 @@ periodic task on the wall clock; here it follows the owner's time, so a test cou
   position (:attr:`failsafe`), or at the hold set-point in HOLD.
 * **EMCY** (0x080 + id): sent on an injected fault and on a heartbeat error; error reset
   (0x0000) when a fault reset clears it.
+* **RPDOs** the device takes itself (a valve's controlword on its RPDO2), while OPERATIONAL:
+  the mapped objects, from the PDO parameters as written, are written as an SDO write
+  would, on reception (the set-point RPDO is the simulated plant's, drivers/simnode.py).
 
 :meth:`CanopenDevice.inject` gives the faults a bring-up must name: a node that does not
 boot, a wrong device type, an SDO abort on an object, an EMCY, a drop to pre-operational,
