@@ -62,6 +62,7 @@ import pytest
 from test_canopen_bringup import CONTROLLER_ID, seven_nodes
 
 from ehs_rt.apps import cli
+from ehs_rt.config import load_config
 from ehs_rt.drivers import canopen_protocol as cp
 from ehs_rt.drivers.canopen_bringup import bring_up, shut_down
 from ehs_rt.drivers.canopen_device import CanopenDevice, DeviceSet
@@ -810,7 +811,10 @@ def test_canopen_bring_up_and_devices_scan_over_vcan0(vcan0, capsys, tmp_path):
 # longer than that) and the bring-up's waits (an SDO answer of a sim node under TCG).
 CO_CONSUMER_MS = 3000
 CO_BRING_UP = "bring_up: {boot_timeout_s: 120.0, sdo_timeout_s: 20.0, dsm_timeout_s: 120.0}"
-CO_ACTIVE_S = 3.0  # each controller runs this long active before the test acts
+CO_ACTIVE_S = 3.0  # the first controller runs this long active before the SIGKILL
+# The EMCY goes this soon after the third controller is active: a loop starved under TCG
+# latches a fault of its own within seconds (following_error at 3.4 s in a VM run).
+CO_EMCY_AFTER_S = 0.3
 # What a starved loop under TCG may trip on its own is relaxed: the scenario is the CANopen
 # devices', not the loop's timing (the SIGKILL and intrusion scenarios above are that).
 # (A first VM run latched sensor_missing 0.86 s after activation, before the EMCY came.)
@@ -921,7 +925,7 @@ def canopen_vcan_run(vcan0, tmp_path_factory) -> CanopenVcanRun:
         t_second = time.time()
         second = _co_run(procs, "second", directory, "--reset-faults")
         second.wait_for('"to": "active"', which="out", limit_s=limit_s)
-        time.sleep(CO_ACTIVE_S)
+        time.sleep(CO_EMCY_AFTER_S)
         t_emcy = time.time()
         _send_emcy(1, 0x5000)
         second.wait_for('"event": "fault"', which="out", limit_s=limit_s)
@@ -971,11 +975,16 @@ def test_canopen_two_processes_bring_up_run_and_the_trace_decodes_with_the_dbc(
     assert cycles[0] == 0 and all(b > a for a, b in itertools.pairwise(cycles)), cycles[:20]
     active = [v for _, v in first_status if v["State"] == 1]
     commands = {v["Command"] for f, n, v in decoded if n == "AXIS1_VALVE" and f.t < run.t_kill}
+    safe_v = load_config(run.config_dir).hardware.safe_command_v
     print(f"first controller: {len(cycles)} status frames (cycles {cycles[0]}..{cycles[-1]}, "
           f"{cycles[-1] + 1 - len(cycles)} skipped), {len(active)} of them active; "
           f"{len(commands)} distinct axis-1 commands; sim node "
           f"{run.sim_stats['valve_accepted']} valve frames taken")
-    assert active and len(commands) > 10
+    # The loop ran closed: active, and the valves driven away from the safe command, which
+    # the amplifiers took (how well it tracked is the lockstep scenario's: a realtime loop
+    # under TCG skips most cycles and latches a fault of its own within seconds).
+    assert active and commands - {safe_v}, commands
+    assert min(run.sim_stats["valve_accepted"]) > 0, run.sim_stats
     assert run.sim_stats["rejected"] == 0, run.sim_stats
 
 
