@@ -1063,7 +1063,8 @@ def test_an_unknown_key_is_reported_with_its_path(op):
     with _config_copy() as directory:
         _apply_tree_ops(directory, [op])
         problems = check_directory(directory)
-    where = ".".join(str(k) for k in (*path, key))
+    # A list item as the loader names it: sdo_writes[0].
+    where = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in (*path, key))[1:]
     assert any(line.startswith(f"{directory / name}: {where}: unknown key (known: ")
                for line in problems), problems
 
