@@ -34,3 +34,18 @@ setpoint:
   steps:                        # each level (relative to the position at activation) held
     levels_m: [0.01, -0.01, 0.02, -0.02]  # dwell_s, then back to it
     dwell_s: 2.0
+
+# A long run's files (ehs_rt/storage.py; docs/operator.md, "Long runs"): the telemetry of
+# --run-dir / --runs-dir and the --record recording rotate by size or age (0: not by that;
+# the file being written keeps its name, the closed parts become NAME.part0000.SUFFIX, ...),
+# and two caps (0: none) bound the disk they take: when one is exceeded the oldest closed
+# parts (max_run_bytes: of the run directory) or the oldest whole runs (max_total_bytes: of
+# the --runs-dir state directory) are deleted, each deletion a storage_deleted warning. The
+# files being written are never deleted: a cap must be at least twice the two rotation sizes.
+storage:
+  telemetry_rotate_bytes: 100e6   # ~44 min at 200 Hz (38 kB/s)
+  telemetry_rotate_s: 0           # e.g. 3600: hourly parts
+  recording_rotate_bytes: 100e6   # a .log recording at 200 Hz: ~15 min
+  recording_rotate_s: 0
+  max_run_bytes: 0                # e.g. 2e9
+  max_total_bytes: 10e9           # --runs-dir (the service's /var/lib/ehs-rt/runs): 10 GB

@@ -1,20 +1,66 @@
-"""Every frame on a CAN channel into a python-can log file (``run --record``)."""
+"""Every frame on a CAN channel into a python-can log file (``run --record``), rotated by
+size or age for a long run (python-can's rotating logger), and read back in order."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import can
 
+from ehs_rt import log
 from ehs_rt.drivers.can_backend import make_bus
 from ehs_rt.drivers.codec import VALVE_FRAMES, FrameMap
+from ehs_rt.ehst import part_path, part_paths
+from ehs_rt.storage import StorageCaps
 from ehs_rt.telemetry import LossReport, describe_error
 
 # Frames the recorder's bus holds while the file is behind (an in-process bus: a socket's
 # buffer is the kernel's): ~25 s of the 1 kHz rate's ~2,000 frames a second, some 10 MB.
 RECORDER_QUEUE_FRAMES = 50_000
 _BATCH_FRAMES = 1000  # frames written between two flushes at most
+
+
+class RotatingRecording(can.SizedRotatingLogger):
+    """python-can's size-rotating logger, also rotating by age (``max_age_s``; 0: never),
+    its closed parts named as the telemetry's (``frames.part0000.blf``, ...: the file being
+    written keeps the name given). A rotation happens in ``on_message_received``, i.e. in
+    the recorder's thread, never in the control loop."""
+
+    def __init__(self, path: str | os.PathLike[str], max_bytes: int = 0,
+                 max_age_s: float = 0.0):
+        super().__init__(path, max_bytes)
+        self.max_age_s = float(max_age_s)
+        self._opened_s = time.monotonic()
+        self.namer = lambda _default: str(part_path(self.base_filename, self.rollover_count))
+
+    def should_rollover(self, msg: can.Message) -> bool:
+        return super().should_rollover(msg) or (
+            self.max_age_s > 0 and time.monotonic() - self._opened_s >= self.max_age_s)
+
+    def do_rollover(self) -> None:
+        super().do_rollover()
+        self._opened_s = time.monotonic()
+
+
+def open_log(path: str, rotate_bytes: int = 0, rotate_s: float = 0.0) -> can.Listener:
+    """The writer of ``path``: rotating (:class:`RotatingRecording`) when asked to and
+    ``path`` is a regular file (never a device or a pipe, which a rotation would rename),
+    python-can's plain Logger otherwise."""
+    target = Path(path)
+    if (rotate_bytes > 0 or rotate_s > 0) and (not target.exists() or target.is_file()):
+        return RotatingRecording(path, rotate_bytes, rotate_s)
+    return can.Logger(path)
+
+
+def recording_parts(path: str | os.PathLike[str]) -> list[Path]:
+    """A rotated recording's files in the order they were written (the closed parts, then
+    the file written last); ``path`` is the recording or any of its parts."""
+    return part_paths(path)
 
 
 class Recorder:
@@ -26,15 +72,28 @@ class Recorder:
     oldest are dropped when the thread falls behind), and a write error (a full disk) stops
     the file but not the thread, which goes on draining the bus. Every frame that does not
     reach the file is counted in ``lost_frames`` and told by ``loss`` (a LossReport: a
-    warning with the cause and path at once, then rate-limited, the total at close)."""
+    warning with the cause and path at once, then rate-limited, the total at close).
+
+    ``rotate_bytes`` / ``rotate_s`` rotate the file (:class:`RotatingRecording`); after each
+    rotation, in this thread, a ``recording_rotated`` event and the storage caps' check."""
 
     def __init__(self, interface: str, channel: str, path: str,
                  warn: Callable[..., object] | None = None,
-                 max_queue_frames: int = RECORDER_QUEUE_FRAMES):
+                 max_queue_frames: int = RECORDER_QUEUE_FRAMES, rotate_bytes: int = 0,
+                 rotate_s: float = 0.0, caps: StorageCaps | None = None):
         self.path = path
         self.bus = make_bus(interface, channel, max_queue=max_queue_frames)
         self.max_queue_frames = max_queue_frames
-        self.logger = can.Logger(path)
+        try:
+            self.logger = open_log(path, rotate_bytes, rotate_s)
+        except BaseException:
+            self.bus.shutdown()
+            raise
+        self.caps = caps
+        if caps is not None:
+            caps.current("recording", path, rotate_bytes)
+        self.rotations: list[dict] = []  # each closed part: path, frames
+        self._part_frames_start = 0
         self.loss = LossReport("recording", path, "frames", warn)
         self.frames_written = 0
         self.error: BaseException | None = None
@@ -72,18 +131,38 @@ class Recorder:
         if self.error is not None:  # the file stopped: drain, count
             self.loss.lost_some(len(batch), self.loss.cause or describe_error(self.error))
             return
+        rotated_before = getattr(self.logger, "rollover_count", 0)
+        written = 0
         try:
             for m in batch:
                 self.logger.on_message_received(m)
-            file = getattr(self.logger, "file", None)
+                if getattr(self.logger, "rollover_count", 0) != rotated_before:
+                    rotated_before += 1  # the frames before m are in the part just closed
+                    self._rotated(self.frames_written + written)
+                written += 1
+            file = getattr(getattr(self.logger, "writer", self.logger), "file", None)
             if file is not None:
                 file.flush()  # so a full disk shows here, with this batch's count
         except OSError as exc:
             # A text log cut inside a line cannot be appended to again: the file stops here.
             self.error = exc
-            self.loss.lost_some(len(batch), f"{describe_error(exc)} ({self.path})")
+            self.frames_written += written
+            self.loss.lost_some(len(batch) - written, f"{describe_error(exc)} ({self.path})")
             return
-        self.frames_written += len(batch)
+        self.frames_written += written
+
+    def _rotated(self, frames_before: int) -> None:
+        """A part was closed: ``frames_before`` frames had been written when the message that
+        opened the next part came (it is in the new one)."""
+        number = len(self.rotations)
+        done = {"path": str(part_path(self.logger.base_filename, number)), "part": number,
+                "frames": frames_before - self._part_frames_start, "unix_s": time.time()}
+        self._part_frames_start = frames_before
+        self.rotations.append(done)
+        with contextlib.suppress(Exception):
+            log.get().info("recording_rotated", **done, next_part=number + 1)
+        if self.caps is not None:
+            self.caps.enforce("recording rotated")
 
     def close(self) -> None:
         """Stop the thread, write what is left, close the file and the bus. Write errors are
@@ -107,7 +186,7 @@ def last_valve_commands(path: str, frame_map: FrameMap) -> dict[str, float]:
     (what the amplifiers were left with when the recording ended)."""
     by_id = {frame_map[name].frame_id: name for name in VALVE_FRAMES}
     last: dict[str, float] = {}
-    for msg in can.LogReader(path):
+    for msg in read_recording(path):
         name = by_id.get(msg.arbitration_id)
         if name is not None and not msg.is_error_frame:
             codec = frame_map[name]
@@ -115,3 +194,10 @@ def last_valve_commands(path: str, frame_map: FrameMap) -> dict[str, float]:
             codec.decode(bytes(msg.data), values)
             last[name] = values[codec.signal("Command")]
     return last
+
+
+def read_recording(path: str | os.PathLike[str]) -> Iterator[can.Message]:
+    """Every frame of a recording, across its rotated parts in order (python-can's
+    LogReader on each)."""
+    for part in recording_parts(path) or [Path(path)]:
+        yield from can.LogReader(str(part))

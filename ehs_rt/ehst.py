@@ -22,6 +22,15 @@ provenance (``meta["run"]``: wall-clock start, host, ehs-rt version, command lin
 recording's file name, ...) and its complete effective config (``meta["config"]``). Both are
 read; a version 1 file has neither.
 
+A long run's file rotates (``runtime.yaml: storage``): the file being written is always
+``telemetry.ehst``; at a rotation it is closed, renamed to its part's name
+(:func:`part_path`: ``telemetry.part0000.ehst``, ``.part0001``, ...) and a new
+``telemetry.ehst`` begins with the same header, whose ``meta["part"]`` says which part it
+is (``number``), the push number of its first row (``first_row``) and the run it belongs to
+(``run_id``). Each part is a complete file (:func:`read_telemetry` reads it alone);
+:func:`read_parts` reads a run's parts in order as one, and a part missing between two
+others is an error that names it (:class:`PartGapError`).
+
 Every chunk carries its own length and two CRCs, so a file cut at any byte (or with a damaged
 tail) reads back exactly the chunks before the damage: :func:`read_telemetry` stops at the
 first chunk that is incomplete or fails a check and says so (``truncated``). The payload is
@@ -32,6 +41,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -48,6 +58,7 @@ CHUNK_MAGIC = b"TCHK"
 CHUNK_HEADER = struct.Struct("<4sIQIIII")  # magic, n_rows, first_row, n_cols, crc, 0, hcrc
 CHUNK_HEADER_BYTES = CHUNK_HEADER.size  # 32
 DTYPE = np.dtype("<f8")  # fixed byte order: the file reads the same on any host
+TELEMETRY_FILE = "telemetry.ehst"  # a run directory's telemetry (the part being written)
 
 # The unit of a column from its name's suffix (the project's rule: names carry units); the
 # longest suffix first, so velocity1_m_s is m/s and not s.
@@ -95,6 +106,11 @@ class TelemetryData:
     file_bytes: int
     meta: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION  # of the file's header (0: the header itself is cut)
+    # A run read from its rotated parts (read_parts): each part's path, in order, and what
+    # of each was cut or damaged; first_part > 0: the parts before it were deleted.
+    parts: tuple[Path, ...] = ()
+    truncated_parts: tuple[Path, ...] = ()
+    first_part: int = 0
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.rows[:, self.columns.index(name)]
@@ -189,3 +205,100 @@ def lost_in_tail(path: str | os.PathLike[str], valid_bytes: int) -> tuple[int, b
         lost += n
         pos += CHUNK_HEADER_BYTES + n * cols * DTYPE.itemsize
     return lost, pos >= len(raw)
+
+
+# --- rotated parts ----------------------------------------------------------------------
+
+_PART = re.compile(r"\.part(\d{4,})$")
+
+
+class PartGapError(ValueError):
+    """A run's parts are not one sequence: a part is missing between two others, or a part
+    belongs to another run."""
+
+
+def part_path(base: str | os.PathLike[str], number: int) -> Path:
+    """The name part ``number`` of a rotating file ``base`` takes when it is closed:
+    ``telemetry.ehst`` -> ``telemetry.part0003.ehst`` (the recordings' parts are named the
+    same way: ``frames.blf`` -> ``frames.part0003.blf``)."""
+    base = Path(base)
+    return base.with_name(f"{base.stem}.part{number:04d}{base.suffix}")
+
+
+def part_base(path: str | os.PathLike[str]) -> Path:
+    """The rotating file a part belongs to (``telemetry.part0003.ehst`` ->
+    ``telemetry.ehst``); any other path as it is."""
+    path = Path(path)
+    match = _PART.search(path.stem)
+    if match is None:
+        return path
+    return path.with_name(path.stem[:match.start()] + path.suffix)
+
+
+def part_paths(path: str | os.PathLike[str]) -> list[Path]:
+    """Every part of the rotating file ``path`` (the base, or any of its parts) that exists,
+    in order: the closed parts by number, then the base (the part written last)."""
+    base = part_base(path)
+    numbered = []
+    if base.parent.is_dir():
+        for entry in base.parent.iterdir():
+            match = _PART.search(entry.stem)
+            if (match is not None and entry.suffix == base.suffix
+                    and entry.stem[:match.start()] == base.stem):
+                numbered.append((int(match.group(1)), entry))
+    found = [entry for _, entry in sorted(numbered)]
+    if base.exists():
+        found.append(base)
+    return found
+
+
+def part_info(data: TelemetryData) -> tuple[int, int, str | None]:
+    """(part number, first row, run id) of a file's header; a file that never rotated (or
+    was written before rotation existed) is part 0 from row 0 of no named run."""
+    part = data.meta.get("part") or {}
+    return int(part.get("number", 0)), int(part.get("first_row", 0)), part.get("run_id")
+
+
+def read_parts(path: str | os.PathLike[str]) -> TelemetryData:
+    """A run's telemetry from all its parts, in order, as one: ``path`` is a run directory,
+    its ``telemetry.ehst`` or any of its parts. The parts' rows are joined (``row_index``
+    goes on across them; a gap there is rows the writer lost, ``missing_rows``); the meta is
+    the first part's. Raises :class:`PartGapError` when a part is missing between two others
+    or belongs to another run, and FileNotFoundError when there is no part at all."""
+    path = Path(path)
+    base = path / TELEMETRY_FILE if path.is_dir() else path
+    paths = part_paths(base)
+    if not paths:
+        raise FileNotFoundError(f"{base}: no such file (nor any part of it)")
+    datas = [read_telemetry(p) for p in paths]
+    if len(datas) == 1:
+        one = datas[0]
+        one.parts = (paths[0],)
+        one.truncated_parts = (paths[0],) if one.truncated else ()
+        one.first_part = part_info(one)[0]
+        return one
+    infos = [part_info(d) for d in datas]
+    for j in range(1, len(paths)):
+        prev_path, prev, this_path, this = paths[j - 1], infos[j - 1], paths[j], infos[j]
+        if this[0] != prev[0] + 1:
+            missing = (f"part {prev[0] + 1}" if this[0] == prev[0] + 2
+                       else f"parts {prev[0] + 1} to {this[0] - 1}")
+            raise PartGapError(f"{this_path.parent}: {missing} of the run missing between "
+                               f"{prev_path.name} (part {prev[0]}) and {this_path.name} (part "
+                               f"{this[0]}): rows from {this[1]} back are not all here")
+        if this[2] != prev[2]:
+            raise PartGapError(f"{this_path}: part {this[0]} of another run (run id "
+                               f"{this[2]}, not {prev[2]} of {prev_path.name})")
+    columns = datas[0].columns
+    for p, d in zip(paths, datas, strict=True):
+        if d.columns != columns:
+            raise PartGapError(f"{p}: other columns than {paths[0].name}")
+    joined = TelemetryData(
+        columns, np.concatenate([d.rows for d in datas]),
+        np.concatenate([d.row_index for d in datas]), sum(d.chunks for d in datas),
+        any(d.truncated for d in datas), sum(d.valid_bytes for d in datas),
+        sum(d.file_bytes for d in datas), datas[0].meta, datas[0].version,
+        parts=tuple(paths),
+        truncated_parts=tuple(p for p, d in zip(paths, datas, strict=True) if d.truncated),
+        first_part=infos[0][0])
+    return joined

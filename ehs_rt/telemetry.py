@@ -13,6 +13,12 @@ comes back. Every lost row is counted (``TelemetryWriter.lost_rows``, with the r
 dropped) and told by a :class:`LossReport`: a warning with the cause and the path at once, then
 at most one per ``LOSS_REPORT_INTERVAL_S`` while rows go on being lost, and the total at close.
 
+A long run's file rotates (``rotate_bytes``, ``rotate_s``: runtime.yaml's ``storage``): in
+the writer's thread, between two chunks, the file is renamed to its part's name
+(``telemetry.part0000.ehst``, ...) and a new one begins with the same header plus the
+part's number and first row (:mod:`ehs_rt.ehst`); then the storage caps are checked
+(:class:`ehs_rt.storage.StorageCaps`). The loop's ``push`` is untouched by it.
+
 The file's format and its reader are :mod:`ehs_rt.ehst` (numpy only, no numba: for
 analysis and export); ``read_telemetry`` and ``TelemetryData`` are the same here.
 """
@@ -25,6 +31,7 @@ import math
 import os
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -42,8 +49,10 @@ from ehs_rt.ehst import (  # the format, and the reader under its old names here
     TelemetryData,
     chunk_header,
     file_header,
+    part_path,
     read_telemetry,
 )
+from ehs_rt.storage import StorageCaps
 
 __all__ = ["CHUNK_HEADER", "CHUNK_HEADER_BYTES", "CHUNK_MAGIC", "FILE_MAGIC", "FORMAT_VERSION",
            "LossReport", "TelemetryData", "TelemetryRing", "TelemetryWriter", "describe_error",
@@ -52,6 +61,8 @@ __all__ = ["CHUNK_HEADER", "CHUNK_HEADER_BYTES", "CHUNK_MAGIC", "FILE_MAGIC", "F
 DEFAULT_CAPACITY_ROWS = 8192  # > 8 s at 1 kHz: the writer (4 passes a second) never laps
 MAX_FLUSH_INTERVAL_S = 1.0  # the requirement: at most 1 s of rows lost on SIGKILL
 LOSS_REPORT_INTERVAL_S = 10.0  # while losses go on, one warning per this interval
+CAP_CHECK_S = 5.0  # the writer checks the storage caps this often (and at each rotation)
+ROTATE_RETRY_S = 10.0  # after a rotation failed (the directory not writable): try again
 
 
 class TelemetryRing:
@@ -237,7 +248,9 @@ class TelemetryWriter:
 
     def __init__(self, ring: TelemetryRing, path: str | os.PathLike[str],
                  flush_interval_s: float = 0.25, meta: dict[str, Any] | None = None,
-                 start: bool = True, warn: Callable[..., object] | None = None):
+                 start: bool = True, warn: Callable[..., object] | None = None,
+                 rotate_bytes: int = 0, rotate_s: float = 0.0,
+                 caps: StorageCaps | None = None):
         if not 0.0 < flush_interval_s <= MAX_FLUSH_INTERVAL_S:
             raise ValueError(f"flush_interval_s must be in (0, {MAX_FLUSH_INTERVAL_S}] s")
         self.ring = ring
@@ -247,28 +260,52 @@ class TelemetryWriter:
         self.rows_written = 0
         self.error: BaseException | None = None
         self.loss = LossReport("telemetry", self.path, "rows", warn)
+        # Rotation (0: never): a part is closed before a chunk would take it past
+        # rotate_bytes, or once it is rotate_s old; the caps are checked then.
+        self.rotate_bytes = int(rotate_bytes)
+        self.rotate_s = float(rotate_s)
+        self.caps = caps
+        self.part = 0  # the number of the part being written
+        self.rotations: list[dict] = []  # each closed part: path, rows, bytes
+        self._meta = dict(meta or {})
+        self._run_id = uuid.uuid4().hex  # ties the parts of this run together
+        self._renamed = False  # the current part has its closed name, the next is not open
+        self._next_rotate_try_s = -math.inf
+        self._part_chunks = 0
+        self._part_rows = 0
         self._scratch = np.zeros_like(ring._buf)  # allocated once, like the ring
         self._lock = threading.Lock()  # the thread and close() / write_pending() callers
         self._stop = threading.Event()
         self._closed = False
         self._cannot_cut = False  # the file could not be cut back: nothing more is appended
         self._dropped_seen = 0  # ring.dropped as of the last pass
-        header = file_header(ring.columns, meta or {})
-        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
-        self._fd = os.open(self.path, flags, 0o644)
-        try:
-            _write_all(self._fd, header)
-            os.fsync(self._fd)
-        except BaseException:
-            os.close(self._fd)
-            raise
-        self._good_bytes = len(header)  # the file up to its last chunk
-        _fsync_dir(self.path.parent)
+        self._fd, self._good_bytes = self._open_part(0, ring.pushed)
+        if caps is not None:
+            caps.current("telemetry", self.path, self.rotate_bytes)
         self._thread: threading.Thread | None = None
         if start:
             self._thread = threading.Thread(target=self._run, name="telemetry-writer",
                                             daemon=True)
             self._thread.start()
+
+    def _open_part(self, number: int, first_row: int) -> tuple[int, int]:
+        """Create ``path`` (never over an existing file) with the header of part ``number``,
+        whose first row is ``first_row``; (fd, bytes written)."""
+        meta = {**self._meta, "part": {"number": number, "first_row": int(first_row),
+                                       "run_id": self._run_id}}
+        header = file_header(self.ring.columns, meta)
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
+        fd = os.open(self.path, flags, 0o644)
+        try:
+            _write_all(fd, header)
+            os.fsync(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        _fsync_dir(self.path.parent)
+        self._part_started_s = time.monotonic()
+        self._part_chunks = self._part_rows = 0
+        return fd, len(header)
 
     @property
     def lost_rows(self) -> int:
@@ -278,9 +315,13 @@ class TelemetryWriter:
     def _run(self) -> None:
         # Absolute deadlines, so the time spent writing does not stretch the interval.
         next_s = time.monotonic() + self.flush_interval_s
+        next_cap_s = next_s + CAP_CHECK_S
         while not self._stop.wait(max(next_s - time.monotonic(), 0.0)):
             next_s = max(next_s + self.flush_interval_s, time.monotonic())
             self.write_pending()
+            if self.caps is not None and next_s >= next_cap_s:
+                next_cap_s = next_s + CAP_CHECK_S
+                self.caps.enforce("periodic check")
 
     def write_pending(self) -> int:
         """Append everything pushed since the last pass as one chunk and fsync it; returns the
@@ -301,6 +342,8 @@ class TelemetryWriter:
                 return 0
             payload = memoryview(self._scratch[:n]).cast("B")
             header = chunk_header(n, first_row, self.ring.n_cols, payload)
+            if self._rotation_due(len(header) + len(payload)):
+                self._rotate(first_row)
             try:
                 _write_all(self._fd, header)
                 _write_all(self._fd, payload)
@@ -311,8 +354,50 @@ class TelemetryWriter:
             self._good_bytes += len(header) + len(payload)
             self.chunks_written += 1
             self.rows_written += n
+            self._part_chunks += 1
+            self._part_rows += n
             self.loss.recovered()
             return n
+
+    def _rotation_due(self, chunk_bytes: int) -> bool:
+        if self._part_chunks == 0 or time.monotonic() < self._next_rotate_try_s:
+            return False
+        return ((self.rotate_bytes > 0 and self._good_bytes + chunk_bytes > self.rotate_bytes)
+                or (self.rotate_s > 0
+                    and time.monotonic() - self._part_started_s >= self.rotate_s))
+
+    def _rotate(self, first_row: int) -> None:
+        """Close the part being written under its part's name and begin the next with row
+        ``first_row``. The rename comes first, with the part still open: if it fails, the
+        part goes on as it was; if the new file cannot be made, rows go on into the renamed
+        part (its name and header agree) until it can. Nothing is lost either way."""
+        closed = part_path(self.path, self.part)
+        done = {"path": str(closed), "part": self.part, "rows": self._part_rows,
+                "bytes": self._good_bytes, "unix_s": time.time()}
+        try:
+            if not self._renamed:
+                os.rename(self.path, closed)
+                self._renamed = True
+            fd, size = self._open_part(self.part + 1, first_row)
+        except OSError as exc:
+            self._next_rotate_try_s = time.monotonic() + ROTATE_RETRY_S
+            with contextlib.suppress(Exception):
+                log.get().warning("telemetry_rotation_failed", path=str(self.path),
+                                  error=describe_error(exc), retry_in_s=ROTATE_RETRY_S)
+            return
+        old_fd, self._fd = self._fd, fd
+        with contextlib.suppress(OSError):
+            os.close(old_fd)  # every chunk in it was fdatasync'ed
+        self._good_bytes, self._renamed = size, False
+        self._cannot_cut = False
+        self.part += 1
+        self.rotations.append(done)
+        with contextlib.suppress(Exception):
+            log.get().info("telemetry_rotated", **done, next_part=self.part,
+                           next_first_row=int(first_row))
+        if self.caps is not None:
+            self.caps.current("telemetry", self.path, self.rotate_bytes)
+            self.caps.enforce("telemetry rotated")
 
     def _lost_chunk(self, n: int, exc: OSError) -> None:
         if self.error is None:

@@ -18,6 +18,7 @@ from ehs_rt.apps.options import (
     add_config_args,
     add_loop_args,
     config_from_args,
+    set_args,
     with_loop_flags,
     with_rate,
 )
@@ -32,7 +33,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print("--soak-window must be positive and at most --soak-duration",
                   file=sys.stderr)
             return 2
-        return bench_soak(args.soak_duration, args.soak_window, args.soak_json)
+        if args.soak_rotate < 0 or args.soak_cap < 0:
+            print("--soak-rotate and --soak-cap take bytes >= 0", file=sys.stderr)
+            return 2
+        # The run gets the same --config, --gains and --set (e.g. safety.max_stall_s on a
+        # loaded machine).
+        run_args = tuple(set_args(args.overrides))
+        if args.config:
+            run_args = ("--config", args.config, *run_args)
+        if args.gains:
+            run_args = ("--gains", args.gains, *run_args)
+        return bench_soak(args.soak_duration, args.soak_window, args.soak_json, run_args,
+                          rotate_bytes=args.soak_rotate, cap_bytes=args.soak_cap,
+                          config=config_from_args(args))
     if not (args.sim or args.bus or args.loop):
         print("nothing to benchmark: give --sim, --bus, --loop or --soak", file=sys.stderr)
         return 2
@@ -80,5 +93,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--soak-window", type=float, default=60.0, metavar="S",
                    help="--soak: seconds per reported window (default 60)")
     p.add_argument("--soak-json", metavar="FILE", default=None, help="--soak figures as JSON")
+    p.add_argument("--soak-rotate", type=float, default=0.0, metavar="BYTES",
+                   help="--soak: also record every frame, rotate the telemetry and the "
+                        "recording at BYTES, and check that no row or frame is lost across "
+                        "the parts (default 0: no rotation)")
+    p.add_argument("--soak-cap", type=float, default=0.0, metavar="BYTES",
+                   help="--soak-rotate: the run directory's cap (storage.max_run_bytes; "
+                        "default 0: none); the soak checks the directory stays within it")
     add_loop_args(p)
     p.set_defaults(func=cmd_bench)

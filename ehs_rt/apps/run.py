@@ -78,14 +78,20 @@ def check_outputs(args: argparse.Namespace) -> None:
                                      <= MAX_DURATION_S):
         raise ValueError(f"--duration takes 0 (until stopped) or up to {MAX_DURATION_S:g} s "
                          f"(a week), got {duration:g}")
-    if args.record is not None:
+    if args.run_dir is not None and args.runs_dir is not None:
+        raise ValueError(f"--run-dir {args.run_dir} and --runs-dir {args.runs_dir}: give one "
+                         "(--runs-dir makes the run's directory in DIR)")
+    # With --runs-dir a relative --record goes into the run's directory, made at start.
+    record_in_run_dir = (args.runs_dir is not None and args.record is not None
+                         and not Path(args.record).is_absolute())
+    if args.record is not None and not record_in_run_dir:
         chosen = fresh_path(Path(args.record))
         if str(chosen) != args.record:
             log.say(f"ehs-rt: --record {args.record} exists (a previous run's frames): "
                     f"recording to {chosen}", log.NOTICE)
             args.record = str(chosen)
     for flag, path in (("--metrics-json", args.metrics_json), ("--out", args.out),
-                       ("--record", args.record)):
+                       ("--record", None if record_in_run_dir else args.record)):
         if path is None:
             continue
         target = Path(path)
@@ -97,14 +103,16 @@ def check_outputs(args: argparse.Namespace) -> None:
         if not os.access(parent, os.W_OK | os.X_OK) and not (
                 target.exists() and os.access(target, os.W_OK)):
             raise ValueError(f"{flag} {path}: cannot write in {parent}")
-    if args.run_dir is not None:
+    for flag, directory in (("--run-dir", args.run_dir), ("--runs-dir", args.runs_dir)):
+        if directory is None:
+            continue
         # The run creates the directory and its parents; what is already there must allow it.
-        existing = Path(args.run_dir)
+        existing = Path(directory)
         while not existing.exists() and existing != existing.parent:
             existing = existing.parent
         if not existing.is_dir():
-            raise ValueError(f"--run-dir {args.run_dir}: {existing} exists and is not a "
-                             "directory")
+            raise ValueError(f"{flag} {directory}: {existing} exists and is not a directory")
+    if args.run_dir is not None:
         telemetry = Path(args.run_dir) / runtime.TELEMETRY_FILE
         if telemetry.exists() or telemetry.is_symlink():
             raise ValueError(f"--run-dir {args.run_dir}: {telemetry} exists (a previous run's "
@@ -150,7 +158,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  # On a terminal only: in a pipe, a file or the journal
                                  # the line would be noise (and its redraws \r).
                                  progress=not args.quiet and log.is_tty(sys.stderr),
-                                 run_dir=args.run_dir, stop=stop, reset=reset,
+                                 run_dir=args.run_dir, runs_dir=args.runs_dir,
+                                 stop=stop, reset=reset,
                                  on_fault=args.on_fault, inject=tuple(args.inject),
                                  control_socket=args.control_socket,
                                  control_group=args.control_group,
@@ -204,11 +213,14 @@ def _outputs(args: argparse.Namespace, config: Config, outcome: runtime.RunResul
                 f"--out {args.out}: the last {kept} of {outcome.cycles} cycles (memory keeps "
                 f"{runtime.MEMORY_WINDOW_S:g} s; --run-dir's telemetry.ehst has every cycle)",
                 log.NOTICE))
-    if args.record:
-        steps.append(lambda: log.say(f"frames recorded to {args.record}"))
-    if args.run_dir:
-        steps.append(lambda: log.say("telemetry written to "
-                                     f"{Path(args.run_dir) / runtime.TELEMETRY_FILE}"))
+    storage = outcome.storage
+    for path, parts, what in ((outcome.record_path, storage.get("recording_parts", 1),
+                               "frames recorded to"),
+                              (outcome.run_dir and Path(outcome.run_dir) / runtime.TELEMETRY_FILE,
+                               storage.get("telemetry_parts", 1), "telemetry written to")):
+        if path:
+            closed = f" (and its {parts - 1} closed part(s) beside it)" if parts > 1 else ""
+            steps.append(lambda text=f"{what} {path}{closed}": log.say(text))
     return steps
 
 
@@ -287,7 +299,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="no progress line (drawn only when stderr is a terminal)")
     p.add_argument("--run-dir", metavar="DIR", default=None,
                    help="write every cycle's telemetry and timing to DIR/telemetry.ehst "
-                        "(crash-tolerant; read with ehs_rt.telemetry.read_telemetry)")
+                        "(crash-tolerant; rotated parts beside it, runtime.yaml's storage; "
+                        "read with ehs_rt.ehst.read_parts)")
+    p.add_argument("--runs-dir", metavar="DIR", default=None,
+                   help="make the run's directory in DIR, named by the start (UTC, e.g. "
+                        "20261225T030000Z, plus systemd's INVOCATION_ID when set); a relative "
+                        "--record goes into it; runtime.yaml's storage caps DIR "
+                        "(max_total_bytes: the oldest runs are deleted first)")
     p.add_argument("--control-socket", metavar="PATH", default=None,
                    help="a Unix-domain socket (mode 0660) for ehs-rt ctl: status, hold, move, "
                         "setpoint, reset, gains, stop (docs/operator.md)")

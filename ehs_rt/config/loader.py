@@ -66,6 +66,7 @@ from ehs_rt.config.schema import (
     SetpointConfig,
     SimNodeConfig,
     StepsConfig,
+    StorageConfig,
     TrajectoryConfig,
     check_value,
 )
@@ -637,7 +638,7 @@ def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, Case
 
 def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfig:
     problems, data = _top_mapping(file, overrides)
-    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint"), "", problems)
+    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint", "storage"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
     if expected is None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
@@ -673,10 +674,15 @@ def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfi
         else:
             windows.append((float(item[0]), float(item[1])))
     setpoint = _setpoint(data.get("setpoint"), problems)
+    storage = StorageConfig()
+    if data.get("storage") is not None:
+        storage = build_flat(StorageConfig, data["storage"], "storage", problems) or storage
+        for key, message in storage.cap_problems():
+            problems.add(f"storage.{key}", message)
     if problems.items:
         raise ConfigError(problems.items)
     return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop,
-                         setpoint=setpoint)
+                         setpoint=setpoint, storage=storage)
 
 
 def setpoint_source_problem(source: Any) -> str | None:

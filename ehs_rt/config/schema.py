@@ -272,11 +272,50 @@ class SetpointConfig:
 
 
 @dataclass(frozen=True)
+class StorageConfig:
+    """A long run's files (runtime.yaml: storage; ehs_rt.storage): the telemetry and the CAN
+    recording rotate by size or age (0: not by that), and two caps (0: none) bound what a
+    run directory and the state directory of ``run --runs-dir`` hold, the oldest closed
+    parts and runs deleted first."""
+
+    telemetry_rotate_bytes: float = rule("nonnegative", "a telemetry part's size", 100e6)
+    telemetry_rotate_s: float = rule("nonnegative", "a telemetry part's age", 0.0,
+                                     at_most=MAX_DURATION_S)
+    recording_rotate_bytes: float = rule("nonnegative", "a recording part's size", 100e6)
+    recording_rotate_s: float = rule("nonnegative", "a recording part's age", 0.0,
+                                     at_most=MAX_DURATION_S)
+    max_run_bytes: float = rule("nonnegative", "what one run directory may hold", 0.0)
+    max_total_bytes: float = rule("nonnegative", "what the state directory (--runs-dir) may "
+                                  "hold, every run in it", 0.0)
+
+    def cap_problems(self) -> list[tuple[str, str]]:
+        """(key, message) for a cap the rotation cannot keep: the files being written are
+        never deleted, so each cap needs both to rotate by size and room for twice them."""
+        found = []
+        sizes = self.telemetry_rotate_bytes + self.recording_rotate_bytes
+        for key in ("max_run_bytes", "max_total_bytes"):
+            cap = getattr(self, key)
+            if cap <= 0:
+                continue
+            if self.telemetry_rotate_bytes <= 0 or self.recording_rotate_bytes <= 0:
+                found.append((key, f"a cap needs telemetry_rotate_bytes and "
+                                   f"recording_rotate_bytes > 0 (the files being written are "
+                                   f"never deleted), got {cap:g} with "
+                                   f"{self.telemetry_rotate_bytes:g} and "
+                                   f"{self.recording_rotate_bytes:g}"))
+            elif cap < 2 * sizes:
+                found.append((key, f"expected at least twice telemetry_rotate_bytes + "
+                                   f"recording_rotate_bytes ({2 * sizes:g}), got {cap:g}"))
+        return found
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     rate_hz: float = rule("positive", "control rate")
     windows_s: tuple[tuple[float, float], ...] = ()
     loop: LoopConfig = LoopConfig()
     setpoint: SetpointConfig = SetpointConfig()
+    storage: StorageConfig = StorageConfig()
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import ehs_rt
-from ehs_rt import hal, log
+from ehs_rt import ehst, hal, log
 from ehs_rt import record as rec
 from ehs_rt.config.schema import Config, ConfigError, SafetyConfig, plain
 from ehs_rt.control import setpoint
@@ -55,6 +55,7 @@ from ehs_rt.runtime.cycle import (
 )
 from ehs_rt.runtime.preflight import preflight_problems
 from ehs_rt.safety import CAUSE_NAMES, SafetyMonitor
+from ehs_rt.storage import StorageCaps, new_run_dir
 from ehs_rt.telemetry import TelemetryRing, TelemetryWriter, describe_error
 
 __all__ = ["ACTIVE", "CONFIGURED", "FAULT", "STATE_NAMES", "STOPPING", "AtCycle", "OutputError",
@@ -66,7 +67,7 @@ EXIT_FAULT = 3  # the run ended in the fault state
 EXIT_INTERNAL = 4  # an unhandled exception (the safe command was sent first)
 UNTIL_STOPPED_CYCLES = 2**62  # duration 0: cycle until stopped (SIGTERM, SIGINT)
 MEMORY_WINDOW_S = 300.0  # a longer run (or an endless one) keeps its last 300 s in memory
-TELEMETRY_FILE = "telemetry.ehst"  # read with ehs_rt.telemetry.read_telemetry
+TELEMETRY_FILE = ehst.TELEMETRY_FILE  # read with ehs_rt.ehst.read_parts (all its parts)
 
 
 class OutputError(ValueError):
@@ -128,6 +129,10 @@ class RunOptions:
     progress: bool = True
     announce: bool = True  # the one-line summary of the setup on stderr
     run_dir: str | None = None  # telemetry.ehst (ehs_rt.telemetry) goes here
+    # A state directory: the run's directory is made in it, named by the start time (and
+    # INVOCATION_ID under systemd; ehs_rt.storage), a relative record_path goes into it, and
+    # storage.max_total_bytes caps it. run_dir is then ignored.
+    runs_dir: str | None = None
     # Anything with is_set() and clear(): a Flag from a signal handler, a threading.Event
     # from another thread, an AtCycle in a test.
     stop: Flag | threading.Event | AtCycle | None = None  # set: end the run cleanly
@@ -161,6 +166,9 @@ class RunResult:
     sync_tracking: SyncTracking | None = None
     telemetry_lost: int = 0  # rows of the run directory's telemetry that are not in its file
     recording_lost: int = 0  # frames that are not in the --record file
+    run_dir: str | None = None  # where the telemetry went (made in runs_dir: its new name)
+    record_path: str | None = None  # where the recording went
+    storage: dict = field(default_factory=dict)  # rotations, frames written, deletions
 
     def metrics(self, windows_s: tuple[tuple[float, float], ...]) -> dict:
         if self.sync_tracking is None or tuple(windows_s) != self.sync_tracking.windows_s:
@@ -181,6 +189,9 @@ class RunResult:
             "warnings": self.warnings,
             "telemetry_lost": self.telemetry_lost,
             "recording_lost": self.recording_lost,
+            "run_dir": self.run_dir,
+            "record_path": self.record_path,
+            "storage": self.storage,
             "bus_events": self.bus_events[:100],
         })
         return out
@@ -293,6 +304,22 @@ class _Recordings:
 
     writer: TelemetryWriter | None = None
     recorder: Recorder | None = None
+    caps: StorageCaps | None = None
+
+    def storage(self) -> dict:
+        """The files' rotations, the frames recorded and what the caps deleted."""
+        out: dict = {}
+        if self.writer is not None:
+            out["telemetry_parts"] = self.writer.part + 1
+            out["telemetry_rows"] = self.writer.rows_written
+            out["telemetry_rotations"] = list(self.writer.rotations)
+        if self.recorder is not None:
+            out["recording_parts"] = len(self.recorder.rotations) + 1
+            out["recording_frames"] = self.recorder.frames_written
+            out["recording_rotations"] = list(self.recorder.rotations)
+        if self.caps is not None:
+            out["deleted"] = list(self.caps.deleted)
+        return out
 
     def lost(self) -> tuple[int, int]:
         """(telemetry rows, recorded frames) lost so far."""
@@ -340,16 +367,43 @@ def provenance(config: Config, options: RunOptions) -> dict:
     }
 
 
+def _place_run(config: Config, options: RunOptions) -> tuple[RunOptions, StorageCaps | None]:
+    """Where the run's files go: with ``runs_dir``, a new run directory in it (named by the
+    start, and systemd's INVOCATION_ID when set) that a relative ``record_path`` goes into;
+    and the storage caps of the run directory (None without one)."""
+    storage = config.runtime.storage
+    if options.runs_dir:
+        try:
+            run_dir = new_run_dir(options.runs_dir, time.time(),
+                                  os.environ.get("INVOCATION_ID") or None)
+        except OSError as exc:
+            raise OutputError(f"--runs-dir {options.runs_dir}: cannot make a run directory: "
+                              f"{describe_error(exc)}") from exc
+        record = options.record_path
+        if record and not Path(record).is_absolute():
+            record = str(run_dir / record)
+        options = replace(options, run_dir=str(run_dir), record_path=record)
+        log.get().info("run_dir", path=str(run_dir), state_dir=options.runs_dir)
+    if not options.run_dir:
+        return options, None
+    return options, StorageCaps(options.run_dir, int(storage.max_run_bytes), options.runs_dir,
+                                int(storage.max_total_bytes))
+
+
 def _open_run_dir(stack: contextlib.ExitStack, config: Config, options: RunOptions,
-                  label: str) -> TelemetryWriter | None:
-    """The run directory's telemetry file, closed (and its losses told) by ``stack``."""
+                  label: str, caps: StorageCaps | None = None) -> TelemetryWriter | None:
+    """The run directory's telemetry file, closed (and its losses told) by ``stack``; it
+    rotates as runtime.yaml's storage says, within ``caps``."""
     if not options.run_dir:
         return None
     run_dir = Path(options.run_dir)
+    storage = config.runtime.storage
     ring = TelemetryRing(rec.TEL_COLUMNS + rec.SAFETY_COLUMNS + TIMING_COLUMNS)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, meta={
+        writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, caps=caps,
+                                 rotate_bytes=int(storage.telemetry_rotate_bytes),
+                                 rotate_s=storage.telemetry_rotate_s, meta={
             "case": label, "controller": options.controller,
             "gains": config.gains.name, "period_s": config.period_s,
             "lockstep": options.lockstep, "states": list(STATE_NAMES),
@@ -387,7 +441,11 @@ def run(config: Config, options: RunOptions) -> RunResult:
         stack.callback(backend.deactivate)  # the safe command, first of all
         try:
             load_percent = _announce(config, options, backend, plan.source)
-            recordings.writer = _open_run_dir(files, config, options, plan.source.label)
+            options, caps = _place_run(config, options)
+            recordings.caps = caps
+            recordings.writer = _open_run_dir(files, config, options, plan.source.label, caps)
+            if caps is not None:
+                caps.enforce("start")  # older runs over the state directory's cap
             cycle.rows.ring = recordings.writer.ring if recordings.writer else None
             for line in apply_rt_settings(RtSettings(
                     fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
@@ -396,8 +454,11 @@ def run(config: Config, options: RunOptions) -> RunResult:
             mailbox = _open_control_socket(files, cycle, config, options, plan)
             if options.record_path:
                 try:
-                    recordings.recorder = Recorder(backend.interface, backend.channel,
-                                                   options.record_path)
+                    storage = config.runtime.storage
+                    recordings.recorder = Recorder(
+                        backend.interface, backend.channel, options.record_path, caps=caps,
+                        rotate_bytes=int(storage.recording_rotate_bytes),
+                        rotate_s=storage.recording_rotate_s)
                 except OSError as exc:
                     raise OutputError(f"--record {options.record_path}: cannot write: "
                                       f"{describe_error(exc)}") from exc
@@ -535,7 +596,8 @@ def _result(config: Config, options: RunOptions, cycle: ControlCycle,
                      bus_events=list(backend.faults()), warnings=monitor.warnings,
                      sim_node=peer_stats() if peer_stats is not None else None,
                      sync_tracking=rows.metrics, telemetry_lost=telemetry_lost,
-                     recording_lost=recording_lost)
+                     recording_lost=recording_lost, run_dir=options.run_dir,
+                     record_path=options.record_path, storage=recordings.storage())
 
 
 def process_age_s() -> float:
