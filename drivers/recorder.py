@@ -15,7 +15,7 @@ import can
 from ehs_rt import log
 from ehs_rt.drivers.can_backend import make_bus
 from ehs_rt.drivers.codec import VALVE_FRAMES, FrameMap
-from ehs_rt.ehst import part_path, part_paths
+from ehs_rt.ehst import part_base, part_path, part_paths
 from ehs_rt.storage import StorageCaps
 from ehs_rt.telemetry import LossReport, describe_error
 
@@ -59,8 +59,29 @@ def open_log(path: str, rotate_bytes: int = 0, rotate_s: float = 0.0) -> can.Lis
 
 def recording_parts(path: str | os.PathLike[str]) -> list[Path]:
     """A rotated recording's files in the order they were written (the closed parts, then
-    the file written last); ``path`` is the recording or any of its parts."""
+    the file written last); ``path`` is the recording, any of its parts, or a run directory
+    with one recording in it (:func:`run_recording`)."""
+    path = Path(path)
+    if path.is_dir():
+        path = run_recording(path)
     return part_paths(path)
+
+
+# What python-can writes (can.Logger by suffix); the telemetry (.ehst) is none of them.
+RECORDING_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".txt", ".mf4", ".db")
+
+
+def run_recording(run_dir: str | os.PathLike[str]) -> Path:
+    """The recording in a run directory (``run --runs-dir DIR --record NAME``): the one file
+    there, rotated parts aside, with a recording's suffix. ValueError: none, or several."""
+    run_dir = Path(run_dir)
+    bases = sorted({part_base(p) for p in run_dir.iterdir()
+                    if p.is_file() and p.suffix.lower() in RECORDING_SUFFIXES})
+    if len(bases) != 1:
+        found = ", ".join(p.name for p in bases) or "none"
+        raise ValueError(f"{run_dir}: expected one CAN recording in the run directory "
+                         f"(--record), found {found}: name the file")
+    return bases[0]
 
 
 class Recorder:

@@ -340,37 +340,56 @@ class TelemetryWriter:
             if self._cannot_cut:
                 self.loss.lost_some(n, self.loss.cause or "the file cannot be appended to")
                 return 0
-            payload = memoryview(self._scratch[:n]).cast("B")
-            header = chunk_header(n, first_row, self.ring.n_cols, payload)
-            if self._rotation_due(len(header) + len(payload)):
-                self._rotate(first_row)
-            try:
-                _write_all(self._fd, header)
-                _write_all(self._fd, payload)
-                _datasync(self._fd)
-            except OSError as exc:
-                self._lost_chunk(n, exc)
-                return 0
-            self._good_bytes += len(header) + len(payload)
-            self.chunks_written += 1
-            self.rows_written += n
-            self._part_chunks += 1
-            self._part_rows += n
+            # One chunk, or (rotating by size) as many as it takes for no part to pass
+            # rotate_bytes: the rows go on in the next part from the row where one ends.
+            done = 0
+            while done < n:
+                m = self._rows_that_fit(n - done)
+                if m == 0 or self._rotation_due():
+                    self._rotate(first_row + done)
+                    m = self._rows_that_fit(n - done) or n - done  # a failed rotation: here
+                rows = self._scratch[done:done + m]
+                payload = memoryview(rows).cast("B")
+                header = chunk_header(m, first_row + done, self.ring.n_cols, payload)
+                try:
+                    _write_all(self._fd, header)
+                    _write_all(self._fd, payload)
+                    _datasync(self._fd)
+                except OSError as exc:
+                    self._lost_chunk(n - done, exc)
+                    return done
+                self._good_bytes += len(header) + len(payload)
+                self.chunks_written += 1
+                self.rows_written += m
+                self._part_chunks += 1
+                self._part_rows += m
+                done += m
             self.loss.recovered()
             return n
 
-    def _rotation_due(self, chunk_bytes: int) -> bool:
-        if self._part_chunks == 0 or time.monotonic() < self._next_rotate_try_s:
-            return False
-        return ((self.rotate_bytes > 0 and self._good_bytes + chunk_bytes > self.rotate_bytes)
-                or (self.rotate_s > 0
-                    and time.monotonic() - self._part_started_s >= self.rotate_s))
+    def _rows_that_fit(self, n: int) -> int:
+        """How many of ``n`` rows the part being written takes as one chunk before it would
+        pass rotate_bytes (all when not rotating by size; at least one in an empty part)."""
+        if self.rotate_bytes <= 0:
+            return n
+        row_bytes = self.ring.n_cols * DTYPE.itemsize
+        room = (self.rotate_bytes - self._good_bytes - CHUNK_HEADER_BYTES) // row_bytes
+        if self._part_chunks == 0:
+            room = max(room, 1)
+        return int(min(max(room, 0), n))
+
+    def _rotation_due(self) -> bool:
+        """The part is old enough to rotate (rotate_s); by size: _rows_that_fit."""
+        return (self._part_chunks > 0 and self.rotate_s > 0
+                and time.monotonic() - self._part_started_s >= self.rotate_s)
 
     def _rotate(self, first_row: int) -> None:
         """Close the part being written under its part's name and begin the next with row
         ``first_row``. The rename comes first, with the part still open: if it fails, the
         part goes on as it was; if the new file cannot be made, rows go on into the renamed
         part (its name and header agree) until it can. Nothing is lost either way."""
+        if time.monotonic() < self._next_rotate_try_s:
+            return  # it failed a moment ago: the rows go on into this part meanwhile
         closed = part_path(self.path, self.part)
         done = {"path": str(closed), "part": self.part, "rows": self._part_rows,
                 "bytes": self._good_bytes, "unix_s": time.time()}

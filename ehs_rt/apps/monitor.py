@@ -63,6 +63,7 @@ from ehs_rt.drivers.codec import (
     FrameMapError,
     frame_map,
 )
+from ehs_rt.drivers.recorder import recording_parts
 from ehs_rt.hal import HardwareError
 from ehs_rt.runtime import STATE_NAMES
 from ehs_rt.safety import CAUSE_BY_CODE
@@ -982,11 +983,17 @@ class Screen:
 # --- sources ---------------------------------------------------------------------------------
 
 def read_log(path: str | Path) -> Iterator[can.Message]:
-    """The frames of a recording (.log candump, .asc, .blf: python-can's LogReader), except
-    that a candump error frame keeps its error class: python-can reads only those with the
-    bus-error bit as error frames, without the class, and takes any other (a bus-off,
-    ``20000040#...``) for an extended data frame."""
-    path = Path(path)
+    """The frames of a recording (.log candump, .asc, .blf: python-can's LogReader), across
+    its rotated parts in order (``path``: the recording, a part of it, or a run directory
+    with one recording: drivers.recorder.recording_parts), except that a candump error frame
+    keeps its error class: python-can reads only those with the bus-error bit as error
+    frames, without the class, and takes any other (a bus-off, ``20000040#...``) for an
+    extended data frame."""
+    for part in recording_parts(path) or [Path(path)]:
+        yield from _read_one_log(part)
+
+
+def _read_one_log(path: Path) -> Iterator[can.Message]:
     if path.suffix.lower() != ".log":
         yield from can.LogReader(str(path))
         return
@@ -1228,7 +1235,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             screen = Screen(sys.stdout, args.refresh, once=args.once, size=args.size)
         if args.replay:
             path = Path(args.replay)
-            if not path.is_file():
+            if not (path.is_file() or path.is_dir() or recording_parts(path)):
                 print(f"ehs-rt monitor: {path}: no such recording", file=sys.stderr)
                 return 2
             frames = monitor_frames(args, config)

@@ -1,6 +1,7 @@
-"""A run's telemetry as the commands that read it back see it (plot, export): a run
-directory, its ``telemetry.ehst`` or an ``.npz``, loaded with a message that says what is
-wrong with a missing, empty, cut or corrupt file."""
+"""A run's telemetry as the commands that read it back see it (plot, export, identify): a run
+directory, its ``telemetry.ehst`` (or any of its rotated parts: all of them are read, in
+order, as one run) or an ``.npz``, loaded with a message that says what is wrong with a
+missing, empty, cut or corrupt file, or a part missing between two others."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ehs_rt.ehst import lost_in_tail, read_telemetry
+from ehs_rt.ehst import PartGapError, lost_in_tail, part_paths, read_parts, read_telemetry
 from ehs_rt.record import TEL_COLUMNS
 from ehs_rt.runtime import STATE_NAMES, TELEMETRY_FILE
 from ehs_rt.safety import CAUSE_NAMES
@@ -63,7 +64,9 @@ class RunData:
 
 def _load_telemetry(path: Path) -> RunData:
     try:
-        data = read_telemetry(path)
+        data = read_parts(path)
+    except PartGapError as exc:
+        raise RunFileError(f"{exc}: the parts do not join into one run") from None
     except ValueError as exc:
         raise RunFileError(f"{exc} (corrupt, or another kind of file)") from None
     except OSError as exc:
@@ -77,7 +80,10 @@ def _load_telemetry(path: Path) -> RunData:
     if missing:
         raise RunFileError(f"{path}: not the runtime's telemetry: no column(s) "
                            f"{', '.join(missing)}")
-    lost, exact = lost_in_tail(path, data.valid_bytes) if data.truncated else (0, True)
+    lost, exact = 0, True
+    for part in data.truncated_parts:  # each part's own readable prefix
+        part_lost, part_exact = lost_in_tail(part, _valid_bytes(part))
+        lost, exact = lost + part_lost, exact and part_exact
     what = f"{lost} row(s)" if exact else f"at least {lost} row(s)"  # in the headers left
     if len(data) == 0:
         raise RunFileError(f"{path}: no rows: the run wrote its header but no complete "
@@ -85,14 +91,26 @@ def _load_telemetry(path: Path) -> RunData:
     run = RunData(path, "telemetry", data.as_dict(), dict(data.meta), data.truncated,
                   lost if exact else None, data.missing_rows, row_index=data.row_index,
                   version=data.version)
+    if len(data.parts) > 1:
+        run.notes.append(f"{len(data.parts)} rotated parts read as one run ("
+                         f"{data.parts[0].name} to {data.parts[-1].name})")
+    if data.first_part > 0:
+        run.notes.append(f"parts 0 to {data.first_part - 1} are not here (deleted by the "
+                         f"storage cap, docs/operator.md): the run's first "
+                         f"{int(data.row_index[0]) if len(data) else '?'} rows are missing")
     if data.truncated:
-        run.notes.append(f"truncated file: {len(data)} rows read; lost: the {what} of the "
-                         f"cut or damaged chunk(s) in the last "
+        where = ", ".join(p.name for p in data.truncated_parts)
+        run.notes.append(f"truncated file ({where}): {len(data)} rows read; lost: the {what} "
+                         f"of the cut or damaged chunk(s) in the last "
                          f"{data.file_bytes - data.valid_bytes} bytes, and any written after")
     if data.missing_rows:
         run.notes.append(f"{data.missing_rows} row(s) missing inside the file (the writer "
                          "fell a ring behind)")
     return run
+
+
+def _valid_bytes(part: Path) -> int:
+    return read_telemetry(part).valid_bytes
 
 
 def _load_npz(path: Path) -> RunData:
@@ -120,11 +138,12 @@ def load_run(run: str | Path) -> RunData:
     """RUN as a run directory, a telemetry file or an .npz; RunFileError says what is wrong."""
     path = Path(run)
     if path.is_dir():
-        if not (path / TELEMETRY_FILE).exists():
-            raise RunFileError(f"{path}: no {TELEMETRY_FILE} in this directory (a run "
-                               "directory is written by ehs-rt run --run-dir DIR)")
+        if not part_paths(path / TELEMETRY_FILE):
+            raise RunFileError(f"{path}: no {TELEMETRY_FILE} (nor a part of it) in this "
+                               "directory (a run directory is written by ehs-rt run "
+                               "--run-dir DIR or --runs-dir DIR)")
         path = path / TELEMETRY_FILE
-    elif not path.exists():
+    elif not path.exists() and not part_paths(path):
         raise RunFileError(f"{path}: no such file or directory")
     return _load_npz(path) if path.suffix == ".npz" else _load_telemetry(path)
 
@@ -144,7 +163,8 @@ def state_name(run: RunData, code: int) -> str:
 def add_run_arg(p: argparse.ArgumentParser) -> None:
     """The RUN argument of a command that reads a run back (:func:`load_run`)."""
     p.add_argument("run", metavar="RUN",
-                   help="a run directory, a telemetry.ehst file or an .npz file")
+                   help="a run directory, a telemetry.ehst file or any of its rotated parts "
+                        "(all parts are read, in order, as one run), or an .npz file")
 
 
 def tell_notes(command: str, run: RunData) -> None:
