@@ -153,12 +153,13 @@ class Recorder:
             self.loss.lost_some(len(batch), self.loss.cause or describe_error(self.error))
             return
         rotated_before = getattr(self.logger, "rollover_count", 0)
-        written = 0
+        written = closed = 0  # closed: the batch's frames in a part already closed (on disk)
         try:
             for m in batch:
                 self.logger.on_message_received(m)
                 if getattr(self.logger, "rollover_count", 0) != rotated_before:
                     rotated_before += 1  # the frames before m are in the part just closed
+                    closed = written
                     self._rotated(self.frames_written + written)
                 written += 1
             file = getattr(getattr(self.logger, "writer", self.logger), "file", None)
@@ -167,8 +168,8 @@ class Recorder:
         except OSError as exc:
             # A text log cut inside a line cannot be appended to again: the file stops here.
             self.error = exc
-            self.frames_written += written
-            self.loss.lost_some(len(batch) - written, f"{describe_error(exc)} ({self.path})")
+            self.frames_written += closed
+            self.loss.lost_some(len(batch) - closed, f"{describe_error(exc)} ({self.path})")
             return
         self.frames_written += written
 

@@ -291,8 +291,10 @@ class TelemetryWriter:
     def _open_part(self, number: int, first_row: int) -> tuple[int, int]:
         """Create ``path`` (never over an existing file) with the header of part ``number``,
         whose first row is ``first_row``; (fd, bytes written)."""
-        meta = {**self._meta, "part": {"number": number, "first_row": int(first_row),
-                                       "run_id": self._run_id}}
+        meta = dict(self._meta)
+        if self.rotate_bytes > 0 or self.rotate_s > 0:  # a writer that never rotates: as before
+            meta["part"] = {"number": number, "first_row": int(first_row),
+                            "run_id": self._run_id}
         header = file_header(self.ring.columns, meta)
         flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
         fd = os.open(self.path, flags, 0o644)

@@ -416,6 +416,36 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config, options: RunOptio
     return writer
 
 
+def _open_telemetry(stack: contextlib.ExitStack, config: Config, options: RunOptions,
+                    plan: _Plan, recordings: _Recordings) -> RunOptions:
+    """The run directory (made in runs_dir), its telemetry file and the storage caps, the
+    older runs over the state directory's cap deleted; the options with the run's paths."""
+    options, caps = _place_run(config, options)
+    recordings.caps = caps
+    recordings.writer = _open_run_dir(stack, config, options, plan.source.label, caps)
+    if caps is not None:
+        caps.enforce("start")
+    return options
+
+
+def _open_recorder(stack: contextlib.ExitStack, config: Config, options: RunOptions,
+                   backend: hal.HardwareInterface, recordings: _Recordings) -> None:
+    """The --record recording (rotating as runtime.yaml's storage says), closed by
+    ``stack``."""
+    if not options.record_path:
+        return
+    storage = config.runtime.storage
+    try:
+        recordings.recorder = Recorder(backend.interface, backend.channel, options.record_path,
+                                       caps=recordings.caps,
+                                       rotate_bytes=int(storage.recording_rotate_bytes),
+                                       rotate_s=storage.recording_rotate_s)
+    except (OSError, ValueError) as exc:  # ValueError: a format python-can cannot rotate
+        error = describe_error(exc) if isinstance(exc, OSError) else str(exc)
+        raise OutputError(f"--record {options.record_path}: cannot write: {error}") from exc
+    stack.callback(recordings.recorder.close)
+
+
 def run(config: Config, options: RunOptions) -> RunResult:
     """The controller over the backend until the duration ends, a stop is asked for, or a
     fault ends it (``on_fault: exit``)."""
@@ -441,28 +471,14 @@ def run(config: Config, options: RunOptions) -> RunResult:
         stack.callback(backend.deactivate)  # the safe command, first of all
         try:
             load_percent = _announce(config, options, backend, plan.source)
-            options, caps = _place_run(config, options)
-            recordings.caps = caps
-            recordings.writer = _open_run_dir(files, config, options, plan.source.label, caps)
-            if caps is not None:
-                caps.enforce("start")  # older runs over the state directory's cap
+            options = _open_telemetry(files, config, options, plan, recordings)
             cycle.rows.ring = recordings.writer.ring if recordings.writer else None
             for line in apply_rt_settings(RtSettings(
                     fifo_priority=loop_cfg.fifo_priority, cpus=tuple(loop_cfg.cpu_affinity),
                     lock_memory=loop_cfg.lock_memory, freeze_gc=loop_cfg.freeze_gc)):
                 log.get().info("rt_setup", step=line)
             mailbox = _open_control_socket(files, cycle, config, options, plan)
-            if options.record_path:
-                try:
-                    storage = config.runtime.storage
-                    recordings.recorder = Recorder(
-                        backend.interface, backend.channel, options.record_path, caps=caps,
-                        rotate_bytes=int(storage.recording_rotate_bytes),
-                        rotate_s=storage.recording_rotate_s)
-                except OSError as exc:
-                    raise OutputError(f"--record {options.record_path}: cannot write: "
-                                      f"{describe_error(exc)}") from exc
-                files.callback(recordings.recorder.close)
+            _open_recorder(files, config, options, backend, recordings)
             # The heap is prepared (collect, freeze) before the bus is configured: the
             # collection takes tens of ms, which between configure's safe command and the
             # first cycle would let the amplifiers' communication timeout expire.
