@@ -359,9 +359,13 @@ def test_the_drop_in_joins_the_namespace_the_setup_unit_makes():
     assert {"Requires=ehs-can-netns.service", "After=ehs-can-netns.service"} <= set(
         conf.splitlines())
     assert "ip netns add ehs-can" in unit and "netns ehs-can" in unit
-    # The run-directory pruning the drop-in puts back is the unit's own line.
-    prune = [line for line in conf.splitlines() if line.startswith("ExecStartPre=-")]
-    assert prune and prune[0] in (ROOT / "systemd" / "ehs-rt.service").read_text().splitlines()
+    # The drop-in clears the unit's wait for the interface and puts nothing back: old runs
+    # are the runtime's storage cap's (ehs_rt/storage.py), not a line of the unit.
+    pre = [line for line in conf.splitlines() if line.startswith("ExecStartPre=")]
+    assert pre == ["ExecStartPre="]
+    unit_pre = [line for line in (ROOT / "systemd" / "ehs-rt.service").read_text().splitlines()
+                if line.startswith("ExecStartPre=")]
+    assert len(unit_pre) == 1 and "setup-can.sh --wait" in unit_pre[0]
 
 
 class _FailsOnce(InProcessBus):

@@ -201,7 +201,7 @@ SANDBOX_YES = ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "PrivateDevices",
                "PrivateIPC", "PrivateMounts", "ProtectHostname", "ProtectClock",
                "ProtectKernelTunables", "ProtectKernelModules", "ProtectKernelLogs",
                "ProtectControlGroups", "RestrictNamespaces", "RestrictSUIDSGID", "RemoveIPC",
-               "LockPersonality", "DynamicUser")
+               "LockPersonality")
 
 
 @pytest.mark.parametrize("name", UNITS)
@@ -211,8 +211,18 @@ def test_sandbox(name):
     for key in SANDBOX_YES:
         assert one(unit, "Service", key) == "yes", key
     expect = {"ProtectSystem": "strict", "ProtectProc": "invisible", "DevicePolicy": "closed",
-              "IPAddressDeny": "any", "KeyringMode": "private", "UMask": "0077",
+              "IPAddressDeny": "any", "KeyringMode": "private",
               "SystemCallArchitectures": "native", "SystemCallErrorNumber": "EPERM"}
+    if name == "ehs-rt.service":
+        # A user and group of its own, whose members (the operators) read the telemetry: a
+        # dynamic user's state lies under /var/lib/private (0700), which no group enters.
+        assert "DynamicUser" not in service
+        assert one(unit, "Service", "User") == one(unit, "Service", "Group") == "ehs-rt"
+        sysusers = (SYSTEMD / "ehs-rt.sysusers").read_text()
+        assert re.search(r"^u ehs-rt ", sysusers, re.M)
+        expect.update(UMask="0027", StateDirectoryMode="0750", RuntimeDirectoryMode="0700")
+    else:
+        expect.update(DynamicUser="yes", UMask="0077")
     for key, value in expect.items():
         assert one(unit, "Service", key) == value, key
     # No capabilities at all: CAN_RAW sockets need none; the interface is set up elsewhere.
@@ -276,8 +286,9 @@ def test_controller_command_line(rt, env_source):
     assert args.command == "run" and args.backend == "socketcan" and args.channel == "can0"
     assert args.config == "/etc/ehs-rt" and args.quiet
     assert args.duration == 0  # until stopped
-    # Each start's telemetry in a directory of its own, under StateDirectory=.
-    assert args.run_dir == f"/var/lib/ehs-rt/runs/{SYSTEMD_ENV['INVOCATION_ID']}"
+    # Each start's telemetry in a directory of its own, under StateDirectory=: the runtime
+    # names it by the start and INVOCATION_ID (tests/test_rotation.py).
+    assert args.runs_dir == "/var/lib/ehs-rt/runs" and args.run_dir is None
     assert (args.fifo, args.cpus, args.mlock) == (80, "1", True)
     # The operator's control socket (ehs-rt ctl) in RuntimeDirectory=.
     assert args.control_socket == "/run/ehs-rt/control.sock"

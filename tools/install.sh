@@ -320,6 +320,20 @@ if [ "$SYSTEMD" = 1 ]; then
         echo "unit $UNITS_DIR/$unit" >>"$manifest"
         say "unit: $UNITS_DIR/$unit"
     done
+    # The controller's user and group (its User=, Group=): only where systemd loads these
+    # units, never for units written elsewhere. Kept by --uninstall, as users are.
+    if systemd_reads "$UNITS_DIR"; then
+        mkdir -p /etc/sysusers.d
+        install -m 0644 "$SRC/systemd/ehs-rt.sysusers" /etc/sysusers.d/ehs-rt.conf
+        if command -v systemd-sysusers >/dev/null 2>&1; then
+            systemd-sysusers /etc/sysusers.d/ehs-rt.conf
+        elif ! getent passwd ehs-rt >/dev/null 2>&1; then
+            useradd --system --user-group --home-dir /var/lib/ehs-rt \
+                --shell /usr/sbin/nologin ehs-rt
+        fi
+        say "user and group ehs-rt: who may read the telemetry joins the group" \
+            "(usermod -aG ehs-rt NAME; docs/deploy.md)"
+    fi
     if [ -n "$NETWORKD" ]; then
         case $NETWORKD in
             can) files="80-can0.network" ;;
@@ -378,8 +392,9 @@ fi
 # 5. Warm the numba cache the service reads (jit_cache.py): a short lockstep run against the
 #    simulated plant compiles every kernel of the controller (and the plant's, which the sim
 #    node uses), from the installed package, so that the cache matches what the service
-#    loads. It is written as root; systemd hands the directory to the unit's dynamic user at
-#    its start (CacheDirectory=, chowned recursively; moved under /var/cache/private).
+#    loads. It is written as root; systemd hands the directory to the unit's user at its
+#    start (CacheDirectory=, chowned recursively; the sim node's dynamic user's is moved
+#    under /var/cache/private).
 sim_cache=
 if [ -z "$CACHE_DIR" ] && [ "$SYSTEMD" = 1 ]; then
     CACHE_DIR=/var/cache/ehs-rt
