@@ -167,11 +167,14 @@ class StorageCaps:
             except OSError as exc:
                 self._say(path=str(part), bytes=size, cap=key, error=str(exc))
                 continue
+            done.append(self._say(path=str(part), bytes=size, cap=key, limit_bytes=cap,
+                                  reason=f"{key} {cap}: {total} bytes, and "
+                                         f"{max(cap - target, 0)} kept free for the files "
+                                         f"being written to reach their rotation: the "
+                                         f"oldest closed part deleted ({why})",
+                                  total_bytes=total - size))
             total -= size
             freed += size
-            done.append(self._say(path=str(part), bytes=size, cap=key, limit_bytes=cap,
-                                  reason=f"{key} {cap} exceeded: the oldest closed part "
-                                         f"deleted ({why})", total_bytes=total))
         return freed
 
     def _trim_state(self, target: int, why: str, done: list[dict]) -> None:
@@ -197,8 +200,10 @@ class StorageCaps:
             total -= freed
             done.append(self._say(path=str(entry), bytes=size, cap="max_total_bytes",
                                   limit_bytes=cap,
-                                  reason=f"max_total_bytes {cap} exceeded: the oldest run "
-                                         f"directory deleted ({why})", total_bytes=total))
+                                  reason=f"max_total_bytes {cap}: {total + freed} bytes, and "
+                                         f"{max(cap - target, 0)} kept free for the files "
+                                         f"being written: the oldest run directory deleted "
+                                         f"({why})", total_bytes=total))
         if total > target:  # this run alone is over: its own oldest closed parts
             self._trim_run(target, "max_total_bytes", cap, why, done, over_by=total - target)
 

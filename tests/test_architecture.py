@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # Lowest first: a module may import from its own layer (without a circle) or a lower one.
 LAYERS = (
     ("ehs_rt", "ehs_rt.jit_cache", "ehs_rt.log", "ehs_rt.metrics", "ehs_rt.notify",
-     "ehs_rt.signals", "ehs_rt.config", "ehs_rt.progress", "ehs_rt.ehst"),
+     "ehs_rt.signals", "ehs_rt.config", "ehs_rt.progress", "ehs_rt.ehst", "ehs_rt.storage"),
     ("ehs_rt.plant", "ehs_rt.control", "ehs_rt.record"),
     ("ehs_rt.hal", "ehs_rt.safety", "ehs_rt.loop", "ehs_rt.telemetry"),
     ("ehs_rt.drivers", "ehs_rt.sim"),

@@ -142,7 +142,8 @@ def test_the_run_cap_deletes_the_oldest_parts_and_keeps_the_total(tmp_path):
     tel = [n for n in names if n.startswith("telemetry")]
     assert tel == sorted(tel) and len(set(names)) == len(names)
     assert "telemetry.ehst" not in names and "frames.log" not in names
-    assert all(d["cap"] == "max_run_bytes" and "exceeded" in d["reason"] for d in deleted)
+    assert all(d["cap"] == "max_run_bytes" and "the oldest closed part deleted" in d["reason"]
+               for d in deleted)
     # Nothing lost but what the cap deleted: the rest joins, consecutive, to the last cycle.
     joined = read_parts(outcome.run_dir)
     assert joined.first_part > 0 and joined.missing_rows == 0
@@ -172,7 +173,8 @@ def test_the_state_cap_deletes_the_oldest_runs_never_this_one(tmp_path):
     assert not olds[0].exists() and not olds[1].exists() and olds[2].exists()
     assert current.exists() and tree_bytes(state) <= 300_000
     assert [e for e, _ in said] == ["storage_deleted"] * 2
-    assert all("max_total_bytes 300000 exceeded" in v["reason"] for _, v in said)
+    assert all(v["reason"].startswith("max_total_bytes 300000: ") for _, v in said)
+    assert [v["total_bytes"] for _, v in said] == [350_000, 250_000]  # after each
 
 
 def test_run_directories_are_named_by_their_start_and_invocation(tmp_path, monkeypatch):
@@ -206,3 +208,22 @@ def test_a_cap_the_rotation_cannot_keep_is_refused():
     with pytest.raises(ConfigError, match="a cap needs telemetry_rotate_bytes"):
         load_config(overrides=["runtime.storage.telemetry_rotate_bytes=0",
                                "runtime.storage.max_total_bytes=1e9"])
+
+
+def test_a_short_realtime_soak_rotates_without_losing_a_row_or_a_frame(tmp_path, capsys):
+    """bench --soak --soak-rotate in real time (the 30 min check of docs/operator.md, short):
+    the figures it checks, not its timing goals (a shared machine)."""
+    out = tmp_path / "soak.json"
+    main(["bench", "--soak", "--soak-duration", "8", "--soak-window", "4", "--soak-rotate",
+          "0.15e6", "--soak-cap", "0.8e6", "--set", "safety.max_stall_s=1.0",
+          "--soak-json", str(out)])
+    r = json.loads(out.read_text())["rotation"]
+    assert r["rotations"] >= 3 and r["telemetry_parts"] >= 2 and r["recording_parts"] >= 2
+    assert r["rows_lost"] == 0 and r["rows_consecutive"]
+    assert r["rows_read"] + r["rows_in_deleted_parts"] == r["cycles"] > 0
+    assert r["frames_lost"] == 0 and r["recording_lost"] == 0 and r["telemetry_lost"] == 0
+    assert r["frames_read"] + r["frames_in_deleted_parts"] == r["frames_written"] > 0
+    assert r["sync_counter_skips"] <= r["missed_cycles"]
+    assert 0 < r["run_dir_bytes_max_sampled"] <= r["cap_bytes"]
+    assert r["cycles_near_rotations"] > 0  # the longest cycle near them is measured
+    assert "rotation check:" in capsys.readouterr().out
