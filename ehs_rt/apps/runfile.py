@@ -99,8 +99,9 @@ def _load_telemetry(path: Path) -> RunData:
                          f"storage cap, docs/operator.md): the run's first "
                          f"{int(data.row_index[0]) if len(data) else '?'} rows are missing")
     if data.truncated:
-        where = ", ".join(p.name for p in data.truncated_parts)
-        run.notes.append(f"truncated file ({where}): {len(data)} rows read; lost: the {what} "
+        where = (f" ({', '.join(p.name for p in data.truncated_parts)})"
+                 if len(data.parts) > 1 else "")
+        run.notes.append(f"truncated file{where}: {len(data)} rows read; lost: the {what} "
                          f"of the cut or damaged chunk(s) in the last "
                          f"{data.file_bytes - data.valid_bytes} bytes, and any written after")
     if data.missing_rows:
@@ -139,8 +140,8 @@ def load_run(run: str | Path) -> RunData:
     path = Path(run)
     if path.is_dir():
         if not part_paths(path / TELEMETRY_FILE):
-            raise RunFileError(f"{path}: no {TELEMETRY_FILE} (nor a part of it) in this "
-                               "directory (a run directory is written by ehs-rt run "
+            raise RunFileError(f"{path}: no {TELEMETRY_FILE} in this directory, nor a "
+                               "rotated part of it (a run directory is written by ehs-rt run "
                                "--run-dir DIR or --runs-dir DIR)")
         path = path / TELEMETRY_FILE
     elif not path.exists() and not part_paths(path):
