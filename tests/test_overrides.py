@@ -271,7 +271,8 @@ def test_an_unknown_key_lists_the_known_keys() -> None:
         "key (known: area_cap_m2, area_rod_m2, bulk_modulus_pa, coulomb_friction_n, "
         "disturbance_amplitude_n, disturbance_constant_n, ")
     assert problems[1] == (f"{DEFAULT_CONFIG_DIR / 'runtime.yaml'} (--set rate_hzz=300): "
-                           "rate_hzz: unknown key (known: loop, rate_hz, setpoint, storage, windows_s)")
+                           "rate_hzz: unknown key (known: loop, rate_hz, setpoint, storage, "
+                           "windows_s)")
 
 
 def test_a_path_through_a_value_that_is_no_mapping() -> None:
