@@ -1312,7 +1312,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         f"seconds (default: {DEFAULT_TREND_S:g})")
     p.add_argument("--replay", metavar="FILE", default=None,
                    help="a recording (.log candump, .asc, .blf; ehs-rt run --record) at its "
-                        "recorded speed instead of the bus")
+                        "recorded speed instead of the bus; a rotated one from all its parts "
+                        "in order (FILE: the recording, a part, or its run directory)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="replay X times as fast as recorded (default: 1; + and - change it)")
     p.add_argument("--once", action="store_true",
