@@ -74,6 +74,7 @@ from ehs_rt.config.schema import (
     SetpointConfig,
     SimNodeConfig,
     StepsConfig,
+    StorageConfig,
     TrajectoryConfig,
     check_value,
 )
@@ -647,8 +648,8 @@ def load_cases(file: Path, overrides: Sequence[Override] = ()) -> dict[str, Case
 
 def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfig:
     problems, data = _top_mapping(file, overrides)
-    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint", "commission"), "",
-                problems)
+    _check_keys(data, ("rate_hz", "windows_s", "loop", "setpoint", "commission",
+                       "storage"), "", problems)
     rate = data.get("rate_hz")
     expected = check_value("positive", rate) if rate is not None else "a number > 0 (control rate)"
     if expected is None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
@@ -685,10 +686,15 @@ def load_runtime(file: Path, overrides: Sequence[Override] = ()) -> RuntimeConfi
             windows.append((float(item[0]), float(item[1])))
     setpoint = _setpoint(data.get("setpoint"), problems)
     commission = _commission(data.get("commission"), problems)
+    storage = StorageConfig()
+    if data.get("storage") is not None:
+        storage = build_flat(StorageConfig, data["storage"], "storage", problems) or storage
+        for key, message in storage.cap_problems():
+            problems.add(f"storage.{key}", message)
     if problems.items:
         raise ConfigError(problems.items)
     return RuntimeConfig(rate_hz=float(rate), windows_s=tuple(windows), loop=loop,
-                         setpoint=setpoint, commission=commission)
+                         setpoint=setpoint, commission=commission, storage=storage)
 
 
 def _section(raw: Any, path: str, problems: _Problems) -> dict | None:
