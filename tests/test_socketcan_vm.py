@@ -858,10 +858,11 @@ def _canopen_config(work: Path) -> Path:
     return directory
 
 
-def _co_run(procs: Processes, name: str, directory: Path, *extra: str) -> Proc:
+def _co_run(procs: Processes, name: str, directory: Path, *extra: str,
+            source: tuple[str, ...] = ("--case", "sine")) -> Proc:
     return procs.start(name, [*CLI, "run", "--backend", "socketcan", "--channel", CHANNEL,
                               "--config", str(directory), "--profile", "canopen", "--rate",
-                              f"{REALTIME_RATE_HZ:g}", "--case", "sine", "--controller",
+                              f"{REALTIME_RATE_HZ:g}", *source, "--controller",
                               "pid_rise", "--duration", "600", "--quiet", *CO_SAFETY, *extra])
 
 
@@ -923,7 +924,10 @@ def canopen_vcan_run(vcan0, tmp_path_factory) -> CanopenVcanRun:
         except subprocess.TimeoutExpired:
             pytest.fail(f"the refused bring-up did not end:\n{refused.text()[-3000:]}")
         t_second = time.time()
-        second = _co_run(procs, "second", directory, "--reset-faults")
+        # It holds the rods where they are: a sine's following error, which a loop starved
+        # under TCG latched before the EMCY came (VM runs 1-3), has nothing to follow.
+        second = _co_run(procs, "second", directory, "--reset-faults",
+                         source=("--setpoint", "hold"))
         second.wait_for('"to": "active"', which="out", limit_s=limit_s)
         time.sleep(CO_EMCY_AFTER_S)
         t_emcy = time.time()
