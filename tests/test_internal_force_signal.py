@@ -43,10 +43,12 @@ LOADS = [
 ]
 
 
-def listening(case: str, sets: tuple[str, ...], source: str = "blended"):
+def listening(case: str, sets: tuple[str, ...], source: str = "blended",
+              observer_filter: str = "tracking3"):
     """Telemetry of pid_prop with k2 = 0 on the default plant with ``sets``."""
     config = load_config(overrides=sets)
-    fa = dataclasses.replace(config.gains.force_adjust, source=source, k2_v_n=0.0)
+    fa = dataclasses.replace(config.gains.force_adjust, source=source, k2_v_n=0.0,
+                             observer_filter=observer_filter)
     config = dataclasses.replace(config, gains=dataclasses.replace(config.gains,
                                                                    force_adjust=fa))
     return config, simulate(config, case, "pid_prop").telemetry
@@ -73,6 +75,49 @@ def test_blended_signal_is_the_coupling_force_under_unequal_loads(sets):
     # mismatch above the crossover, largest for the 0.2 Hz load), at least 5x closer than the
     # pressures alone.
     assert error < hydraulic / 5.0, (error, hydraulic)
+
+
+@pytest.mark.parametrize("sets", LOADS)
+def test_the_tracking_filter_leaves_less_of_a_moving_load_in_e_f(sets):
+    """On the sine every load follows the motion (1 rad/s): what of it stays in e_f is
+    (1 - LP) d, about 2 w a = 10 % of d with two first-order stages and 3 (w a)^2 = 0.8 %
+    with the tracking filter. Measured against the model's F_c: within 3 N, and at least 3x
+    closer than lowpass2 (3.3-7.3x on these loads)."""
+    errors = {}
+    for observer in ("tracking3", "lowpass2"):
+        _config, tel = listening("sine", sets, observer_filter=observer)
+        late = tel[:, COL_TIME_S] >= 10.0
+        errors[observer] = np.abs(tel[late, COL_E_F] - tel[late, COL_INTERNAL_FORCE_N]).max()
+    assert errors["tracking3"] < 3.0, errors
+    assert errors["tracking3"] < errors["lowpass2"] / 3.0, errors
+
+
+@pytest.mark.parametrize("observer", ["tracking3", "lowpass2"])
+def test_a_ramping_load_estimate_lags_only_with_the_two_stages(observer):
+    """Rods at rest, load cell 0, the pressures' half-difference ramping at 100 N/s: the
+    estimate is fed one period late (its accelerations are central differences). Two
+    first-order stages of a = crossover / 2 lag by 2 a more: e_f = 100 N/s x (dt + 2 a).
+    The tracking filter follows the ramp without a lag, and its forward-Euler update returns
+    the estimate one period ahead, which makes up for the late feed: e_f = 0."""
+    config = load_config()
+    fa = dataclasses.replace(config.gains.force_adjust, observer_filter=observer)
+    gains = dataclasses.replace(config.gains, force_adjust=fa)
+    ctrl = Controller("pid_prop", gains, config.plant.cylinders)
+    dt = config.period_s
+    c1, c2 = config.plant.cylinders
+    meas = np.zeros(signals.N_CONTROL)
+    rate_n_s = 100.0
+    for k in range(int(5.0 / dt)):
+        meas[signals.P1_CYL1_PA] = 3.5e6 + 2.0 * rate_n_s * k * dt / c1.area_cap_m2
+        meas[signals.P2_CYL1_PA] = 3.5e6 * c1.area_cap_m2 / c1.area_rod_m2
+        meas[signals.P1_CYL2_PA] = 3.5e6
+        meas[signals.P2_CYL2_PA] = 3.5e6 * c2.area_cap_m2 / c2.area_rod_m2
+        ctrl.step(meas, 0.0, dt)
+    if observer == "tracking3":
+        assert abs(ctrl.output[layout.OUT_EF]) < 1e-6
+    else:
+        assert ctrl.output[layout.OUT_EF] == pytest.approx(rate_n_s * (dt + fa.crossover_s),
+                                                           rel=1e-3)
 
 
 def test_blended_signal_settles_on_the_coupling_force_at_rest():

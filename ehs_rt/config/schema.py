@@ -189,6 +189,10 @@ class ForceAdjustGains:
         "bool", "reject gains that break Theorem 1 (kr, k1, K > 0, Λ positive definite)", True)
     crossover_s: float = rule("positive", "blended source: the load cell below 1/crossover "
                                           "rad/s, the pressures above", 0.3)
+    observer_filter: str = rule("choice:tracking3|lowpass2",
+                                "blended source: the filter of the load estimate d: tracking3 "
+                                "follows a ramping load without lag, lowpass2 (two first-order "
+                                "stages) lags it", "tracking3")
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,10 @@ SOURCES = {
     "acceleration": layout.SOURCE_ACCELERATION,
     "blended": layout.SOURCE_BLENDED,
 }
+OBSERVER_FILTERS = {
+    "lowpass2": layout.FILTER_LOWPASS2,
+    "tracking3": layout.FILTER_TRACKING3,
+}
 
 
 def controller_vector(name: str, gains: GainSet,
@@ -74,6 +78,7 @@ def controller_vector(name: str, gains: GainSet,
         c[layout.FA_AREAS_M2 + 2 * i + 1] = cyl.area_rod_m2
     c[layout.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
     c[layout.FA_CROSSOVER_S] = fa.crossover_s
+    c[layout.FA_OBSERVER_FILTER] = OBSERVER_FILTERS[fa.observer_filter]
     for i, cyl in enumerate(cylinders):
         c[layout.FA_MASSES_KG + i] = cyl.mass_kg
     return c

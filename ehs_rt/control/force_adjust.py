@@ -30,9 +30,11 @@ from ehs_rt.control.layout import (
     FA_MASS_KG,
     FA_MASSES_KG,
     FA_MODE,
+    FA_OBSERVER_FILTER,
     FA_SIGN_DEADBAND_N,
     FA_SOURCE,
     FA_UF3_LIMIT_V,
+    FILTER_TRACKING3,
     MODE_NONE,
     MODE_RISE,
     SOURCE_ACCELERATION,
@@ -40,6 +42,7 @@ from ehs_rt.control.layout import (
     SOURCE_COUPLING,
     ST_ACC_FILT_M_S2,
     ST_BLEND_LP2_N,
+    ST_BLEND_LP3_N,
     ST_BLEND_LP_N,
     ST_DDIFF_FILT_M_S,
     ST_DDIFF_PREV_M_S,
@@ -81,34 +84,68 @@ def _external_mismatch(c: np.ndarray, st: np.ndarray, half_n: float, cell_n: flo
 
 
 @njit(cache=True, error_model="numpy")
+def _tracking_step(st: np.ndarray, gap_n: float, stage_s: float, dt_s: float) -> None:
+    """One period of the third-order tracking filter of the load estimate::
+
+        D(s) = (1 + 3 s a) / (1 + s a)^3 gap(s),   a = stage_s
+
+    as a loop on the miss m = gap - D: D' = rate, rate' = 3 m / a^2 + push - 3 rate / a,
+    push' = m / a^3. Its error
+    1 - (1 + 3 s a) / (1 + s a)^3 = s^2 a^2 (3 + s a) / (1 + s a)^3 has a double zero at s = 0:
+    it follows a load that ramps without a lag, and one varying at w with the relative error
+    3 (w a)^2 (two first-order stages: 2 w a). Above 1/a it rolls off as 3 / (s a)^2, as the
+    two stages do (as 1 / (s a)^2). Forward Euler: dt / a is 0.1 at 200 Hz and the default
+    crossover, 0.2 at 100 Hz."""
+    w = 1.0 / stage_s
+    estimate = st[ST_BLEND_LP2_N]
+    rate = st[ST_BLEND_LP_N]
+    push = st[ST_BLEND_LP3_N]
+    miss = gap_n - estimate
+    st[ST_BLEND_LP2_N] = estimate + dt_s * rate
+    st[ST_BLEND_LP_N] = rate + dt_s * (3.0 * w * w * miss + push - 3.0 * w * rate)
+    st[ST_BLEND_LP3_N] = push + dt_s * (w * w * w * miss)
+
+
+@njit(cache=True, error_model="numpy")
 def blended_force(c: np.ndarray, st: np.ndarray, half_difference_n: float, load_cell_n: float,
                   y1_m: float, y2_m: float, dt_s: float) -> float:
     """The internal force, seen by the load cell at low frequencies and by the pressures at
     high ones (N)::
 
-        e_f = h - LP2(h - F_cell - (m1 ÿ1 - m2 ÿ2) / 2),   h = (F_1 - F_2) / 2,
-        LP2 = 1 / (1 + s tau/2)^2,  tau = crossover_s
+        e_f = h - D,   D = LP(h - F_cell - (m1 ÿ1 - m2 ÿ2) / 2),   h = (F_1 - F_2) / 2
 
     By eq. (1), h = F_c + (m1 ÿ1 - m2 ÿ2) / 2 + d with d half the difference of everything
-    else the cylinders carry (external loads, friction, viscous damping). LP2's input is d:
-    a disturbance estimate, from which the coupled mode's resonance has cancelled, so tau can
-    be short. In steady state e_f is the load cell's F_c, zero exactly when the rods are in
-    step whatever the cylinders carry (h alone also holds d: driving it to zero leaves
-    F_c = -d). Within LP2's band e_f = F_c + (m1 ÿ1 - m2 ÿ2) / 2, the inertial force read as
-    the pressures see it: the valve commands enter its derivative directly (g3 u, eq. 13) and
-    its feedback damps the coupled mode, where the load cell alone lags the mode by its
-    resonance. Above the band e_f is h. NaN in, NaN out, the state untouched.
+    else the cylinders carry (external loads, friction, viscous damping). LP's input is d:
+    a disturbance estimate, from which the coupled mode's resonance has cancelled, so the
+    filter can be short. Then e_f = F_c + (m1 ÿ1 - m2 ÿ2) / 2 + (1 - LP) d: within LP's band
+    the load cell's F_c plus the inertial force read as the pressures see it (the valve
+    commands enter its derivative directly, g3 u of eq. 13, and its feedback damps the
+    coupled mode, where the load cell alone lags the mode by its resonance); above it, h.
+    What of d stays in e_f is (1 - LP) d, and an integral on e_f drives that residual, not
+    F_c, to zero. LP (``observer_filter``, a = crossover_s / 2):
+
+    - ``tracking3``: (1 + 3 s a) / (1 + s a)^3 (:func:`_tracking_step`): the residual of a
+      load that follows the motion at w is 3 (w a)^2 of it (0.8 % at 1 rad/s), none of a ramp;
+    - ``lowpass2``: 1 / (1 + s a)^2: the residual is 2 w a (10 % at 1 rad/s), a load that
+      follows the velocity leaves F_c at 2 a times its rate of change.
+
+    NaN in, NaN out, the state untouched.
     """
     total = half_difference_n + load_cell_n + y1_m + y2_m
     if total != total:
         return total
     gap = _external_mismatch(c, st, half_difference_n, load_cell_n, y1_m, y2_m, dt_s)
+    tracking = c[FA_OBSERVER_FILTER] == FILTER_TRACKING3
     if st[ST_EF_SAMPLES] == 0.0:
-        st[ST_BLEND_LP_N] = gap
+        st[ST_BLEND_LP_N] = 0.0 if tracking else gap
         st[ST_BLEND_LP2_N] = gap
+        st[ST_BLEND_LP3_N] = 0.0
     stage_s = 0.5 * c[FA_CROSSOVER_S]
-    st[ST_BLEND_LP_N] = lowpass(st[ST_BLEND_LP_N], gap, stage_s, dt_s)
-    st[ST_BLEND_LP2_N] = lowpass(st[ST_BLEND_LP2_N], st[ST_BLEND_LP_N], stage_s, dt_s)
+    if tracking:
+        _tracking_step(st, gap, stage_s, dt_s)
+    else:
+        st[ST_BLEND_LP_N] = lowpass(st[ST_BLEND_LP_N], gap, stage_s, dt_s)
+        st[ST_BLEND_LP2_N] = lowpass(st[ST_BLEND_LP2_N], st[ST_BLEND_LP_N], stage_s, dt_s)
     return half_difference_n - st[ST_BLEND_LP2_N]
 
 

@@ -33,7 +33,8 @@ FA_SIGN_DEADBAND_N = FA_MODE + 9  # |e_f| below this counts as sign 0
 FA_AREAS_M2 = FA_MODE + 10  # hydraulic source: A1, A2 of cylinder 1, then A1, A2 of cylinder 2
 FA_CROSSOVER_S = FA_MODE + 14  # blended source: the load cell below 1/crossover, pressures above
 FA_MASSES_KG = FA_MODE + 15  # blended source: m of cylinder 1, then of cylinder 2
-N_CTRL_PARAMS = FA_MODE + 17
+FA_OBSERVER_FILTER = FA_MODE + 17  # blended source: FILTER_LOWPASS2 | FILTER_TRACKING3
+N_CTRL_PARAMS = FA_MODE + 18
 
 MODE_NONE = 0
 MODE_PROP = 1
@@ -43,6 +44,9 @@ SOURCE_COUPLING = 0
 SOURCE_HYDRAULIC = 1
 SOURCE_ACCELERATION = 2
 SOURCE_BLENDED = 3
+
+FILTER_LOWPASS2 = 0
+FILTER_TRACKING3 = 1
 
 # --- controller state (float64[N_CTRL_STATE]) ----------------------------------------------
 ST_INTEGRAL_V = 0  # per cylinder, offset ST_PID_STRIDE * i: ki ∫e dt, in volts
@@ -60,15 +64,18 @@ ST_DDIFF_PREV_M_S = ST_UF3_V + 4
 ST_ACC_FILT_M_S2 = ST_UF3_V + 5
 ST_PRIMED = ST_UF3_V + 6  # 0 until the first step has stored previous samples
 ST_EF_SAMPLES = ST_UF3_V + 7  # valid samples seen by the e_f estimator, counted up to 2
-ST_BLEND_LP_N = ST_UF3_V + 8  # blended source: (hydraulic half-difference - load cell), low-passed
-ST_BLEND_LP2_N = ST_UF3_V + 9  # ... and low-passed again (the second stage)
+# Blended source, the load estimate D: lowpass2's first stage or tracking3's rate, D itself,
+# and tracking3's third state.
+ST_BLEND_LP_N = ST_UF3_V + 8
+ST_BLEND_LP2_N = ST_UF3_V + 9
 # Blended source: y1 and y2 one and two steps back (for the rods' accelerations), the hydraulic
 # half-difference and the load cell one step back, and the samples seen (counted up to 2).
 ST_OBS_Y1_M = ST_UF3_V + 10  # y1[k-1], y1[k-2], y2[k-1], y2[k-2]
 ST_OBS_HALF_N = ST_UF3_V + 14
 ST_OBS_CELL_N = ST_UF3_V + 15
 ST_OBS_SAMPLES = ST_UF3_V + 16
-N_CTRL_STATE = ST_UF3_V + 17
+ST_BLEND_LP3_N = ST_UF3_V + 17
+N_CTRL_STATE = ST_UF3_V + 18
 
 # --- output vector (float64[N_CTRL_OUT]) ---------------------------------------------------
 OUT_U1_V = 0
