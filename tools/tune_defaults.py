@@ -31,6 +31,14 @@ TARGET = ROOT / "config" / "gains" / "default.yaml"
 SPAN = 10.0
 SEED = 0
 CASES = ("sine", "square")  # the paper's two cases
+# Guards, not goals: the ends of the suite's classes (docs/evaluate.md) where a set tuned on
+# the default plant breaks first: a coupling softer than any of the suite's (about the oil
+# column's stiffness) and the slowest control rate. A chosen set
+# must keep the sync error there at or below the plain PID's, and the tracking error at most
+# 10 % above it (the goals of docs/evaluate.md), so a set that is best on the default plant
+# but rings up on a softer load or at a slower rate is not chosen. (label, case, --set)
+GUARDS = (("sine, k_c 2e3 N/m", "sine", ("plant.coupling.stiffness_n_m=2e3",)),
+          ("sine, 100 Hz", "sine", ("runtime.rate_hz=100",)))
 TOLERANCE_PCT = 10.0
 
 
@@ -43,7 +51,16 @@ def tuned_defaults(samples: int, progress: bool = True):
         results = {case: tune.tune(config, case, controller, samples=samples, seed=SEED,
                                    span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress)
                    for case in CASES}
-        index, ratios, _rule = tune.choose_across_cases(results, TOLERANCE_PCT)
+        guards = {}
+        for label, case, overrides in GUARDS:
+            plant_config = load_config(ROOT / "config", BASE, overrides=list(overrides))
+            pid_sync_m, pid_track_m = tune.run_scores(plant_config, case, "pid")
+            guards[label] = (tune.tune(plant_config, case, controller, samples=samples,
+                                       seed=SEED, span=SPAN, tolerance_pct=TOLERANCE_PCT,
+                                       progress=progress),
+                             pid_sync_m, (1.0 + TOLERANCE_PCT / 100.0) * pid_track_m)
+        index, ratios, _rule = tune.choose_across_cases(results, TOLERANCE_PCT,
+                                                        guards=guards)
         first = results[CASES[0]]
         row = first.base if index < 0 else first.rows[index]
         chosen.update(row["gains"])
@@ -59,6 +76,7 @@ def tuned_defaults(samples: int, progress: bool = True):
         "(eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure",
         f"and budget for both laws ({' and '.join(CASES)}, {samples} samples, "
         f"x1/{SPAN:g}..x{SPAN:g}, seed {SEED},",
+        "guarded by " + " and by ".join(g[0] for g in GUARDS) + ";",
         "from gains/tuning-base.yaml; docs/tuning.md, \"The default gains\"):",
         *lines,
     ]

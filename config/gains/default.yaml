@@ -3,9 +3,10 @@
 # pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr
 # (eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure
 # and budget for both laws (sine and square, 1000 samples, x1/10..x10, seed 0,
+# guarded by sine, k_c 2e3 N/m and by sine, 100 Hz;
 # from gains/tuning-base.yaml; docs/tuning.md, "The default gains"):
-# pid_prop: sample 346 of 1000, max |y1-y2| x0.213 of the base set's (sine), x0.363 of the base set's (square)
-# pid_rise: sample 549 of 1000, max |y1-y2| x0.665 of the base set's (sine), x0.435 of the base set's (square)
+# pid_prop: sample 27 of 1000, max |y1-y2| x0.231 of the base set's (sine), x0.350 of the base set's (square)
+# pid_rise: sample 897 of 1000, max |y1-y2| x0.421 of the base set's (sine), x0.384 of the base set's (square)
 
 pid:
   kp_v_m: 10.0
@@ -13,15 +14,21 @@ pid:
   kd_v_s_m: 0.0
   derivative_filter_s: 0.01
   output_limit_v: 10.0
+  velocity_ff_v_s_m: 0.0
+  acceleration_ff_v_s2_m: 0.0
+  bias_v: 0.0
+  deadband_v: 0.0
+  area_ratio_compensation: false
 
 force_adjust:
   source: blended
-  k2_v_n: 0.09991166955848256
-  kr: 0.043754893506219736
-  k1_1_s: 10.219981497426492
-  robust_gain_v_s: 0.4149164827911445
+  k2_v_n: 0.05574763395721537
+  kr: 0.04604203597145544
+  k1_1_s: 11.33314249740053
+  robust_gain_v_s: 0.12052409858180835
   uf3_limit_v: 5.0
   filter_s: 0.0
   sign_deadband_n: 0.0
   enforce_stability_conditions: true
   crossover_s: 0.1
+  observer_filter: tracking3

@@ -19,12 +19,13 @@ pid:
 
 force_adjust:
   source: blended
-  k2_v_n: 0.09991166955848256
-  kr: 0.043754893506219736
-  k1_1_s: 10.219981497426492
-  robust_gain_v_s: 0.4149164827911445
+  k2_v_n: 0.05574763395721537
+  kr: 0.04604203597145544
+  k1_1_s: 11.33314249740053
+  robust_gain_v_s: 0.12052409858180835
   uf3_limit_v: 5.0
   filter_s: 0.0
   sign_deadband_n: 0.0
   enforce_stability_conditions: true
   crossover_s: 0.1
+  observer_filter: tracking3

@@ -156,6 +156,15 @@ def evaluate_chunk(chunk: Chunk) -> list[tuple[int, dict[str, dict[str, float]],
     return out
 
 
+def run_scores(config: Config, case: str, controller: str,
+               windows: Sequence[str] = DEFAULT_WINDOWS) -> tuple[float, float]:
+    """(sync, track) of one run of ``controller`` with the config's own gains: what a tuning
+    compares against (the plain PID's error on a plant, for instance)."""
+    (_index, metrics, _finite), = evaluate_chunk(
+        chunked([Sample(-1, config.gains)], config, case, controller, None, 1)[0])
+    return _scores(metrics, windows)
+
+
 def chunked(samples: Sequence[Sample], config: Config, case: str, controller: str,
             duration_s: float | None, workers: int) -> list[Chunk]:
     cfg = portable(config)
@@ -376,31 +385,44 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
                       rule=rule, gains_file=gains_file, meta=meta, timing=timing)
 
 
-def choose_across_cases(results: dict[str, TuneResult], tolerance_pct: float
+def choose_across_cases(results: dict[str, TuneResult], tolerance_pct: float,
+                        guards: dict[str, tuple[TuneResult, float, float]] | None = None
                         ) -> tuple[int, dict[str, float], str]:
     """One gain set for several cases, tuned with the same samples (same seed, span and
     params): each sample is scored by its worst ratio to the base set over the cases, for sync
     and for tracking; the choice is the lowest sync ratio among the samples whose tracking
     ratio is at most 1 + tolerance in every case (the base set, 1 and 1, takes part).
-    Returns (sample index, -1 for the base set; its sync ratio per case; the rule's words)."""
+    ``guards``: label -> (the same samples run on another plant, ceilings of max |y1-y2| and
+    of max |r-y| in m); they only constrain the choice: there a sample must stay at or below
+    both (the plain PID's errors there, say: a set that rings up on a softer load or at a
+    slower rate is not chosen). Returns (sample index, -1 for the base set; its sync ratio per
+    case; the rule's words)."""
     cases = list(results)
+    guards = guards or {}
     first = results[cases[0]]
+    limit = 1.0 + tolerance_pct / 100.0
     scored: list[tuple[float, float, int]] = [(1.0, 1.0, -1)]
     for i, row in enumerate(first.rows):
         rows = [results[c].rows[i] for c in cases]
         if not all(r["stable"] and r["finite"] for r in rows):
             continue
+        if not all(g.rows[i]["stable"] and g.rows[i]["finite"]
+                   and g.rows[i]["sync_m"] <= sync_top and g.rows[i]["track_m"] <= track_top
+                   for g, sync_top, track_top in guards.values()):
+            continue
         pairs = list(zip(cases, rows, strict=True))
         sync = max(r["sync_m"] / results[c].base["sync_m"] for c, r in pairs)
         track = max(r["track_m"] / results[c].base["track_m"] for c, r in pairs)
         scored.append((sync, track, row["sample"]))
-    limit = 1.0 + tolerance_pct / 100.0
     sync, track, index = min((s for s in scored if s[1] <= limit), key=lambda s: (s[0], s[1]))
     per_case = {c: (results[c].base if index < 0 else results[c].rows[index])["sync_m"]
                 / results[c].base["sync_m"] for c in cases}
     rule = (f"lowest worst-case ratio of max |y1-y2| to the base set's over {', '.join(cases)}, "
             f"among the gain sets whose max |r-y| is at most the base set's + {tolerance_pct:g} "
             "% in every case")
+    for label, (_result, sync_top, track_top) in guards.items():
+        rule += (f", and on {label} a max |y1-y2| at most {sync_top:.6g} m and a max |r-y| at "
+                 f"most {track_top:.6g} m")
     return index, per_case, rule
 
 
