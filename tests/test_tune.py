@@ -18,6 +18,7 @@ import pytest
 
 from ehs_rt.apps import cli, executor, tune
 from ehs_rt.config import DEFAULT_CONFIG_DIR, load_config, load_gains, stability_problems
+from ehs_rt.sim.offline import simulate
 
 SAMPLES = 80
 SEED = 3
@@ -280,3 +281,41 @@ def test_choose_across_cases_takes_the_best_worst_case_within_the_tracking_limit
     worse = {"sine": _fake_result((1.0, 10.0), [(1.5, 10.0)]),
              "square": _fake_result((2.0, 10.0), [(1.0, 20.0)])}
     assert tune.choose_across_cases(worse, 10.0)[0] == -1
+
+
+def test_a_guard_plant_keeps_out_a_sample_that_breaks_its_ceilings():
+    results = {
+        "sine": _fake_result((1.0, 10.0), [(0.2, 10.0), (0.5, 10.0), (0.6, 10.0)]),
+        "square": _fake_result((2.0, 10.0), [(0.4, 10.0), (0.8, 10.0), (0.9, 10.0)]),
+    }
+    assert tune.choose_across_cases(results, 10.0)[0] == 0
+    # on the guard plant sample 0 rings up (sync above the ceiling) and sample 1 tracks
+    # beyond its ceiling: sample 2 is chosen
+    soft = _fake_result((3.0, 10.0), [(9.0, 10.0), (2.0, 12.0), (2.5, 10.5)])
+    index, ratios, rule = tune.choose_across_cases(results, 10.0,
+                                                   guards={"soft": (soft, 5.0, 11.0)})
+    assert index == 2
+    assert ratios == {"sine": 0.6, "square": 0.45}
+    assert "on soft a max |y1-y2| at most 5 m and a max |r-y| at most 11 m" in rule
+    # a guard no sample meets: the base set
+    none = _fake_result((3.0, 10.0), [(9.0, 10.0)] * 3)
+    assert tune.choose_across_cases(results, 10.0, guards={"soft": (none, 5.0, 11.0)})[0] == -1
+
+
+def test_run_scores_is_one_run_of_the_configs_own_gains():
+    config = load_config()
+    sync_m, track_m = tune.run_scores(config, "sine", "pid", windows=("10-30", "30-50"))
+    metrics = simulate(config, "sine", "pid").metrics(config.runtime.windows_s)
+    assert sync_m == max(metrics["sync_error_max_m"][w] for w in ("10-30", "30-50"))
+    assert track_m == max(metrics["tracking_error_max_m"][w] for w in ("10-30", "30-50"))
+
+
+def test_the_default_gains_are_what_their_procedure_chooses():
+    """config/gains/default.yaml is written by tools/tune_defaults.py (docs/tuning.md, "The
+    default gains"); --check reruns the whole procedure (2 laws x 4 plants x 1000 samples)
+    and fails on any difference."""
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "tools" / "tune_defaults.py"), "--check",
+                           "--quiet"], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "default.yaml is what the procedure chooses" in done.stdout

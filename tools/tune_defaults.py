@@ -1,15 +1,17 @@
 #!/usr/bin/env python3
 """The default force-adjust gains, chosen for pid_prop (C2) and pid_rise by one procedure.
 
-    python tools/tune_defaults.py [--samples 1000] [--check]
+    python tools/tune_defaults.py [--samples 1000] [--check] [--no-guards] [--set K=V]
+                                  [--out FILE]
 
-Both controllers start from config/gains/tuning-base.yaml (the paper's PID, the blended e_f,
-k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same `ehs-rt tune` runs on both
-of the paper's cases: --samples Latin-hypercube draws of factors in [1/10, 10] (tune's default
-span) on the gains of their own law (pid_prop: k2; pid_rise: kr, k1, K), seed 0, and the same
-choice rule (`tune.choose_across_cases`: the lowest worst-case ratio of the sync error to the
-base set's over the two cases, among the samples whose tracking error is at most the base
-set's + 10 % in both). The two choices are written together as config/gains/default.yaml;
+Both controllers start from config/gains/tuning-base.yaml (the paper's PID, the blended e_f
+with the tracking3 observer, k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same
+`ehs-rt tune` runs on both of the paper's cases: --samples Latin-hypercube draws of factors
+in [1/10, 10] (tune's default span) on the gains of their own law (pid_prop: k2; pid_rise:
+kr, k1, K), seed 0, and the same choice rule (`tune.choose_across_cases`: the lowest
+worst-case ratio of the sync error to the base set's over the two cases, among the samples
+whose tracking error is at most the base set's + 10 % in both and that hold on the guard
+plants of GUARDS). The two choices are written together as config/gains/default.yaml;
 --check only compares them with the file and fails on a difference.
 """
 
@@ -42,9 +44,12 @@ GUARDS = (("sine, k_c 2e3 N/m", "sine", ("plant.coupling.stiffness_n_m=2e3",)),
 TOLERANCE_PCT = 10.0
 
 
-def tuned_defaults(samples: int, progress: bool = True):
-    """The gain set (pid_prop's k2 and pid_rise's kr, k1, K, each tuned) and the header."""
-    config = load_config(ROOT / "config", BASE)
+def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
+                   overrides: tuple[str, ...] = ()):
+    """The gain set (pid_prop's k2 and pid_rise's kr, k1, K, each tuned) and the header;
+    ``guarded`` False: without the guard plants (what they change); ``overrides``: --set
+    values for the tuned cases' plant (another machine, a soft coupling)."""
+    config = load_config(ROOT / "config", BASE, overrides=list(overrides))
     chosen = {}
     lines = []
     for controller in ("pid_prop", "pid_rise"):
@@ -52,8 +57,8 @@ def tuned_defaults(samples: int, progress: bool = True):
                                    span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress)
                    for case in CASES}
         guards = {}
-        for label, case, overrides in GUARDS:
-            plant_config = load_config(ROOT / "config", BASE, overrides=list(overrides))
+        for label, case, guard_set in GUARDS if guarded else ():
+            plant_config = load_config(ROOT / "config", BASE, overrides=list(guard_set))
             pid_sync_m, pid_track_m = tune.run_scores(plant_config, case, "pid")
             guards[label] = (tune.tune(plant_config, case, controller, samples=samples,
                                        seed=SEED, span=SPAN, tolerance_pct=TOLERANCE_PCT,
@@ -76,7 +81,8 @@ def tuned_defaults(samples: int, progress: bool = True):
         "(eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure",
         f"and budget for both laws ({' and '.join(CASES)}, {samples} samples, "
         f"x1/{SPAN:g}..x{SPAN:g}, seed {SEED},",
-        "guarded by " + " and by ".join(g[0] for g in GUARDS) + ";",
+        ("guarded by " + " and by ".join(g[0] for g in GUARDS) + ";") if guarded else
+        "without the guards;",
         "from gains/tuning-base.yaml; docs/tuning.md, \"The default gains\"):",
         *lines,
     ]
@@ -89,9 +95,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=1000)
     ap.add_argument("--check", action="store_true",
                     help="compare with config/gains/default.yaml instead of writing it")
+    ap.add_argument("--no-guards", action="store_true",
+                    help="what the procedure chooses without its guard plants, printed (and "
+                         "written only to an --out given): what the guards change")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="where to write the gain set (default: config/gains/default.yaml)")
+    ap.add_argument("--set", action="append", default=[], metavar="FILE.key.path=VALUE",
+                    help="a config value for the tuned cases (as ehs-rt's --set), e.g. "
+                         "plant.coupling.stiffness_n_m=1e4; with it nothing is written but "
+                         "to an --out given")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    gains, header = tuned_defaults(args.samples, progress=not args.quiet)
+    gains, header = tuned_defaults(args.samples, progress=not args.quiet,
+                                   guarded=not args.no_guards, overrides=tuple(args.set))
+    if args.set:
+        header.append("tuned with --set " + " --set ".join(args.set))
+    if (args.no_guards or args.set) and args.out is None:
+        print(tune.gains_yaml(gains, header))
+        return 0
     if args.check:
         current = load_gains(TARGET)
         same = (current.pid, current.force_adjust) == (gains.pid, gains.force_adjust)
@@ -99,9 +120,10 @@ def main(argv: list[str] | None = None) -> int:
               "default.yaml differs from what the procedure chooses:\n"
               + tune.gains_yaml(gains, header))
         return 0 if same else 1
-    tune.write_gains(TARGET, gains, header)
+    out = args.out or TARGET
+    tune.write_gains(out, gains, header)
     print("\n".join(header))
-    print(f"wrote {TARGET}")
+    print(f"wrote {out}")
     return 0
 
 
