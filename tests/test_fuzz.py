@@ -41,7 +41,7 @@ import cantools
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from ehs_rt import hal, signals
@@ -663,10 +663,14 @@ def _passes_every_stateless_check(msg: can.Message, codec: FrameCodec) -> bool:
     return codec.decode(msg.data, [NAN] * len(codec.signals)) == 0
 
 
-def _check_measurements(m: hal.Measurements, sent: list[can.Message]) -> int:
+def _check_measurements(m: hal.Measurements, sent: list[can.Message],
+                        aside_without_frame: list[int] | None = None) -> int:
     """Every valid signal came from a frame of this cycle that passes every check; every
     invalid one is NaN. Returns how many sensors had a frame taken, or set aside with its
-    second source's (duplicate_source: received, not missing, not used)."""
+    second source's (duplicate_source: received, not missing, not used). A sensor set aside
+    although none of its frames came this cycle (its second source's frame came late, was
+    drained at this cycle's start and counted rejected there) is also counted in
+    ``aside_without_frame``, if given."""
     taken = 0
     mapped = set()
     for name in SENSOR_FRAMES:
@@ -677,6 +681,10 @@ def _check_measurements(m: hal.Measurements, sent: list[can.Message]) -> int:
         assert len({bool(m.valid[slot]) for _, slot in slots}) == 1  # a frame's signals
         if m.status[slots[0][1]] == signals.DUPLICATE_SOURCE:
             taken += 1
+            if aside_without_frame is not None and not any(
+                    msg.arbitration_id == codec.frame_id and not msg.is_error_frame
+                    for msg in sent):
+                aside_without_frame.append(1)
             continue
         if not m.valid[slots[0][1]]:
             continue
@@ -721,9 +729,21 @@ def _bus_pair(kind: str) -> tuple[can.BusABC, can.BusABC]:
 _offsets = st.fixed_dictionaries({name: st.integers(0, 255) for name in SENSOR_FRAMES})
 
 
+_ALL_FIVE_THEN_A_SECOND_AXIS1 = [[("good", "AXIS1_POSITION", (0.0,)),
+                                  ("good", "AXIS2_POSITION", (0.0,)),
+                                  ("good", "AXIS1_PRESSURE", (0.0, 0.0)),
+                                  ("good", "LOADCELL_FORCE", (0.0,)),
+                                  ("good", "AXIS2_PRESSURE", (0.0, 0.0)),
+                                  ("good", "AXIS1_POSITION", (0.0,))]]
+
+
 @fuzz(100)
 @given(kind=st.sampled_from(["inprocess", "virtual"]),
        batches=st.lists(_batch, min_size=1, max_size=4), offsets=_offsets)
+# Found by this test: the read ends once all five have reported, so the second AXIS1_POSITION
+# (same counter: another sender) is drained at the next cycle's start.
+@example(kind="inprocess", batches=_ALL_FIVE_THEN_A_SECOND_AXIS1,
+         offsets=dict.fromkeys(SENSOR_FRAMES, 0))
 def test_any_frames_never_raise_and_are_each_counted_once(config, kind, batches, offsets):
     rx, tx = _bus_pair(kind)
     devices = Devices(tx, offsets)
@@ -733,9 +753,10 @@ def test_any_frames_never_raise_and_are_each_counted_once(config, kind, batches,
         backend.activate()
         devices.batches = [*copy.deepcopy(batches), []]  # the last cycle drains what is left
         taken = []
+        aside = []  # sensors set aside for a late second source, none of their frames new
         for k in range(len(devices.batches)):
             m = backend.read(k, k * PERIOD_S)
-            taken.append(_check_measurements(m, devices.sent[k]))
+            taken.append(_check_measurements(m, devices.sent[k], aside))
         assert rx.recv(0) is None  # every frame was read
     finally:
         backend.shutdown()
@@ -757,7 +778,9 @@ def test_any_frames_never_raise_and_are_each_counted_once(config, kind, batches,
     assert stats.missing == sum(len(SENSOR_FRAMES) - t for t in taken)
     # What is neither taken nor rejected is a heartbeat (or an invalid one, counted apart), as
     # docs/can.md says; a remote request on a heartbeat ID may be ignored or rejected.
-    ignored = stats.received - stats.rejected - sum(taken)
+    # A second source drained late is rejected there and sets the next cycle's sensor aside:
+    # one frame, received once, in both rejected and taken.
+    ignored = stats.received - stats.rejected - (sum(taken) - len(aside))
     others = [msg for msg in data if msg.arbitration_id in OTHER_IDS and not msg.is_extended_id]
     surely = [m for m in others if not m.is_remote_frame and m.arbitration_id not in OWN_TX_IDS]
     assert len(surely) <= ignored <= len(others)
