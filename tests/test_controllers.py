@@ -542,6 +542,11 @@ def test_parameter_vector_carries_gains_and_plant(config):
         cyl.area_cap_m2, cyl.area_rod_m2, cyl2.area_cap_m2, cyl2.area_rod_m2]
     assert c[layout.FA_CROSSOVER_S] == fa.crossover_s
     assert list(c[layout.FA_MASSES_KG:layout.FA_MASSES_KG + 2]) == [cyl.mass_kg, cyl2.mass_kg]
+    assert c[layout.FA_OBSERVER_FILTER] == layout.FILTER_TRACKING3  # the default
+    lowpass = replace(config.gains, force_adjust=replace(
+        config.gains.force_adjust, observer_filter="lowpass2"))
+    assert (controller_vector("pid_rise", lowpass, config.plant.cylinders)
+            [layout.FA_OBSERVER_FILTER] == layout.FILTER_LOWPASS2)
 
 
 # --- feed-forward, valve bias, deadband (the hydraulic axis's terms) ----------------------------

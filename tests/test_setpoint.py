@@ -138,8 +138,10 @@ def test_a_moves_file_becomes_a_trapezoid_profile_within_its_limits(request, tmp
     assert v.max() == pytest.approx(0.2, rel=1e-6) and v.min() == pytest.approx(-0.4, rel=1e-6)
     assert ref.max() == pytest.approx(0.3, abs=1e-9) and ref[-1] == pytest.approx(-0.1, abs=1e-9)
     assert np.abs(np.diff(v) / PERIOD_S).max() <= 1.0 + 1e-6
-    # the rods follow, with the paper's PID's lag (37 mm at 1 m/s; here at most 0.4 m/s)
-    assert np.abs(y1 - ref).max() < 0.05
+    # the rods follow, with the paper's PID's lag (37 mm at 1 m/s; here at most 0.4 m/s): 45 mm
+    # with pid, 50 mm with pid_rise, whose force adjustment adds about a tenth to the common
+    # mode's lag on such moves (docs/paper-notes.md section 3, the trapezoid)
+    assert np.abs(y1 - ref).max() < 0.055
 
 
 def test_a_moves_file_with_jerk_limits_becomes_an_s_curve_within_them(request, tmp_path):
