@@ -29,6 +29,7 @@ from ehs_rt.record import (
     COL_VELOCITY1_M_S,
     COL_VELOCITY2_M_S,
 )
+from ehs_rt.sim import offline
 from ehs_rt.sim.offline import simulate
 
 LOADS = [
@@ -173,3 +174,26 @@ def test_nan_in_nan_out_and_the_state_untouched():
         np.testing.assert_array_equal(
             ctrl.state[layout.ST_BLEND_LP_N:layout.N_CTRL_STATE],
             before[layout.ST_BLEND_LP_N:layout.N_CTRL_STATE])
+
+
+@pytest.mark.parametrize("factor", [0.5, 2.0])
+def test_a_mass_error_in_the_observer_costs_little(monkeypatch, factor):
+    """The observer's masses are plant.yaml's; on a rig they may be off. With the controller's
+    masses x0.5 or x2 (the plant's unchanged) pid_rise's sync error in 30-50 s stays within
+    15 % of the right masses' on both of the paper's cases (measured: sine 10.7-11.9 µm
+    against 11.3, square 220-258 µm against 243)."""
+    config = load_config()
+    right = {case: simulate(config, case, "pid_rise").metrics(config.runtime.windows_s)
+             for case in ("sine", "square")}
+    build = offline.controller_vector
+
+    def wrong_masses(name, gains, cylinders):
+        c = build(name, gains, cylinders)
+        c[layout.FA_MASSES_KG:layout.FA_MASSES_KG + 2] *= factor
+        return c
+
+    monkeypatch.setattr(offline, "controller_vector", wrong_masses)
+    for case, metrics in right.items():
+        off = simulate(config, case, "pid_rise").metrics(config.runtime.windows_s)
+        assert off["sync_error_max_m"]["30-50"] == pytest.approx(
+            metrics["sync_error_max_m"]["30-50"], rel=0.15), case
