@@ -1,5 +1,5 @@
 """Two `ehs-rt evaluate` results side by side: per scenario, one controller's worst tracking
-and synchronization error over the windows after the start (10-30 s, 30-50 s), in each run,
+and synchronization error over the goal windows after the start (10-30 s, 30-50 s), in each run,
 and their ratio, then the summary (median, range, where the new one is worse).
 
     ehs-rt evaluate --out /tmp/base --no-figures --quiet
@@ -17,13 +17,17 @@ import statistics
 import sys
 from pathlib import Path
 
-START_WINDOW = "0-10"  # the start from rest: the same in every run, not what a term changes
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ehs_rt.apps.evaluate import GOAL_WINDOWS, window_error  # noqa: E402
 
 
-def worst_m(windows: dict[str, float | None]) -> float:
-    """The largest error of the windows after the start; inf when one has no finite value."""
-    values = [v for k, v in windows.items() if k != START_WINDOW]
-    return float("inf") if not values or None in values else max(values)
+def worst_m(run: dict, metric: str) -> float:
+    """The largest error of evaluate's goal windows (the start from rest is the same in every
+    run, not what a term changes); inf when one has no finite value or none was reached."""
+    values = [window_error(run, metric, w) for w in GOAL_WINDOWS if w in run[metric]]
+    return max(values) if values else float("inf")
 
 
 def compare(base: dict, new: dict, controller: str) -> list[tuple]:
@@ -34,8 +38,8 @@ def compare(base: dict, new: dict, controller: str) -> list[tuple]:
     rows = []
     for name, runs in base["scenarios"].items():
         a, b = runs[controller], new["scenarios"][name][controller]
-        rows.append((name, worst_m(a["tracking_error_max_m"]), worst_m(b["tracking_error_max_m"]),
-                     worst_m(a["sync_error_max_m"]), worst_m(b["sync_error_max_m"]),
+        rows.append((name, worst_m(a, "tracking_error_max_m"), worst_m(b, "tracking_error_max_m"),
+                     worst_m(a, "sync_error_max_m"), worst_m(b, "sync_error_max_m"),
                      a["diverged"] or b["diverged"]))
     return rows
 

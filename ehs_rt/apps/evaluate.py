@@ -191,8 +191,9 @@ class Verdict:
     failures: tuple[str, ...] = field(default=())  # what broke a goal, one line each
 
 
-def _error(run: dict, metric: str, window: str) -> float:
-    # A window without a finite value counts as an unbounded error.
+def window_error(run: dict, metric: str, window: str) -> float:
+    """One run's ``metric`` (a key of a results.json run) in ``window``, m: a window without
+    a finite value counts as an unbounded error."""
     value = run[metric].get(window)
     return math.inf if value is None else float(value)
 
@@ -220,13 +221,15 @@ def goal_verdict(runs: dict[str, dict], coupling_n_m: float) -> Verdict:
     regime = ("stiff" if coupling_n_m >= STIFF_FROM_N_M
               else "soft" if coupling_n_m <= SOFT_UP_TO_N_M else "between")
     windows = tuple(w for w in GOAL_WINDOWS if w in pid["sync_error_max_m"])
-    sync = "sync_error_max_m"
-    exempt = tuple(w for w in windows if _error(pid, sync, w) < EXEMPT_BELOW_M)
+    sync, track = "sync_error_max_m", "tracking_error_max_m"
+    e_pid, e_prop, e_rise = ({w: window_error(run, sync, w) for w in windows}
+                             for run in (pid, prop, rise))
+    exempt = tuple(w for w in windows if e_pid[w] < EXEMPT_BELOW_M)
     judged = [w for w in windows if w not in exempt]
-    vs_pid = {w: _improvement(_error(rise, sync, w), _error(pid, sync, w)) for w in windows}
-    vs_prop = {w: _improvement(_error(rise, sync, w), _error(prop, sync, w)) for w in windows}
-    track = "tracking_error_max_m"
-    tracking = {w: _error(rise, track, w) / _error(pid, track, w) - 1.0 for w in windows}
+    vs_pid = {w: _improvement(e_rise[w], e_pid[w]) for w in windows}
+    vs_prop = {w: _improvement(e_rise[w], e_prop[w]) for w in windows}
+    tracking = {w: window_error(rise, track, w) / window_error(pid, track, w) - 1.0
+                for w in windows}
     if not windows:
         return Verdict(coupling_n_m, regime, windows, exempt, vs_pid, vs_prop, tracking,
                        None, None, ("no goal window: the runs end before 10 s",))
@@ -236,17 +239,15 @@ def goal_verdict(runs: dict[str, dict], coupling_n_m: float) -> Verdict:
         if windows_broken:
             broken[goal].append(f"goal {goal}: {text} in {', '.join(windows_broken)} s")
 
-    e_rise = {w: _error(rise, sync, w) for w in windows}
-    check(2, [w for w in judged if not e_rise[w] <= _error(pid, sync, w)], "above pid")
+    check(2, [w for w in judged if not e_rise[w] <= e_pid[w]], "above pid")
     if rise["diverged"] and not pid["diverged"]:
         broken[2].append("goal 2: pid_rise diverged, pid did not")
     goal2 = None if not judged else not broken[2]
     goal1 = None
     if regime == "stiff":
-        check(1, [w for w in judged if not e_rise[w] <= (1.0 - VS_PID) * _error(pid, sync, w)],
+        check(1, [w for w in judged if not e_rise[w] <= (1.0 - VS_PID) * e_pid[w]],
               f"less than {100 * VS_PID:g} % below pid")
-        check(1, [w for w in judged
-                  if not e_rise[w] <= (1.0 - VS_PROP) * _error(prop, sync, w)],
+        check(1, [w for w in judged if not e_rise[w] <= (1.0 - VS_PROP) * e_prop[w]],
               f"less than {100 * VS_PROP:g} % below pid_prop")
         if rise["diverged"]:
             broken[1].append("goal 1: pid_rise diverged")
