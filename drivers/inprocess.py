@@ -85,8 +85,10 @@ class InProcessBus(can.BusABC):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         # The loop's case, without BusABC.recv's clock reads and logging: no filters.
         if self._filters is None:
-            if self._queue:
-                return self._pop()
+            queue = self._queue
+            if queue:
+                # The loop's unbounded bus takes no lock: no call beyond the deque's own.
+                return queue.popleft() if self._lock is None else self._pop()
             if timeout == 0.0:
                 return None
         return super().recv(timeout)
