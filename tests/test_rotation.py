@@ -131,9 +131,13 @@ def test_a_part_missing_between_two_others_is_an_error_that_names_it(runs, tmp_p
     assert any("parts 0 to 1 are not here" in note for note in run.notes)
 
 
-def test_the_run_cap_deletes_the_oldest_parts_and_keeps_the_total(tmp_path):
-    cap = 400e3
-    outcome = _run(tmp_path, "capped", [*TINY, f"runtime.storage.max_run_bytes={cap}"])
+@pytest.mark.parametrize(("record_path", "cap"), [("frames.log", 400e3), (None, 300e3)])
+def test_the_run_cap_deletes_the_oldest_parts_and_keeps_the_total(tmp_path, record_path, cap):
+    # With the recording, which of its parts and the telemetry's are the oldest closed ones
+    # depends on how far the recorder's thread has come; without it, only telemetry parts
+    # can go.
+    outcome = _run(tmp_path, "capped", [*TINY, f"runtime.storage.max_run_bytes={cap}"],
+                   record_path=record_path)
     deleted = outcome.storage["deleted"]
     assert deleted, "the cap deleted nothing: the run did not exceed it"
     assert tree_bytes(tmp_path / "capped") <= cap
@@ -146,7 +150,9 @@ def test_the_run_cap_deletes_the_oldest_parts_and_keeps_the_total(tmp_path):
                for d in deleted)
     # Nothing lost but what the cap deleted: the rest joins, consecutive, to the last cycle.
     joined = read_parts(outcome.run_dir)
-    assert joined.first_part > 0 and joined.missing_rows == 0
+    assert joined.first_part == len(tel) and joined.missing_rows == 0
+    if record_path is None:
+        assert tel, "no telemetry part deleted: the run did not exceed the cap with them"
     assert int(joined.row_index[-1]) == outcome.cycles - 1
     rows_deleted = sum(r["rows"] for r in outcome.storage["telemetry_rotations"]
                        if r["path"] in {d["path"] for d in deleted})
