@@ -50,20 +50,23 @@ def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
     ``guarded`` False: without the guard plants (what they change); ``overrides``: --set
     values for the tuned cases' plant (another machine, a soft coupling)."""
     config = load_config(ROOT / "config", BASE, overrides=list(overrides))
+    # Each guard plant with its ceilings: the plain PID's errors there, the same for both laws.
+    plants = []
+    for label, case, guard_set in GUARDS if guarded else ():
+        plant_config = load_config(ROOT / "config", BASE, overrides=list(guard_set))
+        pid_sync_m, pid_track_m = tune.run_scores(plant_config, case, "pid")
+        plants.append((label, case, plant_config, pid_sync_m,
+                       (1.0 + TOLERANCE_PCT / 100.0) * pid_track_m))
     chosen = {}
     lines = []
     for controller in ("pid_prop", "pid_rise"):
         results = {case: tune.tune(config, case, controller, samples=samples, seed=SEED,
                                    span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress)
                    for case in CASES}
-        guards = {}
-        for label, case, guard_set in GUARDS if guarded else ():
-            plant_config = load_config(ROOT / "config", BASE, overrides=list(guard_set))
-            pid_sync_m, pid_track_m = tune.run_scores(plant_config, case, "pid")
-            guards[label] = (tune.tune(plant_config, case, controller, samples=samples,
-                                       seed=SEED, span=SPAN, tolerance_pct=TOLERANCE_PCT,
-                                       progress=progress),
-                             pid_sync_m, (1.0 + TOLERANCE_PCT / 100.0) * pid_track_m)
+        guards = {label: (tune.tune(plant_config, case, controller, samples=samples, seed=SEED,
+                                    span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress),
+                          sync_top_m, track_top_m)
+                  for label, case, plant_config, sync_top_m, track_top_m in plants}
         index, ratios, _rule = tune.choose_across_cases(results, TOLERANCE_PCT,
                                                         guards=guards)
         first = results[CASES[0]]
