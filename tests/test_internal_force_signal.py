@@ -78,19 +78,28 @@ def test_blended_signal_is_the_coupling_force_under_unequal_loads(sets):
     assert error < hydraulic / 5.0, (error, hydraulic)
 
 
+@pytest.mark.parametrize("case", ["sine", "square"])
 @pytest.mark.parametrize("sets", LOADS)
-def test_the_tracking_filter_leaves_less_of_a_moving_load_in_e_f(sets):
+def test_the_tracking_filter_leaves_less_of_a_moving_load_in_e_f(sets, case):
     """On the sine every load follows the motion (1 rad/s): what of it stays in e_f is
     (1 - LP) d, about 2 w a = 10 % of d with two first-order stages and 3 (w a)^2 = 0.8 %
     with the tracking filter. Measured against the model's F_c: within 3 N, and at least 3x
-    closer than lowpass2 (3.3-7.3x on these loads)."""
+    closer than lowpass2 (3.3-7.3x on these loads). The square's steps are a fast d that
+    reaches e_f whatever the filter: there the tracking filter is still closer, by 1.2x at
+    least (1.24-1.58x). `pytest -rP -k tracking_filter` prints the figures
+    (docs/paper-notes.md section 2)."""
     errors = {}
     for observer in ("tracking3", "lowpass2"):
-        _config, tel = listening("sine", sets, observer_filter=observer)
+        _config, tel = listening(case, sets, observer_filter=observer)
         late = tel[:, COL_TIME_S] >= 10.0
         errors[observer] = np.abs(tel[late, COL_E_F] - tel[late, COL_INTERNAL_FORCE_N]).max()
-    assert errors["tracking3"] < 3.0, errors
-    assert errors["tracking3"] < errors["lowpass2"] / 3.0, errors
+    print(f"{case} {sets}: max |e_f - F_c| after 10 s, tracking3 {errors['tracking3']:.2f} N, "
+          f"lowpass2 {errors['lowpass2']:.2f} N")
+    if case == "sine":
+        assert errors["tracking3"] < 3.0, errors
+        assert errors["tracking3"] < errors["lowpass2"] / 3.0, errors
+    else:
+        assert errors["tracking3"] < errors["lowpass2"] / 1.2, errors
 
 
 @pytest.mark.parametrize("observer", ["tracking3", "lowpass2"])
@@ -195,5 +204,8 @@ def test_a_mass_error_in_the_observer_costs_little(monkeypatch, factor):
     monkeypatch.setattr(offline, "controller_vector", wrong_masses)
     for case, metrics in right.items():
         off = simulate(config, case, "pid_rise").metrics(config.runtime.windows_s)
+        print(f"{case}, masses x{factor}: max |y1-y2| 30-50 s "
+              f"{off['sync_error_max_m']['30-50'] * 1e6:.1f} um against "
+              f"{metrics['sync_error_max_m']['30-50'] * 1e6:.1f} um")
         assert off["sync_error_max_m"]["30-50"] == pytest.approx(
             metrics["sync_error_max_m"]["30-50"], rel=0.15), case
