@@ -35,10 +35,10 @@ SEED = 0
 CASES = ("sine", "square")  # the paper's two cases
 # Guards, not goals: the ends of the suite's classes (docs/evaluate.md) where a set tuned on
 # the default plant breaks first: a coupling softer than any of the suite's (about the oil
-# column's stiffness) and the slowest control rate. A chosen set
-# must keep the sync error there at or below the plain PID's, and the tracking error at most
-# 10 % above it (the goals of docs/evaluate.md), so a set that is best on the default plant
-# but rings up on a softer load or at a slower rate is not chosen. (label, case, --set)
+# column's stiffness) and the slowest control rate. A chosen set must keep the sync error
+# there at or below the plain PID's, and the tracking error at most 10 % above it (the goals
+# of docs/evaluate.md), so a set that is best on the default plant but rings up on a softer
+# load or at a slower rate is not chosen. (label, case, --set)
 GUARDS = (("sine, k_c 2e3 N/m", "sine", ("plant.coupling.stiffness_n_m=2e3",)),
           ("sine, 100 Hz", "sine", ("runtime.rate_hz=100",)))
 TOLERANCE_PCT = 10.0
@@ -53,7 +53,9 @@ def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
     # Each guard plant with its ceilings: the plain PID's errors there, the same for both laws.
     plants = []
     for label, case, guard_set in GUARDS if guarded else ():
-        plant_config = load_config(ROOT / "config", BASE, overrides=list(guard_set))
+        # the tuned plant's own --set first, then the guard's change of it
+        plant_config = load_config(ROOT / "config", BASE,
+                                   overrides=[*overrides, *guard_set])
         pid_sync_m, pid_track_m = tune.run_scores(plant_config, case, "pid")
         plants.append((label, case, plant_config, pid_sync_m,
                        (1.0 + TOLERANCE_PCT / 100.0) * pid_track_m))
