@@ -2,7 +2,7 @@
 """The default force-adjust gains, chosen for pid_prop (C2) and pid_rise by one procedure.
 
     python tools/tune_defaults.py [--samples 1000] [--check] [--no-guards] [--set K=V]
-                                  [--out FILE]
+                                  [--span F] [--out FILE]
 
 Both controllers start from config/gains/tuning-base.yaml (the paper's PID, the blended e_f
 with the tracking3 observer, k2 = kr = 0.01 V/N, k1 = 20 1/s, K = 0.05 V/s) and get the same
@@ -45,10 +45,11 @@ TOLERANCE_PCT = 10.0
 
 
 def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
-                   overrides: tuple[str, ...] = ()):
+                   overrides: tuple[str, ...] = (), span: float = SPAN):
     """The gain set (pid_prop's k2 and pid_rise's kr, k1, K, each tuned) and the header;
     ``guarded`` False: without the guard plants (what they change); ``overrides``: --set
-    values for the tuned cases' plant (another machine, a soft coupling)."""
+    values for the tuned cases' plant (another machine, a soft coupling); ``span``: the
+    factors' range, x1/span..x span."""
     config = load_config(ROOT / "config", BASE, overrides=list(overrides))
     # Each guard plant with its ceilings: the plain PID's errors there, the same for both laws.
     plants = []
@@ -63,10 +64,10 @@ def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
     lines = []
     for controller in ("pid_prop", "pid_rise"):
         results = {case: tune.tune(config, case, controller, samples=samples, seed=SEED,
-                                   span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress)
+                                   span=span, tolerance_pct=TOLERANCE_PCT, progress=progress)
                    for case in CASES}
         guards = {label: (tune.tune(plant_config, case, controller, samples=samples, seed=SEED,
-                                    span=SPAN, tolerance_pct=TOLERANCE_PCT, progress=progress),
+                                    span=span, tolerance_pct=TOLERANCE_PCT, progress=progress),
                           sync_top_m, track_top_m)
                   for label, case, plant_config, sync_top_m, track_top_m in plants}
         index, ratios, _rule = tune.choose_across_cases(results, TOLERANCE_PCT,
@@ -85,7 +86,7 @@ def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
         "pid_prop (C2) adds u_F = -k2 e_f with its own k2; pid_rise adds eq. (16) with k2 = kr",
         "(eq. 17). Written by `python tools/tune_defaults.py`: the same `ehs-rt tune` procedure",
         f"and budget for both laws ({' and '.join(CASES)}, {samples} samples, "
-        f"x1/{SPAN:g}..x{SPAN:g}, seed {SEED},",
+        f"x1/{span:g}..x{span:g}, seed {SEED},",
         ("guarded by " + " and by ".join(g[0] for g in GUARDS) + ";") if guarded else
         "without the guards;",
         "from gains/tuning-base.yaml; docs/tuning.md, \"The default gains\"):",
@@ -109,13 +110,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="a config value for the tuned cases (as ehs-rt's --set), e.g. "
                          "plant.coupling.stiffness_n_m=1e4; with it nothing is written but "
                          "to an --out given")
+    ap.add_argument("--span", type=float, default=SPAN,
+                    help=f"the factors' range, x1/SPAN..xSPAN (default {SPAN:g}); another "
+                         "span writes nothing but to an --out given")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     gains, header = tuned_defaults(args.samples, progress=not args.quiet,
-                                   guarded=not args.no_guards, overrides=tuple(args.set))
+                                   guarded=not args.no_guards, overrides=tuple(args.set),
+                                   span=args.span)
     if args.set:
         header.append("tuned with --set " + " --set ".join(args.set))
-    if (args.no_guards or args.set) and args.out is None:
+    if (args.no_guards or args.set or args.span != SPAN) and args.out is None:
         print(tune.gains_yaml(gains, header))
         return 0
     if args.check:
