@@ -256,6 +256,72 @@ def test_positive_force_error_moves_command_from_cylinder1_to_cylinder2(config, 
     assert np.all(out[:, layout.OUT_U2_V] > pid[:, layout.OUT_U2_V])
 
 
+@pytest.mark.parametrize("name", ["pid_prop", "pid_rise"])
+@pytest.mark.parametrize("share", [0.0, 0.2, 0.5, 0.8, 1.0])
+def test_cylinder2_share_splits_u_f_and_keeps_the_difference(config, name, share):
+    """u1 - u_pid1 = 2 (1 - s) u_F, u2 - u_pid2 = -2 s u_F: the valves' difference is 2 u_F
+    whatever s, which moves only their mean; 0.5 (the default) is eq. (16)'s +u_F, -u_F."""
+    seq = [meas_with_force("hydraulic", 1.0, area_cap(config), y1=0.01, y2=0.02)] * 8
+    out = run(make(config, name, fa={"source": "hydraulic", "cylinder2_share": share}), seq,
+              refs=0.015)
+    pid = run(make(config, "pid", fa={"source": "hydraulic"}), seq, refs=0.015)
+    u1, u2, uf = layout.OUT_U1_V, layout.OUT_U2_V, layout.OUT_UF_V
+    assert np.all(out[:, uf] < 0.0)
+    np.testing.assert_allclose(out[:, u1] - pid[:, u1], 2 * (1 - share) * out[:, uf],
+                               rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(out[:, u2] - pid[:, u2], -2 * share * out[:, uf],
+                               rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose((out[:, u1] - out[:, u2]) - (pid[:, u1] - pid[:, u2]),
+                               2 * out[:, uf], rtol=1e-9, atol=1e-14)
+
+
+def test_more_of_u_f_on_a_leaky_cylinder_keeps_the_pair_on_its_path(config):
+    """docs/paper-notes.md section 3: cylinder 2 with ten times Table I's leakage answers a
+    volt with much less flow; the equal split then drives the pair's mean (both valves
+    saturate, the rods overshoot the sine by a third of a metre) and pid_rise synchronizes
+    worse than the plain PID. With 0.8 of the differential on cylinder 2 it is below the
+    PID again and tracks within 3x of it."""
+    from ehs_rt.sim.offline import simulate
+    leaky = replace(config, plant=replace(config.plant, cylinders=(
+        config.plant.cylinders[0],
+        replace(config.plant.cylinders[1], leakage_m5_n_s=4.0e-10))))
+
+    def figures(name, share):
+        cfg = replace(leaky, gains=replace(leaky.gains, force_adjust=replace(
+            leaky.gains.force_adjust, cylinder2_share=share)))
+        m = simulate(cfg, "sine", name).metrics(((30.0, 50.0),))
+        return m["sync_error_max_m"]["30-50"], m["tracking_error_max_m"]["30-50"]
+
+    pid_sync, pid_track = figures("pid", 0.5)
+    equal_sync, equal_track = figures("pid_rise", 0.5)
+    split_sync, split_track = figures("pid_rise", 0.8)
+    assert equal_sync > 1.3 * pid_sync and equal_track > 5 * pid_track
+    assert split_sync < 0.5 * pid_sync and split_track < 3 * pid_track
+
+
+@pytest.mark.parametrize("value", ["1.5", "-0.1", "half"])
+def test_a_share_outside_0_to_1_is_refused_naming_the_key(value):
+    from ehs_rt.config import ConfigError, load_config
+    with pytest.raises(ConfigError) as err:
+        load_config(None, overrides=[f"gains.force_adjust.cylinder2_share={value}"])
+    assert "force_adjust.cylinder2_share" in str(err.value)
+    assert ("a number from 0 to 1" if value != "half" else "a number") in str(err.value)
+
+
+def test_theorem_1s_g3_is_the_split_s_input_gain(config):
+    """u_F moves e_f by 2 (1 - s) g3_1 + 2 s g3_2 (half that for the blended e_f): the Λ
+    check-config tests is the one of the loop that runs."""
+    from ehs_rt.config.loader import error_rate_gain_n_v_s, force_rate_gain_n_v_s
+    fa = config.gains.force_adjust
+    g3_1, g3_2 = (force_rate_gain_n_v_s(c, config.plant.initial) for c in config.plant.cylinders)
+    assert g3_1 != pytest.approx(g3_2)  # Table I's bulk moduli differ
+    assert error_rate_gain_n_v_s(fa, config.plant) == pytest.approx(0.5 * (g3_1 + g3_2))
+    for share in (0.0, 0.3, 1.0):
+        split = replace(fa, cylinder2_share=share)
+        assert error_rate_gain_n_v_s(split, config.plant) == pytest.approx(
+            0.5 * (2 * (1 - share) * g3_1 + 2 * share * g3_2))
+
+
 def test_hydraulic_force_error_uses_cap_and_rod_areas(config):
     """e_f = (P1a A1 - P2a A2) - (P1b A1 - P2b A2), with unequal A1, A2 so a swap shows."""
     a1, a2 = 3.0e-4, 1.0e-4

@@ -32,3 +32,4 @@ force_adjust:
   enforce_stability_conditions: true
   crossover_s: 0.1
   observer_filter: tracking3
+  cylinder2_share: 0.5

@@ -15,6 +15,7 @@ force_adjust:
   source: blended                # load cell below 1/crossover_s, (F_1 - F_2) / 2 above
   crossover_s: 0.1
   observer_filter: tracking3     # the load estimate d: type-2 tracking filter
+  cylinder2_share: 0.5           # u_F on the valves: +u_F on 1, -u_F on 2 (eq. 16's equal split)
   k2_v_n: 0.01                   # pid_prop (C2): u_F = -k2 e_f
   kr: 0.01                       # pid_rise: u_F2 = -kr e_f (k2 = kr, eq. 17), V/N
   k1_1_s: 20.0                   # integral kr k1 = 0.2 V/(N s)

@@ -549,11 +549,14 @@ def force_rate_gain_n_v_s(cyl: CylinderParams, initial: InitialState) -> float:
 
 
 def error_rate_gain_n_v_s(fa: ForceAdjustGains, plant: PlantConfig) -> float:
-    """How fast one volt of u_F (+u_F on cylinder 1, -u_F on cylinder 2) moves e_f, N/(V s):
-    the g3 that Theorem 1's r = de_f/dt + k1 e_f sees. e_f = F_1 - F_2 (hydraulic, and
-    m (ÿ1 - ÿ2) through eq. 1) moves by g3_1 + g3_2; the blended e_f follows (F_1 - F_2) / 2
-    above its crossover, so by half that."""
-    total = sum(force_rate_gain_n_v_s(c, plant.initial) for c in plant.cylinders)
+    """How fast one volt of u_F (+2 (1 - s) u_F on cylinder 1, -2 s u_F on cylinder 2, s the
+    cylinder2_share, 1/2 in eq. 16) moves e_f, N/(V s): the g3 that Theorem 1's r = de_f/dt
+    + k1 e_f sees. e_f = F_1 - F_2 (hydraulic, and m (ÿ1 - ÿ2) through eq. 1) moves by
+    2 (1 - s) g3_1 + 2 s g3_2 (g3_1 + g3_2 at the equal split); the blended e_f follows
+    (F_1 - F_2) / 2 above its crossover, so by half that."""
+    s = fa.cylinder2_share
+    g3_1, g3_2 = (force_rate_gain_n_v_s(c, plant.initial) for c in plant.cylinders)
+    total = 2.0 * (1.0 - s) * g3_1 + 2.0 * s * g3_2
     return total if fa.source in ("hydraulic", "acceleration") else 0.5 * total
 
 

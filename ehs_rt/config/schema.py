@@ -86,6 +86,8 @@ def check_value(check: str, value: Any) -> str | None:
         return "a number >= 0"
     if check == "fraction" and not 0 < value <= 1:
         return "a number in (0, 1]"
+    if check == "unit" and not 0 <= value <= 1:
+        return "a number from 0 to 1"
     return None
 
 
@@ -193,6 +195,13 @@ class ForceAdjustGains:
                                 "blended source: the filter of the load estimate d: tracking3 "
                                 "follows a ramping load without lag, lowpass2 (two first-order "
                                 "stages) lags it", "tracking3")
+    # Valve 1 gets +2 (1 - s) u_F, valve 2 -2 s u_F: their difference is always 2 u_F, and
+    # s moves only the mean. Unequal cylinders answer one volt with unequal flow, so the
+    # equal split (eq. 16) also drives the pair's mean position; more of u_F on the weaker
+    # cylinder (a worn, leaky one) keeps it out of the mean (docs/paper-notes.md section 3).
+    cylinder2_share: float = rule("unit", "share s of u_F's differential command on cylinder "
+                                  "2's valve: u1 = PID1 + 2 (1 - s) u_F, u2 = PID2 - 2 s u_F; "
+                                  "0.5 = eq. (16)", 0.5)
 
 
 @dataclass(frozen=True)

@@ -79,6 +79,7 @@ def controller_vector(name: str, gains: GainSet,
     c[layout.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
     c[layout.FA_CROSSOVER_S] = fa.crossover_s
     c[layout.FA_OBSERVER_FILTER] = OBSERVER_FILTERS[fa.observer_filter]
+    c[layout.FA_CYLINDER2_SHARE] = fa.cylinder2_share
     for i, cyl in enumerate(cylinders):
         c[layout.FA_MASSES_KG + i] = cyl.mass_kg
     return c

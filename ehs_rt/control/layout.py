@@ -34,7 +34,9 @@ FA_AREAS_M2 = FA_MODE + 10  # hydraulic source: A1, A2 of cylinder 1, then A1, A
 FA_CROSSOVER_S = FA_MODE + 14  # blended source: the load cell below 1/crossover, pressures above
 FA_MASSES_KG = FA_MODE + 15  # blended source: m of cylinder 1, then of cylinder 2
 FA_OBSERVER_FILTER = FA_MODE + 17  # blended source: FILTER_LOWPASS2 | FILTER_TRACKING3
-N_CTRL_PARAMS = FA_MODE + 18
+# s: u_F's differential 2 u_F is split 2 (1 - s) u_F on valve 1, -2 s u_F on valve 2
+FA_CYLINDER2_SHARE = FA_MODE + 18
+N_CTRL_PARAMS = FA_MODE + 19
 
 MODE_NONE = 0
 MODE_PROP = 1
