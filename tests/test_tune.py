@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from unittest import mock
 
@@ -257,6 +258,40 @@ def test_samples_are_log_uniform_latin_hypercube():
     assert not np.array_equal(f, tune.log_factors(50, 3, seed=8))
 
 
+def test_a_bounded_share_is_drawn_uniformly_between_its_bounds(config):
+    """cylinder2_share is a share, not a scale: a Latin hypercube stratum in [0.05, 0.95]
+    each, recorded as a factor of the base's 0.5; the other columns are exactly
+    log_factors'."""
+    params = ("kr", "cylinder2_share")
+    f = tune.draw_factors(params, config.gains, 40, seed=3)
+    assert np.array_equal(f[:, 0], tune.log_factors(40, 2, seed=3)[:, 0])
+    share = f[:, 1] * config.gains.force_adjust.cylinder2_share
+    lo, hi = tune.BOUNDED["cylinder2_share"]
+    assert share.min() >= lo and share.max() < hi
+    strata = np.floor((share - lo) / (hi - lo) * 40).astype(int)
+    assert sorted(strata) == list(range(40))
+
+
+def test_tune_finds_a_share_toward_the_leaky_cylinder(config):
+    """docs/paper-notes.md section 3: with ten times Table I's leakage on cylinder 2 the
+    chosen share leans to cylinder 2, and the sync error falls below the equal split's."""
+    leaky = replace(config, plant=replace(config.plant, cylinders=(
+        config.plant.cylinders[0],
+        replace(config.plant.cylinders[1], leakage_m5_n_s=4.0e-10))))
+    result = tune.tune(leaky, "sine", "pid_rise", samples=8, params=["cylinder2_share"],
+                       workers=1, progress=False)
+    assert result.chosen["gains"]["cylinder2_share"] > 0.7
+    assert result.chosen["sync_m"] < 0.2 * result.base["sync_m"]
+
+
+def test_a_bounded_parameter_at_zero_is_refused(config):
+    zero = replace(config, gains=replace(config.gains, force_adjust=replace(
+        config.gains.force_adjust, cylinder2_share=0.0)))
+    with pytest.raises(ValueError, match=r"cylinder2_share is 0 .* recorded as factors"):
+        tune.tune(zero, "sine", "pid_rise", samples=2, params=["cylinder2_share"],
+                  progress=False)
+
+
 def _fake_result(base: tuple[float, float], rows: list[tuple[float, float]]) -> tune.TuneResult:
     def row(i: int, sync: float, track: float) -> dict:
         return {"sample": i, "stable": True, "finite": True, "sync_m": sync, "track_m": track,
@@ -319,3 +354,27 @@ def test_the_default_gains_are_what_their_procedure_chooses():
                            "--quiet"], capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "default.yaml is what the procedure chooses" in done.stdout
+
+
+def test_the_defaults_check_allows_a_last_bit_and_nothing_more():
+    """tune_defaults --check compares numbers to 1e-12 (a power's last bit may differ between
+    builds and CPUs) and everything else exactly."""
+    import importlib.util  # a tool script, not a package: loaded from its path
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("tune_defaults",
+                                                  root / "tools" / "tune_defaults.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    gains = load_gains(DEFAULT_CONFIG_DIR / "gains" / "default.yaml")
+    fa = gains.force_adjust
+
+    def with_fa(**kw):
+        return replace(gains, force_adjust=replace(fa, **kw))
+
+    assert tool.gain_differences(gains, gains) == []
+    ulp = np.spacing(fa.robust_gain_v_s)
+    assert tool.gain_differences(gains, with_fa(robust_gain_v_s=fa.robust_gain_v_s - 2 * ulp)) == []
+    moved = tool.gain_differences(gains, with_fa(robust_gain_v_s=fa.robust_gain_v_s * (1 + 1e-9)))
+    assert len(moved) == 1 and moved[0].startswith("force_adjust.robust_gain_v_s:")
+    assert tool.gain_differences(gains, with_fa(observer_filter="lowpass2")) == [
+        f"force_adjust.observer_filter: {fa.observer_filter!r} in the file, 'lowpass2' chosen"]

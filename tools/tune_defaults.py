@@ -18,15 +18,16 @@ plants of GUARDS). The two choices are written together as config/gains/default.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ehs_rt.apps import tune  # noqa: E402
-from ehs_rt.config import load_config, load_gains  # noqa: E402
+from ehs_rt.config import GainSet, load_config, load_gains  # noqa: E402
 
 BASE = ROOT / "config" / "gains" / "tuning-base.yaml"
 TARGET = ROOT / "config" / "gains" / "default.yaml"
@@ -96,6 +97,22 @@ def tuned_defaults(samples: int, progress: bool = True, guarded: bool = True,
                                                enforce_stability_conditions=True)), header
 
 
+def gain_differences(current: GainSet, chosen: GainSet, rel_tol: float = 1e-12) -> list[str]:
+    """The pid and force_adjust fields where ``chosen`` differs from ``current``: a number
+    beyond ``rel_tol`` of it, anything else at all. The tolerance is a few ulps: the factors
+    are powers of the span, and numpy builds and CPUs may round the last bit of a power
+    differently (one came out with robust_gain_v_s 2e-17 below the file's 0.12052409858180835)."""
+    differ = []
+    for group in ("pid", "force_adjust"):
+        a, b = getattr(current, group), getattr(chosen, group)
+        for f in fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            numbers = all(isinstance(v, float) for v in (x, y))
+            if (not math.isclose(x, y, rel_tol=rel_tol, abs_tol=0.0) if numbers else x != y):
+                differ.append(f"{group}.{f.name}: {x!r} in the file, {y!r} chosen")
+    return differ
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1000)
@@ -125,10 +142,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.check:
         current = load_gains(TARGET)
-        same = (current.pid, current.force_adjust) == (gains.pid, gains.force_adjust)
+        differ = gain_differences(current, gains)
+        same = not differ
         print("default.yaml is what the procedure chooses" if same else
-              "default.yaml differs from what the procedure chooses:\n"
-              + tune.gains_yaml(gains, header))
+              "default.yaml differs from what the procedure chooses ("
+              + "; ".join(differ) + "):\n" + tune.gains_yaml(gains, header))
         return 0 if same else 1
     out = args.out or TARGET
     tune.write_gains(out, gains, header)

@@ -2,7 +2,9 @@
 
 Each sample multiplies the chosen gains of the base set (``--gains``, default
 ``gains/default.yaml``) by factors drawn log-uniformly in [1/span, span] (a Latin hypercube or
-plain random draws, from ``--seed``). A sample is simulated only if it meets the paper's
+plain random draws, from ``--seed``); a bounded parameter (``cylinder2_share``, a share, not a
+scale) is drawn uniformly between its bounds instead, and recorded as a factor of the base
+set's value too. A sample is simulated only if it meets the paper's
 stability conditions (:func:`ehs_rt.config.stability_problems` returns nothing: kr, k1, K, k2
 > 0 and Λ of eq. (24) positive definite, k1 kr > 1/4); the others are kept in the results as
 rejected. Every simulated sample is scored by two errors over the chosen evaluation windows
@@ -72,7 +74,10 @@ PARAMS = {
     "kr": "force_adjust",
     "k1_1_s": "force_adjust",
     "robust_gain_v_s": "force_adjust",
+    "cylinder2_share": "force_adjust",
 }
+# Drawn uniformly between these bounds instead of by a log-uniform factor.
+BOUNDED = {"cylinder2_share": (0.05, 0.95)}
 # What each controller's own law adds to the PID, tuned by default; the PID is the paper's C1
 # for all three, so that a comparison measures the internal-force terms alone (--params
 # varies kp, ki too).
@@ -86,21 +91,42 @@ DEFAULT_WINDOWS = ("10-30", "30-50")
 
 # --- sampling ------------------------------------------------------------------------------
 
-def log_factors(n: int, dims: int, seed: int, span: float = 10.0, method: str = "lhs"
-                ) -> np.ndarray:
-    """(n, dims) factors, log-uniform in [1/span, span]: a Latin hypercube (each dimension's
-    n strata hit once, in a random order) or independent random draws."""
-    if span < 1.0:
-        raise ValueError(f"--span takes a factor >= 1, got {span:g}")
+def unit_draws(n: int, dims: int, seed: int, method: str = "lhs") -> np.ndarray:
+    """(n, dims) draws in [0, 1): a Latin hypercube (each dimension's n strata hit once, in a
+    random order) or independent random draws."""
     rng = np.random.default_rng(seed)
     if method == "lhs":
         strata = np.argsort(rng.random((dims, n)), axis=1).T
-        u = (strata + rng.random((n, dims))) / n
-    elif method == "random":
-        u = rng.random((n, dims))
-    else:
-        raise ValueError(f"unknown sampling method {method!r}; known: lhs, random")
+        return (strata + rng.random((n, dims))) / n
+    if method == "random":
+        return rng.random((n, dims))
+    raise ValueError(f"unknown sampling method {method!r}; known: lhs, random")
+
+
+def span_factors(u: np.ndarray, span: float) -> np.ndarray:
+    """Draws ``u`` in [0, 1) as factors log-uniform in [1/span, span]."""
+    if span < 1.0:
+        raise ValueError(f"--span takes a factor >= 1, got {span:g}")
     return span ** (2.0 * u - 1.0)
+
+
+def log_factors(n: int, dims: int, seed: int, span: float = 10.0, method: str = "lhs"
+                ) -> np.ndarray:
+    """(n, dims) factors, log-uniform in [1/span, span], from :func:`unit_draws`."""
+    return span_factors(unit_draws(n, dims, seed, method), span)
+
+
+def draw_factors(params: Sequence[str], base: GainSet, n: int, seed: int, span: float = 10.0,
+                 method: str = "lhs") -> np.ndarray:
+    """(n, len(params)) factors on the base set's values: :func:`log_factors`, except that a
+    BOUNDED parameter's column is its draw, uniform between the bounds, over the base value."""
+    u = unit_draws(n, len(params), seed, method)
+    factors = span_factors(u, span)
+    for j, p in enumerate(params):
+        if p in BOUNDED:
+            lo, hi = BOUNDED[p]
+            factors[:, j] = (lo + (hi - lo) * u[:, j]) / gain_value(base, p)
+    return factors
 
 
 def gain_value(gains: GainSet, param: str) -> float:
@@ -298,8 +324,10 @@ def _check_request(config: Config, case: str, controller: str, params: Sequence[
         if p not in PARAMS:
             raise ValueError(f"unknown gain {p!r}; known: {', '.join(PARAMS)}")
         if not gain_value(config.gains, p) > 0:
+            why = ("the draws are recorded as factors of it" if p in BOUNDED
+                   else "a log-uniform factor cannot move it")
             raise ValueError(f"{p} is {gain_value(config.gains, p):g} in gain set "
-                             f"'{config.gains.name}': a log-uniform factor cannot move it")
+                             f"'{config.gains.name}': {why}")
     if samples < 1:
         raise ValueError(f"--samples takes a number >= 1, got {samples}")
     known_windows = [window_label(*w) for w in config.runtime.windows_s]
@@ -319,7 +347,7 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
     params = tuple(params) if params else DEFAULT_PARAMS.get(controller, ())
     _check_request(config, case, controller, params, samples, windows)
     base_gains = config.gains
-    factors = log_factors(samples, len(params), seed, span, method)
+    factors = draw_factors(params, base_gains, samples, seed, span, method)
     gain_sets = {-1: base_gains}
     rows: dict[int, dict] = {}
     for i in range(samples):
@@ -426,12 +454,20 @@ def choose_across_cases(results: dict[str, TuneResult], tolerance_pct: float,
     return index, per_case, rule
 
 
+def _ranges(meta: dict) -> str:
+    """What was drawn: "x1/10..x10 on kr, k1_1_s", and each bounded parameter's interval."""
+    scaled = [p for p in meta["params"] if p not in BOUNDED]
+    parts = [f"x1/{meta['span']:g}..x{meta['span']:g} on {', '.join(scaled)}"] if scaled else []
+    parts += [f"{p} in [{BOUNDED[p][0]:g}, {BOUNDED[p][1]:g}]" for p in meta["params"]
+              if p in BOUNDED]
+    return "; ".join(parts)
+
+
 def _yaml_comment(meta: dict, base: dict, chosen: dict, rule: str) -> list[str]:
     label = "the base set" if chosen["sample"] < 0 else f"sample {chosen['sample']}"
     lines = [f"Chosen by ehs-rt tune (case {meta['case']}, controller {meta['controller']}, "
              f"{meta['samples']} samples, {meta['method']}, seed {meta['seed']}, "
-             f"x1/{meta['span']:g}..x{meta['span']:g} on {', '.join(meta['params'])} around "
-             f"gain set '{meta['base_gains']}'): {label}.",
+             f"{_ranges(meta)} around gain set '{meta['base_gains']}'): {label}.",
              f"Rule: {rule}.",
              f"Over the windows {', '.join(meta['windows'])} s: max |y1-y2| = "
              f"{chosen['sync_m']:.6g} m (base {base['sync_m']:.6g}), max |r-y| = "
@@ -541,8 +577,8 @@ def print_summary(result: TuneResult, out: TextIO | None = None, most: int = 20)
     out = out if out is not None else sys.stdout
     m, t, b, c = result.meta, result.timing, result.base, result.chosen
     print(f"tune: case {m['case']}, controller {m['controller']}, {m['samples']} samples "
-          f"({m['method']}, seed {m['seed']}) of {', '.join(m['params'])}, "
-          f"x1/{m['span']:g}..x{m['span']:g} around gain set '{m['base_gains']}'", file=out)
+          f"({m['method']}, seed {m['seed']}): {_ranges(m)} around gain set "
+          f"'{m['base_gains']}'", file=out)
     print(f"  {m['kept']} meet the stability conditions, {m['rejected']} rejected; "
           f"{m['diverged']} diverged", file=out)
     print(f"Pareto front of max |y1-y2| vs max |r-y| over {', '.join(m['windows'])} s "
@@ -631,9 +667,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="directory of the sweep's results, figures and gains YAML")
     add_executor_args(p, "chunks")
     p.add_argument("--params", default=None, metavar="LIST",
-                   help="gains to vary, comma-separated (default for pid_rise: "
-                        f"{','.join(DEFAULT_PARAMS['pid_rise'])}; pid: kp, ki; pid_prop: "
-                        "kp, ki, k2)")
+                   help="gains to vary, comma-separated (default: "
+                        + "; ".join(f"{c}: {','.join(ps)}" for c, ps in DEFAULT_PARAMS.items())
+                        + f"; any of {', '.join(PARAMS)}; cylinder2_share is drawn uniformly "
+                        f"in [{BOUNDED['cylinder2_share'][0]:g}, "
+                        f"{BOUNDED['cylinder2_share'][1]:g}], not by --span)")
     p.add_argument("--span", type=float, default=10.0, metavar="F",
                    help="factors log-uniform in [1/F, F] (default 10)")
     p.add_argument("--method", choices=["lhs", "random"], default="lhs",
