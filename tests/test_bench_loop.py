@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
-from ehs_rt.apps.bench_loop import GOALS, baseline_loop, bench_loop
+from ehs_rt.apps.bench_loop import EXTRA_IMPORTS, GOALS, baseline_loop, bench_loop
 
 
 def test_baseline_loop_records_one_latency_per_cycle():
@@ -33,8 +34,14 @@ def test_bench_loop_json(config, tmp_path, capsys):
         startup = f["startup"][kind]
         assert startup["startup_to_first_cycle_s"] > 0
         assert startup["peak_rss_mb"] > 0
+    # The extras the core's imports load here: installed ones only, and python-can's MF4
+    # support loads asammdf whenever it is installed (the test extras install it).
+    installed = [m for m in EXTRA_IMPORTS if importlib.util.find_spec(m) is not None]
+    assert set(f["startup"]["extra_imports"]) <= set(installed)
+    assert ("asammdf" in f["startup"]["extra_imports"]) == ("asammdf" in installed)
     assert set(f["goals"]) == {*GOALS, "overruns_own_work"}
     for goal in f["goals"].values():
         assert goal["met"] == (goal["measured"] <= goal["limit"])
     out = capsys.readouterr().out
     assert "wake-up p99 runtime / baseline" in out and "start-up (warm numba cache)" in out
+    assert ("start-up includes extras installed here" in out) == bool(f["startup"]["extra_imports"])

@@ -1,40 +1,74 @@
 """How much the loop's own work moves between runs, and two checkouts against each other.
 
-    python tools/work_spread.py [--runs N] [--seconds S] [--rate HZ] CHECKOUT [CHECKOUT ...]
+    python tools/work_spread.py [--runs N] [--seconds S] [--rate HZ] [--spin S,S,...]
+                                CHECKOUT [CHECKOUT ...]
 
 Runs ``ehs-rt run --backend virtual`` (realtime, the sine case, pid_rise) N times in each
 checkout, alternating between them, each with that checkout's own ``.venv``, and prints
 every run's work p50 / p99 (µs, from ``--metrics-json``) and the median of each checkout's
 runs. One checkout twice (``. .``) shows the spread of identical code; two checkouts (say a
 ``git worktree`` of an older commit and this one) compare them under the same drift of the
-machine. Each run is bounded by ``--seconds``; runs go to loopback only (in-process bus).
+machine. ``--spin`` runs each checkout with each of the spins given (``ehs-rt run --spin``,
+seconds spent spinning on the clock before each deadline instead of sleeping), alternating
+too, and prints the wake-up latency and the CPU the process used in its cycles (its CPU
+time less its start-up's) beside the work: what the spin buys and what it costs. Each run
+is bounded by ``--seconds``; runs go to loopback only (in-process bus).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import tempfile
 from pathlib import Path
 
 
-def _one_run(checkout: Path, seconds: float, rate_hz: float, channel: str) -> tuple[float, float]:
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _one_run(checkout: Path, seconds: float, rate_hz: float, channel: str,
+             spin_s: float | None) -> dict[str, float]:
+    """One run's work and wake-up latency p50 / p99 (µs) and its CPU per second of run."""
     exe = checkout / ".venv" / "bin" / "ehs-rt"
     if not exe.exists():
         raise SystemExit(f"{exe} not found: set the checkout up first (README quick start)")
     with tempfile.TemporaryDirectory() as tmp:
         metrics = Path(tmp) / "m.json"
-        proc = subprocess.run(
-            [str(exe), "run", "--backend", "virtual", "--duration", str(seconds),
-             "--rate", str(rate_hz), "--quiet", "--channel", channel,
-             "--metrics-json", str(metrics)],
-            cwd=checkout, capture_output=True, text=True, timeout=seconds * 4 + 120)
+        cmd = [str(exe), "run", "--backend", "virtual", "--duration", str(seconds),
+               "--rate", str(rate_hz), "--quiet", "--channel", channel,
+               "--metrics-json", str(metrics)]
+        if spin_s is not None:
+            cmd += ["--spin", str(spin_s)]
+        cpu0 = _children_cpu_s()
+        proc = subprocess.run(cmd, cwd=checkout, capture_output=True, text=True,
+                              timeout=seconds * 4 + 120)
+        cpu_s = _children_cpu_s() - cpu0
         if proc.returncode != 0:
             raise SystemExit(f"{checkout}: ehs-rt run exited {proc.returncode}:\n{proc.stderr}")
-        work = json.loads(metrics.read_text())["timing"]["work_us"]
-    return work["p50"], work["p99"]
+        timing = json.loads(metrics.read_text())["timing"]
+    work, wake = timing["work_us"], timing["wake_latency_us"]
+    # The process's CPU in the cycles, what a spin costs: its whole CPU less the start-up's,
+    # counted as busy all along (imports and the numba cache load are).
+    loop_cpu_s = max(0.0, cpu_s - timing["startup_to_first_cycle_s"])
+    return {"p50": work["p50"], "p99": work["p99"], "wake_p50": wake["p50"],
+            "wake_p99": wake["p99"], "cpu_percent": 100.0 * loop_cpu_s / seconds}
+
+
+def _spins(text: str | None) -> list[float | None]:
+    if text is None:
+        return [None]  # the config's own
+    try:
+        spins = [float(s) for s in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"--spin {text!r}: seconds, comma-separated, e.g. 0,0.0005") from None
+    if any(not 0.0 <= s < 0.01 for s in spins):
+        raise SystemExit(f"--spin {text!r}: each from 0 to below 0.01 s")
+    return spins
 
 
 def main() -> None:
@@ -43,22 +77,33 @@ def main() -> None:
     p.add_argument("--runs", type=int, default=4, help="runs per checkout (default 4)")
     p.add_argument("--seconds", type=float, default=10.0, help="each run's length (default 10)")
     p.add_argument("--rate", type=float, default=200.0, help="control rate, Hz (default 200)")
+    p.add_argument("--spin", metavar="S,S,...",
+                   help="run each checkout with each of these spins, seconds (default: the "
+                        "config's)")
     args = p.parse_args()
     if not (1 <= args.runs <= 100 and 1.0 <= args.seconds <= 600.0):
         p.error("--runs 1..100, --seconds 1..600")
-    results: dict[int, list[tuple[float, float]]] = {j: [] for j in range(len(args.checkouts))}
+    variants = [(checkout, spin) for checkout in args.checkouts for spin in _spins(args.spin)]
+    results: dict[int, list[dict[str, float]]] = {j: [] for j in range(len(variants))}
+
+    def label(j: int) -> str:
+        checkout, spin = variants[j]
+        return f"[{j}] {checkout}" + ("" if spin is None else f" spin {spin:g} s")
+
     for i in range(args.runs):
-        for j, checkout in enumerate(args.checkouts):
-            p50, p99 = _one_run(checkout.resolve(), args.seconds, args.rate, f"spread-{i}-{j}")
-            results[j].append((p50, p99))
-            print(f"run {i + 1}/{args.runs}  [{j}] {checkout}: work p50 {p50:6.1f}  "
-                  f"p99 {p99:6.1f} us", flush=True)
-    for j, checkout in enumerate(args.checkouts):
-        p50s = [r[0] for r in results[j]]
-        p99s = [r[1] for r in results[j]]
-        print(f"[{j}] {checkout}: median of p50 {statistics.median(p50s):.1f} us "
-              f"(from {min(p50s):.1f} to {max(p50s):.1f}), median of p99 "
-              f"{statistics.median(p99s):.1f} us")
+        for j, (checkout, spin) in enumerate(variants):
+            r = _one_run(checkout.resolve(), args.seconds, args.rate, f"spread-{i}-{j}", spin)
+            results[j].append(r)
+            print(f"run {i + 1}/{args.runs}  {label(j)}: work p50 {r['p50']:6.1f}  "
+                  f"p99 {r['p99']:6.1f} us; wake-up p50 {r['wake_p50']:6.1f}  p99 "
+                  f"{r['wake_p99']:6.1f} us; CPU {r['cpu_percent']:5.1f} %", flush=True)
+    for j in range(len(variants)):
+        def med(key: str, runs: list[dict[str, float]] = results[j]) -> float:
+            return statistics.median(r[key] for r in runs)
+        p50s = [r["p50"] for r in results[j]]
+        print(f"{label(j)}: median of p50 {med('p50'):.1f} us (from {min(p50s):.1f} to "
+              f"{max(p50s):.1f}), median of p99 {med('p99'):.1f} us; wake-up p99 "
+              f"{med('wake_p99'):.1f} us; CPU {med('cpu_percent'):.1f} %")
 
 
 if __name__ == "__main__":

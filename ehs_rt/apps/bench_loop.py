@@ -86,6 +86,23 @@ def _startup(config_dir: str | None, cache_dir: str, rate_hz: float,
             "peak_rss_mb": timing["peak_rss_mb"], "process_wall_s": round(wall_s, 3)}
 
 
+# Installed extras that the core's own imports pull into `ehs-rt run` when present: python-can's
+# MF4 support imports asammdf (and with it pandas), numba imports scipy's BLAS. The core
+# install has none of them; their start-up time and memory are this environment's.
+EXTRA_IMPORTS = ("asammdf", "pandas", "scipy")
+
+
+def extra_imports() -> list[str]:
+    """Which of EXTRA_IMPORTS importing python-can and numba loads here, in a fresh process."""
+    probe = ("import sys, can, numba.np.arraymath; "
+             f"print(' '.join(m for m in {EXTRA_IMPORTS!r} if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=300)
+    if proc.returncode != 0:
+        raise RuntimeError(f"import probe failed: {proc.stderr.strip()[-500:]}")
+    return proc.stdout.split()
+
+
 def bench_loop(config: Config, rate_hz: float, duration_s: float, block_s: float = 10.0,
                json_path: str | None = None, startup: bool = True) -> int:
     config = replace(config, runtime=replace(config.runtime, rate_hz=rate_hz))
@@ -166,7 +183,8 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, block_s: float
         with tempfile.TemporaryDirectory() as cache:
             figures["startup"] = {
                 "cold": _startup(config.directory, cache, rate_hz, config.overrides),
-                "warm": _startup(config.directory, cache, rate_hz, config.overrides)}
+                "warm": _startup(config.directory, cache, rate_hz, config.overrides),
+                "extra_imports": extra_imports()}
     figures["goals"] = _goals(figures)
     figures["machine"] = machine_info()
     _print(figures)
@@ -224,6 +242,11 @@ def _print(f: dict) -> None:
             s = f["startup"][kind]
             print(f"start-up ({kind} numba cache): first cycle {s['startup_to_first_cycle_s']:.2f}"
                   f" s after process start, peak RSS {s['peak_rss_mb']:.0f} MB")
+        extra = f["startup"]["extra_imports"]
+        if extra:
+            print(f"start-up includes extras installed here, not in the core install: "
+                  f"{', '.join(extra)} (python-can's MF4 support, numba's BLAS; "
+                  "docs/performance.md has the core install's figures)")
     for name, g in f["goals"].items():
         print(f"goal {name}: {g['measured']:.3g} <= {g['limit']:g}: "
               f"{'met' if g['met'] else 'NOT met'}")
