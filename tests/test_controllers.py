@@ -297,6 +297,43 @@ def test_more_of_u_f_on_a_leaky_cylinder_keeps_the_pair_on_its_path(config):
     split_sync, split_track = figures("pid_rise", 0.8)
     assert equal_sync > 1.3 * pid_sync and equal_track > 5 * pid_track
     assert split_sync < 0.5 * pid_sync and split_track < 3 * pid_track
+    # auto: 400 / 409 of it on cylinder 2, from the leakages; the mean then tracks as the PID's
+    auto_sync, auto_track = figures("pid_rise", "auto")
+    assert auto_sync < 0.5 * pid_sync and auto_track < 1.1 * pid_track
+
+
+def test_the_auto_share_keeps_u_f_out_of_the_mean(config):
+    """auto: s = k1 A1 C_l2 / (k1 A1 C_l2 + k2 A2 C_l1) (config.cylinder2_share), the share at
+    which the load u_F moves between the rods leaks away without moving either. Table I's
+    leakages give 40/49; on the trapezoid (0.2 m/s ramps) the equal split's u_F drags the
+    pair's mean (tracking more than 10 % above the PID's), auto's does not (below it)."""
+    from ehs_rt.config.loader import cylinder2_share, error_rate_gain_n_v_s
+    from ehs_rt.sim.offline import simulate
+    fa = replace(config.gains.force_adjust, cylinder2_share="auto")
+    c1, c2 = config.plant.cylinders
+    assert cylinder2_share(fa, (c1, c2)) == pytest.approx(40.0 / 49.0)
+    assert cylinder2_share(fa, (c1, c1)) == 0.5
+    dry = replace(c1, leakage_m5_n_s=0.0)
+    assert cylinder2_share(fa, (dry, dry)) == 0.5
+    assert cylinder2_share(fa, (dry, c2)) == 1.0  # only cylinder 2 leaks: all of u_F on it
+    weak_valve = replace(c1, valve_gain=0.5 * c1.valve_gain)  # half the flow per volt
+    assert cylinder2_share(fa, (c1, weak_valve)) == pytest.approx(2.0 / 3.0)  # twice the volts
+    assert cylinder2_share(replace(fa, cylinder2_share=0.3), (c1, c2)) == 0.3
+    numeric = replace(fa, cylinder2_share=40.0 / 49.0)
+    assert error_rate_gain_n_v_s(fa, config.plant) == pytest.approx(
+        error_rate_gain_n_v_s(numeric, config.plant))
+    assert make(config, "pid_rise", fa={"cylinder2_share": "auto"}).params[
+        layout.FA_CYLINDER2_SHARE] == pytest.approx(40.0 / 49.0)
+
+    def tracking(name, share):
+        cfg = replace(config, gains=replace(config.gains, force_adjust=replace(
+            config.gains.force_adjust, cylinder2_share=share)))
+        return simulate(cfg, "trapezoid", name).metrics(((10.0, 50.0),))[
+            "tracking_error_max_m"]["10-50"]
+
+    pid = tracking("pid", 0.5)
+    assert tracking("pid_rise", 0.5) > 1.1 * pid
+    assert tracking("pid_rise", "auto") < pid
 
 
 @pytest.mark.parametrize("value", ["1.5", "-0.1", "half"])

@@ -292,6 +292,14 @@ def test_a_bounded_parameter_at_zero_is_refused(config):
                   progress=False)
 
 
+def test_a_share_on_auto_is_refused_as_a_base(config):
+    auto = replace(config, gains=replace(config.gains, force_adjust=replace(
+        config.gains.force_adjust, cylinder2_share="auto")))
+    with pytest.raises(ValueError, match=r"cylinder2_share is auto .* the draws are numbers"):
+        tune.tune(auto, "sine", "pid_rise", samples=2, params=["cylinder2_share"],
+                  progress=False)
+
+
 def _fake_result(base: tuple[float, float], rows: list[tuple[float, float]]) -> tune.TuneResult:
     def row(i: int, sync: float, track: float) -> dict:
         return {"sample": i, "stable": True, "finite": True, "sync_m": sync, "track_m": track,

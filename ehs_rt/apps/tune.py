@@ -129,7 +129,7 @@ def draw_factors(params: Sequence[str], base: GainSet, n: int, seed: int, span: 
     return factors
 
 
-def gain_value(gains: GainSet, param: str) -> float:
+def gain_value(gains: GainSet, param: str) -> float | str:
     return getattr(getattr(gains, PARAMS[param]), param)
 
 
@@ -323,6 +323,10 @@ def _check_request(config: Config, case: str, controller: str, params: Sequence[
     for p in params:
         if p not in PARAMS:
             raise ValueError(f"unknown gain {p!r}; known: {', '.join(PARAMS)}")
+        if isinstance(gain_value(config.gains, p), str):
+            raise ValueError(f"{p} is {gain_value(config.gains, p)} in gain set "
+                             f"'{config.gains.name}': the draws are numbers; give the base "
+                             f"set one (--set gains.{PARAMS[p]}.{p}=0.5, for instance)")
         if not gain_value(config.gains, p) > 0:
             why = ("the draws are recorded as factors of it" if p in BOUNDED
                    else "a log-uniform factor cannot move it")

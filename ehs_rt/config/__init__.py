@@ -5,6 +5,7 @@ from ehs_rt.config.loader import (
     DEFAULT_CONFIG_DIR,
     Override,
     check_directory,
+    cylinder2_share,
     load_config,
     load_gains,
     parse_override,
@@ -25,6 +26,6 @@ from ehs_rt.config.schema import (
 __all__ = [
     "CONFIG_FILES", "DEFAULT_CONFIG_DIR", "CaseConfig", "Config", "ConfigError",
     "CylinderParams", "ForceAdjustGains", "GainSet", "Override", "PidGains", "PlantConfig",
-    "TrajectoryConfig", "check_directory", "load_config", "load_gains", "parse_override",
-    "stability_problems",
+    "TrajectoryConfig", "check_directory", "cylinder2_share", "load_config", "load_gains",
+    "parse_override", "stability_problems",
 ]

@@ -548,13 +548,31 @@ def force_rate_gain_n_v_s(cyl: CylinderParams, initial: InitialState) -> float:
             * cyl.valve_gain * cyl.bulk_modulus_pa)
 
 
+def cylinder2_share(fa: ForceAdjustGains,
+                    cylinders: tuple[CylinderParams, CylinderParams]) -> float:
+    """The share s of u_F on cylinder 2's valve: the gain set's number, or for ``auto`` the
+    share that keeps u_F out of the pair's mean position at rest. u_F shifts load between
+    the rods (δF: +δF/A_1 on cylinder 1's load pressure, -δF/A_2 on cylinder 2's), and each
+    cylinder's leakage C_l takes a flow C_l δP_L of it; with the valve flows k_i δu_i
+    (k_i = g_i sqrt((P_s - P_r) / 2)), neither rod moves when 2 (1 - s) k_1 = C_l1 δF / A_1
+    and 2 s k_2 = C_l2 δF / A_2: s = k_1 A_1 C_l2 / (k_1 A_1 C_l2 + k_2 A_2 C_l1), 0.816 for
+    Table I. Equal valves and areas: C_l2 / (C_l1 + C_l2); no leakage at all: 1/2."""
+    if fa.cylinder2_share != "auto":
+        return float(fa.cylinder2_share)
+    c1, c2 = cylinders
+    k1, k2 = (c.valve_gain * math.sqrt(0.5 * (c.supply_pressure_pa - c.return_pressure_pa))
+              for c in cylinders)
+    w1, w2 = k1 * c1.area_cap_m2 * c2.leakage_m5_n_s, k2 * c2.area_cap_m2 * c1.leakage_m5_n_s
+    return 0.5 if w1 + w2 == 0.0 else w1 / (w1 + w2)
+
+
 def error_rate_gain_n_v_s(fa: ForceAdjustGains, plant: PlantConfig) -> float:
     """How fast one volt of u_F (+2 (1 - s) u_F on cylinder 1, -2 s u_F on cylinder 2, s the
     cylinder2_share, 1/2 in eq. 16) moves e_f, N/(V s): the g3 that Theorem 1's r = de_f/dt
     + k1 e_f sees. e_f = F_1 - F_2 (hydraulic, and m (ÿ1 - ÿ2) through eq. 1) moves by
     2 (1 - s) g3_1 + 2 s g3_2 (g3_1 + g3_2 at the equal split); the blended e_f follows
     (F_1 - F_2) / 2 above its crossover, so by half that."""
-    s = fa.cylinder2_share
+    s = cylinder2_share(fa, plant.cylinders)
     g3_1, g3_2 = (force_rate_gain_n_v_s(c, plant.initial) for c in plant.cylinders)
     total = 2.0 * (1.0 - s) * g3_1 + 2.0 * s * g3_2
     return total if fa.source in ("hydraulic", "acceleration") else 0.5 * total

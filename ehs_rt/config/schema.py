@@ -72,8 +72,10 @@ def check_value(check: str, value: Any) -> str | None:
         if low is not None and value < low:
             return f"an integer >= {low}"
         return None
+    if check == "unit|auto" and value == "auto":
+        return None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return "a number"
+        return "a number" + (" from 0 to 1, or auto" if check == "unit|auto" else "")
     try:
         finite = math.isfinite(value)
     except OverflowError:  # an int too large for a float
@@ -86,8 +88,8 @@ def check_value(check: str, value: Any) -> str | None:
         return "a number >= 0"
     if check == "fraction" and not 0 < value <= 1:
         return "a number in (0, 1]"
-    if check == "unit" and not 0 <= value <= 1:
-        return "a number from 0 to 1"
+    if check in ("unit", "unit|auto") and not 0 <= value <= 1:
+        return "a number from 0 to 1" + (", or auto" if check == "unit|auto" else "")
     return None
 
 
@@ -198,10 +200,12 @@ class ForceAdjustGains:
     # Valve 1 gets +2 (1 - s) u_F, valve 2 -2 s u_F: their difference is always 2 u_F, and
     # s moves only the mean. Unequal cylinders answer one volt with unequal flow, so the
     # equal split (eq. 16) also drives the pair's mean position; more of u_F on the weaker
-    # cylinder (a worn, leaky one) keeps it out of the mean (docs/paper-notes.md section 3).
-    cylinder2_share: float = rule("unit", "share s of u_F's differential command on cylinder "
-                                  "2's valve: u1 = PID1 + 2 (1 - s) u_F, u2 = PID2 - 2 s u_F; "
-                                  "0.5 = eq. (16)", 0.5)
+    # cylinder (a worn, leaky one) keeps it out of the mean (docs/paper-notes.md section 3);
+    # auto computes that share from the plant's leakages (config.cylinder2_share).
+    cylinder2_share: float | str = rule("unit|auto", "share s of u_F's differential command "
+                                        "on cylinder 2's valve: u1 = PID1 + 2 (1 - s) u_F, "
+                                        "u2 = PID2 - 2 s u_F; 0.5 = eq. (16); auto: from the "
+                                        "plant's leakages", 0.5)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from ehs_rt import signals
+from ehs_rt.config.loader import cylinder2_share
 from ehs_rt.config.schema import CylinderParams, GainSet
 from ehs_rt.control import kernels as ck
 from ehs_rt.control import layout
@@ -79,7 +80,7 @@ def controller_vector(name: str, gains: GainSet,
     c[layout.FA_SIGN_DEADBAND_N] = fa.sign_deadband_n
     c[layout.FA_CROSSOVER_S] = fa.crossover_s
     c[layout.FA_OBSERVER_FILTER] = OBSERVER_FILTERS[fa.observer_filter]
-    c[layout.FA_CYLINDER2_SHARE] = fa.cylinder2_share
+    c[layout.FA_CYLINDER2_SHARE] = cylinder2_share(fa, cylinders)
     for i, cyl in enumerate(cylinders):
         c[layout.FA_MASSES_KG + i] = cyl.mass_kg
     return c
