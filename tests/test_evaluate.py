@@ -407,6 +407,21 @@ def test_shipped_suite_covers_rates_from_100_hz_to_1_khz(shipped):
     assert len(rates) >= 3
 
 
+def test_the_holdout_suite_shares_no_scenario_with_the_shipped_one(shipped):
+    """config/scenarios-holdout.yaml (docs/evaluate.md, "The holdout suite"): the classes of
+    the shipped suite but the paper's nominal cases, with none of its (case, sensors,
+    overrides) and none of its names."""
+    holdout = load_suite(DEFAULT_CONFIG_DIR / "scenarios-holdout.yaml")
+
+    def key(s):
+        return s.case, s.sensors, tuple(sorted(s.overrides))
+
+    assert not {key(s) for s in holdout} & {key(s) for s in shipped["scenarios"]}
+    assert not {s.name for s in holdout} & {s.name for s in shipped["scenarios"]}
+    assert {s.label for s in holdout} == set(CLASSES) - {"nominal"}
+    assert all(s.overrides for s in holdout)
+
+
 def test_suite_sensors_are_the_offline_simulations():
     assert SENSORS == sim_sensors.SENSORS  # the config layer cannot import ehs_rt.sim
 
