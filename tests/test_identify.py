@@ -5,13 +5,15 @@ config directory loads and tunes like the true plant's."""
 from __future__ import annotations
 
 import json
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import yaml
 
 from ehs_rt.apps import cli
-from ehs_rt.config import load_config
+from ehs_rt.config import cylinder2_share, load_config
 
 pytest.importorskip("scipy")
 
@@ -81,6 +83,14 @@ def test_identify_recovers_the_plant_within_the_bounds(identified, name):
     assert written.coupling.stiffness_n_m == pytest.approx(k_got, rel=1e-5)
     assert (rig / "identify.md").read_text().startswith("# Plant identification")
     assert (rig / "identify.png").stat().st_size > 10_000
+    # The report gives the share `cylinder2_share: auto` takes on the fitted plant: the true
+    # plant's (wear: 0.720, cylinder 2's weaker valve against cylinder 1's smaller leak).
+    truth_config = load_config(overrides=PLANTS[name])
+    true_share = cylinder2_share(replace(truth_config.gains.force_adjust,
+                                         cylinder2_share="auto"), truth_config.plant.cylinders)
+    found = re.search(r"cylinder2_share: auto` puts \*\*([0-9.]+)\*\*",
+                      (rig / "identify.md").read_text())
+    assert found and float(found.group(1)) == pytest.approx(true_share, abs=0.02)
 
 
 def test_tuned_on_the_identified_plant_is_within_20_percent_on_the_true_plant(identified,

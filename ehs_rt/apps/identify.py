@@ -41,7 +41,7 @@ import json
 import math
 import shutil
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -50,7 +50,7 @@ import yaml
 
 from ehs_rt.apps.options import add_config_args, config_from_args
 from ehs_rt.apps.runfile import RunData, RunFileError, load_run
-from ehs_rt.config import load_config
+from ehs_rt.config import cylinder2_share, load_config
 from ehs_rt.config.schema import Config, CylinderParams, PlantConfig
 
 if TYPE_CHECKING:  # scipy and matplotlib are extras: imported where used
@@ -350,6 +350,26 @@ def report_markdown(result: Identification, runs: list[RunData]) -> str:
     return "\n".join(out) + "\n"
 
 
+def share_note(result: Identification, fitted: Config) -> str:
+    """What ``cylinder2_share: auto`` gives on the fitted plant (docs/paper-notes.md section
+    3), beside the gain set's share, and whether the fit determined what it rests on."""
+    fa = fitted.gains.force_adjust
+    share = cylinder2_share(replace(fa, cylinder2_share="auto"), fitted.plant.cylinders)
+    kept = [f"{name} of cylinder {i + 1}" for i, estimates in enumerate(result.cylinders)
+            for name in ("leakage_m5_n_s", "valve_gain") if not estimates[name].determined]
+    text = ["", "## The force adjustment's share", "",
+            f"On this plant `force_adjust.cylinder2_share: auto` puts **{share:.3f}** of u_F's "
+            "differential command on cylinder 2's valve (s = k1 A1 C_l2 / (k1 A1 C_l2 + "
+            f"k2 A2 C_l1), from the fitted leakages and valve gains); gain set "
+            f"'{fitted.gains.name}' has {fa.cylinder2_share}. With the equal split (0.5) on "
+            "unequal cylinders u_F also drives the pair's mean position (docs/paper-notes.md "
+            "section 3)."]
+    if kept:
+        text.append(f"The run did not determine {', '.join(kept)}: the share rests on the "
+                    "base value there.")
+    return "\n".join(text) + "\n"
+
+
 def _cell(e: Estimate) -> str:
     text = f"{e.value:.4g} ± {e.plus_minus:.2g}"
     return text if e.determined else f"{text} (kept)"
@@ -399,9 +419,10 @@ def identify(runs: list[str], config: Config, out: Path, cutoff_hz: float, force
     shutil.copytree(config.directory, out)
     base_plant = yaml.safe_load((Path(config.directory) / "plant.yaml").read_text())
     (out / "plant.yaml").write_text(fitted_plant_yaml(base_plant, result))
-    load_config(str(out))  # the written directory must load: a fit the schema refuses is a bug
+    # The written directory must load: a fit the schema refuses is a bug.
+    fitted = load_config(str(out))
     (out / "identify.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
-    report = report_markdown(result, data)
+    report = report_markdown(result, data) + share_note(result, fitted)
     (out / "identify.md").write_text(report)
     if figure:
         build_figure(result).savefig(out / "identify.png", dpi=110)
