@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ehs_rt import signals
-from ehs_rt.metrics import sync_and_tracking
+from ehs_rt.metrics import saturated_fraction, sync_and_tracking
 
 TEL_COLUMNS = (
     "time_s", "reference_m",
@@ -71,6 +71,11 @@ class RunRecord:
         return sync_and_tracking(self.column("time_s"), self.column("reference_m"),
                                  self.column("position1_m"), self.column("position2_m"),
                                  windows_s)
+
+    def valve_saturated_fraction(self, limits_v: tuple[float, float]) -> float:
+        """The share of rows in which either valve command is at its limit."""
+        return saturated_fraction(self.telemetry[:, [COL_COMMAND1_V, COL_COMMAND2_V]],
+                                  np.asarray(limits_v))
 
     def save_npz(self, path: str | Path) -> None:
         """One array per telemetry column, plus what produced them, into exactly ``path``

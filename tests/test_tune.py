@@ -199,7 +199,7 @@ def test_any_executor_runs_the_same_chunks(config):
     with ThreadPoolExecutor(max_workers=2) as pool:
         threaded = executor.run_chunks(tune.evaluate_chunk, chunks, executor=pool)
     assert threaded == serial
-    assert [index for index, _m, _f in serial] == list(range(6))
+    assert [index for index, _m, _f, _s in serial] == list(range(6))
 
 
 def test_serial_baseline_is_measured_in_the_same_run(config):
@@ -292,6 +292,33 @@ def test_a_bounded_parameter_at_zero_is_refused(config):
                   progress=False)
 
 
+def test_a_sample_that_holds_its_valves_at_their_limits_is_no_candidate(config):
+    """On a soft load a force loop too fast for the rate chatters between the valve limits at
+    half the rate, the rods held still: the smallest synchronization error of the sweep, and
+    within the tracking tolerance of a square wave (a rod left at 0 is 0.1 m off, the base
+    set's error after each 0.2 m step is 0.2 m). tune chooses among the others."""
+    soft = load_config(overrides=["plant.coupling.stiffness_n_m=5e3"])
+    result = tune.tune(soft, "square", "pid_rise", samples=24, seed=0, duration_s=30.0,
+                       windows=("10-30",), progress=False)
+    chattering = [r for r in result.rows if r["finite"] and not tune.held(r, result.base)]
+    assert chattering and result.meta["saturating"] == len(chattering)
+    assert min(r["valve_saturated_fraction"] for r in chattering) > 0.5
+    best_still = min(chattering, key=lambda r: r["sync_m"])
+    assert best_still["sync_m"] < result.chosen["sync_m"]  # what the rule alone would take
+    assert best_still["track_m"] <= result.base["track_m"] * 1.1
+    assert result.chosen["valve_saturated_fraction"] <= 0.05
+    assert result.chosen["sync_m"] < result.base["sync_m"]
+
+
+def test_held_allows_the_base_sets_saturation_and_a_margin():
+    base = {"stable": True, "finite": True, "valve_saturated_fraction": 0.47}
+    row = dict(base)
+    assert tune.held({**row, "valve_saturated_fraction": 0.52}, base)
+    assert not tune.held({**row, "valve_saturated_fraction": 0.53}, base)
+    assert not tune.held({**row, "finite": False}, base)
+    assert not tune.held({**row, "stable": False}, base)
+
+
 def test_a_share_on_auto_is_refused_as_a_base(config):
     auto = replace(config, gains=replace(config.gains, force_adjust=replace(
         config.gains.force_adjust, cylinder2_share="auto")))
@@ -303,7 +330,7 @@ def test_a_share_on_auto_is_refused_as_a_base(config):
 def _fake_result(base: tuple[float, float], rows: list[tuple[float, float]]) -> tune.TuneResult:
     def row(i: int, sync: float, track: float) -> dict:
         return {"sample": i, "stable": True, "finite": True, "sync_m": sync, "track_m": track,
-                "gains": {"kr": float(i)}}
+                "valve_saturated_fraction": 0.0, "gains": {"kr": float(i)}}
     return tune.TuneResult(rows=[row(i, *r) for i, r in enumerate(rows)],
                            base=row(-1, *base), front=[], chosen={}, rule="", gains_file=None,
                            meta={}, timing={})

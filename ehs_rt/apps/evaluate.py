@@ -48,10 +48,9 @@ from ehs_rt.apps.options import (
 )
 from ehs_rt.config.schema import Config, ConfigError
 from ehs_rt.config.suite import CLASSES, Scenario, load_suite
-from ehs_rt.metrics import saturated_fraction
 from ehs_rt.plant.stability import substeps_problem
 from ehs_rt.progress import Progress
-from ehs_rt.record import TEL, RunRecord
+from ehs_rt.record import RunRecord
 from ehs_rt.sim.offline import simulate
 
 SUITE_FILE = "scenarios.yaml"  # in the config directory
@@ -102,13 +101,10 @@ def diverged(record: RunRecord, config: Config) -> bool:
 def run_summary(record: RunRecord, config: Config) -> dict:
     """The results.json entry of one run."""
     metrics = record.metrics(config.runtime.windows_s)
-    limits_v = np.array([min(config.gains.pid.output_limit_v, c.valve_limit_v)
-                         for c in config.plant.cylinders])
-    commands_v = record.telemetry[:, [TEL["command1_v"], TEL["command2_v"]]]
     return {
         "sync_error_max_m": _finite_or_none(metrics["sync_error_max_m"]),
         "tracking_error_max_m": _finite_or_none(metrics["tracking_error_max_m"]),
-        "valve_saturated_fraction": saturated_fraction(commands_v, limits_v),
+        "valve_saturated_fraction": record.valve_saturated_fraction(config.command_limits_v),
         "diverged": diverged(record, config),
     }
 

@@ -18,8 +18,11 @@ the same numbers ``ehs-rt simulate --metrics-json`` reports, because each sample
 once per task, the controller vector once per sample) and is scored by
 :meth:`~ehs_rt.sim.offline.RunRecord.metrics`.
 
-The Pareto front of (sync, track) is printed and saved. The gain set written for ``--gains``
-is chosen by one rule: **the lowest sync error among the sets whose tracking error is at most
+A simulated sample is a candidate only if its valves sit at their limits in at most
+SATURATED_MARGIN more of the cycles than the base set's (:func:`held`): a force loop too
+fast for the rate chatters between the limits with the rods held still, which scores well.
+The Pareto front of (sync, track) among the candidates is printed and saved. The gain set
+written for ``--gains`` is chosen by one rule: **the lowest sync error among the sets whose tracking error is at most
 the base set's plus ``--tracking-tolerance`` percent** (the base set itself takes part, so the
 rule always has an answer; that answer is on the front).
 
@@ -170,15 +173,17 @@ class Chunk:
         return len(self.samples)
 
 
-def evaluate_chunk(chunk: Chunk) -> list[tuple[int, dict[str, dict[str, float]], bool]]:
-    """(index, metrics as simulate --metrics-json writes them, telemetry all finite) per
-    sample."""
+def evaluate_chunk(chunk: Chunk) -> list[tuple[int, dict[str, dict[str, float]], bool, float]]:
+    """(index, metrics as simulate --metrics-json writes them, telemetry all finite, share of
+    the cycles with a valve at its limit) per sample."""
     out = []
     for sample in chunk.samples:
-        result = simulate(replace(chunk.config, gains=sample.gains), chunk.case,
-                          chunk.controller, chunk.duration_s, plant_vec=chunk.plant_vec)
+        config = replace(chunk.config, gains=sample.gains)
+        result = simulate(config, chunk.case, chunk.controller, chunk.duration_s,
+                          plant_vec=chunk.plant_vec)
         metrics = result.metrics(chunk.config.runtime.windows_s)
-        out.append((sample.index, metrics, bool(np.isfinite(result.telemetry).all())))
+        out.append((sample.index, metrics, bool(np.isfinite(result.telemetry).all()),
+                    result.valve_saturated_fraction(config.command_limits_v)))
     return out
 
 
@@ -186,7 +191,7 @@ def run_scores(config: Config, case: str, controller: str,
                windows: Sequence[str] = DEFAULT_WINDOWS) -> tuple[float, float]:
     """(sync, track) of one run of ``controller`` with the config's own gains: what a tuning
     compares against (the plain PID's error on a plant, for instance)."""
-    (_index, metrics, _finite), = evaluate_chunk(
+    (_index, metrics, _finite, _saturated), = evaluate_chunk(
         chunked([Sample(-1, config.gains)], config, case, controller, None, 1)[0])
     return _scores(metrics, windows)
 
@@ -223,6 +228,21 @@ def pareto_front(points: np.ndarray) -> np.ndarray:
             front.append(int(i))
             best = points[i, 1]
     return np.array(front, dtype=int)
+
+
+# A sample whose valves sit at their limits in more of the cycles than the base set's, by
+# more than this share, is no candidate: a force loop too fast for the rate chatters between
+# the limits at half the rate and holds the rods still, and rods held still score a small
+# synchronization error (docs/tuning.md, "What tune does not choose").
+SATURATED_MARGIN = 0.05
+
+
+def held(row: dict, base: dict) -> bool:
+    """Whether a scored row is a candidate: stable, finite, and its valves at their limits in
+    at most SATURATED_MARGIN more of the cycles than the base set's."""
+    return bool(row["stable"] and row["finite"]
+                and row["valve_saturated_fraction"]
+                <= base["valve_saturated_fraction"] + SATURATED_MARGIN)
 
 
 def choose(rows: list[dict], base: dict, tolerance_pct: float) -> tuple[dict, str]:
@@ -295,6 +315,7 @@ def _row(index: int, factors: dict[str, float], gains: GainSet, params: Sequence
         "stable": not problems,
         "problems": [message for _key, message in problems],
         "finite": None,
+        "valve_saturated_fraction": None,
         "sync_error_max_m": None,
         "tracking_error_max_m": None,
         "sync_m": None,
@@ -305,9 +326,10 @@ def _row(index: int, factors: dict[str, float], gains: GainSet, params: Sequence
 
 
 def _score_rows(rows: dict[int, dict], results: list, windows: Sequence[str]) -> None:
-    for index, metrics, finite in results:
+    for index, metrics, finite, saturated in results:
         row = rows[index]
         row["finite"] = finite
+        row["valve_saturated_fraction"] = saturated
         row["sync_error_max_m"] = metrics["sync_error_max_m"]
         row["tracking_error_max_m"] = metrics["tracking_error_max_m"]
         row["sync_m"], row["track_m"] = _scores(metrics, windows)
@@ -389,11 +411,12 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
         timing["speedup_vs_serial"] = timing["serial_wall_s"] / wall
         timing["serial_identical"] = serial == results
 
-    candidates = [r for r in rows.values() if r["stable"] and r["finite"]]
+    candidates = [r for r in rows.values() if r["finite"] is not None and held(r, base)]
     if base["stable"] and base["finite"]:
         candidates.append(base)
     if not candidates:
-        raise ValueError("no sample met the stability conditions and ran to a finite result")
+        raise ValueError("no sample met the stability conditions and ran to a finite result "
+                         "without holding its valves at their limits")
     front = [candidates[i] for i in pareto_front(
         np.array([[r["sync_m"], r["track_m"]] for r in candidates]))]
     for r in front:
@@ -407,7 +430,8 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
             "base_gains": base_gains.name,
             "kept": sum(r["stable"] for r in rows.values()),
             "rejected": sum(not r["stable"] for r in rows.values()),
-            "diverged": sum(r["finite"] is False for r in rows.values())}
+            "diverged": sum(r["finite"] is False for r in rows.values()),
+            "saturating": sum(bool(r["finite"]) and not held(r, base) for r in rows.values())}
     if gains_file is not None:
         chosen_gains = gain_sets[chosen["sample"]]
         write_gains(gains_file, replace(chosen_gains, force_adjust=replace(
@@ -436,9 +460,10 @@ def choose_across_cases(results: dict[str, TuneResult], tolerance_pct: float,
     scored: list[tuple[float, float, int]] = [(1.0, 1.0, -1)]
     for i, row in enumerate(first.rows):
         rows = [results[c].rows[i] for c in cases]
-        if not all(r["stable"] and r["finite"] for r in rows):
+        if not all(r["finite"] is not None and held(r, results[c].base)
+                   for c, r in zip(cases, rows, strict=True)):
             continue
-        if not all(g.rows[i]["stable"] and g.rows[i]["finite"]
+        if not all(g.rows[i]["finite"] is not None and held(g.rows[i], g.base)
                    and g.rows[i]["sync_m"] <= sync_top and g.rows[i]["track_m"] <= track_top
                    for g, sync_top, track_top in guards.values()):
             continue
@@ -500,14 +525,16 @@ def write_results(out_dir: Path, result: TuneResult) -> list[Path]:
     params = meta["params"]
     with csv_path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["sample", "stable", "finite", "pareto", "chosen", "sync_m", "track_m",
+        w.writerow(["sample", "stable", "finite", "valve_saturated_fraction", "pareto", "chosen",
+                    "sync_m", "track_m",
                     *[f"factor_{p}" for p in params], *params,
                     *[f"sync_{x}" for x in windows], *[f"track_{x}" for x in windows],
                     "problems"])
         for r in [result.base, *result.rows]:
             sync = r["sync_error_max_m"] or {}
             track = r["tracking_error_max_m"] or {}
-            w.writerow([r["sample"], r["stable"], r["finite"], r["pareto"], r["chosen"],
+            w.writerow([r["sample"], r["stable"], r["finite"], _num(r["valve_saturated_fraction"]),
+                        r["pareto"], r["chosen"],
                         _num(r["sync_m"]), _num(r["track_m"]),
                         *[repr(r["factors"][p]) for p in params],
                         *[repr(r["gains"][p]) for p in params],
@@ -529,13 +556,18 @@ def pareto_figure(path: Path, result: TuneResult) -> None:
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     m = result.meta
-    ok = [r for r in result.rows if r["stable"] and r["finite"]]
     b, c, front = result.base, result.chosen, result.front
+    ok = [r for r in result.rows if r["finite"] is not None and held(r, b)]
+    still = [r for r in result.rows if r["finite"] and not held(r, b)]
     limit = b["track_m"] * (1 + m["tracking_tolerance_pct"] / 100)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     for ax in axes:
         ax.scatter([r["track_m"] * 1e3 for r in ok], [r["sync_m"] * 1e3 for r in ok], s=6,
-                   color="0.65", label=f"kept samples ({len(ok)} of {m['samples']})")
+                   color="0.65", label=f"candidates ({len(ok)} of {m['samples']})")
+        if still:
+            ax.scatter([r["track_m"] * 1e3 for r in still], [r["sync_m"] * 1e3 for r in still],
+                       s=8, marker="x", color="tab:orange", lw=0.6,
+                       label=f"valves held at their limits ({len(still)}): not candidates")
         ax.plot([r["track_m"] * 1e3 for r in front], [r["sync_m"] * 1e3 for r in front],
                 "o-", color="tab:blue", ms=4, lw=1.2, label=f"Pareto front ({len(front)})")
         ax.plot(b["track_m"] * 1e3, b["sync_m"] * 1e3, "s", color="tab:red", ms=8,
@@ -553,7 +585,7 @@ def pareto_figure(path: Path, result: TuneResult) -> None:
         axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
         axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
         axis.set_minor_formatter(NullFormatter())
-    axes[0].set_title("all kept samples")
+    axes[0].set_title("all simulated samples")
     axes[0].legend(fontsize=8)
     x_hi = max(limit, max(r["track_m"] for r in front)) * 1.15
     x_lo = min(r["track_m"] for r in front) * 0.9
@@ -584,7 +616,9 @@ def print_summary(result: TuneResult, out: TextIO | None = None, most: int = 20)
           f"({m['method']}, seed {m['seed']}): {_ranges(m)} around gain set "
           f"'{m['base_gains']}'", file=out)
     print(f"  {m['kept']} meet the stability conditions, {m['rejected']} rejected; "
-          f"{m['diverged']} diverged", file=out)
+          f"{m['diverged']} diverged; {m['saturating']} held their valves at their limits "
+          f"(in more than the base set's {100 * b['valve_saturated_fraction']:.1f} % + "
+          f"{100 * SATURATED_MARGIN:g} % of the cycles: not candidates)", file=out)
     print(f"Pareto front of max |y1-y2| vs max |r-y| over {', '.join(m['windows'])} s "
           f"({len(result.front)} point{'s' if len(result.front) != 1 else ''}):", file=out)
     params = m["params"]

@@ -675,6 +675,12 @@ class Config:
     def period_s(self) -> float:
         return 1.0 / self.runtime.rate_hz
 
+    @property
+    def command_limits_v(self) -> tuple[float, float]:
+        """Each valve's command limit: the PID's output limit or the valve's, the smaller."""
+        return tuple(min(self.gains.pid.output_limit_v, c.valve_limit_v)
+                     for c in self.plant.cylinders)
+
 
 def plain(value: Any) -> Any:
     """A config object as JSON's values, for a record of what a run ran with: a dataclass as a
