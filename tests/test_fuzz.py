@@ -874,10 +874,11 @@ def test_a_frame_that_is_not_a_heartbeat_or_sync_is_not_taken_for_one(config, fr
 # ============================================================================================
 
 # The files load_config and check-config read: every YAML file of the directory but the
-# scenario suite, which is ehs-rt evaluate's (its checks: tests/test_evaluate.py).
+# scenario suites (scenarios*.yaml), which are ehs-rt evaluate's (their checks:
+# tests/test_evaluate.py).
 YAML_FILES = tuple(sorted(str(p.relative_to(DEFAULT_CONFIG_DIR))
                           for p in DEFAULT_CONFIG_DIR.rglob("*.yaml")
-                          if p.name != "scenarios.yaml"))
+                          if not p.name.startswith("scenarios")))
 BASE = {name: read_yaml(DEFAULT_CONFIG_DIR / name) for name in YAML_FILES}
 KEY_LINE = re.compile(r"(?s)(?P<path>[^\n]+?): (?P<msg>.*\b(?:expected|missing|unknown|must|"
                       r"needs|takes|unexpected)\b.*)")
