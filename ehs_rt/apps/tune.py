@@ -22,9 +22,9 @@ A simulated sample is a candidate only if its valves sit at their limits in at m
 SATURATED_MARGIN more of the cycles than the base set's (:func:`held`): a force loop too
 fast for the rate chatters between the limits with the rods held still, which scores well.
 The Pareto front of (sync, track) among the candidates is printed and saved. The gain set
-written for ``--gains`` is chosen by one rule: **the lowest sync error among the sets whose tracking error is at most
-the base set's plus ``--tracking-tolerance`` percent** (the base set itself takes part, so the
-rule always has an answer; that answer is on the front).
+written for ``--gains`` is chosen by one rule: **the lowest sync error among the sets whose
+tracking error is at most the base set's plus ``--tracking-tolerance`` percent** (the base set
+itself takes part, so the rule always has an answer; that answer is on the front).
 
 Samples run in chunks (:mod:`ehs_rt.apps.executor`) on a process pool (all usable cores by
 default), or on any ``concurrent.futures.Executor``; ``--executor dask://HOST:PORT`` hands the
@@ -411,7 +411,7 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
         timing["speedup_vs_serial"] = timing["serial_wall_s"] / wall
         timing["serial_identical"] = serial == results
 
-    candidates = [r for r in rows.values() if r["finite"] is not None and held(r, base)]
+    candidates = [r for r in rows.values() if held(r, base)]
     if base["stable"] and base["finite"]:
         candidates.append(base)
     if not candidates:
@@ -460,10 +460,9 @@ def choose_across_cases(results: dict[str, TuneResult], tolerance_pct: float,
     scored: list[tuple[float, float, int]] = [(1.0, 1.0, -1)]
     for i, row in enumerate(first.rows):
         rows = [results[c].rows[i] for c in cases]
-        if not all(r["finite"] is not None and held(r, results[c].base)
-                   for c, r in zip(cases, rows, strict=True)):
+        if not all(held(r, results[c].base) for c, r in zip(cases, rows, strict=True)):
             continue
-        if not all(g.rows[i]["finite"] is not None and held(g.rows[i], g.base)
+        if not all(held(g.rows[i], g.base)
                    and g.rows[i]["sync_m"] <= sync_top and g.rows[i]["track_m"] <= track_top
                    for g, sync_top, track_top in guards.values()):
             continue
@@ -557,7 +556,7 @@ def pareto_figure(path: Path, result: TuneResult) -> None:
 
     m = result.meta
     b, c, front = result.base, result.chosen, result.front
-    ok = [r for r in result.rows if r["finite"] is not None and held(r, b)]
+    ok = [r for r in result.rows if held(r, b)]
     still = [r for r in result.rows if r["finite"] and not held(r, b)]
     limit = b["track_m"] * (1 + m["tracking_tolerance_pct"] / 100)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
