@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from ehs_rt import signals
-from ehs_rt.config import DEFAULT_CONFIG_DIR, load_gains
+from ehs_rt.config import DEFAULT_CONFIG_DIR, ConfigError, load_config, load_gains
+from ehs_rt.config.loader import cylinder2_share, error_rate_gain_n_v_s, force_rate_gain_n_v_s
 from ehs_rt.control import layout
 from ehs_rt.control.controllers import CONTROLLERS, Controller, controller_vector
+from ehs_rt.sim.offline import open_loop, simulate
 
 DT = 0.005  # s, the paper's step and config/runtime.yaml's 200 Hz
 P_BASE = 3.5e6  # Pa, a chamber pressure to build hydraulic forces on
@@ -281,7 +283,6 @@ def test_more_of_u_f_on_a_leaky_cylinder_keeps_the_pair_on_its_path(config):
     saturate, the rods overshoot the sine by a third of a metre) and pid_rise synchronizes
     worse than the plain PID. With 0.8 of the differential on cylinder 2 it is below the
     PID again and tracks within 3x of it."""
-    from ehs_rt.sim.offline import simulate
     leaky = replace(config, plant=replace(config.plant, cylinders=(
         config.plant.cylinders[0],
         replace(config.plant.cylinders[1], leakage_m5_n_s=4.0e-10))))
@@ -307,8 +308,6 @@ def test_the_auto_share_keeps_u_f_out_of_the_mean(config):
     which the load u_F moves between the rods leaks away without moving either. Table I's
     leakages give 40/49; on the trapezoid (0.2 m/s ramps) the equal split's u_F drags the
     pair's mean (tracking more than 10 % above the PID's), auto's does not (below it)."""
-    from ehs_rt.config.loader import cylinder2_share, error_rate_gain_n_v_s
-    from ehs_rt.sim.offline import simulate
     fa = replace(config.gains.force_adjust, cylinder2_share="auto")
     c1, c2 = config.plant.cylinders
     assert cylinder2_share(fa, (c1, c2)) == pytest.approx(40.0 / 49.0)
@@ -338,7 +337,6 @@ def test_the_auto_share_keeps_u_f_out_of_the_mean(config):
 
 @pytest.mark.parametrize("value", ["1.5", "-0.1", "half"])
 def test_a_share_outside_0_to_1_is_refused_naming_the_key(value):
-    from ehs_rt.config import ConfigError, load_config
     with pytest.raises(ConfigError) as err:
         load_config(None, overrides=[f"gains.force_adjust.cylinder2_share={value}"])
     assert "force_adjust.cylinder2_share" in str(err.value)
@@ -348,7 +346,6 @@ def test_a_share_outside_0_to_1_is_refused_naming_the_key(value):
 def test_theorem_1s_g3_is_the_split_s_input_gain(config):
     """u_F moves e_f by 2 (1 - s) g3_1 + 2 s g3_2 (half that for the blended e_f): the Λ
     check-config tests is the one of the loop that runs."""
-    from ehs_rt.config.loader import error_rate_gain_n_v_s, force_rate_gain_n_v_s
     fa = config.gains.force_adjust
     g3_1, g3_2 = (force_rate_gain_n_v_s(c, config.plant.initial) for c in config.plant.cylinders)
     assert g3_1 != pytest.approx(g3_2)  # Table I's bulk moduli differ
@@ -691,7 +688,6 @@ def test_bias_and_deadband(config):
 
 def test_velocity_feed_forward_cuts_the_sines_tracking_error(config):
     """docs/tuning.md, "Feed-forward": ff1 = A / (g sqrt(Ps / 2)) of Table I, 3.78 V s/m."""
-    from ehs_rt.sim.offline import simulate
     cyl = config.plant.cylinders[0]
     ff1 = cyl.area_cap_m2 / (cyl.valve_gain * math.sqrt(cyl.supply_pressure_pa / 2))
     assert ff1 == pytest.approx(3.78, abs=0.01)
@@ -721,7 +717,6 @@ def test_a_symmetric_valve_retracts_a_differential_cylinder_slower_by_sqrt_alpha
     give, without load and leakage, v_in / v_out = sqrt(A2 / A1) per volt. Open loop,
     uncoupled, the mean velocity over 1-3 s at +-1 V. (Table I's cross-port leakage, which
     flows rod to cap in both directions here, makes it 0.28 instead of 0.71.)"""
-    from ehs_rt.sim.offline import open_loop
     diff = _differential(config).plant
     diff = replace(diff, coupling=replace(diff.coupling, stiffness_n_m=0.0, damping_n_s_m=0.0),
                    cylinders=tuple(replace(c, disturbance_constant_n=0.0, leakage_m5_n_s=0.0,
@@ -754,7 +749,6 @@ def test_area_ratio_compensation_does_nothing_on_table_i_and_halves_the_lag_on_a
         config):
     """Table I's cylinders have A1 = A2: the term is 1 there, the run bit-identical. On a pair
     with A2 = A1 / 2 the sine's tracking error drops (docs/tuning.md: 76.6 -> 44.9 mm)."""
-    from ehs_rt.sim.offline import simulate
 
     def on(cfg):
         return replace(cfg, gains=replace(cfg.gains, pid=replace(

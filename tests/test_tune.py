@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import io
 import json
 import shutil
@@ -394,8 +395,8 @@ def test_the_default_gains_are_what_their_procedure_chooses():
 def test_the_defaults_check_allows_a_last_bit_and_nothing_more():
     """tune_defaults --check compares numbers to 1e-12 (a power's last bit may differ between
     builds and CPUs) and everything else exactly."""
-    import importlib.util  # a tool script, not a package: loaded from its path
     root = Path(__file__).resolve().parents[1]
+    # A tool script, not a package: loaded from its path.
     spec = importlib.util.spec_from_file_location("tune_defaults",
                                                   root / "tools" / "tune_defaults.py")
     tool = importlib.util.module_from_spec(spec)
