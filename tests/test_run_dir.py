@@ -13,6 +13,7 @@ import pytest
 
 from ehs_rt import runtime
 from ehs_rt.apps.cli import main
+from ehs_rt.config import load_config
 from ehs_rt.loop.stats import TIMING_COLUMNS
 from ehs_rt.metrics import sync_and_tracking
 from ehs_rt.record import SAFETY_COLUMNS, TEL_COLUMNS
@@ -35,6 +36,22 @@ def test_every_cycle_is_on_disk_as_in_memory(config, request, tmp_path):
                                   outcome.timing_log.rows[: outcome.cycles])
     assert set(data["state"]) == {runtime.ACTIVE}  # a healthy run: active throughout
     assert data.meta["case"] == "square" and data.meta["period_s"] == config.period_s
+
+
+@pytest.mark.parametrize("share, ran", [("auto", 40.0 / 49.0), (0.3, 0.3)])
+def test_the_file_keeps_the_share_that_ran(share, ran, request, tmp_path, capsys):
+    """cylinder2_share: auto is recorded as the number it resolved to on the run's plant
+    (Table I's leakages: 40 / 49), beside the config as written."""
+    config = load_config(overrides=[f"gains.force_adjust.cylinder2_share={share}"])
+    opts = runtime.RunOptions(controller="pid_rise", backend="virtual", lockstep=True,
+                              channel=f"rd-{request.node.name}", duration_s=0.1,
+                              progress=False, run_dir=str(tmp_path))
+    runtime.run(config, opts)
+    meta = read_telemetry(tmp_path / runtime.TELEMETRY_FILE).meta
+    assert meta["config"]["gains"]["force_adjust"]["cylinder2_share"] == share
+    assert meta["cylinder2_share"] == pytest.approx(ran, rel=1e-12)
+    said = capsys.readouterr().err
+    assert ("(cylinder2_share auto: 0.816)" in said) == (share == "auto")
 
 
 def _start(tmp_path, duration_s: float) -> subprocess.Popen:

@@ -29,6 +29,7 @@ import numpy as np
 import ehs_rt
 from ehs_rt import ehst, hal, log
 from ehs_rt import record as rec
+from ehs_rt.config import cylinder2_share
 from ehs_rt.config.schema import Config, ConfigError, SafetyConfig, plain
 from ehs_rt.control import setpoint
 from ehs_rt.control.controllers import Controller
@@ -296,10 +297,19 @@ def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterfac
                        f"backend {options.backend or hardware.backend} "
                        f"({backend.interface}:{backend.channel}), {mode}, "
                        f"{config.runtime.rate_hz:g} Hz, {_source_text(source)}, controller "
-                       f"{options.controller}, gains {config.gains.name}; bus load "
-                       f"{load.percent:.1f} % of {hardware.bitrate_bit_s / 1e3:g} kbit/s "
+                       f"{options.controller}, gains {config.gains.name}"
+                       f"{_share_text(config)}; bus load {load.percent:.1f} % of "
+                       f"{hardware.bitrate_bit_s / 1e3:g} kbit/s "
                        f"({load.bits_per_cycle} bits per cycle)\n")
     return load.percent
+
+
+def _share_text(config: Config) -> str:
+    """The share ``cylinder2_share: auto`` resolved to on this plant ("" for a number)."""
+    fa = config.gains.force_adjust
+    if fa.cylinder2_share != "auto":
+        return ""
+    return f" (cylinder2_share auto: {cylinder2_share(fa, config.plant.cylinders):.3f})"
 
 
 @dataclass
@@ -413,7 +423,10 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config, options: RunOptio
             "gains": config.gains.name, "period_s": config.period_s,
             "lockstep": options.lockstep, "states": list(STATE_NAMES),
             "causes": list(CAUSE_NAMES), "run": provenance(config, options),
-            "config": plain(config)})
+            "config": plain(config),
+            # config holds what the file says ("auto" too); this is the share that ran.
+            "cylinder2_share": cylinder2_share(config.gains.force_adjust,
+                                               config.plant.cylinders)})
     except OSError as exc:  # a full disk already, a file where the directory should be
         raise OutputError(f"--run-dir {run_dir}: cannot write {run_dir / TELEMETRY_FILE}: "
                           f"{describe_error(exc)}") from exc
@@ -513,6 +526,8 @@ def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _
                    mode="lockstep" if options.lockstep else "realtime",
                    rate_hz=config.runtime.rate_hz, case=plan.source.label,
                    controller=options.controller, gains=config.gains.name,
+                   cylinder2_share=round(cylinder2_share(config.gains.force_adjust,
+                                                         config.plant.cylinders), 6),
                    on_fault=plan.safety.on_fault, bus_load_percent=round(load_percent, 1))
 
 
