@@ -14,12 +14,19 @@ REPO = Path(__file__).resolve().parent.parent
 TOOL = REPO / "tools" / "work_spread.py"
 
 FAKE = '''#!{python}
-import json, sys
+import glob, json, sys
 args = sys.argv[1:]
 with open({log!r}, "a") as f:
     f.write(json.dumps(args) + "\\n")
 spin = float(args[args.index("--spin") + 1]) if "--spin" in args else 0.0
 work = {work}
+for cmdline in glob.glob("/proc/[0-9]*/cmdline"):  # tools/busy.py running beside this run
+    try:
+        if b"busy.py" in open(cmdline, "rb").read():
+            work += {busy_add}
+            break
+    except OSError:
+        pass
 timing = {{"work_us": {{"p50": work + 1000 * spin, "p99": 2 * work}},
           "wake_latency_us": {{"p50": 1.0, "p99": 2.0}}, "startup_to_first_cycle_s": 0.0}}
 with open(args[args.index("--metrics-json") + 1], "w") as f:
@@ -27,10 +34,12 @@ with open(args[args.index("--metrics-json") + 1], "w") as f:
 '''
 
 
-def _checkout(root: Path, name: str, work_us: float, log: Path) -> Path:
+def _checkout(root: Path, name: str, work_us: float, log: Path, busy_add_us: float = 0.0
+              ) -> Path:
     exe = root / name / ".venv" / "bin" / "ehs-rt"
     exe.parent.mkdir(parents=True)
-    exe.write_text(FAKE.format(python=sys.executable, log=str(log), work=work_us))
+    exe.write_text(FAKE.format(python=sys.executable, log=str(log), work=work_us,
+                               busy_add=busy_add_us))
     exe.chmod(0o755)
     return exe.parents[2]
 
@@ -74,3 +83,20 @@ def test_a_bad_spin_is_refused_with_what_is_allowed(tmp_path):
         assert proc.returncode != 0
         assert said in proc.stderr, proc.stderr
     assert not (tmp_path / "calls.jsonl").exists()  # refused before any run
+
+
+def test_busy_runs_alternate_and_the_shifts_are_compared(tmp_path):
+    """--busy: each checkout quiet, then beside tools/busy.py (the stand-in's work grows by
+    its busy_add while a busy.py process exists), and the shifts against the first's."""
+    log = tmp_path / "calls.jsonl"
+    old = _checkout(tmp_path, "old", 100.0, log, busy_add_us=40.0)
+    new = _checkout(tmp_path, "new", 60.0, log, busy_add_us=10.0)
+    proc = _run("--runs", "2", "--seconds", "1", "--busy", "1", str(old), str(new))
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    assert f"[1] {old} busy 1: median of p50 140.0 us" in out, out
+    assert f"[2] {new}: median of p50 60.0 us" in out, out
+    assert f"{old}: busy 1 moves the median of p50 by +40.0 us (100.0 -> 140.0)" in out, out
+    assert (f"{new}: busy 1 moves the median of p50 by +10.0 us (60.0 -> 70.0), 0.25 x the "
+            "first checkout's +40.0 us") in out, out
+    assert len(log.read_text().splitlines()) == 8  # 2 rounds x 2 checkouts x quiet, busy

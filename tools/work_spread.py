@@ -1,7 +1,7 @@
 """How much the loop's own work moves between runs, and two checkouts against each other.
 
     python tools/work_spread.py [--runs N] [--seconds S] [--rate HZ] [--spin S,S,...]
-                                CHECKOUT [CHECKOUT ...]
+                                [--busy N] CHECKOUT [CHECKOUT ...]
 
 Runs ``ehs-rt run --backend virtual`` (realtime, the sine case, pid_rise) N times in each
 checkout, alternating between them, each with that checkout's own ``.venv``, and prints
@@ -11,19 +11,31 @@ runs. One checkout twice (``. .``) shows the spread of identical code; two check
 machine. ``--spin`` runs each checkout with each of the spins given (``ehs-rt run --spin``,
 seconds spent spinning on the clock before each deadline instead of sleeping), alternating
 too, and prints the wake-up latency and the CPU the process used in its cycles (its CPU
-time less its start-up's) beside the work: what the spin buys and what it costs. Each run
-is bounded by ``--seconds``; runs go to loopback only (in-process bus).
+time less its start-up's) beside the work: what the spin buys and what it costs.
+``--busy N`` runs every variant twice per round, once on the machine as it is and once
+beside N processes of ``tools/busy.py`` (memory traffic that evicts the caches), and prints
+how far the load moves each variant's median, and with two checkouts or more that shift
+against the first checkout's: the goal "a busy machine moves the median by less than half
+of what it moved it" measured under one drift of the machine. Each run is bounded by
+``--seconds``; runs go to loopback only (in-process bus).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import resource
+import signal
 import statistics
 import subprocess
+import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+
+BUSY = Path(__file__).resolve().parent / "busy.py"
 
 
 def _children_cpu_s() -> float:
@@ -59,6 +71,23 @@ def _one_run(checkout: Path, seconds: float, rate_hz: float, channel: str,
             "wake_p99": wake["p99"], "cpu_percent": 100.0 * loop_cpu_s / seconds}
 
 
+@contextlib.contextmanager
+def _load(processes: int, seconds: float) -> Iterator[None]:
+    """``processes`` busy processes for as long as the block runs (none: nothing). Their own
+    bound is ``seconds``; they are stopped, children too, when the block ends."""
+    if not processes:
+        yield
+        return
+    busy = subprocess.Popen([sys.executable, str(BUSY), "--processes", str(processes),
+                             "--seconds", str(seconds)], start_new_session=True)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(busy.pid, signal.SIGTERM)
+        busy.wait()
+
+
 def _spins(text: str | None) -> list[float | None]:
     if text is None:
         return [None]  # the config's own
@@ -80,19 +109,27 @@ def main() -> None:
     p.add_argument("--spin", metavar="S,S,...",
                    help="run each checkout with each of these spins, seconds (default: the "
                         "config's)")
+    p.add_argument("--busy", type=int, metavar="N", default=0,
+                   help="also run every variant beside N processes of tools/busy.py, "
+                        "alternating with runs without them (default: no such runs)")
     args = p.parse_args()
-    if not (1 <= args.runs <= 100 and 1.0 <= args.seconds <= 600.0):
-        p.error("--runs 1..100, --seconds 1..600")
-    variants = [(checkout, spin) for checkout in args.checkouts for spin in _spins(args.spin)]
+    if not (1 <= args.runs <= 100 and 1.0 <= args.seconds <= 600.0 and 0 <= args.busy <= 16):
+        p.error("--runs 1..100, --seconds 1..600, --busy 0..16")
+    loads = [0, args.busy] if args.busy else [0]
+    variants = [(checkout, spin, busy) for checkout in args.checkouts
+                for spin in _spins(args.spin) for busy in loads]
     results: dict[int, list[dict[str, float]]] = {j: [] for j in range(len(variants))}
 
     def label(j: int) -> str:
-        checkout, spin = variants[j]
-        return f"[{j}] {checkout}" + ("" if spin is None else f" spin {spin:g} s")
+        checkout, spin, busy = variants[j]
+        return (f"[{j}] {checkout}" + ("" if spin is None else f" spin {spin:g} s")
+                + (f" busy {busy}" if busy else ""))
 
     for i in range(args.runs):
-        for j, (checkout, spin) in enumerate(variants):
-            r = _one_run(checkout.resolve(), args.seconds, args.rate, f"spread-{i}-{j}", spin)
+        for j, (checkout, spin, busy) in enumerate(variants):
+            with _load(busy, args.seconds * 4 + 120):  # the run's own bound
+                r = _one_run(checkout.resolve(), args.seconds, args.rate, f"spread-{i}-{j}",
+                             spin)
             results[j].append(r)
             print(f"run {i + 1}/{args.runs}  {label(j)}: work p50 {r['p50']:6.1f}  "
                   f"p99 {r['p99']:6.1f} us; wake-up p50 {r['wake_p50']:6.1f}  p99 "
@@ -104,6 +141,30 @@ def main() -> None:
         print(f"{label(j)}: median of p50 {med('p50'):.1f} us (from {min(p50s):.1f} to "
               f"{max(p50s):.1f}), median of p99 {med('p99'):.1f} us; wake-up p99 "
               f"{med('wake_p99'):.1f} us; CPU {med('cpu_percent'):.1f} %")
+    if args.busy:
+        _print_shifts(variants, results)
+
+
+def _print_shifts(variants: list[tuple[Path, float | None, int]],
+                  results: dict[int, list[dict[str, float]]]) -> None:
+    """How far the busy processes move each checkout's median of p50, and that shift against
+    the first checkout's at the same spin."""
+    median = {variants[j]: statistics.median(r["p50"] for r in runs)
+              for j, runs in results.items()}
+    first = variants[0][0]
+    for checkout, spin, busy in variants:
+        if not busy:
+            continue
+        quiet, loaded = median[(checkout, spin, 0)], median[(checkout, spin, busy)]
+        shift = loaded - quiet
+        line = (f"{checkout}" + ("" if spin is None else f" spin {spin:g} s")
+                + f": busy {busy} moves the median of p50 by {shift:+.1f} us "
+                f"({quiet:.1f} -> {loaded:.1f})")
+        if checkout != first:
+            base = median[(first, spin, busy)] - median[(first, spin, 0)]
+            line += (f", {shift / base:.2f} x the first checkout's {base:+.1f} us" if base
+                     else ", the first checkout's did not move")
+        print(line)
 
 
 if __name__ == "__main__":
