@@ -100,3 +100,15 @@ def test_busy_runs_alternate_and_the_shifts_are_compared(tmp_path):
     assert (f"{new}: busy 1 moves the median of p50 by +10.0 us (60.0 -> 70.0), 0.25 x the "
             "first checkout's +40.0 us") in out, out
     assert len(log.read_text().splitlines()) == 8  # 2 rounds x 2 checkouts x quiet, busy
+
+
+def test_one_checkout_given_twice_is_compared_with_itself(tmp_path):
+    """`. .` with --busy: two checkouts by position, so the second's shift is set against
+    the first's (1.00 x), not merged with it."""
+    a = _checkout(tmp_path, "a", 50.0, tmp_path / "calls.jsonl", busy_add_us=20.0)
+    proc = _run("--runs", "1", "--seconds", "1", "--busy", "1", str(a), str(a))
+    assert proc.returncode == 0, proc.stderr
+    lines = [line for line in proc.stdout.splitlines() if "moves the median" in line]
+    assert lines == [f"{a}: busy 1 moves the median of p50 by +20.0 us (50.0 -> 70.0)",
+                     f"{a}: busy 1 moves the median of p50 by +20.0 us (50.0 -> 70.0), 1.00 x "
+                     "the first checkout's +20.0 us"], proc.stdout

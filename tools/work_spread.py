@@ -142,26 +142,26 @@ def main() -> None:
               f"{max(p50s):.1f}), median of p99 {med('p99'):.1f} us; wake-up p99 "
               f"{med('wake_p99'):.1f} us; CPU {med('cpu_percent'):.1f} %")
     if args.busy:
-        _print_shifts(variants, results)
+        _print_shifts(variants, results, len(variants) // len(args.checkouts))
 
 
 def _print_shifts(variants: list[tuple[Path, float | None, int]],
-                  results: dict[int, list[dict[str, float]]]) -> None:
+                  results: dict[int, list[dict[str, float]]], per_checkout: int) -> None:
     """How far the busy processes move each checkout's median of p50, and that shift against
-    the first checkout's at the same spin."""
-    median = {variants[j]: statistics.median(r["p50"] for r in runs)
-              for j, runs in results.items()}
-    first = variants[0][0]
-    for checkout, spin, busy in variants:
+    the first checkout's at the same spin. By index, not by path: a checkout given twice
+    (``. .``) is two checkouts here. Each busy variant follows its quiet one, and the
+    checkouts' variants come in blocks of ``per_checkout``."""
+    median = [statistics.median(r["p50"] for r in results[j]) for j in range(len(variants))]
+    for j, (checkout, spin, busy) in enumerate(variants):
         if not busy:
             continue
-        quiet, loaded = median[(checkout, spin, 0)], median[(checkout, spin, busy)]
-        shift = loaded - quiet
+        shift = median[j] - median[j - 1]
         line = (f"{checkout}" + ("" if spin is None else f" spin {spin:g} s")
                 + f": busy {busy} moves the median of p50 by {shift:+.1f} us "
-                f"({quiet:.1f} -> {loaded:.1f})")
-        if checkout != first:
-            base = median[(first, spin, busy)] - median[(first, spin, 0)]
+                f"({median[j - 1]:.1f} -> {median[j]:.1f})")
+        if j >= per_checkout:
+            first = j % per_checkout  # the first checkout's variant at this spin
+            base = median[first] - median[first - 1]
             line += (f", {shift / base:.2f} x the first checkout's {base:+.1f} us" if base
                      else ", the first checkout's did not move")
         print(line)
