@@ -212,6 +212,7 @@ class _Plan:
     capacity: int  # telemetry rows kept in memory
     until_stopped: bool
     source: setpoint.Source
+    cylinder2_share: float  # force_adjust's share as it runs: auto resolved on this plant
 
 
 # What setpoint.source auto is on the virtual backend, whose plant is simulated in this
@@ -254,7 +255,8 @@ def _plan(config: Config, options: RunOptions) -> _Plan:
     # one (a ring; the run directory's telemetry file has every cycle, and the figures of the
     # whole run are folded as it goes).
     capacity = min(n, rec.n_periods(MEMORY_WINDOW_S, config.period_s))
-    return _Plan(safety_cfg, n, capacity, until_stopped, source)
+    share = cylinder2_share(config.gains.force_adjust, config.plant.cylinders)
+    return _Plan(safety_cfg, n, capacity, until_stopped, source, share)
 
 
 def build_backend(config: Config, options: RunOptions) -> hal.HardwareInterface:
@@ -281,7 +283,7 @@ def _build_cycle(config: Config, options: RunOptions, plan: _Plan) -> ControlCyc
 
 
 def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterface,
-              source: setpoint.Source) -> float:
+              plan: _Plan) -> float:
     """The setup on stderr (and a warning when a real bus could not carry it); the bus load
     in percent."""
     hardware = config.hardware
@@ -296,20 +298,19 @@ def _announce(config: Config, options: RunOptions, backend: hal.HardwareInterfac
         log.write_text(sys.stderr,
                        f"backend {options.backend or hardware.backend} "
                        f"({backend.interface}:{backend.channel}), {mode}, "
-                       f"{config.runtime.rate_hz:g} Hz, {_source_text(source)}, controller "
+                       f"{config.runtime.rate_hz:g} Hz, {_source_text(plan.source)}, controller "
                        f"{options.controller}, gains {config.gains.name}"
-                       f"{_share_text(config)}; bus load {load.percent:.1f} % of "
+                       f"{_share_text(config, plan)}; bus load {load.percent:.1f} % of "
                        f"{hardware.bitrate_bit_s / 1e3:g} kbit/s "
                        f"({load.bits_per_cycle} bits per cycle)\n")
     return load.percent
 
 
-def _share_text(config: Config) -> str:
+def _share_text(config: Config, plan: _Plan) -> str:
     """The share ``cylinder2_share: auto`` resolved to on this plant ("" for a number)."""
-    fa = config.gains.force_adjust
-    if fa.cylinder2_share != "auto":
+    if config.gains.force_adjust.cylinder2_share != "auto":
         return ""
-    return f" (cylinder2_share auto: {cylinder2_share(fa, config.plant.cylinders):.3f})"
+    return f" (cylinder2_share auto: {plan.cylinder2_share:.3f})"
 
 
 @dataclass
@@ -406,7 +407,7 @@ def _place_run(config: Config, options: RunOptions) -> tuple[RunOptions, Storage
 
 
 def _open_run_dir(stack: contextlib.ExitStack, config: Config, options: RunOptions,
-                  label: str, caps: StorageCaps | None = None) -> TelemetryWriter | None:
+                  plan: _Plan, caps: StorageCaps | None = None) -> TelemetryWriter | None:
     """The run directory's telemetry file, closed (and its losses told) by ``stack``; it
     rotates as runtime.yaml's storage says, within ``caps``."""
     if not options.run_dir:
@@ -419,14 +420,13 @@ def _open_run_dir(stack: contextlib.ExitStack, config: Config, options: RunOptio
         writer = TelemetryWriter(ring, run_dir / TELEMETRY_FILE, caps=caps,
                                  rotate_bytes=int(storage.telemetry_rotate_bytes),
                                  rotate_s=storage.telemetry_rotate_s, meta={
-            "case": label, "controller": options.controller,
+            "case": plan.source.label, "controller": options.controller,
             "gains": config.gains.name, "period_s": config.period_s,
             "lockstep": options.lockstep, "states": list(STATE_NAMES),
             "causes": list(CAUSE_NAMES), "run": provenance(config, options),
             "config": plain(config),
             # config holds what the file says ("auto" too); this is the share that ran.
-            "cylinder2_share": cylinder2_share(config.gains.force_adjust,
-                                               config.plant.cylinders)})
+            "cylinder2_share": plan.cylinder2_share})
     except OSError as exc:  # a full disk already, a file where the directory should be
         raise OutputError(f"--run-dir {run_dir}: cannot write {run_dir / TELEMETRY_FILE}: "
                           f"{describe_error(exc)}") from exc
@@ -440,7 +440,7 @@ def _open_telemetry(stack: contextlib.ExitStack, config: Config, options: RunOpt
     older runs over the state directory's cap deleted; the options with the run's paths."""
     options, caps = _place_run(config, options)
     recordings.caps = caps
-    recordings.writer = _open_run_dir(stack, config, options, plan.source.label, caps)
+    recordings.writer = _open_run_dir(stack, config, options, plan, caps)
     if caps is not None:
         caps.enforce("start")
     return options
@@ -488,7 +488,7 @@ def run(config: Config, options: RunOptions) -> RunResult:
             note=lambda: f"max |y1 - y2| so far {cycle.sync_peak_m[0]:.3e} m")))
         stack.callback(backend.deactivate)  # the safe command, first of all
         try:
-            load_percent = _announce(config, options, backend, plan.source)
+            load_percent = _announce(config, options, backend, plan)
             options = _open_telemetry(files, config, options, plan, recordings)
             cycle.rows.ring = recordings.writer.ring if recordings.writer else None
             for line in apply_rt_settings(RtSettings(
@@ -526,8 +526,7 @@ def _configure(cycle: ControlCycle, config: Config, options: RunOptions, plan: _
                    mode="lockstep" if options.lockstep else "realtime",
                    rate_hz=config.runtime.rate_hz, case=plan.source.label,
                    controller=options.controller, gains=config.gains.name,
-                   cylinder2_share=round(cylinder2_share(config.gains.force_adjust,
-                                                         config.plant.cylinders), 6),
+                   cylinder2_share=round(plan.cylinder2_share, 6),
                    on_fault=plan.safety.on_fault, bus_load_percent=round(load_percent, 1))
 
 
