@@ -245,6 +245,12 @@ def held(row: dict, base: dict) -> bool:
                 <= base["valve_saturated_fraction"] + SATURATED_MARGIN)
 
 
+def set_aside(row: dict, base: dict) -> bool:
+    """Whether a row ran to a finite result and is still no candidate: its valves held at
+    their limits (what the summary counts and the figure marks)."""
+    return bool(row["finite"]) and not held(row, base)
+
+
 def choose(rows: list[dict], base: dict, tolerance_pct: float) -> tuple[dict, str]:
     """The chosen trade-off among ``rows`` (candidates, base included) and the rule's words."""
     limit = base["track_m"] * (1.0 + tolerance_pct / 100.0)
@@ -431,7 +437,7 @@ def tune(config: Config, case: str, controller: str, *, samples: int = 1000, see
             "kept": sum(r["stable"] for r in rows.values()),
             "rejected": sum(not r["stable"] for r in rows.values()),
             "diverged": sum(r["finite"] is False for r in rows.values()),
-            "saturating": sum(bool(r["finite"]) and not held(r, base) for r in rows.values())}
+            "saturating": sum(set_aside(r, base) for r in rows.values())}
     if gains_file is not None:
         chosen_gains = gain_sets[chosen["sample"]]
         write_gains(gains_file, replace(chosen_gains, force_adjust=replace(
@@ -557,7 +563,7 @@ def pareto_figure(path: Path, result: TuneResult) -> None:
     m = result.meta
     b, c, front = result.base, result.chosen, result.front
     ok = [r for r in result.rows if held(r, b)]
-    still = [r for r in result.rows if r["finite"] and not held(r, b)]
+    still = [r for r in result.rows if set_aside(r, b)]
     limit = b["track_m"] * (1 + m["tracking_tolerance_pct"] / 100)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     for ax in axes:
